@@ -1,0 +1,54 @@
+"""Task registry: ``make(name, **options)`` and ``names()``.
+
+Every task is a brax ``Env`` with actions in [-1, 1] plus pure ``reward_fn`` and
+``termination_fn`` over observations (see :mod:`dats_jax.envs.base`). MJX tasks are imported
+lazily, so the classic tasks load without compiling or even importing MuJoCo.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+
+_REGISTRY = {
+    "pendulum": ("dats_jax.envs.classic", "Pendulum"),
+    "pendulum-mbbl": ("dats_jax.envs.classic", "PendulumMBBL"),
+    "cartpole": ("dats_jax.envs.classic", "CartPole"),
+    "walker2d": ("dats_jax.envs.mjx_tasks", "Walker2d"),
+    "ant": ("dats_jax.envs.mjx_tasks", "Ant"),
+    "halfcheetah": ("dats_jax.envs.mjx_tasks", "HalfCheetah"),
+    "hopper": ("dats_jax.envs.mjx_tasks", "Hopper"),
+    "inverted_pendulum": ("dats_jax.envs.mjx_tasks", "InvertedPendulum"),
+    "reacher": ("dats_jax.envs.mjx_tasks", "Reacher"),
+    "walker2d-mbbl": ("dats_jax.envs.mjx_tasks", "Walker2dMBBL"),
+    "ant-mbbl": ("dats_jax.envs.mjx_tasks", "AntMBBL"),
+}
+
+MJX_TASKS = tuple(k for k, (mod, _) in _REGISTRY.items() if mod.endswith("mjx_tasks"))
+
+
+def names() -> list[str]:
+  """The registered task names."""
+  return list(_REGISTRY)
+
+
+def make(name: str, **options):
+  """Builds a task by name; unknown names or options raise ValueError naming the valid ones."""
+  if name not in _REGISTRY:
+    raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(_REGISTRY)}")
+  module, cls_name = _REGISTRY[name]
+  cls = getattr(importlib.import_module(module), cls_name)
+  valid = [p.name for p in inspect.signature(cls.__init__).parameters.values()
+           if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+  bad = sorted(set(options) - set(valid))
+  if bad:
+    raise ValueError(f"task {name!r} takes no option(s) {', '.join(bad)}; "
+                     f"valid options: {', '.join(valid) or 'none'}")
+  if "n_frames" in options:
+    n = options["n_frames"]
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+      raise ValueError(f"n_frames must be a positive integer, got {n!r}")
+  return cls(**options)
+
+
+__all__ = ["make", "names", "MJX_TASKS"]

@@ -1,0 +1,36 @@
+"""Test setup: fast CPU compiles and float32, as users get by default.
+
+XLA's backend optimisations buy little at the tiny sizes the tests use but cost most of the
+compile time of MJX tasks on a 2-core CPU (about 50 s -> 9 s for walker2d), so tests turn them
+off unless XLA_FLAGS is already set.
+"""
+
+import os
+
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+
+class CompileCounter:
+  """Counts XLA compilations through jax's monitoring events."""
+
+  def __init__(self):
+    self.count = 0
+    jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+  def _listen(self, event, duration, **kwargs):
+    if event.endswith("backend_compile_duration"):
+      self.count += 1
+
+
+_COUNTER = CompileCounter()
+
+
+@pytest.fixture
+def compile_count():
+  """A callable returning the number of XLA compilations so far in this process."""
+  return lambda: _COUNTER.count
