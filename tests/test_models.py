@@ -1,0 +1,198 @@
+"""The probabilistic ensemble and its trainer."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dats_jax.models import (DynamicsModel, EnsembleConfig, fit_normalizer, load_model,
+                             replay_add, replay_init, save_model)
+
+S, A = 2, 1
+SMALL = dict(hidden_sizes=(64, 64), weight_decays=(1e-5, 1e-5, 1e-5), batch_size=64)
+
+
+def _plant(o, a):
+  """A known nonlinear function of (s, a)."""
+  return o + 0.1 * np.stack([np.sin(3 * o[:, 0]) * a[:, 0], np.cos(2 * o[:, 1]) - o[:, 0] ** 2],
+                            -1)
+
+
+def _data(n, seed, low=-1.0, high=1.0, noise=0.01):
+  rng = np.random.default_rng(seed)
+  obs = rng.uniform(low, high, (n, S)).astype(np.float32)
+  act = rng.uniform(-1, 1, (n, A)).astype(np.float32)
+  nxt = (_plant(obs, act) + noise * rng.normal(size=(n, S))).astype(np.float32)
+  return obs, act, nxt
+
+
+def _buffer(n=2000, seed=0, capacity=2048):
+  buf, dropped = replay_add(replay_init(capacity, S, A), *_data(n, seed))
+  assert int(dropped) == 0
+  return buf
+
+
+@pytest.fixture(scope="module")
+def trained():
+  cfg = EnsembleConfig(epochs=40, holdout_fraction=0.1, **SMALL)
+  model = DynamicsModel(cfg, S, A)
+  state, metrics = model.train(jax.random.key(1), model.init(jax.random.key(0)), _buffer())
+  return model, state, metrics
+
+
+def test_ensemble_fits_a_known_function(trained):
+  model, state, metrics = trained
+  ev = model.evaluate(state, *_data(1000, seed=9))
+  # Noise variance is 1e-4: an MSE within 3x of it and an NLL near log(1e-4) + 1 = -8.2.
+  assert float(ev["mse"]) < 3e-4, ev
+  assert float(ev["nll"]) < -6.0, ev
+  assert float(metrics["model/val_mse"]) < 3e-4
+
+
+def test_members_disagree_more_off_the_data(trained):
+  model, state, _ = trained
+  on = _data(500, seed=3)
+  off = _data(500, seed=3, low=2.5, high=3.5)
+  def spread(obs, act):
+    preds = model.predict(jax.random.key(0), state, obs, act, mode="mean")
+    return float(jnp.mean(jnp.std(preds, axis=0)))
+  def variance(obs, act):
+    # The ensemble's predictive variance: mean aleatoric variance + variance of the means.
+    x = model.inputs(obs, act)
+    mean, logvar = model.apply(state.params, state.normalizer,
+                               jnp.broadcast_to(x, (5,) + x.shape))
+    return float(jnp.mean(jnp.exp(logvar).mean(0) + mean.var(0)))
+  assert spread(*off[:2]) > 5 * spread(*on[:2])
+  assert variance(*off[:2]) > 5 * variance(*on[:2])
+
+
+def test_normaliser_and_targets_round_trip():
+  model = DynamicsModel(EnsembleConfig(absolute_target_dims=(1,), **SMALL), S, A)
+  obs, act, nxt = _data(100, seed=4)
+  back = model.from_targets(obs, model.targets(obs, nxt))
+  np.testing.assert_array_equal(back[:, 1], nxt[:, 1])          # absolute: exact
+  np.testing.assert_allclose(back[:, 0], nxt[:, 0], rtol=0, atol=2e-7)  # delta: to an ulp
+  x = model.inputs(obs, act)
+  norm = fit_normalizer(x, jnp.ones(len(x), bool))
+  z = (x - norm.mean) / norm.std
+  np.testing.assert_allclose(z.mean(0), 0, atol=1e-6)
+  np.testing.assert_allclose(z.std(0), 1, atol=1e-5)
+  np.testing.assert_allclose(z * norm.std + norm.mean, x, atol=1e-6)
+  # A constant column gets std 1 rather than a division by ~0.
+  assert float(fit_normalizer(jnp.ones((5, 1)), jnp.ones(5, bool)).std[0]) == 1.0
+
+
+def test_second_train_call_compiles_nothing_and_shapes(compile_count):
+  model = DynamicsModel(EnsembleConfig(epochs=1, **SMALL), S, A)
+  state = model.init(jax.random.key(0))
+  buf = _buffer(300, capacity=512)
+  state, _ = model.train(jax.random.key(1), state, buf)
+  buf2, _ = replay_add(buf, *_data(100, seed=7))   # more data, same shapes
+  before = compile_count()
+  state, metrics = model.train(jax.random.key(2), state, buf2)
+  jax.block_until_ready(state)
+  assert compile_count() == before
+  assert int(metrics["model/num_train"]) == 400
+  obs, act = jnp.zeros((7, S)), jnp.zeros((7, A))
+  assert model.predict(jax.random.key(0), state, obs, act).shape == (5, 7, S)
+  assert model.predict(jax.random.key(0), state, obs, act, "expectation").shape == (7, S)
+  assert model.predict(jax.random.key(0), state, obs, act, "single").shape == (7, S)
+  grouped = model.predict_grouped(jax.random.key(0), state, jnp.zeros((5, 3, S)),
+                                  jnp.zeros((5, 3, A)))
+  assert grouped.shape == (5, 3, S)
+  with pytest.raises(ValueError, match="mode must be one of"):
+    model.predict(jax.random.key(0), state, obs, act, "bogus")
+
+
+def test_train_vmaps_over_seeds():
+  model = DynamicsModel(EnsembleConfig(epochs=2, **SMALL), S, A)
+  keys = jax.random.split(jax.random.key(0), 3)
+  states = jax.vmap(model.init)(keys)
+  bufs = jax.vmap(lambda s: _buffer(200, capacity=256))(jnp.arange(3))
+  out, metrics = jax.vmap(model.train)(jax.random.split(jax.random.key(1), 3), states, bufs)
+  assert metrics["model/train_nll"].shape == (3,)
+  one, _ = model.train(jax.random.split(jax.random.key(1), 3)[1],
+                       jax.tree_util.tree_map(lambda x: x[1], states), _buffer(200, capacity=256))
+  np.testing.assert_allclose(out.params["output"]["kernel"][1], one.params["output"]["kernel"],
+                             rtol=2e-4, atol=2e-6)
+
+
+def test_non_finite_rows_are_dropped_and_counted():
+  obs, act, nxt = _data(10, seed=5)
+  nxt[3, 0] = np.nan
+  act[7, 0] = np.inf
+  buf, dropped = replay_add(replay_init(16, S, A), obs, act, nxt)
+  assert int(dropped) == 2 and int(buf.size) == 8
+  assert np.all(np.isfinite(buf.next_obs)) and np.all(np.isfinite(buf.action))
+  np.testing.assert_array_equal(buf.obs[:8], np.delete(obs, [3, 7], axis=0))
+  model = DynamicsModel(EnsembleConfig(epochs=1, **SMALL), S, A)
+  state, _ = model.train(jax.random.key(0), model.init(jax.random.key(1)), buf)
+  assert all(np.all(np.isfinite(p)) for p in jax.tree_util.tree_leaves(state.params))
+
+
+def test_replay_buffer_wraps_around():
+  buf = replay_init(5, 1, 1)
+  for i in range(3):
+    x = jnp.arange(3 * i, 3 * i + 3, dtype=jnp.float32)[:, None]
+    buf, _ = replay_add(buf, x, x, x)
+  assert int(buf.size) == 5 and int(buf.cursor) == 4
+  np.testing.assert_array_equal(buf.obs[:, 0], [5, 6, 7, 8, 4])
+
+
+def test_early_stopping_and_elites():
+  cfg = EnsembleConfig(epochs=200, holdout_fraction=0.2, patience=3, num_elites=3, **SMALL)
+  model = DynamicsModel(cfg, S, A)
+  state, metrics = model.train(jax.random.key(0), model.init(jax.random.key(1)),
+                               _buffer(400, capacity=512))
+  assert 3 < int(metrics["model/epochs"]) < 200
+  val = np.asarray(metrics["model/val_mse_members"])
+  np.testing.assert_array_equal(np.sort(np.asarray(state.elites)), np.sort(np.argsort(val)[:3]))
+  assert model.predict(jax.random.key(0), state, jnp.zeros((2, S)), jnp.zeros((2, A))).shape \
+      == (3, 2, S)
+
+
+def test_save_then_load_gives_identical_predictions(tmp_path, trained):
+  model, state, _ = trained
+  path = tmp_path / "model.msgpack"
+  save_model(path, model, state)
+  model2, state2 = load_model(path)
+  assert model2.config == model.config
+  obs, act, _ = _data(50, seed=11)
+  for mode in ("mean", "expectation"):
+    np.testing.assert_array_equal(model.predict(jax.random.key(0), state, obs, act, mode),
+                                  model2.predict(jax.random.key(0), state2, obs, act, mode))
+
+
+def test_load_rejects_corrupt_and_mismatched_files(tmp_path, trained):
+  model, state, _ = trained
+  bad = tmp_path / "garbage.msgpack"
+  bad.write_bytes(b"\x00\x01 not a model")
+  with pytest.raises(ValueError, match="not a"):
+    load_model(bad)
+  good = tmp_path / "model.msgpack"
+  save_model(good, model, state)
+  truncated = tmp_path / "truncated.msgpack"
+  truncated.write_bytes(good.read_bytes()[:1000])
+  with pytest.raises(ValueError):
+    load_model(truncated)
+  # Parameters from a different architecture than the stored config claims.
+  other = DynamicsModel(EnsembleConfig(hidden_sizes=(8, 8), weight_decays=(0, 0, 0)), S, A)
+  save_model(tmp_path / "other.msgpack", other, other.init(jax.random.key(0)))
+  from flax import serialization
+  payload = serialization.msgpack_restore((tmp_path / "other.msgpack").read_bytes())
+  payload["meta"] = serialization.msgpack_restore(good.read_bytes())["meta"]
+  mixed = tmp_path / "mixed.msgpack"
+  mixed.write_bytes(serialization.msgpack_serialize(payload))
+  with pytest.raises(ValueError, match="shape|match"):
+    load_model(mixed)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(weight_decays=(1.0,)), "one value per layer"),
+    (dict(holdout_fraction=1.5), "holdout_fraction"),
+    (dict(patience=3), "needs holdout_fraction"),
+    (dict(num_elites=9), "num_elites"),
+])
+def test_config_validation(kwargs, match):
+  with pytest.raises(ValueError, match=match):
+    EnsembleConfig(**kwargs)
