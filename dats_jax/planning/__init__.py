@@ -1,0 +1,12 @@
+"""CEM trajectory-sampling planner: PETS and its delay-aware form DATS."""
+
+from dats_jax.planning.cem import CEMConfig, CEMResult, cem_optimize, rank_returns, select_elites
+from dats_jax.planning.planner import (Planner, PlannerConfig, PlannerState, make_planner,
+                                       rollout_candidates, rollout_prefix)
+from dats_jax.planning.propagation import (PROPAGATIONS, canonical_propagation,
+                                           make_model_propagator, true_propagator)
+
+__all__ = ["CEMConfig", "CEMResult", "cem_optimize", "rank_returns", "select_elites",
+           "Planner", "PlannerConfig", "PlannerState", "make_planner", "rollout_candidates",
+           "rollout_prefix", "PROPAGATIONS", "canonical_propagation", "make_model_propagator",
+           "true_propagator"]

@@ -1,0 +1,182 @@
+"""Model-predictive control by CEM with trajectory sampling, delay-aware (DATS, Algorithm 2).
+
+Given s_t and the n pending actions a_t .. a_{t+n-1}, each of P particles is first rolled through
+the pending actions (once per particle, shared by every CEM candidate and with the same random
+numbers for all of them, since the pending actions are the same), then through each candidate's
+H optimised actions a_{t+n} .. a_{t+n+H-1}. A candidate's value is the particle-mean of the
+rewards summed over all n + H steps (the pending part is the same for every candidate, so it
+shifts all values alike but is reported), with rewards stopping at a predicted termination. The
+planner returns a_{t+n}, the first optimised action. n is traced: one compiled planner serves
+every n in [0, D_max], where D_max is the pending buffer's static length.
+
+Delay-blind planning (the paper's "PETS n=1" baseline) skips the prefix and plans from s_t as if
+actions acted at once. With ``horizon_includes_delay`` (the paper's code), the horizon H counts
+the pending steps: only the first H - n optimised steps are scored.
+
+Usage::
+
+    planner = make_planner(PlannerConfig(...), propagate, task.reward_fn, task.termination_fn,
+                           action_size=A)
+    state = planner.init()                      # at every episode start
+    action, state, metrics = planner.act(key, model_state, state, obs, pending, delay)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
+from dats_jax.planning.propagation import canonical_propagation
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+  """Static planner sizes (defaults: the paper's code for walker2d; pendulum uses H = 50)."""
+
+  horizon: int = 30        # H, optimised actions
+  population: int = 500    # N
+  elites: int = 50         # K
+  iterations: int = 5
+  alpha: float = 0.1
+  particles: int = 20      # P
+  propagation: str = "ts1"
+  delay_aware: bool = True
+  horizon_includes_delay: bool = False
+
+  def __post_init__(self):
+    if self.horizon < 1:
+      raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+    if self.particles < 1:
+      raise ValueError(f"particles must be >= 1, got {self.particles}")
+    object.__setattr__(self, "propagation", canonical_propagation(self.propagation))
+    self.cem  # validates population / elites / iterations / alpha
+
+  @property
+  def cem(self) -> CEMConfig:
+    return CEMConfig(self.population, self.elites, self.iterations, self.alpha)
+
+
+class PlannerState(NamedTuple):
+  mean: jax.Array  # [H, A] warm start: the last plan shifted by one step
+
+
+class Planner(NamedTuple):
+  config: PlannerConfig
+  init: Callable[[], PlannerState]
+  act: Callable
+
+
+def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
+                   particles: int):
+  """Rolls P particles from ``obs`` [S] through the first ``delay`` rows of ``pending`` [D, A].
+
+  Returns (states [P, S], summed rewards [P], alive [P] as 0/1).
+  """
+  d, a = pending.shape
+  x = jnp.broadcast_to(obs, (1, particles) + obs.shape)
+  ret = jnp.zeros((1, particles))
+  alive = jnp.ones((1, particles))
+  if d == 0:
+    return x[0], ret[0], alive[0]
+
+  def body(carry, inp):
+    x, ret, alive = carry
+    i, act, k = inp
+    act = jnp.broadcast_to(act, (1, particles, a))
+    nxt = propagate(k, params, x, act)
+    on = i < delay
+    r = jnp.where(alive > 0, reward_fn(x, act, nxt), 0.0)
+    ret = jnp.where(on, ret + r, ret)
+    alive = jnp.where(on, alive * (1.0 - termination_fn(nxt)), alive)
+    return (jnp.where(on, nxt, x), ret, alive), None
+
+  (x, ret, alive), _ = jax.lax.scan(
+      body, (x, ret, alive), (jnp.arange(d), pending, jax.random.split(key, d)))
+  return x[0], ret[0], alive[0]
+
+
+def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, alive, seqs,
+                       weights):
+  """Summed weighted rewards [N, P] of candidates ``seqs`` [N, H, A] from particles x [P, S].
+
+  ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights.
+  """
+  n, h, a = seqs.shape
+  p = x.shape[0]
+  xs = jnp.broadcast_to(x, (n,) + x.shape)
+  alive = jnp.broadcast_to(alive, (n, p))
+
+  def body(carry, inp):
+    xs, alive, ret = carry
+    act, w, k = inp
+    act = jnp.broadcast_to(act[:, None, :], (n, p, a))
+    nxt = propagate(k, params, xs, act)
+    r = jnp.where((alive > 0) & (w > 0), reward_fn(xs, act, nxt), 0.0)
+    alive = alive * (1.0 - termination_fn(nxt))
+    return (nxt, alive, ret + r), None
+
+  init = (xs, alive, jnp.zeros((n, p)))
+  (_, _, ret), _ = jax.lax.scan(body, init, (jnp.swapaxes(seqs, 0, 1), weights,
+                                             jax.random.split(key, h)))
+  return ret
+
+
+def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
+                 action_size: int) -> Planner:
+  """Builds the pure (init, act) pair.
+
+  Args:
+    config: static sizes.
+    propagate: ``(key, params, obs [N, P, S], action [N, P, A]) -> [N, P, S]`` (see
+      :mod:`dats_jax.planning.propagation`).
+    reward_fn, termination_fn: the task's pure functions over batched observations.
+    action_size: A; actions live in [-1, 1]^A.
+  """
+  h, p = config.horizon, config.particles
+  lower, upper = -jnp.ones(action_size), jnp.ones(action_size)
+  init_var = jnp.full((h, action_size), (2.0) ** 2 / 16.0)  # (ub - lb)^2 / 16
+
+  def init() -> PlannerState:
+    return PlannerState(jnp.zeros((h, action_size)))
+
+  def act(key, params, state: PlannerState, obs, pending, delay):
+    """Plans a_{t+n}.
+
+    Args:
+      key: PRNG key.
+      params: the propagator's parameters (e.g. a ModelState).
+      state: warm start.
+      obs: [S] current observation s_t.
+      pending: [D_max, A] pending actions (first ``delay`` rows valid).
+      delay: int scalar n in [0, D_max] (traced).
+
+    Returns:
+      (action [A], new state, metrics dict with plan/... keys).
+    """
+    key_prefix, key_cem = jax.random.split(key)
+    if not config.delay_aware:
+      delay = jnp.zeros((), jnp.int32)
+      pending = pending[:0]
+    x, pre_ret, alive = rollout_prefix(key_prefix, propagate, reward_fn, termination_fn,
+                                       params, obs, pending, delay, p)
+    weights = jnp.ones(h)
+    if config.horizon_includes_delay:
+      weights = (jnp.arange(h) < h - delay).astype(jnp.float32)
+
+    def objective(k, seqs):
+      ret = rollout_candidates(k, propagate, reward_fn, termination_fn, params, x, alive,
+                               seqs, weights)
+      return rank_returns(jnp.mean(pre_ret[None] + ret, axis=1))
+
+    res = cem_optimize(key_cem, objective, state.mean, init_var, lower, upper, config.cem)
+    plan = res.elite_mean
+    new_state = PlannerState(jnp.concatenate([plan[1:], jnp.zeros((1, action_size))], 0))
+    metrics = {"plan/predicted_return": res.elite_return, "plan/best_return": res.best_return,
+               "plan/prefix_return": jnp.mean(pre_ret)}
+    return plan[0], new_state, metrics
+
+  return Planner(config, init, act)

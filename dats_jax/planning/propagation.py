@@ -1,0 +1,72 @@
+"""Trajectory-sampling propagators (PETS, Sec. 5): how particles move through the ensemble.
+
+A propagator is ``propagate(key, params, obs [N, P, S], action [N, P, A]) -> next [N, P, S]``.
+With K elite members and P particles per candidate (P divisible by K where members are split):
+
+* ``ts1``:        every step, particles are shuffled among the members (each particle re-draws
+                  its member), each member samples from its Gaussian;
+* ``tsinf``:      particle p keeps member p mod K for the whole horizon and samples from it;
+* ``expectation`` ("E"): the mean over members of their means; deterministic;
+* ``single``      ("DS"): the first elite member's mean; deterministic.
+
+In ``ts1``/``tsinf`` each member sees only its own N*P/K particles: one batched matmul per
+layer, no member's work wasted. ``true_propagator`` wraps a known dynamics function for tests
+and oracle planning.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
+ALIASES = {"TS1": "ts1", "TSinf": "tsinf", "TS-inf": "tsinf", "E": "expectation",
+           "DS": "single"}
+
+
+def canonical_propagation(name: str) -> str:
+  name = ALIASES.get(name, name)
+  if name not in PROPAGATIONS:
+    raise ValueError(f"propagation must be one of {PROPAGATIONS} (or {tuple(ALIASES)}), "
+                     f"got {name!r}")
+  return name
+
+
+def make_model_propagator(model, propagation: str):
+  """A propagator over a :class:`~dats_jax.models.DynamicsModel`; ``params`` is its ModelState."""
+  mode = canonical_propagation(propagation)
+  k = model.config.elites
+
+  def propagate(key, state, obs, action):
+    n, p, s = obs.shape
+    a = action.shape[-1]
+    if mode in ("expectation", "single"):
+      nxt = model.predict(key, state, obs.reshape(n * p, s), action.reshape(n * p, a), mode)
+      return nxt.reshape(n, p, s)
+    if p % k:
+      raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
+                       f"for {mode}")
+    if mode == "tsinf":
+      # particle p -> member p mod K: [N, P/K, K, .] -> [K, N * P/K, .]
+      group = lambda x: jnp.moveaxis(x.reshape(n, p // k, k, -1), 2, 0).reshape(k, -1,
+                                                                             x.shape[-1])
+      nxt = model.predict_grouped(key, state, group(obs), group(action))
+      return jnp.moveaxis(nxt.reshape(k, n, p // k, s), 0, 2).reshape(n, p, s)
+    key_perm, key_noise = jax.random.split(key)
+    perm = jax.random.permutation(key_perm, n * p)
+    flat_o, flat_a = obs.reshape(n * p, s)[perm], action.reshape(n * p, a)[perm]
+    nxt = model.predict_grouped(key_noise, state, flat_o.reshape(k, -1, s),
+                                flat_a.reshape(k, -1, a)).reshape(n * p, s)
+    return jnp.zeros_like(nxt).at[perm].set(nxt).reshape(n, p, s)
+
+  return propagate
+
+
+def true_propagator(dynamics: Callable[[jax.Array, jax.Array], jax.Array]):
+  """A propagator from a known ``dynamics(obs [..., S], action [..., A]) -> [..., S]``."""
+  def propagate(key, params, obs, action):
+    del key, params
+    return dynamics(obs, action)
+  return propagate

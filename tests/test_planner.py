@@ -1,0 +1,206 @@
+"""CEM and the delay-aware trajectory-sampling planner."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dats_jax import DelayedEnv, envs
+from dats_jax.models import DynamicsModel, EnsembleConfig
+from dats_jax.planning import (CEMConfig, PlannerConfig, cem_optimize, make_model_propagator,
+                               make_planner, rollout_candidates, rollout_prefix, select_elites,
+                               true_propagator)
+
+
+def test_cem_converges_on_a_quadratic():
+  target = jnp.array([[0.3, -0.5], [0.8, 0.1], [-0.2, 0.0]])
+  objective = lambda key, x: -jnp.sum(jnp.square(x - target), axis=(1, 2))
+  res = cem_optimize(jax.random.key(0), objective, jnp.zeros((3, 2)), jnp.full((3, 2), 0.25),
+                     -jnp.ones(2), jnp.ones(2), CEMConfig(400, 40, 12, 0.1))
+  np.testing.assert_allclose(res.elite_mean, target, atol=0.02)
+
+
+def test_planted_non_finite_return_never_among_elites():
+  returns = jnp.array([1.0, jnp.nan, 3.0, jnp.inf, -2.0, 5.0, -jnp.inf])
+  idx = set(np.asarray(select_elites(returns, 3)).tolist())
+  assert idx == {0, 2, 5}
+  # In a full CEM run: the best region returns NaN; CEM must not go there.
+  def objective(key, x):
+    value = -jnp.sum(jnp.square(x - 0.9), axis=(1, 2))
+    return jnp.where(x[:, 0, 0] > 0.5, jnp.nan, value)
+  res = cem_optimize(jax.random.key(1), objective, jnp.zeros((1, 1)), jnp.full((1, 1), 0.25),
+                     -jnp.ones(1), jnp.ones(1), CEMConfig(200, 20, 8, 0.1))
+  assert float(res.elite_mean[0, 0]) <= 0.5
+  assert np.isfinite(float(res.elite_return))
+
+
+def _pendulum_episode_fn(aware: bool, max_delay: int = 4, horizon: int = 30, pop: int = 200):
+  task = envs.make("pendulum")
+  env = DelayedEnv(task, 0, max_delay=max_delay)
+  cfg = PlannerConfig(horizon=horizon, population=pop, elites=pop // 10, iterations=5,
+                      particles=1, propagation="expectation", delay_aware=aware)
+  planner = make_planner(cfg, true_propagator(task.true_dynamics), task.reward_fn,
+                         task.termination_fn, task.action_size)
+
+  def episode(key, delay, random_actions=False):
+    key_env, key_plan = jax.random.split(key)
+    s = env.reset(key_env, delay=delay)
+
+    def body(carry, k):
+      s, ps = carry
+      obs, pending, n = env.plan_inputs(s)
+      a, ps, _ = planner.act(k, None, ps, obs, pending, n)
+      if random_actions:
+        a = jax.random.uniform(k, (1,), minval=-1, maxval=1)
+      s = env.step(s, a)
+      return (s, ps), s.reward
+
+    _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, 200))
+    return r.sum()
+
+  return jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
+
+
+def test_true_model_planner_swings_up_and_dats_handles_delay():
+  keys = jax.random.split(jax.random.key(0), 4)
+  aware, blind = _pendulum_episode_fn(True), _pendulum_episode_fn(False)
+  r_random = float(aware(keys, 0, True).mean())
+  r0 = float(aware(keys, 0, False).mean())
+  r_dats = float(aware(keys, 4, False).mean())
+  r_blind = float(blind(keys, 4, False).mean())
+  # gymnasium calls about -150 a good pendulum controller; random actions score about -1200.
+  assert r0 > -300, (r0, r_random)
+  assert r_random < -900
+  # Scores normalised between random actions (0) and no-delay planning (1):
+  score = lambda r: (r - r_random) / (r0 - r_random)
+  assert score(r_dats) >= 0.9, (r0, r_dats, r_blind, r_random)
+  assert score(r_blind) < score(r_dats) - 0.2, (r0, r_dats, r_blind, r_random)
+
+
+def test_act_compiles_once_for_every_delay(compile_count):
+  task = envs.make("pendulum")
+  cfg = PlannerConfig(horizon=5, population=16, elites=4, iterations=2, particles=2)
+  planner = make_planner(cfg, true_propagator(task.true_dynamics), task.reward_fn,
+                         task.termination_fn, 1)
+  act = jax.jit(planner.act)
+  obs = jnp.array([1.0, 0.0, 0.0])
+  pending = jnp.full((6, 1), 0.5)
+  out = act(jax.random.key(0), None, planner.init(), obs, pending, 2)
+  jax.block_until_ready(out)
+  before = compile_count()
+  for n in (0, 3, 6):
+    a, state, metrics = act(jax.random.key(n), None, out[1], obs, pending, n)
+  jax.block_until_ready(a)
+  assert compile_count() == before
+  assert a.shape == (1,) and state.mean.shape == (5, 1)
+
+
+def _loop_reference(dynamics, reward_fn, term_fn, obs, pending, delay, seqs, weights):
+  """Plain Python loops over candidates, particles and steps (deterministic dynamics)."""
+  out = np.zeros(len(seqs))
+  x, pre, alive = np.asarray(obs, np.float64), 0.0, 1.0
+  for i in range(delay):
+    nxt = np.asarray(dynamics(x, pending[i]))
+    pre += float(reward_fn(x, pending[i], nxt)) * alive
+    alive *= 1.0 - float(term_fn(nxt))
+    x = nxt
+  for c, seq in enumerate(seqs):
+    xc, total, al = x, pre, alive
+    for t, a in enumerate(seq):
+      nxt = np.asarray(dynamics(xc, a))
+      if weights[t] and al:
+        total += float(reward_fn(xc, a, nxt))
+      al *= 1.0 - float(term_fn(nxt))
+      xc = nxt
+    out[c] = total
+  return out
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole"])
+def test_scan_rollout_matches_python_loop(name):
+  task = envs.make(name)
+  prop = true_propagator(task.true_dynamics)
+  rng = np.random.default_rng(0)
+  obs = jnp.asarray(task.reset(jax.random.key(1)).obs)
+  pending = jnp.asarray(rng.uniform(-1, 1, (4, 1)), jnp.float32)
+  seqs = jnp.asarray(rng.uniform(-1, 1, (6, 40, 1)), jnp.float32)
+  weights = jnp.asarray((np.arange(40) < 37).astype(np.float32))
+  for delay in (0, 3):
+    x, pre, alive = rollout_prefix(jax.random.key(0), prop, task.reward_fn, task.termination_fn,
+                                   None, obs, pending, delay, 2)
+    ret = rollout_candidates(jax.random.key(1), prop, task.reward_fn, task.termination_fn, None,
+                             x, alive, seqs, weights)
+    got = np.asarray(pre[None] + ret)[:, 0]
+    ref = _loop_reference(task.true_dynamics, task.reward_fn, task.termination_fn, obs,
+                          pending, delay, seqs, weights)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_prefix_shares_random_numbers_across_candidates():
+  """All candidates start from the same prefix particles: the same pending rollout."""
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  prop = make_model_propagator(model, "ts1")
+  task = envs.make("pendulum")
+  x, _, _ = rollout_prefix(jax.random.key(0), prop, task.reward_fn, task.termination_fn,
+                           state, jnp.zeros(3), jnp.ones((3, 1)), 3, 10)
+  assert x.shape == (10, 3)
+  # Particles differ from each other (sampling), and the prefix depends only on its key.
+  assert float(jnp.std(x[:, 0])) > 0
+  x2, _, _ = rollout_prefix(jax.random.key(0), prop, task.reward_fn, task.termination_fn,
+                            state, jnp.zeros(3), jnp.ones((3, 1)), 3, 10)
+  np.testing.assert_array_equal(x, x2)
+
+
+def test_propagation_modes_use_the_right_members():
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  # Remove aleatoric noise so sampled predictions equal each member's mean.
+  params = dict(state.params)
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -40.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -50.0)
+  state = state._replace(params=params)
+  obs = jax.random.normal(jax.random.key(1), (2, 10, 3))
+  act = jax.random.uniform(jax.random.key(2), (2, 10, 1))
+  means = model.predict(jax.random.key(0), state, obs.reshape(20, 3), act.reshape(20, 1),
+                        "mean").reshape(5, 2, 10, 3)
+  tsinf = make_model_propagator(model, "TSinf")(jax.random.key(3), state, obs, act)
+  for p in range(10):
+    np.testing.assert_allclose(tsinf[:, p], means[p % 5, :, p], rtol=1e-5, atol=1e-6)
+  ts1 = make_model_propagator(model, "TS1")(jax.random.key(4), state, obs, act)
+  # Each particle matches exactly one member; members are used equally often.
+  match = np.all(np.isclose(np.asarray(ts1)[None], np.asarray(means), atol=1e-5), axis=-1)
+  assert np.all(match.sum(0) >= 1)
+  used = np.argmax(match, axis=0).ravel()
+  assert np.bincount(used, minlength=5).tolist() == [4] * 5
+  e = make_model_propagator(model, "E")(jax.random.key(5), state, obs, act)
+  np.testing.assert_allclose(e, means.mean(0), rtol=1e-5, atol=1e-6)
+  ds = make_model_propagator(model, "DS")(jax.random.key(5), state, obs, act)
+  np.testing.assert_allclose(ds, means[0], rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match="multiple of the elite members"):
+    make_model_propagator(model, "ts1")(jax.random.key(0), state, obs[:, :7], act[:, :7])
+
+
+def test_planner_vmaps_over_seeds():
+  task = envs.make("pendulum")
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
+  cfg = PlannerConfig(horizon=4, population=10, elites=2, iterations=2, particles=5)
+  planner = make_planner(cfg, make_model_propagator(model, "tsinf"), task.reward_fn,
+                         task.termination_fn, 1)
+  states = jax.vmap(model.init)(jax.random.split(jax.random.key(0), 3))
+  ps = jax.vmap(lambda _: planner.init())(jnp.arange(3))
+  a, ps, m = jax.jit(jax.vmap(planner.act, in_axes=(0, 0, 0, None, None, None)))(
+      jax.random.split(jax.random.key(1), 3), states, ps, jnp.zeros(3), jnp.zeros((2, 1)), 1)
+  assert a.shape == (3, 1) and np.all(np.abs(a) <= 1.0)
+  assert m["plan/predicted_return"].shape == (3,)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(horizon=0), "horizon must be >= 1"),
+    (dict(population=10, elites=20), "elites"),
+    (dict(propagation="nope"), "propagation must be one of"),
+    (dict(alpha=1.0), "alpha"),
+])
+def test_planner_config_validation(kwargs, match):
+  with pytest.raises(ValueError, match=match):
+    PlannerConfig(**kwargs)
