@@ -1,0 +1,39 @@
+"""Model training throughput: gradient steps and samples per second at the paper's sizes.
+
+    python benchmarks/model_training.py             # 5 x 4 x 200, batch 32 and 256, 10k rows
+    python benchmarks/model_training.py --small     # CPU-sized smoke benchmark
+"""
+
+import argparse
+import json
+import sys
+
+from dats_jax import benchmarking
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--small", action="store_true", help="CPU-sized problem")
+  ap.add_argument("--data-size", type=int, default=10_000)
+  ap.add_argument("--out", help="write the JSON here")
+  args = ap.parse_args(argv)
+  env = benchmarking.environment()
+  results = []
+  for batch in (32, 256):
+    kw = dict(hidden=(32, 32), data_size=1000, epochs=1, repeats=2) if args.small else dict(
+        data_size=args.data_size)
+    r = benchmarking.model_training(batch_size=batch, **kw)
+    results.append(r)
+    print(f"batch {batch:4d}: {r['grad_steps_per_s']:10.1f} steps/s "
+          f"{r['samples_per_s']:12.0f} samples/s  compile {r['compile_s']:.1f} s",
+          file=sys.stderr, flush=True)
+  record = {"benchmark": "model_training", "environment": env, "results": results}
+  text = json.dumps(record, indent=2)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(text + "\n")
+  print(text)
+
+
+if __name__ == "__main__":
+  main()
