@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime
 import math
+import os
 import platform
 import statistics
 import subprocess
@@ -34,8 +35,9 @@ def environment() -> dict:
       return metadata.version(pkg)
     except metadata.PackageNotFoundError:
       return None
+  commit = os.environ.get("DATS_COMMIT")  # set by scripts run where there is no .git
   try:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+    commit = commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, check=False, timeout=10).stdout.strip() or None
   except (OSError, subprocess.SubprocessError):
     commit = None
