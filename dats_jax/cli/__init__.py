@@ -1,8 +1,11 @@
 """The ``dats-jax`` command line: the only place that prints, parses flags or writes files.
 
-    dats-jax --version
-    dats-jax envs                       # list the tasks
+    dats-jax train --algo dats --env pendulum --delay 4 [--seeds K] [--trials T] [--out DIR]
+    dats-jax train --resume DIR [--trials T]
+    dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
+    dats-jax plot DIR [DIR ...] [--out FILE]
     dats-jax bench planner|model [--small] [--out FILE]
+    dats-jax envs
 """
 
 from __future__ import annotations
@@ -69,9 +72,32 @@ def _cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+  from dats_jax.agents import ALGOS
+  from dats_jax.cli import train
+
   ap = _Parser(prog="dats-jax", description="Delay-aware model-based RL (DATS) in JAX.")
   ap.add_argument("--version", action="version", version=f"dats-jax {dats_jax.__version__}")
   sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+  p = sub.add_parser("train", help="run one algorithm on one task (writes a run folder)",
+                     description="Trains and evaluates a model-based agent on a delayed task. "
+                     "Writes config.json, metrics.jsonl, summary.csv, learning_curve.png, "
+                     "checkpoint.msgpack and model.msgpack into --out.")
+  p.add_argument("--algo", default="dats", choices=ALGOS, help="variant (default dats)")
+  train.add_run_options(p)
+  p.add_argument("--out", help="output folder (must be new or empty); default runs/...")
+  p.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
+  p.set_defaults(func=train.cmd_train)
+  p = sub.add_parser("transfer", help="Table 1: models trained at delay i planning at delay n")
+  train.add_run_options(p, with_delay=False)
+  p.add_argument("--train-delays", type=int, nargs="+", default=[1, 2, 4, 8])
+  p.add_argument("--test-delays", type=int, nargs="+", default=[1, 2, 4, 8, 16])
+  p.add_argument("--out", help="output folder (must be new or empty)")
+  p.set_defaults(func=train.cmd_transfer)
+  p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")
+  p.add_argument("runs", nargs="+", metavar="DIR")
+  p.add_argument("--out", help="PNG path (default DIR/comparison.png of the first run)")
+  p.add_argument("--title")
+  p.set_defaults(func=train.cmd_plot)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)
   p = sub.add_parser("bench", help="time the planner or the model trainer (JSON out)")
@@ -89,7 +115,16 @@ def main(argv=None) -> int:
     parser.print_help()
     return 0
   _import_quietly()
-  return args.func(args)
+  from dats_jax.cli.train import UsageError
+  try:
+    return args.func(args)
+  except UsageError as err:
+    print(f"dats-jax: error: {err}", file=sys.stderr)
+    return 2
+  except KeyboardInterrupt:
+    print("dats-jax: interrupted; the last finished trial is checkpointed (use --resume)",
+          file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":

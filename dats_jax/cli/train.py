@@ -1,0 +1,252 @@
+"""``dats-jax train`` and ``dats-jax transfer``: runs, their output folders and progress bars."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from dats_jax import presets
+
+CONFIG, METRICS, SUMMARY = "config.json", "metrics.jsonl", "summary.csv"
+CHECKPOINT, MODEL, CURVE = "checkpoint.msgpack", "model.msgpack", "learning_curve.png"
+SUMMARY_FIELDS = ["trial", "env_steps", "return_mean", "return_std", "model_train_nll",
+                  "ms_per_action", "train_s", "rollout_s", "wall_s"]
+
+# (flag, TrainConfig path, type, help)
+OVERRIDES = [
+    ("trials", "trials", int, "planning trials after the one random trial"),
+    ("seeds", "seeds", int, "independent seeds, vmapped in one computation"),
+    ("seed", "seed", int, "base random seed"),
+    ("max-delay", "max_delay", int, "static bound D_max on the delay (default: --delay)"),
+    ("episode-length", "episode_length", int, "steps per trial T (default: the task's)"),
+    ("horizon", "planner.horizon", int, "planning horizon H (optimised actions)"),
+    ("population", "planner.population", int, "CEM population N"),
+    ("elites", "planner.elites", int, "CEM elites K"),
+    ("iterations", "planner.iterations", int, "CEM iterations"),
+    ("alpha", "planner.alpha", float, "CEM momentum: new = alpha * old + (1 - alpha) * elite"),
+    ("particles", "planner.particles", int, "trajectory-sampling particles P"),
+    ("propagation", "planner.propagation", str, "ts1, tsinf, expectation (E) or single (DS)"),
+    ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
+    ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
+    ("epochs", "ensemble.epochs", int, "training epochs per trial"),
+    ("batch-size", "ensemble.batch_size", int, "model minibatch size"),
+    ("lr", "ensemble.learning_rate", float, "Adam learning rate"),
+    ("holdout", "ensemble.holdout_fraction", float, "hold-out fraction for validation"),
+]
+
+
+class UsageError(ValueError):
+  """Bad input from the command line: one line on stderr, exit code 2."""
+
+
+def add_run_options(p, with_delay=True):
+  p.add_argument("--env", default="pendulum", help="task name (see `dats-jax envs`)")
+  if with_delay:
+    p.add_argument("--delay", type=int, default=None, help="action delay n (default 1; "
+                   "pets: 0)")
+  p.add_argument("--preset", default="quick", choices=presets.PRESETS,
+                 help="hyperparameters: quick (CPU minutes) or paper (the paper's code)")
+  for flag, _, typ, text in OVERRIDES:
+    p.add_argument(f"--{flag}", type=typ, default=None, help=text)
+  p.add_argument("--initial-action", type=float, default=None,
+                 help="fill the initial pending actions c_0..c_{n-1} with this value")
+
+
+def _set(d: dict, path: str, value):
+  keys = path.split(".")
+  for k in keys[:-1]:
+    d = d.setdefault(k, {})
+  d[keys[-1]] = value
+
+
+def resolve_config(args, algo: str, delay: int):
+  """The TrainConfig from preset + overrides (raises UsageError on bad values)."""
+  from dats_jax.envs import names
+  from dats_jax.trainer import TrainConfig
+  if args.env not in names():
+    raise UsageError(f"unknown task {args.env!r}; valid tasks: {', '.join(names())}")
+  d = presets.preset(args.preset, args.env)
+  d.update(algo=algo, env=args.env, delay=delay)
+  for flag, path, _, _ in OVERRIDES:
+    value = getattr(args, flag.replace("-", "_"))
+    if value is None:
+      continue
+    if path == "ensemble.hidden_sizes":
+      try:
+        value = tuple(int(v) for v in value.split(","))
+      except ValueError:
+        raise UsageError(f"--hidden takes comma-separated integers, got {value!r}") from None
+      _set(d, "ensemble.weight_decays", (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
+    _set(d, path, value)
+  if args.initial_action is not None:
+    from dats_jax import envs
+    a = envs.make(args.env).action_size
+    d["initial_actions"] = [[args.initial_action] * a] * delay
+  try:
+    return TrainConfig.from_dict(d)
+  except (ValueError, TypeError) as err:
+    raise UsageError(str(err)) from None
+
+
+def _prepare_out(out: Path):
+  if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    raise UsageError(f"--out {out} exists and is not empty; pass --resume {out} to continue "
+                     "that run, or choose another --out")
+  try:
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-test"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as err:
+    raise UsageError(f"cannot write to --out {out}: {err.strerror or err}") from None
+
+
+def _write_summary(out: Path, rows):
+  tmp = out / (SUMMARY + ".tmp")
+  with open(tmp, "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
+    w.writeheader()
+    for r in rows:
+      w.writerow({"trial": r["trial"], "env_steps": r["env/steps"],
+                  "return_mean": f"{r['eval/return_mean']:.4f}",
+                  "return_std": f"{r['eval/return_std']:.4f}",
+                  "model_train_nll": f"{r.get('model/train_nll', float('nan')):.5g}",
+                  "ms_per_action": f"{r['time/ms_per_action']:.3f}",
+                  "train_s": f"{r['time/train_s']:.3f}", "rollout_s": f"{r['time/rollout_s']:.3f}",
+                  "wall_s": f"{r.get('time/wall_s', 0.0):.2f}"})
+  os.replace(tmp, out / SUMMARY)
+
+
+def _progress(total, initial, desc):
+  from tqdm import tqdm
+  return tqdm(total=total, initial=initial, desc=desc, unit="trial", file=sys.stderr,
+              dynamic_ncols=True, disable=None)
+
+
+def cmd_train(args) -> int:
+  from dats_jax.cli.plots import learning_curves
+  from dats_jax.trainer import Experiment, TrainConfig
+
+  if args.resume:
+    out = Path(args.resume)
+    if args.out and Path(args.out) != out:
+      raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
+    given = [f"--{f}" for f, _, _, _ in OVERRIDES
+             if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
+    if args.delay is not None:
+      given.append("--delay")
+    if given:
+      raise UsageError(f"{', '.join(given)} cannot change on --resume (only --trials can)")
+    try:
+      config = TrainConfig.from_dict(json.loads((out / CONFIG).read_text()))
+    except FileNotFoundError:
+      raise UsageError(f"--resume {out}: no {CONFIG} there") from None
+    except (ValueError, TypeError) as err:
+      raise UsageError(f"--resume {out}: unreadable {CONFIG} ({err})") from None
+    if args.trials is not None:
+      config = dataclasses.replace(config, trials=args.trials)
+  else:
+    delay = args.delay if args.delay is not None else (0 if args.algo == "pets" else 1)
+    config = resolve_config(args, args.algo, delay)
+    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{config.delay}-"
+               f"{time.strftime('%Y%m%d-%H%M%S')}")
+    _prepare_out(out)
+
+  exp = Experiment(config)
+  if args.resume:
+    try:
+      state = exp.load_checkpoint(out / CHECKPOINT)
+    except ValueError as err:
+      raise UsageError(str(err)) from None
+    rows = list(state.history)
+    # The checkpoint is the record: rewrite the metrics from it (a crash between the
+    # checkpoint and the metrics line would otherwise lose or repeat a line).
+    with open(out / METRICS, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in rows)
+  else:
+    state = exp.init()
+    rows = []
+  (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+  print(f"dats-jax: {config.algo} on {config.env}, delay {config.delay}, {config.seeds} "
+        f"seed(s), {config.trials} trials x {exp.T} steps -> {out}", file=sys.stderr)
+  start = time.perf_counter() - (rows[-1].get("time/wall_s", 0.0) if rows else 0.0)
+  bar = _progress(config.trials + 1, state.trial, f"{config.algo} {config.env} n={config.delay}")
+  with bar:
+    while state.trial <= config.trials:
+      state, metrics = exp.run_trial(state)
+      metrics["time/wall_s"] = time.perf_counter() - start
+      state = state._replace(history=state.history[:-1] + (metrics,))
+      exp.save_checkpoint(out / CHECKPOINT, state)
+      with open(out / METRICS, "a") as f:
+        f.write(json.dumps(metrics) + "\n")
+      rows.append(metrics)
+      _write_summary(out, rows)
+      learning_curves([(f"{config.algo} (n={config.delay})", rows)], out / CURVE,
+                      title=f"{config.env}")
+      bar.set_postfix(ret=f"{metrics['eval/return_mean']:.1f}",
+                      ms_act=f"{metrics['time/ms_per_action']:.1f}")
+      bar.update(1)
+  exp.save_models(out / MODEL, state)
+  last = rows[-1]
+  print(f"final trial return {last['eval/return_mean']:.1f} ± {last['eval/return_std']:.1f} "
+        f"(random trial: {rows[0]['eval/return_mean']:.1f}); wrote {out}/{CURVE}",
+        file=sys.stderr)
+  return 0
+
+
+def cmd_transfer(args) -> int:
+  from dats_jax.cli.plots import transfer_heatmap
+  from dats_jax.trainer import transfer_matrix
+
+  if min(args.train_delays + args.test_delays) < 0:
+    raise UsageError("delays must be >= 0")
+  config = resolve_config(args, "dats", min(args.train_delays))
+  out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
+  _prepare_out(out)
+  (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+  total = len(args.train_delays) * (config.trials + 1) + len(args.train_delays) * len(
+      args.test_delays)
+  bar = _progress(total, 0, f"transfer {config.env}")
+
+  def progress(kind, m):
+    bar.update(1)
+    if kind == "test":
+      bar.set_postfix(i=m["train_delay"], n=m["test_delay"], ret=f"{m['return_mean']:.1f}")
+
+  with bar:
+    result = transfer_matrix(config, args.train_delays, args.test_delays, progress)
+  result.update(env=config.env, seeds=config.seeds, preset=args.preset)
+  (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
+  with open(out / "transfer.csv", "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["test_delay \\ train_delay"] + [str(i) for i in result["train_delays"]])
+    for n, row, srow in zip(result["test_delays"], result["mean"], result["std"]):
+      w.writerow([n] + [f"{m:.2f} ± {s:.2f}" for m, s in zip(row, srow)])
+  transfer_heatmap(result, out / "transfer.png",
+                   title=f"{config.env}: DATS, {result['transitions_per_model']} transitions")
+  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)
+  return 0
+
+
+def cmd_plot(args) -> int:
+  from dats_jax.cli.plots import learning_curves
+  runs = []
+  for d in args.runs:
+    path = Path(d) / METRICS
+    try:
+      rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+      cfg = json.loads((Path(d) / CONFIG).read_text())
+    except FileNotFoundError as err:
+      raise UsageError(f"{d} is not a run folder (missing {Path(err.filename).name})") from None
+    except ValueError as err:
+      raise UsageError(f"{d}: unreadable run files ({err})") from None
+    runs.append((f"{cfg['algo']} (n={cfg['delay']})", rows))
+  out = args.out or str(Path(args.runs[0]) / "comparison.png")
+  learning_curves(runs, out, title=args.title)
+  print(f"wrote {out}", file=sys.stderr)
+  return 0

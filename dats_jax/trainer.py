@@ -1,0 +1,323 @@
+"""The outer loop of delay-aware MBRL (Algorithm 1/2 of the paper), seeds as a vmapped axis.
+
+Trial 0 runs uniform random actions; every later trial trains the ensemble on all data, resets
+the task and its pending buffer (to the initial actions), rolls out T steps with the planner in
+one jitted ``lax.scan`` (carry: env state with its delay buffer, planner warm start, key) and
+appends the recorded transitions to the replay buffer. All seeds run in one computation.
+
+Keys are derived as ``fold_in(seed_key, trial)``, so a run resumed from a checkpoint after trial
+k continues exactly as the uninterrupted run would (bit for bit on the CPU).
+
+    exp = Experiment(TrainConfig(env="pendulum", delay=4, seeds=3))
+    state = exp.init()
+    while state.trial <= exp.config.trials:
+      state, metrics = exp.run_trial(state)   # metrics: eval/..., model/..., plan/..., time/...
+
+No printing and no files other than the checkpoints that are asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from dats_jax import envs
+from dats_jax.agents import augmented_task_fns, variant
+from dats_jax.delay import DelayedEnv
+from dats_jax.models import (DynamicsModel, EnsembleConfig, ModelState, ReplayBuffer,
+                             replay_add, replay_init, save_model)
+from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
+
+CHECKPOINT_FORMAT = "dats-jax-checkpoint"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Everything that defines a run (JSON round-trips through :meth:`to_dict`)."""
+
+  algo: str = "dats"
+  env: str = "pendulum"
+  delay: int = 1
+  max_delay: int | None = None        # D_max (default: delay); transfer runs share one
+  trials: int = 10                    # planning trials after the one random trial
+  episode_length: int | None = None   # T (default: the task's)
+  seeds: int = 1
+  seed: int = 0
+  initial_actions: tuple | None = None  # [delay, A] nested tuples; default zeros
+  ensemble: EnsembleConfig = EnsembleConfig()
+  planner: PlannerConfig = PlannerConfig()
+
+  def __post_init__(self):
+    v = variant(self.algo)  # validates the name
+    for name in ("delay", "trials", "seeds", "seed"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    if self.seeds < 1:
+      raise ValueError("seeds must be >= 1")
+    if self.algo == "pets" and self.delay != 0:
+      raise ValueError("pets runs on the undelayed task: use --delay 0 (or pets-blind / dats)")
+    if self.max_delay is not None and self.max_delay < self.delay:
+      raise ValueError(f"max_delay ({self.max_delay}) must be >= delay ({self.delay})")
+    if self.episode_length is not None and self.episode_length < 1:
+      raise ValueError("episode_length must be >= 1")
+    if v.name == "wpets" and self.max_delay not in (None, self.delay):
+      raise ValueError("wpets learns a state of fixed delay: max_delay must equal delay")
+    if isinstance(self.ensemble, dict):
+      object.__setattr__(self, "ensemble", EnsembleConfig(**self.ensemble))
+    if isinstance(self.planner, dict):
+      object.__setattr__(self, "planner", PlannerConfig(**self.planner))
+    if self.initial_actions is not None:
+      object.__setattr__(self, "initial_actions",
+                         tuple(tuple(float(v) for v in row) for row in self.initial_actions))
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "TrainConfig":
+    d = dict(d)
+    d["ensemble"] = EnsembleConfig(**d.get("ensemble", {}))
+    d["planner"] = PlannerConfig(**d.get("planner", {}))
+    return cls(**d)
+
+
+class RunState(NamedTuple):
+  """What a run carries between trials; every array has a leading [seeds] axis."""
+
+  seed_keys: jax.Array
+  model: ModelState
+  buffer: ReplayBuffer
+  trial: int                 # the next trial to run (0 = the random trial)
+  history: tuple = ()        # per-trial metrics dicts (plain Python numbers)
+
+
+class Trajectory(NamedTuple):
+  obs: jax.Array        # [T, S_model]
+  action: jax.Array     # [T, A]
+  next_obs: jax.Array   # [T, S_model]
+  mask: jax.Array       # [T] bool: steps before termination
+  reward: jax.Array     # [T] rewards, zero after termination
+
+
+class Experiment:
+  """Static structure of one run: task, delay wrapper, model, planner and jitted steps."""
+
+  def __init__(self, config: TrainConfig):
+    self.config = config
+    self.variant = variant(config.algo)
+    self.task = envs.make(config.env)
+    self.T = config.episode_length or self.task.episode_length
+    self.max_delay = config.delay if config.max_delay is None else config.max_delay
+    self.env = DelayedEnv(self.task, config.delay, max_delay=self.max_delay,
+                          initial_actions=config.initial_actions, observe=self.variant.observe)
+    s_model = self.env.observation_size
+    a = self.task.action_size
+    self.model = DynamicsModel(config.ensemble, s_model, a)
+    if self.variant.name == "wpets":
+      reward_fn, term_fn = augmented_task_fns(self.task, config.delay)
+    else:
+      reward_fn, term_fn = self.task.reward_fn, self.task.termination_fn
+    pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
+    self.planner = make_planner(pcfg, make_model_propagator(self.model, pcfg.propagation),
+                                reward_fn, term_fn, a)
+    self.capacity = (config.trials + 1) * self.T
+    self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, None, None)),
+                            static_argnums=3)
+    self._train = jax.jit(jax.vmap(self.model._train))
+    self._add = jax.jit(jax.vmap(replay_add))
+
+  # ------------------------------------------------------------------ one seed, pure
+  def _rollout_one(self, key, model_state, delay, random_actions: bool):
+    """One trial of T steps. Returns (Trajectory, plan metrics averaged over steps)."""
+    env, planner, a_size = self.env, self.planner, self.task.action_size
+    key_reset, key_steps = jax.random.split(key)
+    s0 = env.reset(key_reset, delay=delay)
+    aug = self.variant.observe == "augmented"
+
+    def body(carry, k):
+      s, ps, alive = carry
+      if random_actions:
+        a = jax.random.uniform(k, (a_size,), minval=-1.0, maxval=1.0)
+        metrics = {"plan/predicted_return": jnp.zeros(())}
+      else:
+        if aug:
+          obs, pending, n = s.obs, jnp.zeros((0, a_size)), jnp.zeros((), jnp.int32)
+        else:
+          obs, pending, n = s.info["true_obs"], s.info["pending"], s.info["delay"]
+        a, ps, metrics = planner.act(k, model_state, ps, obs, pending, n)
+        metrics = {"plan/predicted_return": metrics["plan/predicted_return"]}
+      nxt = env.step(s, a)
+      rec_act = nxt.info["executed_action"] if self.variant.record_executed else a
+      before = s.obs if aug else s.info["true_obs"]
+      after = nxt.obs if aug else nxt.info["true_obs"]
+      out = Trajectory(before, rec_act, after, alive > 0, nxt.reward * alive)
+      return (nxt, ps, alive * (1.0 - nxt.done)), (out, metrics)
+
+    carry = (s0, planner.init(), jnp.ones(()))
+    _, (traj, metrics) = jax.lax.scan(body, carry, jax.random.split(key_steps, self.T))
+    return traj, jax.tree_util.tree_map(jnp.mean, metrics)
+
+  # ------------------------------------------------------------------ host-side loop
+  def init(self) -> RunState:
+    cfg = self.config
+    seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
+    model_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
+    models = jax.vmap(self.model.init)(model_keys)
+    s_model, a = self.env.observation_size, self.task.action_size
+    buffers = jax.vmap(lambda _: replay_init(self.capacity, s_model, a))(jnp.arange(cfg.seeds))
+    return RunState(seed_keys, models, buffers, 0, ())
+
+  def _trial_keys(self, state: RunState, trial: int):
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, trial))(state.seed_keys)
+    return jax.vmap(lambda k: jax.random.split(k, 2))(keys).transpose(1, 0)
+
+  def run_trial(self, state: RunState, delay: int | None = None):
+    """Runs trial ``state.trial`` (0: random actions) and returns (state, metrics)."""
+    delay = self.config.delay if delay is None else delay
+    trial = state.trial
+    key_train, key_roll = self._trial_keys(state, trial)
+    metrics: dict[str, Any] = {"trial": trial}
+    model = state.model
+    t0 = time.perf_counter()
+    if trial > 0:
+      model, mm = self._train(key_train, model, state.buffer)
+      jax.block_until_ready(model)
+      metrics.update({k: float(np.mean(v)) for k, v in mm.items() if np.ndim(v) == 1})
+    t1 = time.perf_counter()
+    traj, pm = self._rollout(key_roll, model, jnp.int32(delay), trial == 0)
+    returns = np.asarray(jnp.sum(traj.reward, axis=1))
+    t2 = time.perf_counter()
+    # T rows per seed; the buffer holds (trials + 1) * T, so no row is ever overwritten.
+    buffers, dropped = self._add(state.buffer, traj.obs, traj.action, traj.next_obs, traj.mask)
+    steps = int(np.asarray(buffers.size)[0])
+    metrics.update({
+        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
+        "eval/returns": returns.tolist(), "eval/random": trial == 0,
+        "plan/predicted_return": float(np.mean(pm["plan/predicted_return"])),
+        "data/dropped_nonfinite": int(np.sum(dropped)), "data/transitions": steps,
+        "env/steps": (trial + 1) * self.T, "env/delay": int(delay),
+        "time/train_s": t1 - t0, "time/rollout_s": t2 - t1,
+        "time/ms_per_action": 1e3 * (t2 - t1) / self.T,
+    })
+    new = RunState(state.seed_keys, model, buffers, trial + 1, state.history + (metrics,))
+    return new, metrics
+
+  def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
+    """Planning returns [seeds] at ``delay`` with the current models, no training, no data."""
+    key_roll = self._trial_keys(state, trial_tag + int(delay))[1]
+    traj, _ = self._rollout(key_roll, state.model, jnp.int32(delay), False)
+    return np.asarray(jnp.sum(traj.reward, axis=1))
+
+  # ------------------------------------------------------------------ checkpoints
+  def save_checkpoint(self, path: str | os.PathLike, state: RunState) -> None:
+    """Model, optimiser state, replay buffer, keys, trial counter and history, atomically."""
+    payload = {
+        "format": CHECKPOINT_FORMAT, "version": 1,
+        "config": json.dumps(self.config.to_dict()), "trial": state.trial,
+        "history": json.dumps(list(state.history)),
+        "seed_keys": np.asarray(jax.random.key_data(state.seed_keys)),
+        "model": jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(state.model)),
+        "buffer": jax.tree_util.tree_map(np.asarray, state.buffer._asdict()),
+    }
+    tmp = f"{os.fspath(path)}.tmp"
+    with open(tmp, "wb") as f:
+      f.write(serialization.msgpack_serialize(payload))
+    os.replace(tmp, path)
+
+  def load_checkpoint(self, path: str | os.PathLike) -> RunState:
+    """Restores a checkpoint written by this configuration; anything else raises ValueError."""
+    try:
+      with open(path, "rb") as f:
+        payload = serialization.msgpack_restore(f.read())
+    except FileNotFoundError:
+      raise ValueError(f"no checkpoint at {path}") from None
+    except Exception as err:
+      raise ValueError(f"{path} is not a readable checkpoint ({err})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+      raise ValueError(f"{path} is not a dats-jax checkpoint")
+    saved = TrainConfig.from_dict(json.loads(payload["config"]))
+    mine = self.config
+    if dataclasses.replace(saved, trials=mine.trials) != mine:
+      raise ValueError(f"{path} was written by a different configuration")
+    if saved.trials > mine.trials:
+      raise ValueError("cannot resume with fewer trials than the checkpoint was made for")
+    template = self.init()
+    try:
+      model = serialization.from_state_dict(template.model, payload["model"])
+      buf = payload["buffer"]
+      buffer = ReplayBuffer(**{k: jnp.asarray(buf[k]) for k in ReplayBuffer._fields})
+    except (KeyError, ValueError, TypeError) as err:
+      raise ValueError(f"{path} is damaged ({err})") from None
+    # A longer run has a larger buffer: copy the saved rows into the new capacity.
+    if buffer.obs.shape[1] != template.buffer.obs.shape[1]:
+      pad = lambda new, old: new.at[:, : old.shape[1]].set(old)
+      buffer = template.buffer._replace(obs=pad(template.buffer.obs, buffer.obs),
+                                        action=pad(template.buffer.action, buffer.action),
+                                        next_obs=pad(template.buffer.next_obs, buffer.next_obs),
+                                        size=buffer.size, cursor=buffer.cursor)
+    for a, b in zip(jax.tree_util.tree_leaves(template.model), jax.tree_util.tree_leaves(model)):
+      if np.shape(a) != np.shape(b):
+        raise ValueError(f"{path} is damaged (a model array has shape {np.shape(b)})")
+    model = jax.tree_util.tree_map(jnp.asarray, model)
+    seed_keys = jax.random.wrap_key_data(jnp.asarray(payload["seed_keys"]))
+    return RunState(seed_keys, model, buffer, int(payload["trial"]),
+                    tuple(json.loads(payload["history"])))
+
+  def save_models(self, path: str | os.PathLike, state: RunState, seed: int = 0) -> None:
+    """Writes seed ``seed``'s ensemble as a model file (for planning at another delay)."""
+    one = jax.tree_util.tree_map(lambda x: x[seed], state.model)
+    save_model(path, self.model, one)
+
+
+def run(experiment: Experiment, state: RunState | None = None,
+        progress_fn: Callable[[int, dict], None] | None = None,
+        checkpoint_path: str | os.PathLike | None = None) -> RunState:
+  """Runs every remaining trial, reporting each through ``progress_fn(trial, metrics)`` and
+  checkpointing after each one when ``checkpoint_path`` is given."""
+  state = experiment.init() if state is None else state
+  while state.trial <= experiment.config.trials:
+    state, metrics = experiment.run_trial(state)
+    if checkpoint_path is not None:
+      experiment.save_checkpoint(checkpoint_path, state)
+    if progress_fn is not None:
+      progress_fn(state.trial - 1, metrics)
+  return state
+
+
+def transfer_matrix(config: TrainConfig, train_delays, test_delays,
+                    progress_fn: Callable[[str, dict], None] | None = None) -> dict:
+  """The paper's Table 1: models trained by DATS at delay i, planning at delay n.
+
+  All runs share one ``max_delay``, so every train and test delay uses the same compiled code.
+  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i]} (rows n, columns i).
+  """
+  if config.algo != "dats":
+    raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
+  d_max = max(list(train_delays) + list(test_delays))
+  base = dataclasses.replace(config, max_delay=d_max, delay=min(train_delays))
+  exp = Experiment(base)
+  mean = np.zeros((len(test_delays), len(train_delays)))
+  std = np.zeros_like(mean)
+  for j, i in enumerate(train_delays):
+    state = exp.init()
+    while state.trial <= base.trials:
+      state, m = exp.run_trial(state, delay=i)
+      if progress_fn:
+        progress_fn("train", {"train_delay": i, **m})
+    for r, n in enumerate(test_delays):
+      returns = exp.evaluate(state, n)
+      mean[r, j], std[r, j] = returns.mean(), returns.std()
+      if progress_fn:
+        progress_fn("test", {"train_delay": i, "test_delay": n, "return_mean": mean[r, j]})
+  return {"train_delays": list(train_delays), "test_delays": list(test_delays),
+          "mean": mean.tolist(), "std": std.tolist(),
+          "transitions_per_model": (base.trials + 1) * exp.T}

@@ -1,0 +1,158 @@
+"""The dats-jax command line: outputs, resume, bad input, and a learning check."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from dats_jax.cli import main
+from dats_jax.models import load_model
+
+TINY = ["--episode-length", "20", "--horizon", "5", "--population", "12", "--elites", "3",
+        "--iterations", "2", "--particles", "5", "--hidden", "16", "--epochs", "2"]
+
+
+def _run(args, capsys):
+  code = main(args)
+  err = capsys.readouterr().err
+  return code, err
+
+
+@pytest.mark.parametrize("algo, delay", [("dats", 2), ("pets", 0), ("pets-blind", 1),
+                                         ("wpets", 1)])
+def test_train_writes_every_output(tmp_path, capsys, algo, delay):
+  out = tmp_path / "run"
+  code, err = _run(["train", "--algo", algo, "--delay", str(delay), "--trials", "1",
+                    "--seeds", "2", "--out", str(out)] + TINY, capsys)
+  assert code == 0, err
+  cfg = json.loads((out / "config.json").read_text())
+  assert cfg["algo"] == algo and cfg["delay"] == delay and cfg["seeds"] == 2
+  rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  assert [r["trial"] for r in rows] == [0, 1]
+  assert all(len(r["eval/returns"]) == 2 for r in rows)
+  with open(out / "summary.csv") as f:
+    summary = list(csv.DictReader(f))
+  assert len(summary) == 2 and float(summary[1]["env_steps"]) == 40
+  assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  model, _ = load_model(out / "model.msgpack")
+  assert model.config.hidden_sizes == (16,)
+
+
+def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monkeypatch):
+  args = ["train", "--delay", "1", "--trials", "2"] + TINY
+  assert _run(args + ["--out", str(tmp_path / "a")], capsys)[0] == 0
+  from dats_jax import trainer
+  real = trainer.Experiment.run_trial
+  calls = {"n": 0}
+
+  def flaky(self, state, delay=None):
+    calls["n"] += 1
+    if calls["n"] == 2:
+      raise KeyboardInterrupt
+    return real(self, state, delay)
+
+  monkeypatch.setattr(trainer.Experiment, "run_trial", flaky)
+  code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
+  assert code == 130 and "--resume" in err
+  monkeypatch.setattr(trainer.Experiment, "run_trial", real)
+  assert _run(["train", "--resume", str(tmp_path / "b")], capsys)[0] == 0
+  read = lambda d: [json.loads(x)["eval/returns"]
+                    for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
+  assert read("a") == read("b")
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--env", "nope"], "unknown task 'nope'"),
+    (["--delay", "-1"], "delay must be a non-negative integer"),
+    (["--population", "10", "--elites", "20"], "elites (20) must be in"),
+    (["--horizon", "0"], "horizon must be >= 1"),
+    (["--propagation", "magic"], "propagation must be one of"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
+  code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)
+  assert code == 2
+  assert err.strip().count("\n") == 0 and match in err and "Traceback" not in err
+  assert not (tmp_path / "x").exists()
+
+
+def test_unknown_algorithm_exits_2(capsys):
+  with pytest.raises(SystemExit) as exc:
+    main(["train", "--algo", "sarsa"])
+  assert exc.value.code == 2
+  assert "invalid choice: 'sarsa'" in capsys.readouterr().err
+
+
+def test_non_empty_out_is_never_overwritten(tmp_path, capsys):
+  out = tmp_path / "busy"
+  out.mkdir()
+  (out / "precious.txt").write_text("keep me")
+  code, err = _run(["train", "--out", str(out)] + TINY, capsys)
+  assert code == 2 and "not empty" in err and "--resume" in err
+  assert (out / "precious.txt").read_text() == "keep me"
+  assert sorted(os.listdir(out)) == ["precious.txt"]
+
+
+def test_unwritable_out(tmp_path, capsys):
+  blocker = tmp_path / "file"
+  blocker.write_text("")
+  code, err = _run(["train", "--out", str(blocker / "sub")] + TINY, capsys)
+  assert code == 2 and "cannot write to --out" in err
+
+
+def test_corrupt_checkpoint_on_resume(tmp_path, capsys):
+  out = tmp_path / "run"
+  assert _run(["train", "--trials", "1", "--out", str(out)] + TINY, capsys)[0] == 0
+  before = (out / "metrics.jsonl").read_text()
+  (out / "checkpoint.msgpack").write_bytes(b"\x93garbage")
+  code, err = _run(["train", "--resume", str(out), "--trials", "2"], capsys)
+  assert code == 2 and "checkpoint" in err and "Traceback" not in err
+  assert (out / "metrics.jsonl").read_text() == before
+
+
+def test_resume_refuses_changed_options(tmp_path, capsys):
+  code, err = _run(["train", "--resume", str(tmp_path), "--horizon", "3"], capsys)
+  assert code == 2 and "cannot change on --resume" in err
+
+
+def test_plot_and_version(tmp_path, capsys):
+  out = tmp_path / "run"
+  assert _run(["train", "--trials", "1", "--out", str(out)] + TINY, capsys)[0] == 0
+  assert _run(["plot", str(out), str(out), "--out", str(tmp_path / "c.png")], capsys)[0] == 0
+  assert (tmp_path / "c.png").stat().st_size > 1000
+  assert _run(["plot", str(tmp_path / "nothing")], capsys)[0] == 2
+  with pytest.raises(SystemExit) as exc:
+    main(["--version"])
+  assert exc.value.code == 0 and "dats-jax" in capsys.readouterr().out
+
+
+def test_transfer_command_writes_matrix(tmp_path, capsys):
+  out = tmp_path / "t"
+  code, err = _run(["transfer", "--train-delays", "1", "2", "--test-delays", "1", "3",
+                    "--trials", "1", "--out", str(out)] + TINY, capsys)
+  assert code == 0, err
+  result = json.loads((out / "transfer.json").read_text())
+  assert len(result["mean"]) == 2 and len(result["mean"][0]) == 2
+  assert (out / "transfer.png").exists() and (out / "transfer.csv").exists()
+
+
+@pytest.mark.slow
+def test_dats_learns_pendulum_with_delay_2(tmp_path):
+  """DATS at delay 2 beats uniform random actions (its own trial 0) by at least 400.
+
+  Uniform random actions score about -900..-1200 on pendulum; a learnt swing-up about -150..-400.
+  Runs the installed CLI in a subprocess, with XLA's default optimisation (fast to run).
+  """
+  out = tmp_path / "learn"
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  cmd = [sys.executable, "-m", "dats_jax.cli", "train", "--env", "pendulum", "--delay", "2",
+         "--trials", "6", "--seeds", "2", "--population", "80", "--elites", "8",
+         "--horizon", "20", "--out", str(out)]
+  proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, proc.stderr
+  rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+  random_return = rows[0]["eval/return_mean"]
+  best_late = max(r["eval/return_mean"] for r in rows[-2:])
+  assert best_late > random_return + 400, [r["eval/return_mean"] for r in rows]
