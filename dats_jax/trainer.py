@@ -185,7 +185,7 @@ class Experiment:
     delay = self.config.delay if delay is None else delay
     trial = state.trial
     key_train, key_roll = self._trial_keys(state, trial)
-    metrics: dict[str, Any] = {"trial": trial}
+    metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
     model = state.model
     t0 = time.perf_counter()
     if trial > 0:
@@ -203,8 +203,8 @@ class Experiment:
         "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
         "eval/returns": returns.tolist(), "eval/random": trial == 0,
         "plan/predicted_return": float(np.mean(pm["plan/predicted_return"])),
-        "data/dropped_nonfinite": int(np.sum(dropped)), "data/transitions": steps,
-        "env/steps": (trial + 1) * self.T, "env/delay": int(delay),
+        "train/dropped_nonfinite": int(np.sum(dropped)), "train/transitions": steps,
+        "train/env_steps": (trial + 1) * self.T, "train/delay": int(delay),
         "time/train_s": t1 - t0, "time/rollout_s": t2 - t1,
         "time/ms_per_action": 1e3 * (t2 - t1) / self.T,
     })

@@ -15,7 +15,7 @@ def learning_curves(runs: list[tuple[str, list[dict]]], path, title: str | None 
   for label, rows in runs:
     if not rows:
       continue
-    x = np.array([r["env/steps"] for r in rows])
+    x = np.array([r["train/env_steps"] for r in rows])
     m = np.array([r["eval/return_mean"] for r in rows])
     s = np.array([r["eval/return_std"] for r in rows])
     line, = ax.plot(x, m, marker="o", ms=3, label=label)

@@ -112,7 +112,7 @@ def _write_summary(out: Path, rows):
     w = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
     w.writeheader()
     for r in rows:
-      w.writerow({"trial": r["trial"], "env_steps": r["env/steps"],
+      w.writerow({"trial": r["trial"], "env_steps": r["train/env_steps"],
                   "return_mean": f"{r['eval/return_mean']:.4f}",
                   "return_std": f"{r['eval/return_std']:.4f}",
                   "model_train_nll": f"{r.get('model/train_nll', float('nan')):.5g}",

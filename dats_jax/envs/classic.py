@@ -157,7 +157,7 @@ class CartPole(TaskMixin, Env):
     return self.physics(obs, action)
 
   def reward_fn(self, obs, action, next_obs):
-    return jnp.ones(obs.shape[:-1], obs.dtype)
+    return jnp.ones_like(obs[..., 0])
 
   def termination_fn(self, next_obs):
     out = (jnp.abs(next_obs[..., 0]) > self.x_threshold) | (

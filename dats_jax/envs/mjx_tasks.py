@@ -198,7 +198,7 @@ class InvertedPendulum(MJXTask):
   vel_noise = 0.01
 
   def reward_fn(self, obs, action, next_obs):
-    return jnp.ones(obs.shape[:-1], obs.dtype)
+    return jnp.ones_like(obs[..., 0])
 
   def termination_fn(self, next_obs):
     ok = _finite(next_obs) & (jnp.abs(next_obs[..., 1]) <= 0.2)
