@@ -90,6 +90,42 @@ class TrainConfig:
     return cls(**d)
 
 
+def make_seed_mesh(devices, seeds: int):
+  """A 1-D ``Mesh`` named ``seeds`` over the requested devices, or None for no sharding."""
+  if devices is None or devices == 1:
+    return None
+  pool = jax.devices()
+  n = len(pool) if devices == "all" else devices
+  if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    raise ValueError(f"devices must be a positive integer or 'all', got {devices!r}")
+  if n > len(pool):
+    raise ValueError(f"devices={n} but only {len(pool)} device(s) are visible")
+  if seeds % n:
+    raise ValueError(f"seeds ({seeds}) must be a multiple of the number of devices ({n}) "
+                     "to shard the seeds axis; change --seeds or --devices")
+  return jax.sharding.Mesh(np.array(pool[:n]), ("seeds",))
+
+
+def shard_seeds(x, mesh):
+  """``x`` with its leading seeds axis split over ``mesh`` (works across processes too)."""
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+  if jax.process_count() == 1:
+    return jax.device_put(x, sharding)
+  host = np.asarray(x) if not jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else None
+  if host is None:  # typed keys travel as their raw data
+    data = shard_seeds(jax.random.key_data(x), mesh)
+    return jax.random.wrap_key_data(data)
+  return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+
+def gather(x) -> np.ndarray:
+  """A host NumPy copy of a (possibly sharded, possibly multi-process) array."""
+  if jax.process_count() > 1 and isinstance(x, jax.Array) and not x.is_fully_addressable:
+    from jax.experimental import multihost_utils
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+  return np.asarray(x)
+
+
 class RunState(NamedTuple):
   """What a run carries between trials; every array has a leading [seeds] axis."""
 
@@ -109,10 +145,18 @@ class Trajectory(NamedTuple):
 
 
 class Experiment:
-  """Static structure of one run: task, delay wrapper, model, planner and jitted steps."""
+  """Static structure of one run: task, delay wrapper, model, planner and jitted steps.
 
-  def __init__(self, config: TrainConfig):
+  Args:
+    config: the run.
+    devices: shard the seeds axis over this many local devices (``"all"``: every device of
+      every process, after ``jax.distributed.initialize`` on several hosts). The seed count
+      must be a multiple of the device count. ``None``: no sharding (one device).
+  """
+
+  def __init__(self, config: TrainConfig, devices: int | str | None = None):
     self.config = config
+    self.mesh = make_seed_mesh(devices, config.seeds)
     self.variant = variant(config.algo)
     self.task = envs.make(config.env)
     self.T = config.episode_length or self.task.episode_length
@@ -130,7 +174,7 @@ class Experiment:
     self.planner = make_planner(pcfg, make_model_propagator(self.model, pcfg.propagation),
                                 reward_fn, term_fn, a)
     self.capacity = (config.trials + 1) * self.T
-    self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, None, None)),
+    self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, 0, None)),
                             static_argnums=3)
     self._train = jax.jit(jax.vmap(self.model._train))
     self._add = jax.jit(jax.vmap(replay_add))
@@ -174,15 +218,35 @@ class Experiment:
     models = jax.vmap(self.model.init)(model_keys)
     s_model, a = self.env.observation_size, self.task.action_size
     buffers = jax.vmap(lambda _: replay_init(self.capacity, s_model, a))(jnp.arange(cfg.seeds))
-    return RunState(seed_keys, models, buffers, 0, ())
+    return self.place(RunState(seed_keys, models, buffers, 0, ()))
+
+  def place(self, state: RunState) -> RunState:
+    """Puts every per-seed array on the mesh, split along its leading seeds axis."""
+    if self.mesh is None:
+      return state
+    arrays = (state.seed_keys, state.model, state.buffer)
+    placed = jax.tree_util.tree_map(lambda x: shard_seeds(x, self.mesh), arrays)
+    return RunState(*placed, state.trial, state.history)
+
+  def _delays(self, delay) -> jax.Array:
+    """[seeds] int32 delays from a scalar or a per-seed sequence."""
+    d = np.broadcast_to(np.asarray(self.config.delay if delay is None else delay, np.int32),
+                        (self.config.seeds,))
+    if d.min() < 0 or d.max() > self.max_delay:
+      raise ValueError(f"delays must be in [0, max_delay={self.max_delay}], got {d.tolist()}")
+    d = jnp.asarray(d)
+    return d if self.mesh is None else shard_seeds(d, self.mesh)
 
   def _trial_keys(self, state: RunState, trial: int):
     keys = jax.vmap(lambda k: jax.random.fold_in(k, trial))(state.seed_keys)
     return jax.vmap(lambda k: jax.random.split(k, 2))(keys).transpose(1, 0)
 
-  def run_trial(self, state: RunState, delay: int | None = None):
-    """Runs trial ``state.trial`` (0: random actions) and returns (state, metrics)."""
-    delay = self.config.delay if delay is None else delay
+  def run_trial(self, state: RunState, delay=None):
+    """Runs trial ``state.trial`` (0: random actions) and returns (state, metrics).
+
+    ``delay``: the config's by default, or any n <= max_delay, or one per seed ([seeds]).
+    """
+    delays = self._delays(delay)
     trial = state.trial
     key_train, key_roll = self._trial_keys(state, trial)
     metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
@@ -191,20 +255,22 @@ class Experiment:
     if trial > 0:
       model, mm = self._train(key_train, model, state.buffer)
       jax.block_until_ready(model)
-      metrics.update({k: float(np.mean(v)) for k, v in mm.items() if np.ndim(v) == 1})
+      metrics.update({k: float(np.mean(gather(v))) for k, v in mm.items() if np.ndim(v) == 1})
     t1 = time.perf_counter()
-    traj, pm = self._rollout(key_roll, model, jnp.int32(delay), trial == 0)
-    returns = np.asarray(jnp.sum(traj.reward, axis=1))
+    traj, pm = self._rollout(key_roll, model, delays, trial == 0)
+    returns = gather(jnp.sum(traj.reward, axis=1))
     t2 = time.perf_counter()
     # T rows per seed; the buffer holds (trials + 1) * T, so no row is ever overwritten.
     buffers, dropped = self._add(state.buffer, traj.obs, traj.action, traj.next_obs, traj.mask)
-    steps = int(np.asarray(buffers.size)[0])
+    steps = int(gather(buffers.size)[0])
+    d_host = gather(delays)
     metrics.update({
         "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
         "eval/returns": returns.tolist(), "eval/random": trial == 0,
-        "plan/predicted_return": float(np.mean(pm["plan/predicted_return"])),
-        "train/dropped_nonfinite": int(np.sum(dropped)), "train/transitions": steps,
-        "train/env_steps": (trial + 1) * self.T, "train/delay": int(delay),
+        "plan/predicted_return": float(np.mean(gather(pm["plan/predicted_return"]))),
+        "train/dropped_nonfinite": int(np.sum(gather(dropped))), "train/transitions": steps,
+        "train/env_steps": (trial + 1) * self.T,
+        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
         "time/train_s": t1 - t0, "time/rollout_s": t2 - t1,
         "time/ms_per_action": 1e3 * (t2 - t1) / self.T,
     })
@@ -214,8 +280,8 @@ class Experiment:
   def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
     """Planning returns [seeds] at ``delay`` with the current models, no training, no data."""
     key_roll = self._trial_keys(state, trial_tag + int(delay))[1]
-    traj, _ = self._rollout(key_roll, state.model, jnp.int32(delay), False)
-    return np.asarray(jnp.sum(traj.reward, axis=1))
+    traj, _ = self._rollout(key_roll, state.model, self._delays(delay), False)
+    return gather(jnp.sum(traj.reward, axis=1))
 
   # ------------------------------------------------------------------ checkpoints
   def save_checkpoint(self, path: str | os.PathLike, state: RunState) -> None:
@@ -224,9 +290,9 @@ class Experiment:
         "format": CHECKPOINT_FORMAT, "version": 1,
         "config": json.dumps(self.config.to_dict()), "trial": state.trial,
         "history": json.dumps(list(state.history)),
-        "seed_keys": np.asarray(jax.random.key_data(state.seed_keys)),
-        "model": jax.tree_util.tree_map(np.asarray, serialization.to_state_dict(state.model)),
-        "buffer": jax.tree_util.tree_map(np.asarray, state.buffer._asdict()),
+        "seed_keys": gather(jax.random.key_data(state.seed_keys)),
+        "model": jax.tree_util.tree_map(gather, serialization.to_state_dict(state.model)),
+        "buffer": jax.tree_util.tree_map(gather, state.buffer._asdict()),
     }
     tmp = f"{os.fspath(path)}.tmp"
     with open(tmp, "wb") as f:
@@ -269,12 +335,12 @@ class Experiment:
         raise ValueError(f"{path} is damaged (a model array has shape {np.shape(b)})")
     model = jax.tree_util.tree_map(jnp.asarray, model)
     seed_keys = jax.random.wrap_key_data(jnp.asarray(payload["seed_keys"]))
-    return RunState(seed_keys, model, buffer, int(payload["trial"]),
-                    tuple(json.loads(payload["history"])))
+    return self.place(RunState(seed_keys, model, buffer, int(payload["trial"]),
+                               tuple(json.loads(payload["history"]))))
 
   def save_models(self, path: str | os.PathLike, state: RunState, seed: int = 0) -> None:
     """Writes seed ``seed``'s ensemble as a model file (for planning at another delay)."""
-    one = jax.tree_util.tree_map(lambda x: x[seed], state.model)
+    one = jax.tree_util.tree_map(lambda x: gather(x)[seed], state.model)
     save_model(path, self.model, one)
 
 
@@ -294,30 +360,37 @@ def run(experiment: Experiment, state: RunState | None = None,
 
 
 def transfer_matrix(config: TrainConfig, train_delays, test_delays,
-                    progress_fn: Callable[[str, dict], None] | None = None) -> dict:
+                    progress_fn: Callable[[str, dict], None] | None = None,
+                    devices: int | str | None = None) -> dict:
   """The paper's Table 1: models trained by DATS at delay i, planning at delay n.
 
-  All runs share one ``max_delay``, so every train and test delay uses the same compiled code.
-  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i]} (rows n, columns i).
+  Every (train delay, seed) pair is one run of a single batched computation (the delay is a
+  per-run traced value), so the whole grid trains at once and can be sharded over devices;
+  all delays share one ``max_delay`` and one compiled program. Testing at delay n reuses the
+  trained models without retraining. Returns {"train_delays", "test_delays", "mean" [n][i],
+  "std" [n][i], "transitions_per_model"} (rows n, columns i; mean/std over seeds).
   """
   if config.algo != "dats":
     raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
-  d_max = max(list(train_delays) + list(test_delays))
-  base = dataclasses.replace(config, max_delay=d_max, delay=min(train_delays))
-  exp = Experiment(base)
+  train_delays, test_delays = list(train_delays), list(test_delays)
+  d_max = max(train_delays + test_delays)
+  k = config.seeds
+  base = dataclasses.replace(config, max_delay=d_max, delay=min(train_delays),
+                             seeds=k * len(train_delays))
+  exp = Experiment(base, devices=devices)
+  per_run = np.repeat(np.asarray(train_delays, np.int32), k)   # run r trains at per_run[r]
+  state = exp.init()
+  while state.trial <= base.trials:
+    state, m = exp.run_trial(state, delay=per_run)
+    if progress_fn:
+      progress_fn("train", m)
   mean = np.zeros((len(test_delays), len(train_delays)))
   std = np.zeros_like(mean)
-  for j, i in enumerate(train_delays):
-    state = exp.init()
-    while state.trial <= base.trials:
-      state, m = exp.run_trial(state, delay=i)
-      if progress_fn:
-        progress_fn("train", {"train_delay": i, **m})
-    for r, n in enumerate(test_delays):
-      returns = exp.evaluate(state, n)
-      mean[r, j], std[r, j] = returns.mean(), returns.std()
-      if progress_fn:
-        progress_fn("test", {"train_delay": i, "test_delay": n, "return_mean": mean[r, j]})
-  return {"train_delays": list(train_delays), "test_delays": list(test_delays),
+  for r, n in enumerate(test_delays):
+    returns = exp.evaluate(state, n).reshape(len(train_delays), k)
+    mean[r], std[r] = returns.mean(1), returns.std(1)
+    if progress_fn:
+      progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
+  return {"train_delays": train_delays, "test_delays": test_delays,
           "mean": mean.tolist(), "std": std.tolist(),
           "transitions_per_model": (base.trials + 1) * exp.T}

@@ -55,6 +55,10 @@ def add_run_options(p, with_delay=True):
     p.add_argument(f"--{flag}", type=typ, default=None, help=text)
   p.add_argument("--initial-action", type=float, default=None,
                  help="fill the initial pending actions c_0..c_{n-1} with this value")
+  p.add_argument("--devices", default=None,
+                 help="shard the seeds over N local devices, or 'all' (seeds must divide)")
+  p.add_argument("--distributed", action="store_true",
+                 help="call jax.distributed.initialize() first (multi-host; see README)")
 
 
 def _set(d: dict, path: str, value):
@@ -157,7 +161,10 @@ def cmd_train(args) -> int:
                f"{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
 
-  exp = Experiment(config)
+  try:
+    exp = Experiment(config, devices=_devices(args))
+  except ValueError as err:
+    raise UsageError(str(err)) from None
   if args.resume:
     try:
       state = exp.load_checkpoint(out / CHECKPOINT)
@@ -199,6 +206,19 @@ def cmd_train(args) -> int:
   return 0
 
 
+def _devices(args):
+  if args.distributed:
+    import jax
+    jax.distributed.initialize()
+  if args.devices is None or args.devices == "all":
+    return args.devices
+  try:
+    return int(args.devices)
+  except ValueError:
+    raise UsageError(f"--devices takes a positive integer or 'all', got {args.devices!r}") \
+        from None
+
+
 def cmd_transfer(args) -> int:
   from dats_jax.cli.plots import transfer_heatmap
   from dats_jax.trainer import transfer_matrix
@@ -209,17 +229,21 @@ def cmd_transfer(args) -> int:
   out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
   _prepare_out(out)
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-  total = len(args.train_delays) * (config.trials + 1) + len(args.train_delays) * len(
-      args.test_delays)
-  bar = _progress(total, 0, f"transfer {config.env}")
+  bar = _progress(config.trials + 1 + len(args.test_delays), 0, f"transfer {config.env}")
 
   def progress(kind, m):
     bar.update(1)
-    if kind == "test":
-      bar.set_postfix(i=m["train_delay"], n=m["test_delay"], ret=f"{m['return_mean']:.1f}")
+    if kind == "train":
+      bar.set_postfix(trial=m["trial"], ret=f"{m['eval/return_mean']:.1f}")
+    else:
+      bar.set_postfix(n=m["test_delay"])
 
   with bar:
-    result = transfer_matrix(config, args.train_delays, args.test_delays, progress)
+    try:
+      result = transfer_matrix(config, args.train_delays, args.test_delays, progress,
+                               devices=_devices(args))
+    except ValueError as err:
+      raise UsageError(str(err)) from None
   result.update(env=config.env, seeds=config.seeds, preset=args.preset)
   (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
   with open(out / "transfer.csv", "w", newline="") as f:
