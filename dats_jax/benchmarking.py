@@ -17,6 +17,7 @@ from importlib import metadata
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dats_jax.models import DynamicsModel, EnsembleConfig, replay_add, replay_init
 from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
@@ -68,23 +69,36 @@ def time_jitted(fn, *args, repeats: int = 10) -> dict:
           "run_ms_min": min(times), "output": out}
 
 
+def _bench_reward(obs, action, next_obs):
+  # A quadratic reward keeps the benchmark independent of any task; the cost is the model's.
+  return -jnp.sum(jnp.square(next_obs), -1) - 0.1 * jnp.sum(jnp.square(action), -1)
+
+
+def _bench_termination(next_obs):
+  return jnp.zeros(next_obs.shape[:-1])
+
+
 def planner_throughput(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
                        population: int = 500, elites: int = 50, iterations: int = 5,
                        horizon: int | None = None, delay: int = 4, max_delay: int = 16,
                        seeds: int = 1, hidden: tuple[int, ...] = (200, 200, 200, 200),
-                       ensemble_size: int = 5, repeats: int = 10) -> dict:
-  """Milliseconds per planned action (DATS prefix of ``delay`` steps included)."""
+                       ensemble_size: int = 5, repeats: int = 10,
+                       compute_dtype: str = "float32", matmul_precision: str | None = None
+                       ) -> dict:
+  """Milliseconds per planned action (DATS prefix of ``delay`` steps included).
+
+  ``compute_dtype``: the model's matmul operands while planning; ``matmul_precision``: JAX's
+  precision for float32 matmuls (None: the backend default; "highest": full float32).
+  """
   spec = PLANNER_PROBLEMS[problem]
   s, a = spec["obs_size"], spec["action_size"]
   h = horizon or spec["horizon"]
   model = DynamicsModel(EnsembleConfig(ensemble_size, hidden,
                                        weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   cfg = PlannerConfig(horizon=h, population=population, elites=elites, iterations=iterations,
-                      particles=particles, propagation=propagation)
-  # Quadratic reward keeps the benchmark independent of any task; the cost is the model's.
-  reward_fn = lambda o, act, n: -jnp.sum(jnp.square(n), -1) - 0.1 * jnp.sum(jnp.square(act), -1)
-  term_fn = lambda n: jnp.zeros(n.shape[:-1])
-  planner = make_planner(cfg, make_model_propagator(model, propagation), reward_fn, term_fn, a)
+                      particles=particles, propagation=propagation, compute_dtype=compute_dtype)
+  planner = make_planner(cfg, make_model_propagator(model, propagation, compute_dtype),
+                         _bench_reward, _bench_termination, a)
   keys = jax.random.split(jax.random.key(0), seeds)
   states = jax.vmap(model.init)(keys)
   pstates = jax.vmap(lambda _: planner.init())(jnp.arange(seeds))
@@ -92,14 +106,16 @@ def planner_throughput(problem: str = "walker2d", propagation: str = "ts1", part
   pending = jax.random.uniform(jax.random.key(2), (seeds, max_delay, a), minval=-1, maxval=1)
   act = jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None))
   fn = lambda k, st, ps, o, p, n: act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
-  res = time_jitted(fn, jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay),
-                    repeats=repeats)
+  with jax.default_matmul_precision(matmul_precision):
+    res = time_jitted(fn, jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay),
+                      repeats=repeats)
   out = res.pop("output")
   evals = seeds * particles * (population * h * iterations + delay)
   return {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": propagation, "delay": delay,
           "max_delay": max_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
+          "compute_dtype": compute_dtype, "matmul_precision": matmul_precision or "default",
           "finite": bool(jnp.all(jnp.isfinite(out))), **res,
           "ms_per_action": res["run_ms_median"] / seeds if seeds > 1 else res["run_ms_median"],
           "ms_per_call": res["run_ms_median"],
@@ -131,3 +147,69 @@ def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 
           "ensemble": [ensemble_size, *hidden], **res, "grad_steps": steps,
           "grad_steps_per_s": steps / sec, "samples_per_s": steps * batch_size / sec,
           "member_samples_per_s": steps * batch_size * ensemble_size / sec}
+
+
+def precision_check(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
+                    compute_dtype: str = "bfloat16", cases: int = 8, delay: int = 4,
+                    population: int = 500, elites: int = 50, iterations: int = 5,
+                    hidden: tuple[int, ...] = (200, 200, 200, 200)) -> dict:
+  """Does planning with ``compute_dtype`` matmuls choose as good plans as full float32?
+
+  For ``cases`` random states, plans with full-float32 matmuls (the reference, "highest") and
+  with ``compute_dtype``, from the same key; then scores both plans and a second reference plan
+  (another key) with the float32 model on the same particles. Reports the action difference
+  and the return gap, next to the gap between two float32 plans (CEM's own spread).
+  """
+  from dats_jax.planning import rollout_candidates, rollout_prefix
+  spec = PLANNER_PROBLEMS[problem]
+  s, a, h = spec["obs_size"], spec["action_size"], spec["horizon"]
+  model = DynamicsModel(EnsembleConfig(5, hidden, weight_decays=(0.0,) * (len(hidden) + 1)),
+                        s, a)
+  mstate = model.init(jax.random.key(0))
+  base = dict(horizon=h, population=population, elites=elites, iterations=iterations,
+              particles=particles, propagation=propagation)
+  ref_prop = make_model_propagator(model, propagation)
+  ref = make_planner(PlannerConfig(**base), ref_prop, _bench_reward, _bench_termination, a)
+  low = make_planner(PlannerConfig(**base, compute_dtype=compute_dtype),
+                     make_model_propagator(model, propagation, compute_dtype),
+                     _bench_reward, _bench_termination, a)
+
+  def plan_of(action, state):
+    return jnp.concatenate([action[None], state.mean[:-1]], 0)
+
+  def score(key, obs, pending, plans):
+    x, pre, alive = rollout_prefix(key, ref_prop, _bench_reward, _bench_termination, mstate,
+                                   obs, pending, delay, 200)
+    ret = rollout_candidates(jax.random.fold_in(key, 1), ref_prop, _bench_reward,
+                             _bench_termination, mstate, x, alive, plans, jnp.ones(h))
+    return jnp.mean(pre[None] + ret, axis=1)
+
+  @jax.jit
+  def one(key):
+    k_obs, k_pend, k_plan, k_plan2, k_score = jax.random.split(key, 5)
+    obs = jax.random.normal(k_obs, (s,))
+    pending = jax.random.uniform(k_pend, (delay, a), minval=-1, maxval=1)
+    a_ref, st_ref, _ = ref.act(k_plan, mstate, ref.init(), obs, pending, delay)
+    a_low, st_low, _ = low.act(k_plan, mstate, low.init(), obs, pending, delay)
+    a_ref2, st_ref2, _ = ref.act(k_plan2, mstate, ref.init(), obs, pending, delay)
+    plans = jnp.stack([plan_of(a_ref, st_ref), plan_of(a_low, st_low),
+                       plan_of(a_ref2, st_ref2)])
+    r = score(k_score, obs, pending, plans)
+    return a_ref, a_low, a_ref2, r
+
+  rows = []
+  with jax.default_matmul_precision("highest"):
+    for i in range(cases):
+      a_ref, a_low, a_ref2, r = (np.asarray(x) for x in one(jax.random.key(100 + i)))
+      rows.append(dict(action_diff=float(np.max(np.abs(a_low - a_ref))),
+                       action_diff_ref=float(np.max(np.abs(a_ref2 - a_ref))),
+                       return_ref=float(r[0]), return_low=float(r[1]), return_ref2=float(r[2])))
+  rel = lambda x, y: abs(x - y) / max(abs(x), 1e-9)
+  return {"problem": problem, "propagation": propagation, "particles": particles,
+          "compute_dtype": compute_dtype, "cases": rows,
+          "max_action_diff": max(r["action_diff"] for r in rows),
+          "max_action_diff_float32_vs_float32": max(r["action_diff_ref"] for r in rows),
+          "mean_return_rel_gap": float(np.mean([rel(r["return_ref"], r["return_low"])
+                                                for r in rows])),
+          "mean_return_rel_gap_float32_vs_float32": float(np.mean(
+              [rel(r["return_ref"], r["return_ref2"]) for r in rows]))}

@@ -171,8 +171,8 @@ class Experiment:
     else:
       reward_fn, term_fn = self.task.reward_fn, self.task.termination_fn
     pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
-    self.planner = make_planner(pcfg, make_model_propagator(self.model, pcfg.propagation),
-                                reward_fn, term_fn, a)
+    propagate = make_model_propagator(self.model, pcfg.propagation, pcfg.compute_dtype)
+    self.planner = make_planner(pcfg, propagate, reward_fn, term_fn, a)
     self.capacity = (config.trials + 1) * self.T
     self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, 0, None)),
                             static_argnums=3)

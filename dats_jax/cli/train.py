@@ -31,6 +31,8 @@ OVERRIDES = [
     ("alpha", "planner.alpha", float, "CEM momentum: new = alpha * old + (1 - alpha) * elite"),
     ("particles", "planner.particles", int, "trajectory-sampling particles P"),
     ("propagation", "planner.propagation", str, "ts1, tsinf, expectation (E) or single (DS)"),
+    ("planner-dtype", "planner.compute_dtype", str,
+     "float32 or bfloat16: operand type of the model's matmuls while planning"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

@@ -166,13 +166,18 @@ class DynamicsModel:
     return ModelState(params, self.optimizer.init(params), norm,
                       jnp.arange(self.config.elites, dtype=jnp.int32))
 
-  def apply(self, params, normalizer: Normalizer, x: jax.Array):
+  def apply(self, params, normalizer: Normalizer, x: jax.Array,
+            compute_dtype: str = "float32"):
     """Gaussian over targets. x [E', B, I] un-normalised -> (mean, logvar) [E', B, S].
 
-    E' is the leading size of ``params``: all members, the elites, or one.
+    E' is the leading size of ``params``: all members, the elites, or one. ``compute_dtype``
+    ("bfloat16") runs the matmuls on bf16 operands with float32 accumulation (planning only;
+    training always runs in float32).
     """
     k = params["max_logvar"].shape[0]
-    net = self.net if k == self.config.ensemble_size else self.net.clone(ensemble_size=k)
+    net = self.net
+    if k != self.config.ensemble_size or compute_dtype != "float32":
+      net = net.clone(ensemble_size=k, compute_dtype=compute_dtype)
     return net.apply({"params": params}, (x - normalizer.mean) / normalizer.std)
 
   def elite_params(self, state: ModelState):
@@ -296,7 +301,7 @@ class DynamicsModel:
 
   # ----------------------------------------------------------------- prediction
   def predict(self, key: jax.Array, state: ModelState, obs: jax.Array, action: jax.Array,
-              mode: str = "sample"):
+              mode: str = "sample", compute_dtype: str = "float32"):
     """Next observations from each elite member for the same inputs.
 
     Args:
@@ -316,21 +321,23 @@ class DynamicsModel:
     if mode == "single":
       params = jax.tree_util.tree_map(lambda p: p[:1], params)
       k = 1
-    mean, logvar = self.apply(params, state.normalizer, jnp.broadcast_to(x, (k,) + x.shape))
+    mean, logvar = self.apply(params, state.normalizer, jnp.broadcast_to(x, (k,) + x.shape),
+                              compute_dtype)
     if mode == "sample":
       mean = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
     nxt = self.from_targets(obs, mean)
     return nxt.mean(0) if mode == "expectation" else (nxt[0] if mode == "single" else nxt)
 
   def predict_grouped(self, key: jax.Array, state: ModelState, obs: jax.Array,
-                      action: jax.Array, sample: bool = True):
+                      action: jax.Array, sample: bool = True, compute_dtype: str = "float32"):
     """Member k predicts group k: obs [K, B, S], action [K, B, A] -> [K, B, S].
 
     This is the trajectory-sampling workhorse: each of the K elite members sees only its own
     particles, so no member's work is wasted.
     """
     params = self.elite_params(state)
-    mean, logvar = self.apply(params, state.normalizer, self.inputs(obs, action))
+    mean, logvar = self.apply(params, state.normalizer, self.inputs(obs, action),
+                              compute_dtype)
     if sample:
       mean = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
     return self.from_targets(obs, mean)

@@ -28,10 +28,15 @@ def _trunc_normal_init(fan_in: int):
 
 
 class EnsembleDense(nn.Module):
-  """A dense layer per member: x [E, B, I] -> [E, B, O]."""
+  """A dense layer per member: x [E, B, I] -> [E, B, O].
+
+  ``compute_dtype`` (e.g. bfloat16) casts the matmul operands; products accumulate and leave
+  in float32, and the parameters stay float32.
+  """
 
   ensemble_size: int
   features: int
+  compute_dtype: str = "float32"
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
@@ -39,6 +44,11 @@ class EnsembleDense(nn.Module):
     kernel = self.param("kernel", _trunc_normal_init(fan_in),
                         (self.ensemble_size, fan_in, self.features))
     bias = self.param("bias", nn.initializers.zeros, (self.ensemble_size, 1, self.features))
+    if self.compute_dtype != "float32":
+      dt = jnp.dtype(self.compute_dtype)
+      y = jnp.einsum("ebi,eio->ebo", x.astype(dt), kernel.astype(dt),
+                     preferred_element_type=jnp.float32)
+      return y + bias
     return jnp.einsum("ebi,eio->ebo", x, kernel) + bias
 
 
@@ -50,12 +60,15 @@ class EnsembleMLP(nn.Module):
   out_size: int
   max_logvar_init: float = 0.5
   min_logvar_init: float = -10.0
+  compute_dtype: str = "float32"
 
   @nn.compact
   def __call__(self, x: jax.Array):
     for i, width in enumerate(self.hidden_sizes):
-      x = nn.swish(EnsembleDense(self.ensemble_size, width, name=f"layer_{i}")(x))
-    out = EnsembleDense(self.ensemble_size, 2 * self.out_size, name="output")(x)
+      x = nn.swish(EnsembleDense(self.ensemble_size, width, self.compute_dtype,
+                                 name=f"layer_{i}")(x))
+    out = EnsembleDense(self.ensemble_size, 2 * self.out_size, self.compute_dtype,
+                        name="output")(x)
     mean, raw = out[..., : self.out_size], out[..., self.out_size:]
     shape = (self.ensemble_size, 1, self.out_size)
     max_lv = self.param("max_logvar", nn.initializers.constant(self.max_logvar_init), shape)

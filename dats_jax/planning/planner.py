@@ -46,6 +46,7 @@ class PlannerConfig:
   propagation: str = "ts1"
   delay_aware: bool = True
   horizon_includes_delay: bool = False
+  compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -53,6 +54,8 @@ class PlannerConfig:
     if self.particles < 1:
       raise ValueError(f"particles must be >= 1, got {self.particles}")
     object.__setattr__(self, "propagation", canonical_propagation(self.propagation))
+    if self.compute_dtype not in ("float32", "bfloat16"):
+      raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     self.cem  # validates population / elites / iterations / alpha
 
   @property

@@ -34,16 +34,27 @@ def canonical_propagation(name: str) -> str:
   return name
 
 
-def make_model_propagator(model, propagation: str):
-  """A propagator over a :class:`~dats_jax.models.DynamicsModel`; ``params`` is its ModelState."""
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+def make_model_propagator(model, propagation: str, compute_dtype: str = "float32"):
+  """A propagator over a :class:`~dats_jax.models.DynamicsModel`; ``params`` is its ModelState.
+
+  ``compute_dtype="bfloat16"`` runs the ensemble's matmuls on bf16 operands (float32
+  accumulation and state): about twice the matrix rate and half the activation bytes on a GPU.
+  """
   mode = canonical_propagation(propagation)
+  if compute_dtype not in COMPUTE_DTYPES:
+    raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
+  dt = compute_dtype
   k = model.config.elites
 
   def propagate(key, state, obs, action):
     n, p, s = obs.shape
     a = action.shape[-1]
     if mode in ("expectation", "single"):
-      nxt = model.predict(key, state, obs.reshape(n * p, s), action.reshape(n * p, a), mode)
+      nxt = model.predict(key, state, obs.reshape(n * p, s), action.reshape(n * p, a), mode,
+                          compute_dtype=dt)
       return nxt.reshape(n, p, s)
     if p % k:
       raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
@@ -52,13 +63,13 @@ def make_model_propagator(model, propagation: str):
       # particle p -> member p mod K: [N, P/K, K, .] -> [K, N * P/K, .]
       group = lambda x: jnp.moveaxis(x.reshape(n, p // k, k, -1), 2, 0).reshape(k, -1,
                                                                              x.shape[-1])
-      nxt = model.predict_grouped(key, state, group(obs), group(action))
+      nxt = model.predict_grouped(key, state, group(obs), group(action), compute_dtype=dt)
       return jnp.moveaxis(nxt.reshape(k, n, p // k, s), 0, 2).reshape(n, p, s)
     key_perm, key_noise = jax.random.split(key)
     perm = jax.random.permutation(key_perm, n * p)
     flat_o, flat_a = obs.reshape(n * p, s)[perm], action.reshape(n * p, a)[perm]
     nxt = model.predict_grouped(key_noise, state, flat_o.reshape(k, -1, s),
-                                flat_a.reshape(k, -1, a)).reshape(n * p, s)
+                                flat_a.reshape(k, -1, a), compute_dtype=dt).reshape(n * p, s)
     return jnp.zeros_like(nxt).at[perm].set(nxt).reshape(n, p, s)
 
   return propagate
