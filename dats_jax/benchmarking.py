@@ -38,8 +38,9 @@ def environment() -> dict:
       return None
   commit = os.environ.get("DATS_COMMIT")  # set by scripts run where there is no .git
   try:
-    commit = commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, check=False, timeout=10).stdout.strip() or None
+    commit = commit or subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
+        timeout=10, cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or None
   except (OSError, subprocess.SubprocessError):
     commit = None
   dev = jax.devices()[0]
