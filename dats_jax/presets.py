@@ -6,6 +6,9 @@ batch 32; CEM 500 / 50 elites / 5 iterations / alpha 0.1; the ensemble mean with
 cartpole 60, walker2d and ant 30); 50 trials of 200 steps or 300 trials of 1000.
 
 ``quick``: the same algorithm at sizes a 2-core CPU runs in minutes (TS1 with 5 particles).
+
+Model-free baselines (``sac``, ``sac-aug``, ``rtac``) take SAC's usual sizes under ``paper``
+(2 x 256, Adam 3e-4, batch 256, one update per step) and 2 x 128 with 30 trials under ``quick``.
 Every value can be overridden on the command line.
 """
 
@@ -29,7 +32,14 @@ _LONG = dict(trials=300)          # MuJoCo tasks: 300 trials of 1000 steps
 _SHORT = dict(trials=50)          # classic tasks: 50 trials of 200 steps
 
 
-def preset(name: str, env: str) -> dict:
+# Model-free baselines: SAC's usual sizes for `paper`, smaller networks for `quick`.
+_PAPER_SAC = dict(hidden_sizes=(256, 256), learning_rate=3e-4, batch_size=256, num_envs=1,
+                  updates_per_step=1)
+_QUICK_SAC = dict(hidden_sizes=(128, 128), learning_rate=1e-3, batch_size=128, num_envs=1,
+                  updates_per_step=1)
+
+
+def preset(name: str, env: str, algo: str = "dats") -> dict:
   """TrainConfig keyword arguments for ``env`` under preset ``name`` ('paper' or 'quick')."""
   if name not in PRESETS:
     raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
@@ -38,10 +48,14 @@ def preset(name: str, env: str) -> dict:
     out = dict(_SHORT if classic else _LONG)
     out["ensemble"] = dict(_PAPER_ENSEMBLE)
     out["planner"] = dict(_PAPER_CEM, horizon=_HORIZON.get(env, 30))
+    out["sac"] = dict(_PAPER_SAC)
   else:
     out = dict(trials=10) if classic else dict(trials=3, episode_length=200)
     out["ensemble"] = dict(_QUICK_ENSEMBLE)
     out["planner"] = dict(_QUICK_CEM, horizon=25 if classic else 15)
+    out["sac"] = dict(_QUICK_SAC)
+    if algo in ("sac", "sac-aug", "rtac") and classic:
+      out["trials"] = 30  # cheap trials, but model-free learning needs more of them
   return copy.deepcopy(out)
 
 

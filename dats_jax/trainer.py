@@ -32,6 +32,8 @@ from flax import serialization
 from dats_jax import envs
 from dats_jax.agents import augmented_task_fns, variant
 from dats_jax.delay import DelayedEnv
+from dats_jax.modelfree import (MODEL_FREE_ALGOS, SACAgent, SACConfig,
+                                check_model_free_config, make_trial_fn, save_actor)
 from dats_jax.models import (DynamicsModel, EnsembleConfig, ModelState, ReplayBuffer,
                              replay_add, replay_init, save_model)
 from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
@@ -54,9 +56,11 @@ class TrainConfig:
   initial_actions: tuple | None = None  # [delay, A] nested tuples; default zeros
   ensemble: EnsembleConfig = EnsembleConfig()
   planner: PlannerConfig = PlannerConfig()
+  sac: SACConfig = SACConfig()        # the model-free baselines' settings
 
   def __post_init__(self):
-    v = variant(self.algo)  # validates the name
+    model_free = self.algo in MODEL_FREE_ALGOS
+    v = None if model_free else variant(self.algo)  # validates the name
     for name in ("delay", "trials", "seeds", "seed"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -69,8 +73,13 @@ class TrainConfig:
       raise ValueError(f"max_delay ({self.max_delay}) must be >= delay ({self.delay})")
     if self.episode_length is not None and self.episode_length < 1:
       raise ValueError("episode_length must be >= 1")
-    if v.name == "wpets" and self.max_delay not in (None, self.delay):
-      raise ValueError("wpets learns a state of fixed delay: max_delay must equal delay")
+    if model_free:
+      check_model_free_config(self.algo, self.delay)
+    if self.algo in ("wpets", "sac-aug", "rtac") and self.max_delay not in (None, self.delay):
+      raise ValueError(f"{self.algo} learns on a state of fixed delay: max_delay must equal "
+                       "delay")
+    if isinstance(self.sac, dict):
+      object.__setattr__(self, "sac", SACConfig(**self.sac))
     if isinstance(self.ensemble, dict):
       object.__setattr__(self, "ensemble", EnsembleConfig(**self.ensemble))
     if isinstance(self.planner, dict):
@@ -87,6 +96,7 @@ class TrainConfig:
     d = dict(d)
     d["ensemble"] = EnsembleConfig(**d.get("ensemble", {}))
     d["planner"] = PlannerConfig(**d.get("planner", {}))
+    d["sac"] = SACConfig(**d.get("sac", {}))
     return cls(**d)
 
 
@@ -344,6 +354,78 @@ class Experiment:
     save_model(path, self.model, one)
 
 
+class ModelFreeExperiment(Experiment):
+  """SAC, augmented-state SAC and RTAC behind the same interface as :class:`Experiment`.
+
+  ``state.model`` holds the agent (actor, critic, target, temperature, optimisers); the
+  checkpoint, placement and delay machinery are the model-based experiment's. A trial is
+  ``num_envs`` parallel episodes with gradient updates inside the scan. Model-free agents
+  cannot plan at another delay: ``evaluate`` at a delay other than the trained one refuses.
+  """
+
+  def __init__(self, config: TrainConfig, devices: int | str | None = None):
+    self.config = config
+    self.mesh = make_seed_mesh(devices, config.seeds)
+    self.task = envs.make(config.env)
+    self.T = config.episode_length or self.task.episode_length
+    self.max_delay = config.delay
+    observe = "state" if config.algo == "sac" else "augmented"
+    self.env = DelayedEnv(self.task, config.delay, max_delay=config.delay,
+                          initial_actions=config.initial_actions, observe=observe)
+    self.agent = SACAgent(config.algo, config.sac, self.env.observation_size,
+                          self.task.action_size, config.delay)
+    self.capacity = (config.trials + 1) * self.T * config.sac.num_envs
+    trial = make_trial_fn(self.agent, self.env, self.T)
+    self._trial = jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
+
+  def init(self) -> RunState:
+    cfg = self.config
+    seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
+    agent_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
+    agents = jax.vmap(self.agent.init)(agent_keys)
+    s, a = self.env.observation_size, self.task.action_size
+    buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, s + 2))(jnp.arange(cfg.seeds))
+    return self.place(RunState(seed_keys, agents, buffers, 0, ()))
+
+  def run_trial(self, state: RunState, delay=None):
+    delays = self._delays(delay)
+    trial = state.trial
+    _, key_roll = self._trial_keys(state, trial)
+    t0 = time.perf_counter()
+    agents, buffers, returns, m = self._trial(key_roll, state.model, state.buffer, delays,
+                                              trial == 0)
+    returns = gather(returns)
+    dt = time.perf_counter() - t0
+    d_host = gather(delays)
+    metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
+    metrics.update({k: float(np.mean(gather(v))) for k, v in m.items()})
+    metrics.update({
+        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
+        "eval/returns": returns.tolist(), "eval/random": trial == 0,
+        "train/transitions": int(gather(buffers.size)[0]),
+        "train/env_steps": (trial + 1) * self.T * self.config.sac.num_envs,
+        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
+        "time/train_s": 0.0, "time/rollout_s": dt, "time/ms_per_action": 1e3 * dt / self.T,
+    })
+    new = RunState(state.seed_keys, agents, buffers, trial + 1, state.history + (metrics,))
+    return new, metrics
+
+  def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
+    raise ValueError(f"{self.config.algo} cannot act at another delay without retraining "
+                     "(its networks take the augmented state of one delay)")
+
+  def save_models(self, path, state: RunState, seed: int = 0) -> None:
+    one = jax.tree_util.tree_map(lambda x: gather(x)[seed], state.model)
+    save_actor(path, self.agent, one)
+
+
+def make_experiment(config: TrainConfig, devices: int | str | None = None) -> Experiment:
+  """The experiment for ``config.algo``: model-based or model-free."""
+  if config.algo in MODEL_FREE_ALGOS:
+    return ModelFreeExperiment(config, devices)
+  return Experiment(config, devices)
+
+
 def run(experiment: Experiment, state: RunState | None = None,
         progress_fn: Callable[[int, dict], None] | None = None,
         checkpoint_path: str | os.PathLike | None = None) -> RunState:
@@ -361,7 +443,7 @@ def run(experiment: Experiment, state: RunState | None = None,
 
 def transfer_matrix(config: TrainConfig, train_delays, test_delays,
                     progress_fn: Callable[[str, dict], None] | None = None,
-                    devices: int | str | None = None) -> dict:
+                    devices: int | str | None = None, baselines: tuple[str, ...] = ()) -> dict:
   """The paper's Table 1: models trained by DATS at delay i, planning at delay n.
 
   Every (train delay, seed) pair is one run of a single batched computation (the delay is a
@@ -391,6 +473,23 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
     mean[r], std[r] = returns.mean(1), returns.std(1)
     if progress_fn:
       progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
-  return {"train_delays": train_delays, "test_delays": test_delays,
-          "mean": mean.tolist(), "std": std.tolist(),
-          "transitions_per_model": (base.trials + 1) * exp.T}
+  result = {"train_delays": train_delays, "test_delays": test_delays,
+            "mean": mean.tolist(), "std": std.tolist(),
+            "transitions_per_model": (base.trials + 1) * exp.T, "baselines": {}}
+  for name in baselines:
+    rows = {"mean": [], "std": []}
+    for n in test_delays:
+      try:
+        cfg_b = dataclasses.replace(config, algo=name, delay=n, max_delay=None)
+      except ValueError:
+        rows["mean"].append(None)
+        rows["std"].append(None)
+        continue
+      final = run(ModelFreeExperiment(cfg_b, devices=devices)).history[-1]
+      rows["mean"].append(final["eval/return_mean"])
+      rows["std"].append(final["eval/return_std"])
+      if progress_fn:
+        progress_fn("baseline", {"algo": name, "test_delay": n,
+                                 "return_mean": final["eval/return_mean"]})
+    result["baselines"][name] = rows
+  return result

@@ -73,6 +73,7 @@ def _cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
   from dats_jax.agents import ALGOS
+  from dats_jax.modelfree import MODEL_FREE_ALGOS
   from dats_jax.cli import train
 
   ap = _Parser(prog="dats-jax", description="Delay-aware model-based RL (DATS) in JAX.")
@@ -82,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
                      description="Trains and evaluates a model-based agent on a delayed task. "
                      "Writes config.json, metrics.jsonl, summary.csv, learning_curve.png, "
                      "checkpoint.msgpack and model.msgpack into --out.")
-  p.add_argument("--algo", default="dats", choices=ALGOS, help="variant (default dats)")
+  p.add_argument("--algo", default="dats", choices=ALGOS + MODEL_FREE_ALGOS,
+                 help="model-based variant or model-free baseline (default dats)")
   train.add_run_options(p)
   p.add_argument("--out", help="output folder (must be new or empty); default runs/...")
   p.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
@@ -91,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
   train.add_run_options(p, with_delay=False)
   p.add_argument("--train-delays", type=int, nargs="+", default=[1, 2, 4, 8])
   p.add_argument("--test-delays", type=int, nargs="+", default=[1, 2, 4, 8, 16])
+  p.add_argument("--baselines", nargs="*", default=[], choices=["rtac", "sac-aug"],
+                 help="model-free baselines, retrained at every test delay")
   p.add_argument("--out", help="output folder (must be new or empty)")
   p.set_defaults(func=train.cmd_transfer)
   p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")

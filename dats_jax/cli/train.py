@@ -39,6 +39,11 @@ OVERRIDES = [
     ("batch-size", "ensemble.batch_size", int, "model minibatch size"),
     ("lr", "ensemble.learning_rate", float, "Adam learning rate"),
     ("holdout", "ensemble.holdout_fraction", float, "hold-out fraction for validation"),
+    ("agent-hidden", "sac.hidden_sizes", str, "model-free: hidden widths (e.g. 256,256)"),
+    ("agent-lr", "sac.learning_rate", float, "model-free: Adam learning rate"),
+    ("agent-batch-size", "sac.batch_size", int, "model-free: minibatch size"),
+    ("num-envs", "sac.num_envs", int, "model-free: parallel episodes per trial"),
+    ("updates-per-step", "sac.updates_per_step", int, "model-free: gradient steps per step"),
 ]
 
 
@@ -76,18 +81,20 @@ def resolve_config(args, algo: str, delay: int):
   from dats_jax.trainer import TrainConfig
   if args.env not in names():
     raise UsageError(f"unknown task {args.env!r}; valid tasks: {', '.join(names())}")
-  d = presets.preset(args.preset, args.env)
+  d = presets.preset(args.preset, args.env, algo)
   d.update(algo=algo, env=args.env, delay=delay)
   for flag, path, _, _ in OVERRIDES:
     value = getattr(args, flag.replace("-", "_"))
     if value is None:
       continue
-    if path == "ensemble.hidden_sizes":
+    if path in ("ensemble.hidden_sizes", "sac.hidden_sizes"):
       try:
         value = tuple(int(v) for v in value.split(","))
       except ValueError:
-        raise UsageError(f"--hidden takes comma-separated integers, got {value!r}") from None
-      _set(d, "ensemble.weight_decays", (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
+        raise UsageError(f"--{flag} takes comma-separated integers, got {value!r}") from None
+      if path == "ensemble.hidden_sizes":
+        _set(d, "ensemble.weight_decays",
+             (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
     _set(d, path, value)
   if args.initial_action is not None:
     from dats_jax import envs
@@ -136,7 +143,7 @@ def _progress(total, initial, desc):
 
 def cmd_train(args) -> int:
   from dats_jax.cli.plots import learning_curves
-  from dats_jax.trainer import Experiment, TrainConfig
+  from dats_jax.trainer import TrainConfig, make_experiment
 
   if args.resume:
     out = Path(args.resume)
@@ -157,14 +164,15 @@ def cmd_train(args) -> int:
     if args.trials is not None:
       config = dataclasses.replace(config, trials=args.trials)
   else:
-    delay = args.delay if args.delay is not None else (0 if args.algo == "pets" else 1)
+    delay = args.delay if args.delay is not None else (
+        0 if args.algo in ("pets", "sac") else 1)
     config = resolve_config(args, args.algo, delay)
     out = Path(args.out or f"runs/{config.env}-{config.algo}-d{config.delay}-"
                f"{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
 
   try:
-    exp = Experiment(config, devices=_devices(args))
+    exp = make_experiment(config, devices=_devices(args))
   except ValueError as err:
     raise UsageError(str(err)) from None
   if args.resume:
@@ -231,28 +239,35 @@ def cmd_transfer(args) -> int:
   out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
   _prepare_out(out)
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-  bar = _progress(config.trials + 1 + len(args.test_delays), 0, f"transfer {config.env}")
+  bar = _progress(config.trials + 1 + len(args.test_delays) * (1 + len(args.baselines)), 0,
+                  f"transfer {config.env}")
 
   def progress(kind, m):
     bar.update(1)
     if kind == "train":
       bar.set_postfix(trial=m["trial"], ret=f"{m['eval/return_mean']:.1f}")
     else:
-      bar.set_postfix(n=m["test_delay"])
+      bar.set_postfix(kind=kind, n=m["test_delay"])
 
   with bar:
     try:
       result = transfer_matrix(config, args.train_delays, args.test_delays, progress,
-                               devices=_devices(args))
+                               devices=_devices(args), baselines=tuple(args.baselines))
     except ValueError as err:
       raise UsageError(str(err)) from None
   result.update(env=config.env, seeds=config.seeds, preset=args.preset)
   (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
   with open(out / "transfer.csv", "w", newline="") as f:
     w = csv.writer(f)
-    w.writerow(["test_delay \\ train_delay"] + [str(i) for i in result["train_delays"]])
-    for n, row, srow in zip(result["test_delays"], result["mean"], result["std"]):
-      w.writerow([n] + [f"{m:.2f} ± {s:.2f}" for m, s in zip(row, srow)])
+    names = list(result["baselines"])
+    w.writerow(["test_delay \\ train_delay"] + [str(i) for i in result["train_delays"]] + names)
+    for r, (n, row, srow) in enumerate(zip(result["test_delays"], result["mean"],
+                                           result["std"])):
+      extra = []
+      for b in names:
+        m, s_ = result["baselines"][b]["mean"][r], result["baselines"][b]["std"][r]
+        extra.append("n/a" if m is None else f"{m:.2f} ± {s_:.2f}")
+      w.writerow([n] + [f"{m:.2f} ± {s:.2f}" for m, s in zip(row, srow)] + extra)
   transfer_heatmap(result, out / "transfer.png",
                    title=f"{config.env}: DATS, {result['transitions_per_model']} transitions")
   print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)

@@ -25,12 +25,13 @@ class ReplayBuffer(NamedTuple):
     return self.obs.shape[-2]
 
 
-def replay_init(capacity: int, obs_size: int, action_size: int) -> ReplayBuffer:
-  """An empty buffer of static capacity C."""
+def replay_init(capacity: int, obs_size: int, action_size: int,
+                next_obs_size: int | None = None) -> ReplayBuffer:
+  """An empty buffer of static capacity C (``next_obs`` rows may be wider, e.g. [s', r, d])."""
   if capacity < 1:
     raise ValueError(f"capacity must be positive, got {capacity}")
   z = lambda d: jnp.zeros((capacity, d), jnp.float32)
-  return ReplayBuffer(z(obs_size), z(action_size), z(obs_size),
+  return ReplayBuffer(z(obs_size), z(action_size), z(next_obs_size or obs_size),
                       jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
 
