@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# Fig. 3 of the paper: PETS (n=0), PETS (n=1, delay-blind), W-PETS (n=1) and DATS (n=1) on one
-# task, then one plot. SAC (n=0) joins once the model-free baselines exist (issue 6).
+# Fig. 3 of the paper: SAC (n=0), PETS (n=0), PETS (n=1, delay-blind), W-PETS (n=1) and DATS
+# (n=1) on one task, then one plot on an env-steps axis.
 #   experiments/fig3.sh TASK [extra dats-jax train options, e.g. --seeds 10 --trials 20]
-# Writes experiments/results/fig3_TASK/{pets-d0,pets-blind-d1,wpets-d1,dats-d1}/ and fig3_TASK.png
+# Writes experiments/results/fig3_TASK/{sac-d0,pets-d0,pets-blind-d1,wpets-d1,dats-d1}/ and .png
 set -euo pipefail
 task=${1:?usage: experiments/fig3.sh TASK [options]}; shift
 root=experiments/results/fig3_$task
 mkdir -p "$root"
-for run in pets:0 pets-blind:1 wpets:1 dats:1; do
+for run in sac:0 pets:0 pets-blind:1 wpets:1 dats:1; do
   algo=${run%%:*}; delay=${run##*:}
   dir=$root/$algo-d$delay
   if [[ -f $dir/checkpoint.msgpack ]]; then
@@ -16,5 +16,5 @@ for run in pets:0 pets-blind:1 wpets:1 dats:1; do
     dats-jax train --algo "$algo" --env "$task" --delay "$delay" --preset paper --out "$dir" "$@"
   fi
 done
-dats-jax plot "$root"/pets-d0 "$root"/pets-blind-d1 "$root"/wpets-d1 "$root"/dats-d1 \
+dats-jax plot "$root"/sac-d0 "$root"/pets-d0 "$root"/pets-blind-d1 "$root"/wpets-d1 "$root"/dats-d1 \
   --out "$root.png" --title "$task (paper Fig. 3)"

@@ -65,7 +65,11 @@ def add_run_options(p, with_delay=True):
   p.add_argument("--devices", default=None,
                  help="shard the seeds over N local devices, or 'all' (seeds must divide)")
   p.add_argument("--distributed", action="store_true",
-                 help="call jax.distributed.initialize() first (multi-host; see README)")
+                 help="call jax.distributed.initialize() first (multi-host; see README); "
+                 "without the three options below JAX detects SLURM, Open MPI, etc.")
+  p.add_argument("--coordinator", help="multi-host: address:port of process 0")
+  p.add_argument("--num-processes", type=int, help="multi-host: number of processes")
+  p.add_argument("--process-id", type=int, help="multi-host: this process's index")
 
 
 def _set(d: dict, path: str, value):
@@ -219,7 +223,8 @@ def cmd_train(args) -> int:
 def _devices(args):
   if args.distributed:
     import jax
-    jax.distributed.initialize()
+    jax.distributed.initialize(coordinator_address=args.coordinator,
+                               num_processes=args.num_processes, process_id=args.process_id)
   if args.devices is None or args.devices == "all":
     return args.devices
   try:
