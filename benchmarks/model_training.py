@@ -5,7 +5,6 @@
 """
 
 import argparse
-import json
 import sys
 
 from dats_jax import benchmarking
@@ -17,7 +16,6 @@ def main(argv=None):
   ap.add_argument("--data-size", type=int, default=10_000)
   ap.add_argument("--out", help="write the JSON here")
   args = ap.parse_args(argv)
-  env = benchmarking.environment()
   results = []
   for batch in (32, 256):
     kw = dict(hidden=(32, 32), data_size=1000, epochs=1, repeats=2) if args.small else dict(
@@ -27,12 +25,7 @@ def main(argv=None):
     print(f"batch {batch:4d}: {r['grad_steps_per_s']:10.1f} steps/s "
           f"{r['samples_per_s']:12.0f} samples/s  compile {r['compile_s']:.1f} s",
           file=sys.stderr, flush=True)
-  record = {"benchmark": "model_training", "environment": env, "results": results}
-  text = json.dumps(record, indent=2)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(text + "\n")
-  print(text)
+  print(benchmarking.write_record("model_training", args.out, results=results))
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ Compile time is reported apart from run time; device, versions and commit go in 
 """
 
 import argparse
-import json
 import sys
 
 from dats_jax import benchmarking
@@ -36,7 +35,6 @@ def main(argv=None):
                   help="vmapped seed counts timed on walker2d-sized TS1 (full sizes only)")
   ap.add_argument("--out", help="write the JSON here (default: stdout only)")
   args = ap.parse_args(argv)
-  env = benchmarking.environment()
   results = []
   for case in cases(args.small, args.seeds):
     r = benchmarking.planner_throughput(**case)
@@ -45,12 +43,7 @@ def main(argv=None):
           f"seeds={r['seeds']:<4d} {r['ms_per_call']:9.2f} ms/call "
           f"{r['ms_per_action']:8.3f} ms/action  compile {r['compile_s']:6.1f} s  "
           f"{r['model_transitions_per_s']:.3g} transitions/s", file=sys.stderr, flush=True)
-  record = {"benchmark": "planner_throughput", "environment": env, "results": results}
-  text = json.dumps(record, indent=2)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(text + "\n")
-  print(text)
+  print(benchmarking.write_record("planner_throughput", args.out, results=results))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,6 @@
 """
 
 import argparse
-import json
 import sys
 
 from dats_jax import benchmarking
@@ -36,12 +35,7 @@ def main(argv=None):
           f"(f32 vs f32 {c['max_action_diff_float32_vs_float32']:.3f}), return gap "
           f"{c['mean_return_rel_gap']:.4f} (f32 vs f32 "
           f"{c['mean_return_rel_gap_float32_vs_float32']:.4f})", file=sys.stderr, flush=True)
-  text = json.dumps({"benchmark": "precision", "environment": benchmarking.environment(),
-                     "timing": timing, "checks": checks}, indent=2)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(text + "\n")
-  print(text)
+  print(benchmarking.write_record("precision", args.out, timing=timing, checks=checks))
 
 
 if __name__ == "__main__":

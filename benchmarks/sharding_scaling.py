@@ -57,12 +57,8 @@ def main(argv=None):
   base = results[0]["trial_s_median"]
   for r in results:
     r["speedup"] = base / r["trial_s_median"] if base and r["trial_s_median"] else None
-  text = json.dumps({"benchmark": "sharding_scaling", "environment": benchmarking.environment(),
-                     "small": args.small, "env": args.env, "results": results}, indent=2)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(text + "\n")
-  print(text)
+  print(benchmarking.write_record("sharding_scaling", args.out, small=args.small,
+                                  env=args.env, results=results))
 
 
 if __name__ == "__main__":

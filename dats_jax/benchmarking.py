@@ -7,6 +7,7 @@ write them as JSON together with :func:`environment` (device, versions, commit, 
 from __future__ import annotations
 
 import datetime
+import json
 import math
 import os
 import platform
@@ -49,6 +50,16 @@ def environment() -> dict:
           "jax": jax.__version__, "jaxlib": version("jaxlib"), "flax": version("flax"),
           "optax": version("optax"), "dats_jax": version("dats-jax"), "commit": commit,
           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def write_record(name: str, out: str | None = None, **parts) -> str:
+  """The JSON record {"benchmark": name, "environment": ..., **parts}; written to ``out``
+  when given. Returns the text."""
+  text = json.dumps({"benchmark": name, "environment": environment(), **parts}, indent=2)
+  if out:
+    with open(out, "w") as f:
+      f.write(text + "\n")
+  return text
 
 
 def time_jitted(fn, *args, repeats: int = 10) -> dict:

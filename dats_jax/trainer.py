@@ -221,14 +221,22 @@ class Experiment:
     return traj, jax.tree_util.tree_map(jnp.mean, metrics)
 
   # ------------------------------------------------------------------ host-side loop
+  def _init_learner(self, key):
+    """The learner of one seed (here the ensemble); subclasses learn something else."""
+    return self.model.init(key)
+
+  def _next_obs_size(self) -> int | None:
+    """Width of the replay buffer's next_obs rows (None: the observation's)."""
+    return None
+
   def init(self) -> RunState:
     cfg = self.config
     seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
-    model_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
-    models = jax.vmap(self.model.init)(model_keys)
-    s_model, a = self.env.observation_size, self.task.action_size
-    buffers = jax.vmap(lambda _: replay_init(self.capacity, s_model, a))(jnp.arange(cfg.seeds))
-    return self.place(RunState(seed_keys, models, buffers, 0, ()))
+    learner_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
+    learners = jax.vmap(self._init_learner)(learner_keys)
+    s, a, n = self.env.observation_size, self.task.action_size, self._next_obs_size()
+    buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, n))(jnp.arange(cfg.seeds))
+    return self.place(RunState(seed_keys, learners, buffers, 0, ()))
 
   def place(self, state: RunState) -> RunState:
     """Puts every per-seed array on the mesh, split along its leading seeds axis."""
@@ -378,14 +386,11 @@ class ModelFreeExperiment(Experiment):
     trial = make_trial_fn(self.agent, self.env, self.T)
     self._trial = jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
 
-  def init(self) -> RunState:
-    cfg = self.config
-    seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
-    agent_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
-    agents = jax.vmap(self.agent.init)(agent_keys)
-    s, a = self.env.observation_size, self.task.action_size
-    buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, s + 2))(jnp.arange(cfg.seeds))
-    return self.place(RunState(seed_keys, agents, buffers, 0, ()))
+  def _init_learner(self, key):
+    return self.agent.init(key)
+
+  def _next_obs_size(self) -> int:
+    return self.env.observation_size + 2  # [s', r, done]
 
   def run_trial(self, state: RunState, delay=None):
     delays = self._delays(delay)

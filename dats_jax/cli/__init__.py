@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import sys
 
 import dats_jax
@@ -42,7 +41,6 @@ def _cmd_envs(args) -> int:
 
 def _cmd_bench(args) -> int:
   from dats_jax import benchmarking
-  env = benchmarking.environment()
   results = []
   if args.which == "planner":
     kw = dict(population=50, elites=5, iterations=2, hidden=(32, 32), horizon=10,
@@ -61,12 +59,8 @@ def _cmd_bench(args) -> int:
       results.append(r)
       print(f"batch {batch:4d}: {r['samples_per_s']:12.0f} samples/s "
             f"(compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
-  text = json.dumps({"benchmark": args.which, "environment": env, "results": results},
-                    indent=2)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(text + "\n")
-  else:
+  text = benchmarking.write_record(args.which, args.out, results=results)
+  if not args.out:
     print(text)
   return 0
 
