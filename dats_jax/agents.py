@@ -13,6 +13,9 @@ W-PETS learns the whole augmented dynamics of the DA-MDP, the known buffer shift
 DATS learns only the plant and applies the shift exactly, which is why its model transfers
 between delays. The delay-blind agent pairs s_t with the action it chose at t, which is not the
 action that moved the plant: it learns the wrong dynamics (the paper's "PETS n=1").
+
+The model-free baselines (``sac``, ``sac-aug``, ``rtac``; :mod:`dats_jax.modelfree`) are named
+here too, with their configuration, so that the trainer can validate any algorithm.
 """
 
 from __future__ import annotations
@@ -62,4 +65,36 @@ def augmented_task_fns(task, delay: int):
   return reward_fn, termination_fn
 
 
-__all__ = ["ALGOS", "Variant", "VARIANTS", "variant", "augmented_task_fns"]
+MODEL_FREE_ALGOS = ("sac", "sac-aug", "rtac")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+  """Sizes and numbers of the model-free learners (SAC defaults of Haarnoja et al.)."""
+
+  hidden_sizes: tuple[int, ...] = (256, 256)
+  learning_rate: float = 3e-4
+  batch_size: int = 256
+  gamma: float = 0.99
+  tau: float = 0.005
+  init_alpha: float = 1.0
+  num_envs: int = 1
+  updates_per_step: int = 1
+
+  def __post_init__(self):
+    object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+    if self.batch_size < 1 or self.num_envs < 1 or self.updates_per_step < 1:
+      raise ValueError("batch_size, num_envs and updates_per_step must be >= 1")
+    if not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
+      raise ValueError("gamma and tau must be in (0, 1]")
+
+
+def check_model_free_config(algo: str, delay: int):
+  if algo == "sac" and delay != 0:
+    raise ValueError("sac runs on the undelayed task: use --delay 0 (or sac-aug / rtac)")
+  if algo == "rtac" and delay < 1:
+    raise ValueError("rtac needs a delay of at least 1 (its critic values augmented states)")
+
+
+__all__ = ["ALGOS", "MODEL_FREE_ALGOS", "Variant", "VARIANTS", "variant", "augmented_task_fns",
+           "SACConfig", "check_model_free_config"]

@@ -25,7 +25,7 @@ first trial acts uniformly at random, as the model-based variants do. The replay
 
 from __future__ import annotations
 
-import dataclasses
+import time
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -35,31 +35,12 @@ import numpy as np
 import optax
 from flax import serialization
 
-from dats_jax.models import replay_add, replay_init, replay_sample
-
-MODEL_FREE_ALGOS = ("sac", "sac-aug", "rtac")
-
-
-@dataclasses.dataclass(frozen=True)
-class SACConfig:
-  """Sizes and numbers of the model-free learners (SAC defaults of Haarnoja et al.)."""
-
-  hidden_sizes: tuple[int, ...] = (256, 256)
-  learning_rate: float = 3e-4
-  batch_size: int = 256
-  gamma: float = 0.99
-  tau: float = 0.005
-  init_alpha: float = 1.0
-  num_envs: int = 1
-  updates_per_step: int = 1
-
-  def __post_init__(self):
-    object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-    if self.batch_size < 1 or self.num_envs < 1 or self.updates_per_step < 1:
-      raise ValueError("batch_size, num_envs and updates_per_step must be >= 1")
-    if not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
-      raise ValueError("gamma and tau must be in (0, 1]")
-
+from dats_jax import envs
+from dats_jax.agents import MODEL_FREE_ALGOS, SACConfig, check_model_free_config
+from dats_jax.delay import DelayedEnv
+from dats_jax.models import replay_add, replay_sample
+from dats_jax.sharding import gather, make_seed_mesh
+from dats_jax.trainer import Experiment, RunState, TrainConfig
 
 class MLP(nn.Module):
   hidden: Sequence[int]
@@ -192,13 +173,6 @@ class SACAgent:
                  "agent/alpha": jnp.exp(log_alpha), "agent/entropy": jnp.mean(ent)}
 
 
-def check_model_free_config(algo: str, delay: int):
-  if algo == "sac" and delay != 0:
-    raise ValueError("sac runs on the undelayed task: use --delay 0 (or sac-aug / rtac)")
-  if algo == "rtac" and delay < 1:
-    raise ValueError("rtac needs a delay of at least 1 (its critic values augmented states)")
-
-
 def make_trial_fn(agent: SACAgent, env, T: int):
   """One seed's trial: B parallel episodes of T steps with updates inside the scan."""
   cfg = agent.config
@@ -252,5 +226,67 @@ def save_actor(path, agent: SACAgent, st: AgentState):
     f.write(data)
 
 
+class ModelFreeExperiment(Experiment):
+  """SAC, augmented-state SAC and RTAC behind the same interface as :class:`Experiment`.
+
+  ``state.model`` holds the agent (actor, critic, target, temperature, optimisers); the
+  checkpoint, placement and delay machinery are the model-based experiment's. A trial is
+  ``num_envs`` parallel episodes with gradient updates inside the scan. Model-free agents
+  cannot plan at another delay: ``evaluate`` at a delay other than the trained one refuses.
+  """
+
+  def __init__(self, config: TrainConfig, devices: int | str | None = None):
+    self.config = config
+    self.mesh = make_seed_mesh(devices, config.seeds)
+    self.task = envs.make(config.env)
+    self.T = config.episode_length or self.task.episode_length
+    self.max_delay = config.delay
+    observe = "state" if config.algo == "sac" else "augmented"
+    self.env = DelayedEnv(self.task, config.delay, max_delay=config.delay,
+                          initial_actions=config.initial_actions, observe=observe)
+    self.agent = SACAgent(config.algo, config.sac, self.env.observation_size,
+                          self.task.action_size, config.delay)
+    self.capacity = (config.trials + 1) * self.T * config.sac.num_envs
+    trial = make_trial_fn(self.agent, self.env, self.T)
+    self._trial = jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
+
+  def _init_learner(self, key):
+    return self.agent.init(key)
+
+  def _next_obs_size(self) -> int:
+    return self.env.observation_size + 2  # [s', r, done]
+
+  def run_trial(self, state: RunState, delay=None):
+    delays = self._delays(delay)
+    trial = state.trial
+    _, key_roll = self._trial_keys(state, trial)
+    t0 = time.perf_counter()
+    agents, buffers, returns, m = self._trial(key_roll, state.model, state.buffer, delays,
+                                              trial == 0)
+    returns = gather(returns)
+    dt = time.perf_counter() - t0
+    d_host = gather(delays)
+    metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
+    metrics.update({k: float(np.mean(gather(v))) for k, v in m.items()})
+    metrics.update({
+        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
+        "eval/returns": returns.tolist(), "eval/random": trial == 0,
+        "train/transitions": int(gather(buffers.size)[0]),
+        "train/env_steps": (trial + 1) * self.T * self.config.sac.num_envs,
+        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
+        "time/train_s": 0.0, "time/rollout_s": dt, "time/ms_per_action": 1e3 * dt / self.T,
+    })
+    new = RunState(state.seed_keys, agents, buffers, trial + 1, state.history + (metrics,))
+    return new, metrics
+
+  def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
+    raise ValueError(f"{self.config.algo} cannot act at another delay without retraining "
+                     "(its networks take the augmented state of one delay)")
+
+  def save_models(self, path, state: RunState, seed: int = 0) -> None:
+    one = jax.tree_util.tree_map(lambda x: gather(x)[seed], state.model)
+    save_actor(path, self.agent, one)
+
+
 __all__ = ["MODEL_FREE_ALGOS", "SACConfig", "SACAgent", "AgentState", "make_trial_fn",
-           "check_model_free_config", "save_actor"]
+           "check_model_free_config", "save_actor", "ModelFreeExperiment"]

@@ -30,13 +30,13 @@ import numpy as np
 from flax import serialization
 
 from dats_jax import envs
-from dats_jax.agents import augmented_task_fns, variant
+from dats_jax.agents import (MODEL_FREE_ALGOS, SACConfig, augmented_task_fns,
+                             check_model_free_config, variant)
 from dats_jax.delay import DelayedEnv
-from dats_jax.modelfree import (MODEL_FREE_ALGOS, SACAgent, SACConfig,
-                                check_model_free_config, make_trial_fn, save_actor)
 from dats_jax.models import (DynamicsModel, EnsembleConfig, ModelState, ReplayBuffer,
                              replay_add, replay_init, save_model)
 from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
+from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
 
@@ -60,7 +60,8 @@ class TrainConfig:
 
   def __post_init__(self):
     model_free = self.algo in MODEL_FREE_ALGOS
-    v = None if model_free else variant(self.algo)  # validates the name
+    if not model_free:
+      variant(self.algo)  # validates the name
     for name in ("delay", "trials", "seeds", "seed"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -98,42 +99,6 @@ class TrainConfig:
     d["planner"] = PlannerConfig(**d.get("planner", {}))
     d["sac"] = SACConfig(**d.get("sac", {}))
     return cls(**d)
-
-
-def make_seed_mesh(devices, seeds: int):
-  """A 1-D ``Mesh`` named ``seeds`` over the requested devices, or None for no sharding."""
-  if devices is None or devices == 1:
-    return None
-  pool = jax.devices()
-  n = len(pool) if devices == "all" else devices
-  if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-    raise ValueError(f"devices must be a positive integer or 'all', got {devices!r}")
-  if n > len(pool):
-    raise ValueError(f"devices={n} but only {len(pool)} device(s) are visible")
-  if seeds % n:
-    raise ValueError(f"seeds ({seeds}) must be a multiple of the number of devices ({n}) "
-                     "to shard the seeds axis; change --seeds or --devices")
-  return jax.sharding.Mesh(np.array(pool[:n]), ("seeds",))
-
-
-def shard_seeds(x, mesh):
-  """``x`` with its leading seeds axis split over ``mesh`` (works across processes too)."""
-  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
-  if jax.process_count() == 1:
-    return jax.device_put(x, sharding)
-  host = np.asarray(x) if not jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else None
-  if host is None:  # typed keys travel as their raw data
-    data = shard_seeds(jax.random.key_data(x), mesh)
-    return jax.random.wrap_key_data(data)
-  return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
-
-
-def gather(x) -> np.ndarray:
-  """A host NumPy copy of a (possibly sharded, possibly multi-process) array."""
-  if jax.process_count() > 1 and isinstance(x, jax.Array) and not x.is_fully_addressable:
-    from jax.experimental import multihost_utils
-    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-  return np.asarray(x)
 
 
 class RunState(NamedTuple):
@@ -362,71 +327,10 @@ class Experiment:
     save_model(path, self.model, one)
 
 
-class ModelFreeExperiment(Experiment):
-  """SAC, augmented-state SAC and RTAC behind the same interface as :class:`Experiment`.
-
-  ``state.model`` holds the agent (actor, critic, target, temperature, optimisers); the
-  checkpoint, placement and delay machinery are the model-based experiment's. A trial is
-  ``num_envs`` parallel episodes with gradient updates inside the scan. Model-free agents
-  cannot plan at another delay: ``evaluate`` at a delay other than the trained one refuses.
-  """
-
-  def __init__(self, config: TrainConfig, devices: int | str | None = None):
-    self.config = config
-    self.mesh = make_seed_mesh(devices, config.seeds)
-    self.task = envs.make(config.env)
-    self.T = config.episode_length or self.task.episode_length
-    self.max_delay = config.delay
-    observe = "state" if config.algo == "sac" else "augmented"
-    self.env = DelayedEnv(self.task, config.delay, max_delay=config.delay,
-                          initial_actions=config.initial_actions, observe=observe)
-    self.agent = SACAgent(config.algo, config.sac, self.env.observation_size,
-                          self.task.action_size, config.delay)
-    self.capacity = (config.trials + 1) * self.T * config.sac.num_envs
-    trial = make_trial_fn(self.agent, self.env, self.T)
-    self._trial = jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
-
-  def _init_learner(self, key):
-    return self.agent.init(key)
-
-  def _next_obs_size(self) -> int:
-    return self.env.observation_size + 2  # [s', r, done]
-
-  def run_trial(self, state: RunState, delay=None):
-    delays = self._delays(delay)
-    trial = state.trial
-    _, key_roll = self._trial_keys(state, trial)
-    t0 = time.perf_counter()
-    agents, buffers, returns, m = self._trial(key_roll, state.model, state.buffer, delays,
-                                              trial == 0)
-    returns = gather(returns)
-    dt = time.perf_counter() - t0
-    d_host = gather(delays)
-    metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
-    metrics.update({k: float(np.mean(gather(v))) for k, v in m.items()})
-    metrics.update({
-        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
-        "eval/returns": returns.tolist(), "eval/random": trial == 0,
-        "train/transitions": int(gather(buffers.size)[0]),
-        "train/env_steps": (trial + 1) * self.T * self.config.sac.num_envs,
-        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
-        "time/train_s": 0.0, "time/rollout_s": dt, "time/ms_per_action": 1e3 * dt / self.T,
-    })
-    new = RunState(state.seed_keys, agents, buffers, trial + 1, state.history + (metrics,))
-    return new, metrics
-
-  def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
-    raise ValueError(f"{self.config.algo} cannot act at another delay without retraining "
-                     "(its networks take the augmented state of one delay)")
-
-  def save_models(self, path, state: RunState, seed: int = 0) -> None:
-    one = jax.tree_util.tree_map(lambda x: gather(x)[seed], state.model)
-    save_actor(path, self.agent, one)
-
-
 def make_experiment(config: TrainConfig, devices: int | str | None = None) -> Experiment:
   """The experiment for ``config.algo``: model-based or model-free."""
   if config.algo in MODEL_FREE_ALGOS:
+    from dats_jax.modelfree import ModelFreeExperiment  # it builds on Experiment
     return ModelFreeExperiment(config, devices)
   return Experiment(config, devices)
 
@@ -490,7 +394,7 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
         rows["mean"].append(None)
         rows["std"].append(None)
         continue
-      final = run(ModelFreeExperiment(cfg_b, devices=devices)).history[-1]
+      final = run(make_experiment(cfg_b, devices=devices)).history[-1]
       rows["mean"].append(final["eval/return_mean"])
       rows["std"].append(final["eval/return_std"])
       if progress_fn:

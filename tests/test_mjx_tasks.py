@@ -4,7 +4,6 @@ Each task is one compiled function (a reset and a 3-step scan), the slowest part
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -12,7 +12,8 @@ import pytest
 
 from dats_jax.cli import main
 from dats_jax.modelfree import SACAgent, SACConfig
-from dats_jax.trainer import ModelFreeExperiment, TrainConfig, run
+from dats_jax.modelfree import ModelFreeExperiment
+from dats_jax.trainer import TrainConfig, run
 
 AGENT = ["--agent-hidden", "16,16", "--agent-batch-size", "8", "--episode-length", "20"]
 
