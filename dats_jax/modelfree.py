@@ -17,6 +17,12 @@
   reading above is the same either way). As in the RTAC paper, this is exact for n = 1; for
   n > 1 the same update still holds on the augmented state, but x grows with n (Sec. 5).
 
+Why not brax's SAC trainer: its auto-reset wrapper restores only the physics state and the
+observation, not ``state.info``, so a delayed task's pending buffer would leak from one
+episode into the next (the very defect of the paper's code that facts.md records); it also runs
+one seed per call and cannot resume. The learner below is small and follows the package's
+functional style instead.
+
 Training runs a trial as ``B`` parallel episodes (``num_envs``) of T steps in one jitted
 ``lax.scan`` with ``updates_per_step`` gradient steps per vector step; seeds are vmapped. The
 first trial acts uniformly at random, as the model-based variants do. The replay buffer is
