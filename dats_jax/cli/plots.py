@@ -20,7 +20,9 @@ def learning_curves(runs: list[tuple[str, list[dict]]], path, title: str | None 
     s = np.array([r["eval/return_std"] for r in rows])
     line, = ax.plot(x, m, marker="o", ms=3, label=label)
     ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
-  ax.set_xlabel("environment steps")
+    if rows[0].get("eval/random"):  # the first trial acts uniformly at random
+      ax.plot(x[:1], m[:1], marker="x", ms=8, ls="none", color=line.get_color())
+  ax.set_xlabel("environment steps (x: the random-action trial)")
   ax.set_ylabel("trial return (mean ± std over seeds)")
   if title:
     ax.set_title(title)
