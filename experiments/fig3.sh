@@ -5,7 +5,7 @@
 # Writes experiments/results/fig3_TASK/{sac-d0,pets-d0,pets-blind-d1,wpets-d1,dats-d1}/ and .png
 set -euo pipefail
 task=${1:?usage: experiments/fig3.sh TASK [options]}; shift
-root=experiments/results/fig3_$task
+root=${FIG3_ROOT:-experiments/results/fig3_$task}
 mkdir -p "$root"
 for run in sac:0 pets:0 pets-blind:1 wpets:1 dats:1; do
   algo=${run%%:*}; delay=${run##*:}

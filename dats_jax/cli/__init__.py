@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import sys
 
 import dats_jax
@@ -67,7 +68,7 @@ def _cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
   from dats_jax.agents import ALGOS
-  from dats_jax.modelfree import MODEL_FREE_ALGOS
+  from dats_jax.agents import MODEL_FREE_ALGOS
   from dats_jax.cli import train
 
   ap = _Parser(prog="dats-jax", description="Delay-aware model-based RL (DATS) in JAX.")
@@ -119,6 +120,9 @@ def main(argv=None) -> int:
   except UsageError as err:
     print(f"dats-jax: error: {err}", file=sys.stderr)
     return 2
+  except BrokenPipeError:  # e.g. `dats-jax envs | head`: the reader left; not an error
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
   except KeyboardInterrupt:
     print("dats-jax: interrupted; the last finished trial is checkpointed (use --resume)",
           file=sys.stderr)
