@@ -18,8 +18,7 @@ Hyperparameter defaults are those of the paper's code (facts.md).
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -343,9 +342,5 @@ class DynamicsModel:
     return self.from_targets(obs, mean)
 
 
-def param_count(params) -> int:
-  return int(sum(math.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
-
-
-__all__: Sequence[str] = ["EnsembleConfig", "DynamicsModel", "ModelState", "Normalizer",
+__all__ = ["EnsembleConfig", "DynamicsModel", "ModelState", "Normalizer",
                           "fit_normalizer", "PREDICTION_MODES"]
