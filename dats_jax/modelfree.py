@@ -46,7 +46,7 @@ from dats_jax.agents import MODEL_FREE_ALGOS, SACConfig, check_model_free_config
 from dats_jax.delay import DelayedEnv
 from dats_jax.models import replay_add, replay_sample
 from dats_jax.sharding import gather, make_seed_mesh
-from dats_jax.trainer import Experiment, RunState, TrainConfig
+from dats_jax.trainer import Experiment, RunState, TrainConfig, trial_metrics
 
 class MLP(nn.Module):
   hidden: Sequence[int]
@@ -271,17 +271,10 @@ class ModelFreeExperiment(Experiment):
                                               trial == 0)
     returns = gather(returns)
     dt = time.perf_counter() - t0
-    d_host = gather(delays)
     metrics: dict[str, Any] = {"trial": trial, "train/trial": trial}
     metrics.update({k: float(np.mean(gather(v))) for k, v in m.items()})
-    metrics.update({
-        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
-        "eval/returns": returns.tolist(), "eval/random": trial == 0,
-        "train/transitions": int(gather(buffers.size)[0]),
-        "train/env_steps": (trial + 1) * self.T * self.config.sac.num_envs,
-        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
-        "time/train_s": 0.0, "time/rollout_s": dt, "time/ms_per_action": 1e3 * dt / self.T,
-    })
+    metrics.update(trial_metrics(trial, returns, buffers, delays,
+                                 (trial + 1) * self.T * self.config.sac.num_envs, dt, self.T))
     new = RunState(state.seed_keys, agents, buffers, trial + 1, state.history + (metrics,))
     return new, metrics
 

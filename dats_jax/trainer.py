@@ -101,6 +101,21 @@ class TrainConfig:
     return cls(**d)
 
 
+def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays,
+                  env_steps: int, rollout_s: float, steps_per_trial: int,
+                  train_s: float = 0.0) -> dict:
+  """The metrics every kind of experiment reports for a trial (eval/, train/, time/)."""
+  d_host = gather(delays)
+  return {
+      "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
+      "eval/returns": returns.tolist(), "eval/random": trial == 0,
+      "train/transitions": int(gather(buffers.size)[0]), "train/env_steps": env_steps,
+      "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
+      "time/train_s": train_s, "time/rollout_s": rollout_s,
+      "time/ms_per_action": 1e3 * rollout_s / steps_per_trial,
+  }
+
+
 class RunState(NamedTuple):
   """What a run carries between trials; every array has a leading [seeds] axis."""
 
@@ -245,17 +260,11 @@ class Experiment:
     t2 = time.perf_counter()
     # T rows per seed; the buffer holds (trials + 1) * T, so no row is ever overwritten.
     buffers, dropped = self._add(state.buffer, traj.obs, traj.action, traj.next_obs, traj.mask)
-    steps = int(gather(buffers.size)[0])
-    d_host = gather(delays)
+    metrics.update(trial_metrics(trial, returns, buffers, delays, (trial + 1) * self.T,
+                                 t2 - t1, self.T, train_s=t1 - t0))
     metrics.update({
-        "eval/return_mean": float(returns.mean()), "eval/return_std": float(returns.std()),
-        "eval/returns": returns.tolist(), "eval/random": trial == 0,
         "plan/predicted_return": float(np.mean(gather(pm["plan/predicted_return"]))),
-        "train/dropped_nonfinite": int(np.sum(gather(dropped))), "train/transitions": steps,
-        "train/env_steps": (trial + 1) * self.T,
-        "train/delay": int(d_host[0]) if np.all(d_host == d_host[0]) else d_host.tolist(),
-        "time/train_s": t1 - t0, "time/rollout_s": t2 - t1,
-        "time/ms_per_action": 1e3 * (t2 - t1) / self.T,
+        "train/dropped_nonfinite": int(np.sum(gather(dropped))),
     })
     new = RunState(state.seed_keys, model, buffers, trial + 1, state.history + (metrics,))
     return new, metrics
