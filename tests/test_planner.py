@@ -152,14 +152,48 @@ def test_prefix_shares_random_numbers_across_candidates():
   np.testing.assert_array_equal(x, x2)
 
 
-def test_propagation_modes_use_the_right_members():
+def _noiseless_model():
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
   state = model.init(jax.random.key(0))
   # Remove aleatoric noise so sampled predictions equal each member's mean.
   params = dict(state.params)
   params["max_logvar"] = jnp.full_like(params["max_logvar"], -40.0)
   params["min_logvar"] = jnp.full_like(params["min_logvar"], -50.0)
-  state = state._replace(params=params)
+  return model, state._replace(params=params)
+
+
+def _members_used(model, state, prop, key, obs, act):
+  """Which member predicted each particle: [N, P] indices (exactly one must match)."""
+  n, p, _ = obs.shape
+  means = model.predict(jax.random.key(0), state, obs.reshape(n * p, 3), act.reshape(n * p, 1),
+                        "mean").reshape(5, n, p, 3)
+  out = prop(key, state, obs, act)
+  match = np.all(np.isclose(np.asarray(out)[None], np.asarray(means), atol=1e-5), axis=-1)
+  assert np.all(match.sum(0) == 1)
+  return np.argmax(match, axis=0)
+
+
+def test_ts1_draws_a_fresh_balanced_member_for_every_particle():
+  model, state = _noiseless_model()
+  obs = jax.random.normal(jax.random.key(1), (2, 10, 3))
+  act = jax.random.uniform(jax.random.key(2), (2, 10, 1))
+  prop = jax.jit(make_model_propagator(model, "ts1"))
+  draws = np.stack([_members_used(model, state, prop, jax.random.key(i), obs, act)
+                    for i in range(300)])                       # [300, N, P]
+  # Every block of K = 5 consecutive particles uses each member once.
+  blocks = np.sort(draws.reshape(300, 2, 2, 5), axis=-1)
+  assert np.all(blocks == np.arange(5))
+  # Each particle's member is uniform over keys (binomial(300, 0.2): mean 60, sd 6.9).
+  counts = np.stack([np.bincount(draws[:, i, j], minlength=5)
+                     for i in range(2) for j in range(10)])
+  assert counts.min() > 30 and counts.max() < 90
+  # Two particles of one block are not tied to each other: all ordered pairs of members occur.
+  pairs = set(zip(draws[:, 0, 0].tolist(), draws[:, 0, 1].tolist()))
+  assert len(pairs) == 20
+
+
+def test_propagation_modes_use_the_right_members():
+  model, state = _noiseless_model()
   obs = jax.random.normal(jax.random.key(1), (2, 10, 3))
   act = jax.random.uniform(jax.random.key(2), (2, 10, 1))
   means = model.predict(jax.random.key(0), state, obs.reshape(20, 3), act.reshape(20, 1),

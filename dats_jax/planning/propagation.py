@@ -3,8 +3,13 @@
 A propagator is ``propagate(key, params, obs [N, P, S], action [N, P, A]) -> next [N, P, S]``.
 With K elite members and P particles per candidate (P divisible by K where members are split):
 
-* ``ts1``:        every step, particles are shuffled among the members (each particle re-draws
-                  its member), each member samples from its Gaussian;
+* ``ts1``:        every step each particle re-draws its member, each member samples from its
+                  Gaussian. The draw is stratified: within every block of K consecutive
+                  particles the members are a fresh random permutation, so each member gets
+                  exactly N*P/K particles (as mbrl-lib's global shuffle does) while each
+                  particle's member is uniform and independent across steps. This costs two
+                  gathers along an axis of length K instead of a sort and a scatter of all N*P
+                  rows;
 * ``tsinf``:      particle p keeps member p mod K for the whole horizon and samples from it;
 * ``expectation`` ("E"): the mean over members of their means; deterministic;
 * ``single``      ("DS"): the first elite member's mean; deterministic.
@@ -66,11 +71,16 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       nxt = model.predict_grouped(key, state, group(obs), group(action), compute_dtype=dt)
       return jnp.moveaxis(nxt.reshape(k, n, p // k, s), 0, 2).reshape(n, p, s)
     key_perm, key_noise = jax.random.split(key)
-    perm = jax.random.permutation(key_perm, n * p)
-    flat_o, flat_a = obs.reshape(n * p, s)[perm], action.reshape(n * p, a)[perm]
-    nxt = model.predict_grouped(key_noise, state, flat_o.reshape(k, -1, s),
-                                flat_a.reshape(k, -1, a), compute_dtype=dt).reshape(n * p, s)
-    return jnp.zeros_like(nxt).at[perm].set(nxt).reshape(n, p, s)
+    g = n * p // k
+    # sigma[g, j]: member of particle j of block g; inv[g, e]: the particle member e takes.
+    inv = jnp.argsort(jax.random.uniform(key_perm, (g, k)), axis=1)
+    sigma = jnp.argsort(inv, axis=1)
+    by_member = lambda x: jnp.swapaxes(
+        jnp.take_along_axis(x.reshape(g, k, -1), inv[..., None], axis=1), 0, 1)  # [K, G, .]
+    nxt = model.predict_grouped(key_noise, state, by_member(obs), by_member(action),
+                                compute_dtype=dt)                              # [K, G, S]
+    nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
+    return nxt.reshape(n, p, s)
 
   return propagate
 
