@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dats_jax.models import DynamicsModel, EnsembleConfig, replay_add, replay_init
-from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
+from dats_jax.planning import (PlannerConfig, make_model_planner, make_model_propagator,
+                               make_planner)
 
 # The paper's planning problems (facts.md): planning horizon, state and action sizes.
 PLANNER_PROBLEMS = {
@@ -90,17 +91,16 @@ def _bench_termination(next_obs):
   return jnp.zeros(next_obs.shape[:-1])
 
 
-def planner_throughput(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
-                       population: int = 500, elites: int = 50, iterations: int = 5,
-                       horizon: int | None = None, delay: int = 4, max_delay: int = 16,
-                       seeds: int = 1, hidden: tuple[int, ...] = (200, 200, 200, 200),
-                       ensemble_size: int = 5, repeats: int = 10,
-                       compute_dtype: str = "float32", matmul_precision: str | None = None
-                       ) -> dict:
-  """Milliseconds per planned action (DATS prefix of ``delay`` steps included).
+def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
+                 population: int = 500, elites: int = 50, iterations: int = 5,
+                 horizon: int | None = None, delay: int = 4, max_delay: int = 16,
+                 seeds: int = 1, hidden: tuple[int, ...] = (200, 200, 200, 200),
+                 ensemble_size: int = 5, compute_dtype: str = "float32", **planner_options):
+  """A planning problem with random weights: (fn, args, description).
 
-  ``compute_dtype``: the model's matmul operands while planning; ``matmul_precision``: JAX's
-  precision for float32 matmuls (None: the backend default; "highest": full float32).
+  ``fn(*args)`` plans one action for each of ``seeds`` vmapped seeds (DATS prefix of ``delay``
+  steps included); ``compute_dtype`` and ``planner_options`` (kernel, unroll, block_rows,
+  num_warps) are PlannerConfig fields.
   """
   spec = PLANNER_PROBLEMS[problem]
   s, a = spec["obs_size"], spec["action_size"]
@@ -108,9 +108,9 @@ def planner_throughput(problem: str = "walker2d", propagation: str = "ts1", part
   model = DynamicsModel(EnsembleConfig(ensemble_size, hidden,
                                        weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   cfg = PlannerConfig(horizon=h, population=population, elites=elites, iterations=iterations,
-                      particles=particles, propagation=propagation, compute_dtype=compute_dtype)
-  planner = make_planner(cfg, make_model_propagator(model, propagation, compute_dtype),
-                         _bench_reward, _bench_termination, a)
+                      particles=particles, propagation=propagation, compute_dtype=compute_dtype,
+                      **planner_options)
+  planner = make_model_planner(cfg, model, _bench_reward, _bench_termination, a)
   keys = jax.random.split(jax.random.key(0), seeds)
   states = jax.vmap(model.init)(keys)
   pstates = jax.vmap(lambda _: planner.init())(jnp.arange(seeds))
@@ -118,20 +118,79 @@ def planner_throughput(problem: str = "walker2d", propagation: str = "ts1", part
   pending = jax.random.uniform(jax.random.key(2), (seeds, max_delay, a), minval=-1, maxval=1)
   act = jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None))
   fn = lambda k, st, ps, o, p, n: act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
-  with jax.default_matmul_precision(matmul_precision):
-    res = time_jitted(fn, jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay),
-                      repeats=repeats)
-  out = res.pop("output")
-  evals = seeds * particles * (population * h * iterations + delay)
-  return {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
+  args = (jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay))
+  info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
-          "particles": particles, "propagation": propagation, "delay": delay,
+          "particles": particles, "propagation": cfg.propagation, "delay": delay,
           "max_delay": max_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
-          "compute_dtype": compute_dtype, "matmul_precision": matmul_precision or "default",
+          "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
+          **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
+             if cfg.kernel == "fused" else {}),
+          "model_evaluations": seeds * particles * (population * h * iterations + delay)}
+  return fn, args, info
+
+
+def planner_throughput(repeats: int = 10, matmul_precision: str | None = None,
+                       **case) -> dict:
+  """Milliseconds per planned action for :func:`planner_case` ``(**case)``.
+
+  ``matmul_precision``: JAX's precision for float32 matmuls (None: the backend default;
+  "highest": full float32).
+  """
+  fn, args, info = planner_case(**case)
+  with jax.default_matmul_precision(matmul_precision):
+    res = time_jitted(fn, *args, repeats=repeats)
+  out = res.pop("output")
+  seeds = info["seeds"]
+  return {**info, "matmul_precision": matmul_precision or "default",
           "finite": bool(jnp.all(jnp.isfinite(out))), **res,
           "ms_per_action": res["run_ms_median"] / seeds if seeds > 1 else res["run_ms_median"],
           "ms_per_call": res["run_ms_median"],
-          "model_transitions_per_s": evals / (res["run_ms_median"] / 1e3)}
+          "model_transitions_per_s": info["model_evaluations"] / (res["run_ms_median"] / 1e3)}
+
+
+def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
+  """What the device does during one plan: kernels launched, their busy time, the top ones.
+
+  Traces ``calls`` runs of :func:`planner_case` ``(**case)`` with ``jax.profiler`` and reads
+  the trace back (``jax.profiler.ProfileData``). On a GPU, kernel events come from the device
+  plane's stream lines; elsewhere only the wall time is reported.
+  """
+  import glob
+  import tempfile
+  from jax.profiler import ProfileData
+  fn, args, info = planner_case(**case)
+  compiled = jax.jit(fn).lower(*args).compile()
+  jax.block_until_ready(compiled(*args))
+  with tempfile.TemporaryDirectory() as d:
+    jax.profiler.start_trace(d)
+    t = time.perf_counter()
+    for _ in range(calls):
+      jax.block_until_ready(compiled(*args))
+    wall_ms = 1e3 * (time.perf_counter() - t) / calls
+    jax.profiler.stop_trace()
+    data = ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
+  kernels, lines = {}, []
+  for plane in data.planes:
+    if not plane.name.startswith("/device:GPU"):
+      continue
+    for line in plane.lines:
+      lines.append(line.name)
+      if not line.name.startswith("Stream"):
+        continue
+      for ev in line.events:
+        k = kernels.setdefault(ev.name, [0, 0.0])
+        k[0] += 1
+        k[1] += ev.duration_ns / 1e6
+  busy = sum(v[1] for v in kernels.values()) / calls
+  count = sum(v[0] for v in kernels.values()) / calls
+  ranked = sorted(kernels.items(), key=lambda kv: -kv[1][1])[:top]
+  return {**info, "wall_ms_per_call": wall_ms, "kernels_per_call": count,
+          "kernel_busy_ms_per_call": busy,
+          "idle_fraction": 1.0 - busy / wall_ms if kernels else None,
+          "device_lines": sorted(set(lines)),
+          "top_kernels": [{"name": n[:120], "count_per_call": c / calls,
+                           "ms_per_call": ms / calls} for n, (c, ms) in ranked]}
 
 
 def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 5,
@@ -164,13 +223,14 @@ def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 
 def precision_check(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
                     compute_dtype: str = "bfloat16", cases: int = 8, delay: int = 4,
                     population: int = 500, elites: int = 50, iterations: int = 5,
-                    hidden: tuple[int, ...] = (200, 200, 200, 200)) -> dict:
+                    hidden: tuple[int, ...] = (200, 200, 200, 200), **planner_options) -> dict:
   """Does planning with ``compute_dtype`` matmuls choose as good plans as full float32?
 
   For ``cases`` random states, plans with full-float32 matmuls (the reference, "highest") and
   with ``compute_dtype``, from the same key; then scores both plans and a second reference plan
   (another key) with the float32 model on the same particles. Reports the action difference
   and the return gap, next to the gap between two float32 plans (CEM's own spread).
+  ``planner_options`` (e.g. kernel="fused") apply to the reduced-precision planner only.
   """
   from dats_jax.planning import rollout_candidates, rollout_prefix
   spec = PLANNER_PROBLEMS[problem]
@@ -182,9 +242,8 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
               particles=particles, propagation=propagation)
   ref_prop = make_model_propagator(model, propagation)
   ref = make_planner(PlannerConfig(**base), ref_prop, _bench_reward, _bench_termination, a)
-  low = make_planner(PlannerConfig(**base, compute_dtype=compute_dtype),
-                     make_model_propagator(model, propagation, compute_dtype),
-                     _bench_reward, _bench_termination, a)
+  low = make_model_planner(PlannerConfig(**base, compute_dtype=compute_dtype, **planner_options),
+                           model, _bench_reward, _bench_termination, a)
 
   def plan_of(action, state):
     return jnp.concatenate([action[None], state.mean[:-1]], 0)
@@ -218,7 +277,7 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
                        return_ref=float(r[0]), return_low=float(r[1]), return_ref2=float(r[2])))
   rel = lambda x, y: abs(x - y) / max(abs(x), 1e-9)
   return {"problem": problem, "propagation": propagation, "particles": particles,
-          "compute_dtype": compute_dtype, "cases": rows,
+          "compute_dtype": compute_dtype, **planner_options, "cases": rows,
           "max_action_diff": max(r["action_diff"] for r in rows),
           "max_action_diff_float32_vs_float32": max(r["action_diff_ref"] for r in rows),
           "mean_return_rel_gap": float(np.mean([rel(r["return_ref"], r["return_low"])

@@ -35,7 +35,7 @@ from dats_jax.agents import (MODEL_FREE_ALGOS, SACConfig, augmented_task_fns,
 from dats_jax.delay import DelayedEnv
 from dats_jax.models import (DynamicsModel, EnsembleConfig, ModelState, ReplayBuffer,
                              replay_add, replay_init, save_model)
-from dats_jax.planning import PlannerConfig, make_model_propagator, make_planner
+from dats_jax.planning import PlannerConfig, make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
@@ -161,8 +161,7 @@ class Experiment:
     else:
       reward_fn, term_fn = self.task.reward_fn, self.task.termination_fn
     pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
-    propagate = make_model_propagator(self.model, pcfg.propagation, pcfg.compute_dtype)
-    self.planner = make_planner(pcfg, propagate, reward_fn, term_fn, a)
+    self.planner = make_model_planner(pcfg, self.model, reward_fn, term_fn, a)
     self.capacity = (config.trials + 1) * self.T
     self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, 0, None)),
                             static_argnums=3)

@@ -196,3 +196,39 @@ def test_load_rejects_corrupt_and_mismatched_files(tmp_path, trained):
 def test_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
     EnsembleConfig(**kwargs)
+
+
+def test_fused_forward_matches_the_flax_ensemble():
+  """The Pallas kernel (interpreted on the CPU) against EnsembleMLP, normaliser folded in."""
+  from dats_jax.models import fused
+  from dats_jax.models.dynamics import Normalizer
+  model = DynamicsModel(EnsembleConfig(5, (20, 24), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  state = state._replace(normalizer=Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3]),
+                                               jnp.array([2.0, 0.5, 1.5, 3.0])))
+  params = model.elite_params(state)
+  k = params["max_logvar"].shape[0]
+  x = 3.0 * jax.random.normal(jax.random.key(1), (k, 37, 4))
+  ref = model.apply(params, state.normalizer, x)
+  got = fused.forward(fused.pack(params, state.normalizer, "float32"), x, block_rows=16)
+  for g, r in zip(got, ref):
+    assert g.shape == r.shape == (k, 37, 3)
+    np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+  # bf16 operands: within bf16 rounding of the float32 result.
+  got = fused.forward(fused.pack(params, state.normalizer, "bfloat16"), x, block_rows=32)
+  for g, r in zip(got, ref):
+    np.testing.assert_allclose(g, r, rtol=0.05, atol=0.02)
+  # Shared rows for every member, and vmapped over seeds (a batched pallas_call).
+  got = fused.forward(fused.pack(params, state.normalizer, "float32"), x[0], block_rows=16)
+  np.testing.assert_allclose(got[0], model.apply(params, state.normalizer,
+                                                 jnp.broadcast_to(x[0], x.shape))[0],
+                             rtol=1e-5, atol=1e-5)
+  states = jax.vmap(model.init)(jax.random.split(jax.random.key(2), 2))
+  packed = jax.vmap(lambda s: fused.pack(model.elite_params(s), s.normalizer, "float32"))(states)
+  got = jax.vmap(lambda p, xx: fused.forward(p, xx, block_rows=16))(packed, jnp.stack([x, x]))
+  for i in range(2):
+    state_i = jax.tree_util.tree_map(lambda a: a[i], states)
+    ref_i = model.apply(model.elite_params(state_i), state_i.normalizer, x)
+    np.testing.assert_allclose(got[0][i], ref_i[0], rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="block_rows"):
+    fused.forward(fused.pack(params, state.normalizer), x, block_rows=24)

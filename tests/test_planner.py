@@ -7,7 +7,8 @@ import pytest
 
 from dats_jax import DelayedEnv, envs
 from dats_jax.models import DynamicsModel, EnsembleConfig
-from dats_jax.planning import (CEMConfig, PlannerConfig, cem_optimize, make_model_propagator,
+from dats_jax.planning import (CEMConfig, PlannerConfig, cem_optimize, make_model_planner,
+                               make_model_propagator,
                                make_planner, rollout_candidates, rollout_prefix, select_elites,
                                true_propagator)
 
@@ -215,6 +216,27 @@ def test_propagation_modes_use_the_right_members():
     make_model_propagator(model, "ts1")(jax.random.key(0), state, obs[:, :7], act[:, :7])
 
 
+@pytest.mark.parametrize("propagation", ["ts1", "expectation"])
+def test_fused_kernel_and_unrolled_horizon_plan_the_same(propagation):
+  """kernel="fused" (Pallas, interpreted here) and unroll=H change speed, not the plan."""
+  task = envs.make("pendulum")
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 16), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  base = dict(horizon=4, population=16, elites=4, iterations=2, propagation=propagation,
+              particles=5 if propagation == "ts1" else 1)
+  plans = {}
+  for name, extra in (("xla", {}), ("fused", dict(kernel="fused", block_rows=16)),
+                      ("unrolled", dict(unroll=4))):
+    planner = make_model_planner(PlannerConfig(**base, **extra), model, task.reward_fn,
+                                 task.termination_fn, 1)
+    a, ps, m = jax.jit(planner.act)(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                                    jnp.full((2, 1), 0.5), 2)
+    plans[name] = (np.asarray(a), np.asarray(ps.mean), float(m["plan/predicted_return"]))
+  for name in ("fused", "unrolled"):
+    np.testing.assert_allclose(plans[name][1], plans["xla"][1], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(plans[name][2], plans["xla"][2], rtol=1e-4)
+
+
 def test_planner_vmaps_over_seeds():
   task = envs.make("pendulum")
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
@@ -231,6 +253,8 @@ def test_planner_vmaps_over_seeds():
 
 @pytest.mark.parametrize("kwargs, match", [
     (dict(horizon=0), "horizon must be >= 1"),
+    (dict(kernel="cuda"), "kernel must be"),
+    (dict(unroll=0), "unroll must be"),
     (dict(population=10, elites=20), "elites"),
     (dict(propagation="nope"), "propagation must be one of"),
     (dict(alpha=1.0), "alpha"),

@@ -73,9 +73,13 @@ class EnsembleMLP(nn.Module):
     shape = (self.ensemble_size, 1, self.out_size)
     max_lv = self.param("max_logvar", nn.initializers.constant(self.max_logvar_init), shape)
     min_lv = self.param("min_logvar", nn.initializers.constant(self.min_logvar_init), shape)
-    logvar = max_lv - jax.nn.softplus(max_lv - raw)
-    logvar = min_lv + jax.nn.softplus(logvar - min_lv)
-    return mean, logvar
+    return mean, bound_logvar(raw, max_lv, min_lv)
+
+
+def bound_logvar(raw: jax.Array, max_logvar: jax.Array, min_logvar: jax.Array) -> jax.Array:
+  """The soft log-variance bounds of PETS (see the module docstring)."""
+  logvar = max_logvar - jax.nn.softplus(max_logvar - raw)
+  return min_logvar + jax.nn.softplus(logvar - min_logvar)
 
 
 def layer_names(num_hidden: int) -> list[str]:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
-from dats_jax.planning.propagation import canonical_propagation
+from dats_jax.planning.propagation import canonical_propagation, make_model_propagator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +47,11 @@ class PlannerConfig:
   delay_aware: bool = True
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
+  kernel: str = "xla"      # "fused": the ensemble's layers in one Pallas kernel (GPU)
+  block_rows: int = 64     # fused kernel: rows per kernel instance (power of two >= 16)
+  num_warps: int = 4       # fused kernel: Triton warps per instance
+  unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
+                           # horizon, fewer launches and loop round trips, longer compile)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -56,6 +61,10 @@ class PlannerConfig:
     object.__setattr__(self, "propagation", canonical_propagation(self.propagation))
     if self.compute_dtype not in ("float32", "bfloat16"):
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
+    if self.kernel not in ("xla", "fused"):
+      raise ValueError(f"kernel must be xla or fused, got {self.kernel!r}")
+    if self.unroll < 1:
+      raise ValueError(f"unroll must be >= 1, got {self.unroll}")
     self.cem  # validates population / elites / iterations / alpha
 
   @property
@@ -74,7 +83,7 @@ class Planner(NamedTuple):
 
 
 def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
-                   particles: int):
+                   particles: int, unroll: int = 1):
   """Rolls P particles from ``obs`` [S] through the first ``delay`` rows of ``pending`` [D, A].
 
   Returns (states [P, S], summed rewards [P], alive [P] as 0/1).
@@ -98,15 +107,17 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
     return (jnp.where(on, nxt, x), ret, alive), None
 
   (x, ret, alive), _ = jax.lax.scan(
-      body, (x, ret, alive), (jnp.arange(d), pending, jax.random.split(key, d)))
+      body, (x, ret, alive), (jnp.arange(d), pending, jax.random.split(key, d)),
+      unroll=min(unroll, d))
   return x[0], ret[0], alive[0]
 
 
 def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, alive, seqs,
-                       weights):
+                       weights, unroll: int = 1):
   """Summed weighted rewards [N, P] of candidates ``seqs`` [N, H, A] from particles x [P, S].
 
-  ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights.
+  ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights;
+  ``unroll`` steps run per loop iteration (the result does not depend on it).
   """
   n, h, a = seqs.shape
   p = x.shape[0]
@@ -124,7 +135,8 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
 
   init = (xs, alive, jnp.zeros((n, p)))
   (_, _, ret), _ = jax.lax.scan(body, init, (jnp.swapaxes(seqs, 0, 1), weights,
-                                             jax.random.split(key, h)))
+                                             jax.random.split(key, h)),
+                                unroll=min(unroll, h))
   return ret
 
 
@@ -135,11 +147,13 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
   Args:
     config: static sizes.
     propagate: ``(key, params, obs [N, P, S], action [N, P, A]) -> [N, P, S]`` (see
-      :mod:`dats_jax.planning.propagation`).
+      :mod:`dats_jax.planning.propagation`); its ``prepare`` attribute, if any, maps ``params``
+      once per plan.
     reward_fn, termination_fn: the task's pure functions over batched observations.
     action_size: A; actions live in [-1, 1]^A.
   """
   h, p = config.horizon, config.particles
+  prepare = getattr(propagate, "prepare", None)
   lower, upper = -jnp.ones(action_size), jnp.ones(action_size)
   init_var = jnp.full((h, action_size), (2.0) ** 2 / 16.0)  # (ub - lb)^2 / 16
 
@@ -161,18 +175,20 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
       (action [A], new state, metrics dict with plan/... keys).
     """
     key_prefix, key_cem = jax.random.split(key)
+    if prepare is not None:
+      params = prepare(params)
     if not config.delay_aware:
       delay = jnp.zeros((), jnp.int32)
       pending = pending[:0]
     x, pre_ret, alive = rollout_prefix(key_prefix, propagate, reward_fn, termination_fn,
-                                       params, obs, pending, delay, p)
+                                       params, obs, pending, delay, p, config.unroll)
     weights = jnp.ones(h)
     if config.horizon_includes_delay:
       weights = (jnp.arange(h) < h - delay).astype(jnp.float32)
 
     def objective(k, seqs):
       ret = rollout_candidates(k, propagate, reward_fn, termination_fn, params, x, alive,
-                               seqs, weights)
+                               seqs, weights, config.unroll)
       return rank_returns(jnp.mean(pre_ret[None] + ret, axis=1))
 
     res = cem_optimize(key_cem, objective, state.mean, init_var, lower, upper, config.cem)
@@ -183,3 +199,12 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
     return plan[0], new_state, metrics
 
   return Planner(config, init, act)
+
+
+def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
+                       action_size: int) -> Planner:
+  """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
+  (propagation, compute_dtype, kernel, block_rows, num_warps); ``act`` takes a ModelState."""
+  propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
+                                    config.kernel, config.block_rows, config.num_warps)
+  return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -15,7 +15,8 @@ With K elite members and P particles per candidate (P divisible by K where membe
 * ``single``      ("DS"): the first elite member's mean; deterministic.
 
 In ``ts1``/``tsinf`` each member sees only its own N*P/K particles: one batched matmul per
-layer, no member's work wasted. ``true_propagator`` wraps a known dynamics function for tests
+layer, no member's work wasted. A propagator may carry ``prepare(params) -> params``, which
+the planner runs once per plan before any roll-out. ``true_propagator`` wraps a known dynamics function for tests
 and oracle planning.
 """
 
@@ -40,27 +41,69 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
+KERNELS = ("xla", "fused")
 
 
-def make_model_propagator(model, propagation: str, compute_dtype: str = "float32"):
-  """A propagator over a :class:`~dats_jax.models.DynamicsModel`; ``params`` is its ModelState.
+def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
+                          kernel: str = "xla", block_rows: int = 64, num_warps: int = 4):
+  """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
-  ``compute_dtype="bfloat16"`` runs the ensemble's matmuls on bf16 operands (float32
-  accumulation and state): about twice the matrix rate and half the activation bytes on a GPU.
+  ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
+  planner calls it once per plan, so that elite selection and weight packing stay out of the
+  roll-out loop).
+
+  Args:
+    model: the dynamics model.
+    propagation: one of :data:`PROPAGATIONS` (or an alias).
+    compute_dtype: "bfloat16" runs the ensemble's matmuls on bf16 operands (float32
+      accumulation and state): about twice the matrix rate and half the activation bytes on a
+      GPU.
+    kernel: "xla" (one batched matmul per layer) or "fused" (all layers in one Pallas kernel,
+      :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it).
   """
+  from dats_jax.models import fused
+  from dats_jax.models.dynamics import ModelState
+
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
-  dt = compute_dtype
+  if kernel not in KERNELS:
+    raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
   k = model.config.elites
 
-  def propagate(key, state, obs, action):
+  def prepare(state):
+    if not isinstance(state, ModelState):
+      return state                     # already prepared
+    params = model.elite_params(state)
+    if mode == "single":
+      params = jax.tree_util.tree_map(lambda x: x[:1], params)
+    if kernel == "fused":
+      return fused.pack(params, state.normalizer, compute_dtype)
+    return params, state.normalizer
+
+  def forward(prepared, x):
+    """(mean, logvar) [K', B, S] of targets; x [K', B, I] or [B, I] for every member."""
+    if kernel == "fused":
+      return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
+    params, norm = prepared
+    if x.ndim == 2:
+      x = jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape)
+    return model.apply(params, norm, x, compute_dtype)
+
+  def predict(key, prepared, obs, action, sample):
+    """Next observations [K', B, S] from obs [K', B, S] (or [B, S]), action alike."""
+    mean, logvar = forward(prepared, model.inputs(obs, action))
+    if sample:
+      mean = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
+    return model.from_targets(obs, mean)
+
+  def propagate(key, params, obs, action):
+    params = prepare(params)
     n, p, s = obs.shape
     a = action.shape[-1]
     if mode in ("expectation", "single"):
-      nxt = model.predict(key, state, obs.reshape(n * p, s), action.reshape(n * p, a), mode,
-                          compute_dtype=dt)
-      return nxt.reshape(n, p, s)
+      nxt = predict(key, params, obs.reshape(n * p, s), action.reshape(n * p, a), False)
+      return nxt.mean(0).reshape(n, p, s)
     if p % k:
       raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
                        f"for {mode}")
@@ -68,7 +111,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       # particle p -> member p mod K: [N, P/K, K, .] -> [K, N * P/K, .]
       group = lambda x: jnp.moveaxis(x.reshape(n, p // k, k, -1), 2, 0).reshape(k, -1,
                                                                              x.shape[-1])
-      nxt = model.predict_grouped(key, state, group(obs), group(action), compute_dtype=dt)
+      nxt = predict(key, params, group(obs), group(action), True)
       return jnp.moveaxis(nxt.reshape(k, n, p // k, s), 0, 2).reshape(n, p, s)
     key_perm, key_noise = jax.random.split(key)
     g = n * p // k
@@ -77,11 +120,11 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     sigma = jnp.argsort(inv, axis=1)
     by_member = lambda x: jnp.swapaxes(
         jnp.take_along_axis(x.reshape(g, k, -1), inv[..., None], axis=1), 0, 1)  # [K, G, .]
-    nxt = model.predict_grouped(key_noise, state, by_member(obs), by_member(action),
-                                compute_dtype=dt)                              # [K, G, S]
+    nxt = predict(key_noise, params, by_member(obs), by_member(action), True)  # [K, G, S]
     nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
     return nxt.reshape(n, p, s)
 
+  propagate.prepare = prepare
   return propagate
 
 
