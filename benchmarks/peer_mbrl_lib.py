@@ -59,7 +59,9 @@ def mbrl_lib_ms_per_action(propagation: str, particles: int, population: int, el
   model_env = mbrl.models.ModelEnv(Spaces(), model, termination_fn, reward_fn,
                                    generator=torch.Generator(device=device).manual_seed(0))
   cfg = omegaconf.OmegaConf.create({
-      "_target_": "mbrl.planning.TrajectoryOptimizerAgent", "planning_horizon": horizon,
+      # hydra >= 1.1 instantiates nested configs first; the agent must get the optimizer's.
+      "_target_": "mbrl.planning.TrajectoryOptimizerAgent", "_recursive_": False,
+      "planning_horizon": horizon,
       "replan_freq": 1, "verbose": False, "action_lb": [-1.0] * action_size,
       "action_ub": [1.0] * action_size,
       "optimizer_cfg": {"_target_": "mbrl.planning.CEMOptimizer",
@@ -100,7 +102,8 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--small", action="store_true", help="CPU-sized problem")
   ap.add_argument("--ours", nargs="*", default=["xla,float32,1"],
-                  help="our planner settings to time, each kernel,compute_dtype,unroll")
+                  help="our planner settings to time, each kernel,compute_dtype,unroll"
+                       "[,block_rows,num_warps]")
   ap.add_argument("--propagations", nargs="*", default=["ts1", "tsinf", "expectation"])
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -117,12 +120,13 @@ def main(argv=None):
     print(f"{prop:11s} mbrl-lib {peer.get('ms_per_action', float('nan')):9.2f} ms "
           f"{peer.get('error', '')}", file=sys.stderr, flush=True)
     for spec in args.ours:
-      kernel, dtype, unroll = spec.split(",")
+      kernel, dtype, unroll, *tile = spec.split(",")
+      tile = dict(zip(("block_rows", "num_warps"), map(int, tile)))
       ours = benchmarking.planner_throughput(
           problem="walker2d", propagation=prop, particles=p, population=size["population"],
           elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
           hidden=(size["hidden"],) * size["layers"], delay=4, compute_dtype=dtype,
-          kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20)
+          kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20, **tile)
       row = {"propagation": prop, "particles": p, "mbrl_lib": peer, "dats_jax": ours,
              "speedup": (peer["ms_per_action"] / ours["ms_per_action"]
                          if "ms_per_action" in peer else None)}

@@ -44,6 +44,9 @@ def main(argv=None):
   ap.add_argument("--small", action="store_true")
   ap.add_argument("--out", help="JSON lines, appended as cases finish")
   ap.add_argument("--skip-sweep", action="store_true")
+  ap.add_argument("--case", action="append", type=json.loads, default=[],
+                  help='time only these cases, e.g. \'{"propagation": "ts1", "kernel": "fused"}\''
+                       ' (repeatable; no profile part)')
   args = ap.parse_args(argv)
   size = (dict(population=50, elites=5, iterations=2, hidden=(32, 32), horizon=10)
           if args.small else {})
@@ -67,6 +70,11 @@ def main(argv=None):
                                f"  kernels {row.get('kernels_per_call', '-')}")
     print(f"{part:7s} {case}: {msg}", file=sys.stderr, flush=True)
 
+  if args.case:
+    for case in args.case:
+      emit("sweep", case, lambda **c: benchmarking.planner_throughput(
+          repeats=3 if args.small else 20, **c))
+    return
   if not args.skip_sweep:
     for case in sweep_cases(args.small):
       emit("sweep", case, lambda **c: benchmarking.planner_throughput(
