@@ -33,6 +33,10 @@ class PackedEnsemble(NamedTuple):
   min_logvar: jax.Array  # [K, 1, S]
 
 
+# Shared memory a Triton block may use on an H100/H200 (227 KiB); one layer's kernel lives there.
+_SHARED_MEMORY_BYTES = 227 * 1024
+
+
 def _pow2(n: int, least: int = 16) -> int:
   return max(least, 1 << (int(n) - 1).bit_length())
 
@@ -76,7 +80,7 @@ def _mlp_kernel(x_ref, *refs, num_layers: int):
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
-def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 64, num_warps: int = 4,
+def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_warps: int = 8,
             interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
@@ -92,6 +96,12 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 64, num_warp
     raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
+  biggest = max(w.shape[1] * w.shape[2] * w.dtype.itemsize for w in packed.kernels)
+  if not interpret and biggest > _SHARED_MEMORY_BYTES:
+    raise ValueError(
+        f"a padded layer of {biggest // 1024} KiB does not fit a GPU block's shared memory "
+        f"({_SHARED_MEMORY_BYTES // 1024} KiB); pack with compute_dtype='bfloat16' or use "
+        "kernel='xla'")
   k = packed.kernels[0].shape[0]
   i_pad = packed.kernels[0].shape[1]
   o_pad = packed.kernels[-1].shape[2]

@@ -48,8 +48,8 @@ class PlannerConfig:
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
   kernel: str = "xla"      # "fused": the ensemble's layers in one Pallas kernel (GPU)
-  block_rows: int = 64     # fused kernel: rows per kernel instance (power of two >= 16)
-  num_warps: int = 4       # fused kernel: Triton warps per instance
+  block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
+  num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon, fewer launches and loop round trips, longer compile)
 

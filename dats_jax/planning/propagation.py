@@ -45,7 +45,7 @@ KERNELS = ("xla", "fused")
 
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
-                          kernel: str = "xla", block_rows: int = 64, num_warps: int = 4):
+                          kernel: str = "xla", block_rows: int = 128, num_warps: int = 8):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
