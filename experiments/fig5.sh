@@ -2,9 +2,10 @@
 # Fig. 5 of the paper: DATS and RTAC at n in {1,2,4,8,16} on one task, each run trained at its
 # own delay, then one plot.
 #   experiments/fig5.sh TASK [extra options]
+# FIG5_ROOT=DIR keeps a reduced-budget run apart from the paper-budget one.
 set -euo pipefail
 task=${1:?usage: experiments/fig5.sh TASK [options]}; shift
-root=experiments/results/fig5_$task
+root=${FIG5_ROOT:-experiments/results/fig5_$task}
 mkdir -p "$root"
 dirs=()
 for algo in dats rtac; do
