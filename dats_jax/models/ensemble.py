@@ -67,6 +67,10 @@ class EnsembleMLP(nn.Module):
     for i, width in enumerate(self.hidden_sizes):
       x = nn.swish(EnsembleDense(self.ensemble_size, width, self.compute_dtype,
                                  name=f"layer_{i}")(x))
+      if self.compute_dtype != "float32":
+        # The next matmul rounds its operand to compute_dtype anyway; storing the activation
+        # rounded halves the bytes between layers and changes no result.
+        x = x.astype(self.compute_dtype)
     out = EnsembleDense(self.ensemble_size, 2 * self.out_size, self.compute_dtype,
                         name="output")(x)
     mean, raw = out[..., : self.out_size], out[..., self.out_size:]
