@@ -27,6 +27,9 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from dats_jax.models import fused
+from dats_jax.models.dynamics import ModelState
+
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
 ALIASES = {"TS1": "ts1", "TSinf": "tsinf", "TS-inf": "tsinf", "E": "expectation",
            "DS": "single"}
@@ -61,9 +64,6 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     kernel: "xla" (one batched matmul per layer) or "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it).
   """
-  from dats_jax.models import fused
-  from dats_jax.models.dynamics import ModelState
-
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
