@@ -19,6 +19,7 @@ import numbers
 import jax
 import jax.numpy as jnp
 import numpy as np
+import dats_jax._quiet_imports  # noqa: F401  (before brax: silences mujoco.mjx)
 from brax.envs.base import Env, State, Wrapper
 
 OBSERVE_MODES = ("state", "augmented")

@@ -158,3 +158,10 @@ def test_dats_learns_pendulum_with_delay_2(tmp_path):
   random_return = rows[0]["eval/return_mean"]
   best_late = max(r["eval/return_mean"] for r in rows[-2:])
   assert best_late > random_return + 400, [r["eval/return_mean"] for r in rows]
+
+
+def test_importing_the_trainer_prints_nothing():
+  """mujoco.mjx prints a Warp notice on import; our imports keep stdout clean (JSON goes there)."""
+  out = subprocess.run([sys.executable, "-c", "import dats_jax.trainer, dats_jax.cli"],
+                       capture_output=True, text=True, check=True)
+  assert out.stdout == ""

@@ -19,6 +19,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import dats_jax._quiet_imports  # noqa: F401  (before brax: silences mujoco.mjx)
 from brax.envs.base import Env, State
 
 from dats_jax.envs.base import TaskMixin, clip_action

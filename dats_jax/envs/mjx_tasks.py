@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import dats_jax._quiet_imports  # noqa: F401  (before brax: silences mujoco.mjx)
 import mujoco
 from brax.envs.base import PipelineEnv, State
 from brax.io import mjcf
