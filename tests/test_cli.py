@@ -165,3 +165,14 @@ def test_importing_the_trainer_prints_nothing():
   out = subprocess.run([sys.executable, "-c", "import dats_jax.trainer, dats_jax.cli"],
                        capture_output=True, text=True, check=True)
   assert out.stdout == ""
+
+
+@pytest.mark.parametrize("which, key", [("profile", "wall_ms_per_call"),
+                                        ("model", "samples_per_s")])
+def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
+  out = tmp_path / f"{which}.json"
+  assert _run(["bench", which, "--small", "--out", str(out)], capsys)[0] == 0
+  record = json.loads(out.read_text())
+  assert record["benchmark"] == which
+  assert {"device", "jax", "commit", "date"} <= set(record["environment"])
+  assert all(r[key] > 0 for r in record["results"]) and record["results"]

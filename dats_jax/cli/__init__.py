@@ -4,7 +4,7 @@
     dats-jax train --resume DIR [--trials T]
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
     dats-jax plot DIR [DIR ...] [--out FILE]
-    dats-jax bench planner|model [--small] [--out FILE]
+    dats-jax bench planner|model|profile [--small] [--out FILE]
     dats-jax envs
 """
 
@@ -53,6 +53,19 @@ def _cmd_bench(args) -> int:
         results.append(r)
         print(f"{problem:9s} {prop:11s} P={p:<3d} {r['ms_per_action']:9.3f} ms/action "
               f"(compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
+  elif args.which == "profile":
+    import jax
+    kw = dict(population=50, elites=5, iterations=2, hidden=(32, 32), horizon=10,
+              particles=5) if args.small else dict(particles=20)
+    cases = [dict(kernel="xla")]
+    if jax.default_backend() == "gpu":
+      cases.append(dict(kernel="fused", compute_dtype="bfloat16"))
+    for case in cases:
+      r = benchmarking.profile_planner(problem="walker2d", propagation="tsinf", **kw, **case)
+      results.append(r)
+      print(f"walker2d tsinf {case['kernel']:5s} {r['wall_ms_per_call']:9.3f} ms/plan, "
+            f"{r['kernels_per_call']:.0f} kernels, busy {r['kernel_busy_ms_per_call']:.3f} ms",
+            file=sys.stderr, flush=True)
   else:
     kw = dict(hidden=(32, 32), data_size=1000, epochs=1, repeats=2) if args.small else {}
     for batch in (32, 256):
@@ -99,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.set_defaults(func=train.cmd_plot)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)
-  p = sub.add_parser("bench", help="time the planner or the model trainer (JSON out)")
-  p.add_argument("which", choices=["planner", "model"])
+  p = sub.add_parser("bench", help="time the planner or the model trainer, or profile a plan "
+                                    "(JSON out)")
+  p.add_argument("which", choices=["planner", "model", "profile"])
   p.add_argument("--small", action="store_true", help="CPU-sized problems")
   p.add_argument("--out", help="write the JSON to this file instead of stdout")
   p.set_defaults(func=_cmd_bench)
