@@ -16,8 +16,8 @@ With K elite members and P particles per candidate (P divisible by K where membe
 
 In ``ts1``/``tsinf`` each member sees only its own N*P/K particles: one batched matmul per
 layer, no member's work wasted. A propagator may carry ``prepare(params) -> params``, which
-the planner runs once per plan before any roll-out. ``true_propagator`` wraps a known dynamics function for tests
-and oracle planning.
+the planner runs once per plan before any roll-out. ``true_propagator`` wraps a known dynamics
+function for tests and oracle planning.
 """
 
 from __future__ import annotations
