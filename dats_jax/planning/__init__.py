@@ -8,5 +8,5 @@ from dats_jax.planning.propagation import (PROPAGATIONS, canonical_propagation,
 
 __all__ = ["CEMConfig", "CEMResult", "cem_optimize", "rank_returns", "select_elites",
            "Planner", "PlannerConfig", "PlannerState", "make_planner", "make_model_planner",
-           "rollout_candidates", "rollout_prefix", "PROPAGATIONS", "canonical_propagation", "make_model_propagator",
-           "true_propagator"]
+           "rollout_candidates", "rollout_prefix", "PROPAGATIONS", "canonical_propagation",
+           "make_model_propagator", "true_propagator"]
