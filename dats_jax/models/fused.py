@@ -1,9 +1,11 @@
 """The ensemble's forward pass as one GPU kernel per call (Pallas, Triton backend), for planning.
 
-Planning evaluates the elite members on a few thousand rows per step, 150 steps per action: the
-matrices are small and XLA's version spends most of its time launching a matmul and an
-elementwise kernel per layer. Here one kernel runs every layer of one member on a block of
-``block_rows`` rows, the activations never leaving the chip. Weights are packed once per plan
+Planning evaluates the elite members on a few thousand rows per step, 150 steps per action. XLA
+runs a matmul per layer plus separate elementwise kernels for bias and swish, so activations
+go to memory and back between layers (profiled on an H200: the GPU is busy, the small matmuls
+and the memory-bound elementwise kernels take the time; benchmarks/README.md). Here one kernel
+runs every layer of one member on a block of ``block_rows`` rows, the activations never leaving
+the chip. Weights are packed once per plan
 (:func:`pack`): the input normaliser is folded into the first layer, every size is padded with
 zeros to a power of two (Triton's block shapes) and the kernels are cast to the compute dtype;
 products accumulate in float32 and leave as float32. Off a GPU the same kernel runs in Pallas's

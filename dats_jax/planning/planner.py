@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
-from dats_jax.planning.propagation import canonical_propagation, make_model_propagator
+from dats_jax.planning.propagation import (COMPUTE_DTYPES, KERNELS, canonical_propagation,
+                                           make_model_propagator)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +52,7 @@ class PlannerConfig:
   block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
-                           # horizon, fewer launches and loop round trips, longer compile)
+                           # horizon; longer compile, under 5% faster on an H200)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -59,9 +60,9 @@ class PlannerConfig:
     if self.particles < 1:
       raise ValueError(f"particles must be >= 1, got {self.particles}")
     object.__setattr__(self, "propagation", canonical_propagation(self.propagation))
-    if self.compute_dtype not in ("float32", "bfloat16"):
+    if self.compute_dtype not in COMPUTE_DTYPES:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
-    if self.kernel not in ("xla", "fused"):
+    if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be xla or fused, got {self.kernel!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
