@@ -55,7 +55,7 @@ def main(argv=None):
   def emit(part, case, fn):
     p = case.get("particles", 1 if case["propagation"] == "expectation" else
                  (5 if args.small else 20))
-    full = dict(problem="walker2d", particles=p, **size, **case)
+    full = {"problem": "walker2d", "particles": p, **size, **case}
     try:
       row = {"part": part, **fn(**full)}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result, not a crash
