@@ -1,19 +1,23 @@
 #!/usr/bin/env bash
 # One GPU call: end-to-end wall times with the planner settings given as extra CLI flags, e.g.
 #   bash benchmarks/gpu_e2e.sh --planner-kernel fused --planner-dtype bfloat16 --planner-unroll 50
+# E2E_PARTS="pendulum walker" (the default) picks the parts, so each fits one 10-minute call.
 # (1) the paper's pendulum-mbbl experiment: DATS n = 1, 10 seeds vmapped, 50 trials x 200 steps,
 #     compile included; (2) walker2d-mbbl, paper preset, 2 trials of 1000 steps, 1 and 10 seeds.
 set -uo pipefail
 . benchmarks/gpu_setup.sh
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
+parts=${E2E_PARTS:-pendulum walker}
+if [[ $parts == *pendulum* ]]; then
 start=$SECONDS
-python3 -m dats_jax.cli train --algo dats --env pendulum-mbbl --delay 1 --preset paper --seeds 10 \
+timeout ${E2E_PENDULUM_LIMIT:-540} python3 -m dats_jax.cli train --algo dats --env pendulum-mbbl --delay 1 --preset paper --seeds 10 \
   --out /tmp/runs/pendulum-mbbl "$@" 2>&1 | tr '\r' '\n' | grep -v -i warn | tail -n 3
 echo "pendulum-mbbl 10 seeds x 50 trials: wall $((SECONDS - start)) s (process start and compiles included)" | tee "$OUT/pendulum_wall.txt"
 mkdir -p "$OUT/pendulum-mbbl"
-cp /tmp/runs/pendulum-mbbl/{config.json,metrics.jsonl,summary.csv,learning_curve.png} "$OUT/pendulum-mbbl/"
-for s in 1 10; do
+cp /tmp/runs/pendulum-mbbl/{config.json,metrics.jsonl,summary.csv,learning_curve.png} "$OUT/pendulum-mbbl/" 2>/dev/null
+fi
+[[ $parts == *walker* ]] && for s in 1 10; do
   start=$SECONDS
   timeout 200 python3 -m dats_jax.cli train --algo dats --env walker2d-mbbl --delay 1 --preset paper \
     --trials 2 --seeds $s --out /tmp/runs/walker-s$s "$@" 2>&1 | tr '\r' '\n' | grep -v -i warn | tail -n 1
