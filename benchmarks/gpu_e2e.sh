@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU call: end-to-end wall times with the planner settings given as extra CLI flags, e.g.
 #   bash benchmarks/gpu_e2e.sh --planner-kernel fused --planner-dtype bfloat16 --planner-unroll 50
-# E2E_PARTS="pendulum walker" (the default) picks the parts, so each fits one 10-minute call.
+# E2E_PARTS="pendulum walker" (the default) picks the parts, so each fits one 10-minute call;
+# E2E_WALKER_SEEDS (default "1 10") and E2E_*_LIMIT (seconds) bound the walker and pendulum runs.
 # (1) the paper's pendulum-mbbl experiment: DATS n = 1, 10 seeds vmapped, 50 trials x 200 steps,
 #     compile included; (2) walker2d-mbbl, paper preset, 2 trials of 1000 steps, 1 and 10 seeds.
 set -uo pipefail
@@ -17,10 +18,11 @@ echo "pendulum-mbbl 10 seeds x 50 trials: wall $((SECONDS - start)) s (process s
 mkdir -p "$OUT/pendulum-mbbl"
 cp /tmp/runs/pendulum-mbbl/{config.json,metrics.jsonl,summary.csv,learning_curve.png} "$OUT/pendulum-mbbl/" 2>/dev/null
 fi
-[[ $parts == *walker* ]] && for s in 1 10; do
+[[ $parts == *walker* ]] && for s in ${E2E_WALKER_SEEDS:-1 10}; do
   start=$SECONDS
-  timeout 200 python3 -m dats_jax.cli train --algo dats --env walker2d-mbbl --delay 1 --preset paper \
+  timeout ${E2E_WALKER_LIMIT:-200} python3 -m dats_jax.cli train --algo dats --env walker2d-mbbl --delay 1 --preset paper \
     --trials 2 --seeds $s --out /tmp/runs/walker-s$s "$@" 2>&1 | tr '\r' '\n' | grep -v -i warn | tail -n 1
   echo "walker2d-mbbl seeds=$s: wall $((SECONDS - start)) s in all"
+  cp /tmp/runs/walker-s$s/metrics.jsonl "$OUT/walker2d-mbbl_seeds$s.jsonl" 2>/dev/null
   cp /tmp/runs/walker-s$s/summary.csv "$OUT/walker2d-mbbl_seeds$s.csv" && cat "$OUT/walker2d-mbbl_seeds$s.csv"
 done
