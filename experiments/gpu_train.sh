@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# One GPU call per experiment piece: `dats-jax train` with the given options, its small outputs
+# (config, metrics, summary, plot; not the checkpoint) copied to $OUT/NAME. For example, the
+# remaining paper-budget Fig. 3 pieces on pendulum-mbbl, one call each (about 6 min on an H100):
+#   bash experiments/gpu_train.sh pets-d0 --algo pets --env pendulum-mbbl --delay 0 --preset paper \
+#     --seeds 10 --planner-kernel fused --planner-dtype bfloat16
+# GPU_TRAIN_LIMIT (seconds, default 560) stops the run in time for the copy; a cut-off run still
+# returns the trials it finished.
+set -uo pipefail
+name=${1:?usage: experiments/gpu_train.sh NAME [dats-jax train options]}; shift
+. benchmarks/gpu_setup.sh
+export DATS_COMMIT=${DATS_COMMIT:-unknown}
+nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
+start=$SECONDS
+timeout "${GPU_TRAIN_LIMIT:-560}" python3 -m dats_jax.cli train --out "/tmp/runs/$name" "$@" 2>&1 \
+  | tr '\r' '\n' | grep -v -i warn | tail -n 3
+echo "$name: wall $((SECONDS - start)) s (process start and compiles included)" | tee "$OUT/$name.wall.txt"
+mkdir -p "$OUT/$name"
+cp /tmp/runs/$name/{config.json,metrics.jsonl,summary.csv,learning_curve.png} "$OUT/$name/" 2>/dev/null
+exit 0
