@@ -125,7 +125,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           "max_delay": max_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
-             if cfg.kernel == "fused" else {}),
+             if cfg.kernel != "xla" else {}),
           "model_evaluations": seeds * particles * (population * h * iterations + delay)}
   return fn, args, info
 

@@ -232,3 +232,26 @@ def test_fused_forward_matches_the_flax_ensemble():
     np.testing.assert_allclose(got[0][i], ref_i[0], rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="block_rows"):
     fused.forward(fused.pack(params, state.normalizer), x, block_rows=24)
+
+
+def test_fused_split_hidden_blocks_match_the_flax_ensemble():
+  """split_hidden: hidden sizes padded to multiples of 16 and cut into power-of-two blocks."""
+  from dats_jax.models import fused
+  assert fused._chunks(200, True) == (128, 64, 16)
+  assert fused._chunks(64, True) == (64,)
+  assert fused._chunks(23, True) == (32,)
+  assert fused._chunks(200, False) == (256,)
+  model = DynamicsModel(EnsembleConfig(3, (40, 80), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  params = model.elite_params(state)
+  packed = fused.pack(params, state.normalizer, "float32", split_hidden=True)
+  # layer 0: 4 inputs -> (32, 16); layer 1: (32, 16) -> (64, 16); output: (64, 16) -> 16.
+  shapes = [[[blk.shape[1:] for blk in row] for row in layer] for layer in packed.kernels]
+  assert shapes == [[[(16, 32), (16, 16)]],
+                    [[(32, 64), (32, 16)], [(16, 64), (16, 16)]],
+                    [[(64, 16)], [(16, 16)]]]
+  x = 2.0 * jax.random.normal(jax.random.key(1), (3, 21, 4))
+  ref = model.apply(params, state.normalizer, x)
+  got = fused.forward(packed, x, block_rows=16)
+  for g, r in zip(got, ref):
+    np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)

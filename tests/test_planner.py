@@ -218,21 +218,23 @@ def test_propagation_modes_use_the_right_members():
 
 @pytest.mark.parametrize("propagation", ["ts1", "expectation"])
 def test_fused_kernel_and_unrolled_horizon_plan_the_same(propagation):
-  """kernel="fused" (Pallas, interpreted here) and unroll=H change speed, not the plan."""
+  """kernel="fused"/"fused-split" (Pallas, interpreted here) and unroll=H change speed, not the
+  plan. Hidden width 48 is two blocks (32 + 16) in fused-split and one of 64 in fused."""
   task = envs.make("pendulum")
-  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 16), weight_decays=(0, 0, 0)), 3, 1)
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
   state = model.init(jax.random.key(0))
   base = dict(horizon=4, population=16, elites=4, iterations=2, propagation=propagation,
               particles=5 if propagation == "ts1" else 1)
   plans = {}
   for name, extra in (("xla", {}), ("fused", dict(kernel="fused", block_rows=16)),
+                      ("fused-split", dict(kernel="fused-split", block_rows=16)),
                       ("unrolled", dict(unroll=4))):
     planner = make_model_planner(PlannerConfig(**base, **extra), model, task.reward_fn,
                                  task.termination_fn, 1)
     a, ps, m = jax.jit(planner.act)(jax.random.key(1), state, planner.init(), jnp.ones(3),
                                     jnp.full((2, 1), 0.5), 2)
     plans[name] = (np.asarray(a), np.asarray(ps.mean), float(m["plan/predicted_return"]))
-  for name in ("fused", "unrolled"):
+  for name in ("fused", "fused-split", "unrolled"):
     np.testing.assert_allclose(plans[name][1], plans["xla"][1], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(plans[name][2], plans["xla"][2], rtol=1e-4)
 

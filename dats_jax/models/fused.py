@@ -7,8 +7,10 @@ and the memory-bound elementwise kernels take the time; benchmarks/README.md). H
 runs every layer of one member on a block of ``block_rows`` rows, the activations never leaving
 the chip. Weights are packed once per plan
 (:func:`pack`): the input normaliser is folded into the first layer, every size is padded with
-zeros to a power of two (Triton's block shapes) and the kernels are cast to the compute dtype;
-products accumulate in float32 and leave as float32. Off a GPU the same kernel runs in Pallas's
+zeros to a power of two (Triton's block shapes) -- or, with ``split_hidden``, each hidden size
+to a multiple of 16 cut into power-of-two blocks (200 -> 128 + 64 + 16: 1.5x fewer
+multiply-adds than 256, and a float32 layer fits shared memory) -- and the kernels are cast to
+the compute dtype; products accumulate in float32 and leave as float32. Off a GPU the same kernel runs in Pallas's
 interpreter (tests; slow).
 
 Letters: K members, R rows, I inputs, H hidden units, S outputs (targets).
@@ -27,10 +29,17 @@ from dats_jax.models.ensemble import bound_logvar, layer_names
 
 
 class PackedEnsemble(NamedTuple):
-  """Planning-ready weights of K members (padded sizes marked with a prime)."""
+  """Planning-ready weights of K members (padded sizes marked with a prime).
 
-  kernels: tuple       # per layer [K, I', O'] in the compute dtype
-  biases: tuple        # per layer [K, 1, O'] float32
+  Every layer's kernel is a grid of blocks whose sides are powers of two: ``kernels[l][i][j]``
+  maps input chunk i to output chunk j, [K, I'_i, O'_j]. With power-of-two padding each layer
+  is one block; with ``split_hidden`` a hidden size is padded to a multiple of 16 and cut into
+  power-of-two chunks (200 -> 208 = 128 + 64 + 16), so the kernel does 1.5x fewer multiply-adds
+  than at 256 at the price of more, smaller products.
+  """
+
+  kernels: tuple       # per layer: per input chunk: per output chunk [K, I'_i, O'_j], compute dtype
+  biases: tuple        # per layer: per output chunk [K, 1, O'_j] float32
   max_logvar: jax.Array  # [K, 1, S]
   min_logvar: jax.Array  # [K, 1, S]
 
@@ -43,16 +52,31 @@ def _pow2(n: int, least: int = 16) -> int:
   return max(least, 1 << (int(n) - 1).bit_length())
 
 
+def _chunks(n: int, split: bool) -> tuple[int, ...]:
+  """Power-of-two block sides (each >= 16, largest first) covering n units."""
+  if not split:
+    return (_pow2(n),)
+  n = -(-int(n) // 16) * 16
+  return tuple(1 << b for b in range(n.bit_length() - 1, 3, -1) if n & (1 << b))
+
+
 def _pad_to(x: jax.Array, axis: int, size: int) -> jax.Array:
   widths = [(0, 0)] * x.ndim
   widths[axis] = (0, size - x.shape[axis])
   return jnp.pad(x, widths)
 
 
-def pack(params, normalizer, compute_dtype: str = "bfloat16") -> PackedEnsemble:
+def _offsets(sizes):
+  return [sum(sizes[:i]) for i in range(len(sizes))]
+
+
+def pack(params, normalizer, compute_dtype: str = "bfloat16",
+         split_hidden: bool = False) -> PackedEnsemble:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for :func:`forward`.
 
   The normaliser is folded into layer 0: ((x - m) / s) W + b = x (W / s) + (b - (m / s) W).
+  The input and output sizes are padded to powers of two; hidden sizes too, or, with
+  ``split_hidden``, to multiples of 16 cut into power-of-two chunks.
   """
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels, biases = [], []
@@ -63,22 +87,37 @@ def pack(params, normalizer, compute_dtype: str = "bfloat16") -> PackedEnsemble:
       b = b - jnp.einsum("i,kio->ko", normalizer.mean * scale, w,
                          precision=jax.lax.Precision.HIGHEST)[:, None, :]
       w = w * scale[None, :, None]
-    w = _pad_to(_pad_to(w, 1, _pow2(w.shape[1])), 2, _pow2(w.shape[2]))
-    kernels.append(w.astype(compute_dtype))
-    biases.append(_pad_to(b, 2, _pow2(b.shape[2])).astype(jnp.float32))
+    rows = _chunks(w.shape[1], split_hidden and i > 0)
+    cols = _chunks(w.shape[2], split_hidden and i < len(names) - 1)
+    w = _pad_to(_pad_to(w, 1, sum(rows)), 2, sum(cols)).astype(compute_dtype)
+    b = _pad_to(b, 2, sum(cols)).astype(jnp.float32)
+    kernels.append(tuple(tuple(w[:, r0:r0 + r, c0:c0 + c] for c0, c in zip(_offsets(cols), cols))
+                         for r0, r in zip(_offsets(rows), rows)))
+    biases.append(tuple(b[:, :, c0:c0 + c] for c0, c in zip(_offsets(cols), cols)))
   return PackedEnsemble(tuple(kernels), tuple(biases), params["max_logvar"],
                         params["min_logvar"])
 
 
-def _mlp_kernel(x_ref, *refs, num_layers: int):
+def _mlp_kernel(x_ref, *refs, layout):
+  """layout: per layer (input chunks, output chunks); refs: per layer its kernel blocks
+  (row-major), then its bias chunks; the output last."""
   o_ref = refs[-1]
-  h = x_ref[...].astype(jnp.float32)
-  for i in range(num_layers):
-    w, b = refs[2 * i], refs[2 * i + 1]
-    h = jnp.dot(h.astype(w.dtype), w[...], preferred_element_type=jnp.float32) + b[...]
-    if i < num_layers - 1:
-      h = h / (1.0 + jnp.exp(-h))   # swish
-  o_ref[...] = h
+  h = [x_ref[...].astype(jnp.float32)]
+  p = 0
+  for layer, (n_in, n_out) in enumerate(layout):
+    w, b = refs[p:p + n_in * n_out], refs[p + n_in * n_out:p + n_in * n_out + n_out]
+    p += n_in * n_out + n_out
+    out = []
+    for j in range(n_out):
+      acc = b[j][...]
+      for i in range(n_in):
+        blk = w[i * n_out + j]
+        acc = acc + jnp.dot(h[i].astype(blk.dtype), blk[...], preferred_element_type=jnp.float32)
+      if layer < len(layout) - 1:
+        acc = acc / (1.0 + jnp.exp(-acc))   # swish
+      out.append(acc)
+    h = out
+  o_ref[...] = h[0]
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
@@ -98,15 +137,18 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
     raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
-  biggest = max(w.shape[1] * w.shape[2] * w.dtype.itemsize for w in packed.kernels)
+  biggest = max(sum(blk.shape[1] * blk.shape[2] * blk.dtype.itemsize
+                    for row in layer for blk in row) for layer in packed.kernels)
   if not interpret and biggest > _SHARED_MEMORY_BYTES:
     raise ValueError(
         f"a padded layer of {biggest // 1024} KiB does not fit a GPU block's shared memory "
-        f"({_SHARED_MEMORY_BYTES // 1024} KiB); pack with compute_dtype='bfloat16' or use "
-        "kernel='xla'")
-  k = packed.kernels[0].shape[0]
-  i_pad = packed.kernels[0].shape[1]
-  o_pad = packed.kernels[-1].shape[2]
+        f"({_SHARED_MEMORY_BYTES // 1024} KiB); pack with compute_dtype='bfloat16' or "
+        "split_hidden=True, or use kernel='xla'")
+  first, last = packed.kernels[0], packed.kernels[-1]
+  if len(first) != 1 or len(last[0]) != 1:
+    raise ValueError("the input and output sizes must be packed as single blocks")
+  k, i_pad = first[0][0].shape[:2]
+  o_pad = last[0][0].shape[2]
   s = packed.max_logvar.shape[-1]
   shared = x.ndim == 2
   r = x.shape[-2]
@@ -116,16 +158,18 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
     x_spec = pl.BlockSpec((block_rows, i_pad), lambda e, j: (j, 0))
   else:
     x_spec = pl.BlockSpec((None, block_rows, i_pad), lambda e, j: (e, j, 0))
-  w_specs = []
-  for w, b in zip(packed.kernels, packed.biases):
-    w_specs.append(pl.BlockSpec((None,) + w.shape[1:], lambda e, j: (e, 0, 0)))
-    w_specs.append(pl.BlockSpec((None,) + b.shape[1:], lambda e, j: (e, 0, 0)))
+  w_specs, operands, layout = [], [], []
+  for layer, bias in zip(packed.kernels, packed.biases):
+    blocks = [blk for row in layer for blk in row] + list(bias)
+    w_specs += [pl.BlockSpec((None,) + a.shape[1:], lambda e, j: (e, 0, 0)) for a in blocks]
+    operands += blocks
+    layout.append((len(layer), len(bias)))
   params = None
   if not interpret:
     from jax.experimental.pallas import triton as plgpu
     params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
   out = pl.pallas_call(
-      functools.partial(_mlp_kernel, num_layers=len(packed.kernels)),
+      functools.partial(_mlp_kernel, layout=tuple(layout)),
       out_shape=jax.ShapeDtypeStruct((k, r_pad, o_pad), jnp.float32),
       grid=(k, r_pad // block_rows),
       in_specs=[x_spec] + w_specs,
@@ -133,6 +177,6 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
       interpret=interpret,
       compiler_params=params,
       name="ensemble_mlp",
-  )(x, *[a for pair in zip(packed.kernels, packed.biases) for a in pair])
+  )(x, *operands)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)

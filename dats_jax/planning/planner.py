@@ -48,7 +48,7 @@ class PlannerConfig:
   delay_aware: bool = True
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
-  kernel: str = "xla"      # "fused": the ensemble's layers in one Pallas kernel (GPU)
+  kernel: str = "xla"      # "fused" / "fused-split": the ensemble's layers in one Pallas kernel
   block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
@@ -63,7 +63,7 @@ class PlannerConfig:
     if self.compute_dtype not in COMPUTE_DTYPES:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     if self.kernel not in KERNELS:
-      raise ValueError(f"kernel must be xla or fused, got {self.kernel!r}")
+      raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
     self.cem  # validates population / elites / iterations / alpha

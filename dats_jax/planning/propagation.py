@@ -44,7 +44,7 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
-KERNELS = ("xla", "fused")
+KERNELS = ("xla", "fused", "fused-split")
 
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
@@ -61,8 +61,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     compute_dtype: "bfloat16" runs the ensemble's matmuls on bf16 operands (float32
       accumulation and state): about twice the matrix rate and half the activation bytes on a
       GPU.
-    kernel: "xla" (one batched matmul per layer) or "fused" (all layers in one Pallas kernel,
-      :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it).
+    kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
+      :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
+      "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
+      blocks instead of to a power of two).
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
@@ -77,13 +79,14 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     params = model.elite_params(state)
     if mode == "single":
       params = jax.tree_util.tree_map(lambda x: x[:1], params)
-    if kernel == "fused":
-      return fused.pack(params, state.normalizer, compute_dtype)
+    if kernel != "xla":
+      return fused.pack(params, state.normalizer, compute_dtype,
+                        split_hidden=kernel == "fused-split")
     return params, state.normalizer
 
   def forward(prepared, x):
     """(mean, logvar) [K', B, S] of targets; x [K', B, I] or [B, I] for every member."""
-    if kernel == "fused":
+    if kernel != "xla":
       return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
     params, norm = prepared
     if x.ndim == 2:
