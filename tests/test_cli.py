@@ -70,7 +70,7 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--population", "10", "--elites", "20"], "elites (20) must be in"),
     (["--horizon", "0"], "horizon must be >= 1"),
     (["--propagation", "magic"], "propagation must be one of"),
-    (["--planner-kernel", "cuda"], "kernel must be one of xla, fused, fused-split"),
+    (["--planner-kernel", "cuda"], "kernel must be one of xla, fused, fused-split, rollout"),
     (["--planner-unroll", "0"], "unroll must be >= 1"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):

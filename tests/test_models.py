@@ -255,3 +255,32 @@ def test_fused_split_hidden_blocks_match_the_flax_ensemble():
   got = fused.forward(packed, x, block_rows=16)
   for g, r in zip(got, ref):
     np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+
+
+def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
+  """fused.rollout_expectation (interpreted) against E steps of the flax ensemble in a loop,
+  with a normaliser, an absolute target dimension and rows that do not fill a block."""
+  from dats_jax.models import fused
+  from dats_jax.models.dynamics import Normalizer
+  model = DynamicsModel(EnsembleConfig(5, (20, 40), weight_decays=(0, 0, 0),
+                                       absolute_target_dims=(1,)), 3, 2)
+  state = model.init(jax.random.key(0))
+  state = state._replace(normalizer=Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]),
+                                               jnp.array([2.0, 0.5, 1.5, 3.0, 1.0])))
+  params = model.elite_params(state)
+  h, r = 6, 37
+  x0 = jax.random.normal(jax.random.key(1), (r, 3))
+  acts = jax.random.uniform(jax.random.key(2), (h, r, 2), minval=-1, maxval=1)
+  packed = fused.pack_rollout(params, state.normalizer, 3, model.absolute_targets, "float32")
+  got = fused.rollout_expectation(packed, x0, acts, block_rows=16)
+  s, ref = x0, []
+  for t in range(h):
+    x = model.inputs(s, acts[t])
+    mean, _ = model.apply(params, state.normalizer,
+                          jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape))
+    s = model.from_targets(s, mean).mean(0)
+    ref.append(s)
+  assert got.shape == (h, r, 3)
+  np.testing.assert_allclose(got, jnp.stack(ref), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="block_rows"):
+    fused.rollout_expectation(packed, x0, acts, block_rows=24)

@@ -239,6 +239,44 @@ def test_fused_kernel_and_unrolled_horizon_plan_the_same(propagation):
     np.testing.assert_allclose(plans[name][2], plans["xla"][2], rtol=1e-4)
 
 
+@pytest.mark.parametrize("propagation,sign,limit", [("expectation", -1.0, 0.6),
+                                                     ("single", 1.0, 1.2)])
+def test_rollout_kernel_scores_and_plans_the_same_with_terminations(propagation, sign, limit):
+  """kernel="rollout" (whole horizon in one kernel, scored in one batch) against the step scan,
+  on a task where some candidates terminate mid-horizon, with a pending prefix and
+  horizon_includes_delay."""
+  from dats_jax.planning.planner import rollout_candidates
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 16), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  state = state._replace(params=jax.tree_util.tree_map(lambda p: 3.0 * p, state.params))
+  reward = lambda o, a, nxt: 1.0 - 0.1 * jnp.sum(a ** 2, -1) - 0.01 * jnp.sum(nxt ** 2, -1)
+  stop = lambda nxt: (sign * nxt[..., 0] > limit).astype(jnp.float32)  # fires mid-horizon
+  seqs = jax.random.uniform(jax.random.key(3), (16, 5, 1), minval=-1, maxval=1)
+  weights = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0])
+  x, alive = jnp.ones((1, 3)), jnp.ones(1)
+  scores = {}
+  for kernel in ("xla", "rollout"):
+    prop = make_model_propagator(model, propagation, kernel=kernel, block_rows=16)
+    scores[kernel] = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
+                                                   prop.prepare(state), x, alive, seqs,
+                                                   weights))
+  np.testing.assert_allclose(scores["rollout"], scores["xla"], rtol=1e-5, atol=1e-5)
+  assert len(np.unique(np.round(scores["xla"]))) > 1   # some candidates terminate earlier
+  base = dict(horizon=5, population=16, elites=4, iterations=2, propagation=propagation,
+              particles=1, horizon_includes_delay=True)
+  plans = {}
+  for kernel in ("xla", "rollout"):
+    planner = make_model_planner(PlannerConfig(**base, kernel=kernel, block_rows=16), model,
+                                 reward, stop, 1)
+    _, ps, m = jax.jit(planner.act)(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                                    jnp.full((2, 1), 0.5), 2)
+    plans[kernel] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
+  np.testing.assert_allclose(plans["rollout"][0], plans["xla"][0], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(plans["rollout"][1], plans["xla"][1], rtol=1e-4)
+  with pytest.raises(ValueError, match="rollout"):
+    PlannerConfig(**{**base, "propagation": "ts1", "particles": 5}, kernel="rollout")
+
+
 def test_planner_vmaps_over_seeds():
   task = envs.make("pendulum")
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)

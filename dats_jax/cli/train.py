@@ -34,8 +34,9 @@ OVERRIDES = [
     ("planner-dtype", "planner.compute_dtype", str,
      "float32 or bfloat16: operand type of the model's matmuls while planning"),
     ("planner-kernel", "planner.kernel", str,
-     "xla, fused or fused-split: the ensemble's layers as XLA matmuls or one Pallas kernel "
-     "(GPU; fused-split pads hidden sizes to multiples of 16, not powers of two)"),
+     "xla, fused, fused-split or rollout: the ensemble's layers as XLA matmuls or one Pallas "
+     "kernel (GPU; fused-split pads hidden sizes to multiples of 16, not powers of two); "
+     "rollout: the whole horizon in one kernel (E and single propagation only)"),
     ("planner-unroll", "planner.unroll", int, "horizon steps per device-loop iteration"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),

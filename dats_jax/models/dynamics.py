@@ -153,6 +153,11 @@ class DynamicsModel:
     """Training targets: s' - s, or s' itself on the absolute dimensions."""
     return jnp.where(self._absolute, next_obs, next_obs - obs)
 
+  @property
+  def absolute_targets(self) -> jax.Array:
+    """[S] bool: the target dimensions predicted outright (the others are deltas)."""
+    return self._absolute
+
   def from_targets(self, obs: jax.Array, target: jax.Array) -> jax.Array:
     """Inverse of :meth:`targets`: the next observation from a predicted target."""
     return jnp.where(self._absolute, target, obs + target)

@@ -13,6 +13,10 @@ multiply-adds than 256, and a float32 layer fits shared memory) -- and the kerne
 the compute dtype; products accumulate in float32 and leave as float32. Off a GPU the same kernel runs in Pallas's
 interpreter (tests; slow).
 
+:func:`rollout_expectation` goes one step further for E propagation: one kernel rolls a block of
+candidates through the whole horizon, evaluating every member and averaging at each step, so a
+CEM iteration is one launch and the states stay on chip between steps.
+
 Letters: K members, R rows, I inputs, H hidden units, S outputs (targets).
 """
 
@@ -180,3 +184,115 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
   )(x, *operands)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)
+
+
+# ------------------------------------------------------------------ the whole horizon, E mode
+class PackedRollout(NamedTuple):
+  """Weights for :func:`rollout_expectation`: layer 0 split into its state and action rows,
+  the last layer cut to the mean outputs; sizes padded to powers of two (S', A', H')."""
+
+  state_kernel: jax.Array   # [K, S', H'_0]  compute dtype
+  action_kernel: jax.Array  # [K, A', H'_0]
+  first_bias: jax.Array     # [K, 1, H'_0]   float32
+  kernels: tuple            # hidden layers [K, H'_l, H'_{l+1}], then the mean head [K, H', S']
+  biases: tuple             # [K, 1, .] float32, one per entry of ``kernels``
+  absolute: jax.Array       # [1, S'] 1.0 where the target is the next observation itself
+
+
+def pack_rollout(params, normalizer, obs_size: int, absolute,
+                 compute_dtype: str = "bfloat16") -> PackedRollout:
+  """Packs EnsembleMLP parameters (leading axis K) for :func:`rollout_expectation`.
+
+  ``absolute`` [S] marks the target dimensions that are predicted outright (the rest are
+  deltas, next = obs + target). The network's inputs must be the raw [obs, action] (no
+  observation pre-processing).
+  """
+  packed = pack(params, normalizer, compute_dtype)
+  w0, b0 = packed.kernels[0][0][0], packed.biases[0][0]
+  n_inputs = params[layer_names(1)[0]]["kernel"].shape[1]
+  s_pad, a_pad = _pow2(obs_size), _pow2(n_inputs - obs_size)
+  w0 = w0[:, :n_inputs]
+  state_kernel = _pad_to(w0[:, :obs_size], 1, s_pad)
+  action_kernel = _pad_to(w0[:, obs_size:], 1, a_pad)
+  kernels = [layer[0][0] for layer in packed.kernels[1:]]
+  biases = [bias[0] for bias in packed.biases[1:]]
+  kernels[-1] = _pad_to(kernels[-1][:, :, :obs_size], 2, s_pad)     # mean head only
+  biases[-1] = _pad_to(biases[-1][:, :, :obs_size], 2, s_pad)
+  absolute = _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad)
+  return PackedRollout(state_kernel, action_kernel, b0, tuple(kernels), tuple(biases), absolute)
+
+
+def _rollout_kernel(x_ref, a_ref, ws_ref, wa_ref, b0_ref, abs_ref, *refs, num_layers: int,
+                    horizon: int):
+  """One row block through the whole horizon under the ensemble mean (E)."""
+  o_ref = refs[-1]
+  ws, bs = refs[:num_layers], refs[num_layers:2 * num_layers]
+  members = ws_ref.shape[0]
+  absolute = abs_ref[...]
+  dtype = ws_ref.dtype
+
+  def step(t, s):
+    a = a_ref[t].astype(dtype)
+    total = jnp.zeros_like(s)
+    for k in range(members):
+      h = (jnp.dot(s.astype(dtype), ws_ref[k], preferred_element_type=jnp.float32)
+           + jnp.dot(a, wa_ref[k], preferred_element_type=jnp.float32) + b0_ref[k])
+      for w, b in zip(ws, bs):
+        h = h / (1.0 + jnp.exp(-h))   # swish
+        h = jnp.dot(h.astype(dtype), w[k], preferred_element_type=jnp.float32) + b[k]
+      total = total + h
+    mean = total / members
+    nxt = absolute * mean + (1.0 - absolute) * (s + mean)
+    o_ref[t] = nxt
+    return nxt
+
+  jax.lax.fori_loop(0, horizon, step, x_ref[...].astype(jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
+def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array,
+                        block_rows: int = 32, num_warps: int = 4,
+                        interpret: bool | None = None) -> jax.Array:
+  """States [H, R, S] of R rows rolled through H actions under the ensemble mean, one kernel.
+
+  Step t: next = mean over the K members of the predicted next observation, as E propagation
+  does step by step; the activations and the state never leave the chip between steps.
+
+  Args:
+    packed: from :func:`pack_rollout`.
+    x0: [R, S] start states.
+    actions: [H, R, A] actions of each row at each step.
+    block_rows: rows per kernel instance (a power of two >= 16).
+    num_warps: Triton warps per instance.
+    interpret: run in Pallas's interpreter; default: when the backend is not a GPU.
+  """
+  if block_rows < 16 or block_rows & (block_rows - 1):
+    raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
+  h, r, _ = actions.shape
+  s = x0.shape[-1]
+  s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
+  r_pad = -(-r // block_rows) * block_rows
+  x0 = _pad_to(_pad_to(x0, 1, s_pad), 0, r_pad)
+  actions = _pad_to(_pad_to(actions, 2, a_pad), 1, r_pad)
+  whole = lambda a: pl.BlockSpec(a.shape, lambda j: (0,) * a.ndim)  # noqa: E731
+  weights = [packed.state_kernel, packed.action_kernel, packed.first_bias, packed.absolute,
+             *packed.kernels, *packed.biases]
+  params = None
+  if not interpret:
+    from jax.experimental.pallas import triton as plgpu
+    params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+  out = pl.pallas_call(
+      functools.partial(_rollout_kernel, num_layers=len(packed.kernels), horizon=h),
+      out_shape=jax.ShapeDtypeStruct((h, r_pad, s_pad), jnp.float32),
+      grid=(r_pad // block_rows,),
+      in_specs=[pl.BlockSpec((block_rows, s_pad), lambda j: (j, 0)),
+                pl.BlockSpec((h, block_rows, a_pad), lambda j: (0, j, 0))]
+               + [whole(w) for w in weights],
+      out_specs=pl.BlockSpec((h, block_rows, s_pad), lambda j: (0, j, 0)),
+      interpret=interpret,
+      compiler_params=params,
+      name="ensemble_rollout",
+  )(x0, actions, *weights)
+  return out[:, :r, :s]

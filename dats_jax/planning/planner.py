@@ -48,7 +48,8 @@ class PlannerConfig:
   delay_aware: bool = True
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
-  kernel: str = "xla"      # "fused" / "fused-split": the ensemble's layers in one Pallas kernel
+  kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "rollout":
+                           # the whole horizon in one (E / single only)
   block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
@@ -64,6 +65,9 @@ class PlannerConfig:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
+    if self.kernel == "rollout" and self.propagation not in ("expectation", "single"):
+      raise ValueError("kernel 'rollout' needs propagation expectation or single, got "
+                       f"{self.propagation!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
     self.cem  # validates population / elites / iterations / alpha
@@ -118,12 +122,25 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
   """Summed weighted rewards [N, P] of candidates ``seqs`` [N, H, A] from particles x [P, S].
 
   ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights;
-  ``unroll`` steps run per loop iteration (the result does not depend on it).
+  ``unroll`` steps run per loop iteration (the result does not depend on it). A propagator
+  with a ``rollout(params, obs [N, P, S], actions [H, N, P, A]) -> [H, N, P, S]`` attribute
+  rolls the whole horizon at once; rewards and terminations are then scored in one batch.
   """
   n, h, a = seqs.shape
   p = x.shape[0]
   xs = jnp.broadcast_to(x, (n,) + x.shape)
   alive = jnp.broadcast_to(alive, (n, p))
+  whole = getattr(propagate, "rollout", None)
+  if whole is not None:
+    acts = jnp.broadcast_to(jnp.swapaxes(seqs, 0, 1)[:, :, None, :], (h, n, p, a))
+    traj = whole(params, xs, acts)                                  # [H, N, P, S]
+    prev = jnp.concatenate([xs[None], traj[:-1]], axis=0)
+    r = reward_fn(prev, acts, traj)                                 # [H, N, P]
+    survive = 1.0 - termination_fn(traj)
+    alive_t = alive[None] * jnp.cumprod(
+        jnp.concatenate([jnp.ones((1, n, p)), survive[:-1]], axis=0), axis=0)
+    counted = (alive_t > 0) & (weights[:, None, None] > 0)
+    return jnp.sum(jnp.where(counted, r, 0.0), axis=0)
 
   def body(carry, inp):
     xs, alive, ret = carry

@@ -44,7 +44,7 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
-KERNELS = ("xla", "fused", "fused-split")
+KERNELS = ("xla", "fused", "fused-split", "rollout")
 
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
@@ -64,13 +64,19 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
       "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
-      blocks instead of to a power of two).
+      blocks instead of to a power of two), or "rollout" (E and single only: the planner rolls
+      the whole horizon in one Pallas kernel per CEM iteration through ``propagate.rollout``;
+      single steps, e.g. the DATS prefix, stay on XLA).
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+  if kernel == "rollout" and mode not in ("expectation", "single"):
+    raise ValueError(f"kernel 'rollout' needs propagation expectation or single, got {mode!r}")
+  if kernel == "rollout" and model.obs_preproc is not None:
+    raise ValueError("kernel 'rollout' needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
 
   def prepare(state):
@@ -79,6 +85,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     params = model.elite_params(state)
     if mode == "single":
       params = jax.tree_util.tree_map(lambda x: x[:1], params)
+    if kernel == "rollout":
+      return params, state.normalizer, fused.pack_rollout(
+          params, state.normalizer, model.obs_size, model.absolute_targets, compute_dtype)
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
                         split_hidden=kernel == "fused-split")
@@ -86,9 +95,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
 
   def forward(prepared, x):
     """(mean, logvar) [K', B, S] of targets; x [K', B, I] or [B, I] for every member."""
-    if kernel != "xla":
+    if kernel in ("fused", "fused-split"):
       return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
-    params, norm = prepared
+    params, norm = prepared[:2]
     if x.ndim == 2:
       x = jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape)
     return model.apply(params, norm, x, compute_dtype)
@@ -127,7 +136,18 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
     return nxt.reshape(n, p, s)
 
+  def rollout(params, obs, actions):
+    """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A], one kernel."""
+    params = prepare(params)
+    h, n, p, a = actions.shape
+    traj = fused.rollout_expectation(params[2], obs.reshape(n * p, -1),
+                                     actions.reshape(h, n * p, a), block_rows=block_rows,
+                                     num_warps=num_warps)
+    return traj.reshape(h, n, p, -1)
+
   propagate.prepare = prepare
+  if kernel == "rollout":
+    propagate.rollout = rollout
   return propagate
 
 
