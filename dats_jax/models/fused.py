@@ -124,6 +124,18 @@ def _mlp_kernel(x_ref, *refs, layout):
   o_ref[...] = h[0]
 
 
+def _launch(block_rows: int, num_warps: int, interpret: bool | None):
+  """(interpret, Triton compiler params) for a kernel of ``block_rows`` x ``num_warps``."""
+  if block_rows < 16 or block_rows & (block_rows - 1):
+    raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
+  if interpret:
+    return True, None
+  from jax.experimental.pallas import triton as plgpu
+  return False, plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+
+
 @functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
 def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_warps: int = 8,
             interpret: bool | None = None):
@@ -137,10 +149,7 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
     num_warps: Triton warps per instance.
     interpret: run in Pallas's interpreter; default: when the backend is not a GPU.
   """
-  if block_rows < 16 or block_rows & (block_rows - 1):
-    raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
-  if interpret is None:
-    interpret = jax.default_backend() != "gpu"
+  interpret, params = _launch(block_rows, num_warps, interpret)
   biggest = max(sum(blk.shape[1] * blk.shape[2] * blk.dtype.itemsize
                     for row in layer for blk in row) for layer in packed.kernels)
   if not interpret and biggest > _SHARED_MEMORY_BYTES:
@@ -168,10 +177,6 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
     w_specs += [pl.BlockSpec((None,) + a.shape[1:], lambda e, j: (e, 0, 0)) for a in blocks]
     operands += blocks
     layout.append((len(layer), len(bias)))
-  params = None
-  if not interpret:
-    from jax.experimental.pallas import triton as plgpu
-    params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
   out = pl.pallas_call(
       functools.partial(_mlp_kernel, layout=tuple(layout)),
       out_shape=jax.ShapeDtypeStruct((k, r_pad, o_pad), jnp.float32),
@@ -266,10 +271,7 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
     num_warps: Triton warps per instance.
     interpret: run in Pallas's interpreter; default: when the backend is not a GPU.
   """
-  if block_rows < 16 or block_rows & (block_rows - 1):
-    raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
-  if interpret is None:
-    interpret = jax.default_backend() != "gpu"
+  interpret, params = _launch(block_rows, num_warps, interpret)
   h, r, _ = actions.shape
   s = x0.shape[-1]
   s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
@@ -279,10 +281,6 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   whole = lambda a: pl.BlockSpec(a.shape, lambda j: (0,) * a.ndim)  # noqa: E731
   weights = [packed.state_kernel, packed.action_kernel, packed.first_bias, packed.absolute,
              *packed.kernels, *packed.biases]
-  params = None
-  if not interpret:
-    from jax.experimental.pallas import triton as plgpu
-    params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
   out = pl.pallas_call(
       functools.partial(_rollout_kernel, num_layers=len(packed.kernels), horizon=h),
       out_shape=jax.ShapeDtypeStruct((h, r_pad, s_pad), jnp.float32),
