@@ -10,8 +10,8 @@ the chip. Weights are packed once per plan
 zeros to a power of two (Triton's block shapes) -- or, with ``split_hidden``, each hidden size
 to a multiple of 16 cut into power-of-two blocks (200 -> 128 + 64 + 16: 1.5x fewer
 multiply-adds than 256, and a float32 layer fits shared memory) -- and the kernels are cast to
-the compute dtype; products accumulate in float32 and leave as float32. Off a GPU the same kernel runs in Pallas's
-interpreter (tests; slow).
+the compute dtype; products accumulate in float32 and leave as float32. Off a GPU the same
+kernel runs in Pallas's interpreter (tests; slow).
 
 :func:`rollout_expectation` goes one step further for E propagation: one kernel rolls a block of
 candidates through the whole horizon, evaluating every member and averaging at each step, so a
