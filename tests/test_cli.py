@@ -72,6 +72,8 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--propagation", "magic"], "propagation must be one of"),
     (["--planner-kernel", "cuda"], "kernel must be one of xla, fused, fused-split, rollout"),
     (["--planner-unroll", "0"], "unroll must be >= 1"),
+    (["--planner-block-rows", "24"], "block_rows must be a power of two >= 16"),
+    (["--planner-warps", "3"], "num_warps must be a power of two"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
   code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)

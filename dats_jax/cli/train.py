@@ -38,6 +38,9 @@ OVERRIDES = [
      "kernel (GPU; fused-split pads hidden sizes to multiples of 16, not powers of two); "
      "rollout: the whole horizon in one kernel (E and single propagation only)"),
     ("planner-unroll", "planner.unroll", int, "horizon steps per device-loop iteration"),
+    ("planner-block-rows", "planner.block_rows", int,
+     "Pallas kernels: rows per kernel instance (a power of two >= 16)"),
+    ("planner-warps", "planner.num_warps", int, "Pallas kernels: Triton warps per instance"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

@@ -70,6 +70,10 @@ class PlannerConfig:
                        f"{self.propagation!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
+    if self.block_rows < 16 or self.block_rows & (self.block_rows - 1):
+      raise ValueError(f"block_rows must be a power of two >= 16, got {self.block_rows}")
+    if self.num_warps not in (1, 2, 4, 8, 16, 32):
+      raise ValueError(f"num_warps must be a power of two <= 32, got {self.num_warps}")
     self.cem  # validates population / elites / iterations / alpha
 
   @property
