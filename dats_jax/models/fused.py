@@ -193,15 +193,16 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
 
 # ------------------------------------------------------------------ the whole horizon, E mode
 class PackedRollout(NamedTuple):
-  """Weights for :func:`rollout_expectation`: layer 0 split into its state and action rows,
-  the last layer cut to the mean outputs; sizes padded to powers of two (S', A', H')."""
+  """Weights for :func:`rollout_expectation`, one entry per member (so that no kernel block has
+  the member count, rarely a power of two, as a side): layer 0 split into its state and action
+  rows, the last layer cut to the mean outputs; sizes padded to powers of two (S', A', H')."""
 
-  state_kernel: jax.Array   # [K, S', H'_0]  compute dtype
-  action_kernel: jax.Array  # [K, A', H'_0]
-  first_bias: jax.Array     # [K, 1, H'_0]   float32
-  kernels: tuple            # hidden layers [K, H'_l, H'_{l+1}], then the mean head [K, H', S']
-  biases: tuple             # [K, 1, .] float32, one per entry of ``kernels``
-  absolute: jax.Array       # [1, S'] 1.0 where the target is the next observation itself
+  state_kernel: tuple   # per member [S', H'_0], compute dtype
+  action_kernel: tuple  # per member [A', H'_0]
+  first_bias: tuple     # per member [1, H'_0] float32
+  kernels: tuple        # per later layer, per member [H'_l, H'_{l+1}]; the last [H', S']
+  biases: tuple         # per later layer, per member [1, .] float32
+  absolute: jax.Array   # [1, S'] 1.0 where the target is the next observation itself
 
 
 def pack_rollout(params, normalizer, obs_size: int, absolute,
@@ -217,34 +218,41 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
   n_inputs = params[layer_names(1)[0]]["kernel"].shape[1]
   s_pad, a_pad = _pow2(obs_size), _pow2(n_inputs - obs_size)
   w0 = w0[:, :n_inputs]
-  state_kernel = _pad_to(w0[:, :obs_size], 1, s_pad)
-  action_kernel = _pad_to(w0[:, obs_size:], 1, a_pad)
   kernels = [layer[0][0] for layer in packed.kernels[1:]]
   biases = [bias[0] for bias in packed.biases[1:]]
   kernels[-1] = _pad_to(kernels[-1][:, :, :obs_size], 2, s_pad)     # mean head only
   biases[-1] = _pad_to(biases[-1][:, :, :obs_size], 2, s_pad)
-  absolute = _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad)
-  return PackedRollout(state_kernel, action_kernel, b0, tuple(kernels), tuple(biases), absolute)
+  members = lambda a: tuple(a[k] for k in range(a.shape[0]))  # noqa: E731
+  return PackedRollout(members(_pad_to(w0[:, :obs_size], 1, s_pad)),
+                       members(_pad_to(w0[:, obs_size:], 1, a_pad)), members(b0),
+                       tuple(members(w) for w in kernels), tuple(members(b) for b in biases),
+                       _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad))
 
 
-def _rollout_kernel(x_ref, a_ref, ws_ref, wa_ref, b0_ref, abs_ref, *refs, num_layers: int,
+def _rollout_kernel(x_ref, a_ref, abs_ref, *refs, members: int, num_layers: int,
                     horizon: int):
-  """One row block through the whole horizon under the ensemble mean (E)."""
+  """One row block through the whole horizon under the ensemble mean (E). refs: per member
+  (state kernel, action kernel, first bias), then per later layer per member (kernel, bias);
+  the output last."""
   o_ref = refs[-1]
-  ws, bs = refs[:num_layers], refs[num_layers:2 * num_layers]
-  members = ws_ref.shape[0]
+  first = [refs[3 * k:3 * k + 3] for k in range(members)]
+  rest = refs[3 * members:-1]
+  layers = [[rest[2 * (l * members + k):2 * (l * members + k) + 2] for k in range(members)]
+            for l in range(num_layers)]
   absolute = abs_ref[...]
-  dtype = ws_ref.dtype
+  dtype = first[0][0].dtype
 
   def step(t, s):
     a = a_ref[t].astype(dtype)
     total = jnp.zeros_like(s)
     for k in range(members):
-      h = (jnp.dot(s.astype(dtype), ws_ref[k], preferred_element_type=jnp.float32)
-           + jnp.dot(a, wa_ref[k], preferred_element_type=jnp.float32) + b0_ref[k])
-      for w, b in zip(ws, bs):
+      ws, wa, b0 = first[k]
+      h = (jnp.dot(s.astype(dtype), ws[...], preferred_element_type=jnp.float32)
+           + jnp.dot(a, wa[...], preferred_element_type=jnp.float32) + b0[...])
+      for layer in layers:
+        w, b = layer[k]
         h = h / (1.0 + jnp.exp(-h))   # swish
-        h = jnp.dot(h.astype(dtype), w[k], preferred_element_type=jnp.float32) + b[k]
+        h = jnp.dot(h.astype(dtype), w[...], preferred_element_type=jnp.float32) + b[...]
       total = total + h
     mean = total / members
     nxt = absolute * mean + (1.0 - absolute) * (s + mean)
@@ -274,15 +282,21 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   interpret, params = _launch(block_rows, num_warps, interpret)
   h, r, _ = actions.shape
   s = x0.shape[-1]
-  s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
+  members = len(packed.state_kernel)
+  s_pad, a_pad = packed.state_kernel[0].shape[0], packed.action_kernel[0].shape[0]
   r_pad = -(-r // block_rows) * block_rows
   x0 = _pad_to(_pad_to(x0, 1, s_pad), 0, r_pad)
   actions = _pad_to(_pad_to(actions, 2, a_pad), 1, r_pad)
-  whole = lambda a: pl.BlockSpec(a.shape, lambda j: (0,) * a.ndim)  # noqa: E731
-  weights = [packed.state_kernel, packed.action_kernel, packed.first_bias, packed.absolute,
-             *packed.kernels, *packed.biases]
+  weights = [packed.absolute]
+  for k in range(members):
+    weights += [packed.state_kernel[k], packed.action_kernel[k], packed.first_bias[k]]
+  for kernel, bias in zip(packed.kernels, packed.biases):
+    for k in range(members):
+      weights += [kernel[k], bias[k]]
+  whole = lambda a: pl.BlockSpec(a.shape, lambda j: (0, 0))  # noqa: E731  (2-D weights)
   out = pl.pallas_call(
-      functools.partial(_rollout_kernel, num_layers=len(packed.kernels), horizon=h),
+      functools.partial(_rollout_kernel, members=members, num_layers=len(packed.kernels),
+                        horizon=h),
       out_shape=jax.ShapeDtypeStruct((h, r_pad, s_pad), jnp.float32),
       grid=(r_pad // block_rows,),
       in_specs=[pl.BlockSpec((block_rows, s_pad), lambda j: (j, 0)),
