@@ -26,3 +26,21 @@ done
 cases+=(--case "{$P, \"kernel\": \"rollout\", \"compute_dtype\": \"float32\", \"block_rows\": 32, \"num_warps\": 4}")
 cases+=(--case "{$W, \"propagation\": \"expectation\", \"kernel\": \"rollout\", \"compute_dtype\": \"bfloat16\", \"block_rows\": 32, \"num_warps\": 4}")
 python3 benchmarks/profile_planner.py --out "$OUT/kernels.jsonl" "${cases[@]}" 2>&1 | grep -v -i warn
+# KERNELS_THEN_E2E=1: in the same call, run the pendulum end-to-end experiment with the fastest
+# pendulum planner just timed (kernel, dtype, tile), limited to what is left of KERNELS_BUDGET s.
+if [[ ${KERNELS_THEN_E2E:-0} == 1 ]]; then
+  flags=$(python3 - "$OUT/kernels.jsonl" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+ok = [r for r in rows if r.get("problem") == "pendulum" and "error" not in r]
+best = min(ok, key=lambda r: r["ms_per_call"])
+f = f"--planner-kernel {best['kernel']} --planner-dtype {best['compute_dtype']}"
+if best["kernel"] != "xla":
+  f += f" --planner-block-rows {best.get('block_rows', 128)} --planner-warps {best.get('num_warps', 8)}"
+print(f)
+PY
+)
+  left=$(( ${KERNELS_BUDGET:-580} - SECONDS ))
+  echo "e2e with: $flags (limit $left s)" | tee "$OUT/e2e_flags.txt"
+  E2E_PARTS=pendulum E2E_PENDULUM_LIMIT=$left bash benchmarks/gpu_e2e.sh $flags
+fi
