@@ -285,8 +285,9 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   members = len(packed.state_kernel)
   s_pad, a_pad = packed.state_kernel[0].shape[0], packed.action_kernel[0].shape[0]
   r_pad = -(-r // block_rows) * block_rows
+  h_pad = 1 << (h - 1).bit_length()  # Triton blocks have power-of-two sides; steps >= h unused
   x0 = _pad_to(_pad_to(x0, 1, s_pad), 0, r_pad)
-  actions = _pad_to(_pad_to(actions, 2, a_pad), 1, r_pad)
+  actions = _pad_to(_pad_to(_pad_to(actions, 2, a_pad), 1, r_pad), 0, h_pad)
   weights = [packed.absolute]
   for k in range(members):
     weights += [packed.state_kernel[k], packed.action_kernel[k], packed.first_bias[k]]
@@ -297,14 +298,14 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   out = pl.pallas_call(
       functools.partial(_rollout_kernel, members=members, num_layers=len(packed.kernels),
                         horizon=h),
-      out_shape=jax.ShapeDtypeStruct((h, r_pad, s_pad), jnp.float32),
+      out_shape=jax.ShapeDtypeStruct((h_pad, r_pad, s_pad), jnp.float32),
       grid=(r_pad // block_rows,),
       in_specs=[pl.BlockSpec((block_rows, s_pad), lambda j: (j, 0)),
-                pl.BlockSpec((h, block_rows, a_pad), lambda j: (0, j, 0))]
+                pl.BlockSpec((h_pad, block_rows, a_pad), lambda j: (0, j, 0))]
                + [whole(w) for w in weights],
-      out_specs=pl.BlockSpec((h, block_rows, s_pad), lambda j: (0, j, 0)),
+      out_specs=pl.BlockSpec((h_pad, block_rows, s_pad), lambda j: (0, j, 0)),
       interpret=interpret,
       compiler_params=params,
       name="ensemble_rollout",
   )(x0, actions, *weights)
-  return out[:, :r, :s]
+  return out[:h, :r, :s]
