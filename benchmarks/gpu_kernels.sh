@@ -1,8 +1,8 @@
 # On the GPU machine (carry .whl), about 3 min: the kernels not yet timed on a GPU against the
 # measured ones. "fused-split" (hidden sizes padded to 208 in power-of-two blocks) against
 # "fused" (256) on the walker2d-sized planner (1 seed); "rollout" (the whole horizon in one
-# kernel per CEM iteration, E only) on the pendulum-mbbl e2e planner (E, 10 seeds) and walker2d
-# E, against fused and XLA bf16. A case that fails to lower is recorded with its error.
+# kernel per CEM iteration) on the pendulum-mbbl e2e planner (E, 10 seeds) and walker2d E and
+# TSinf, against fused and XLA bf16. A case that fails to lower is recorded with its error.
 . benchmarks/gpu_setup.sh
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 W='"problem": "walker2d"'
@@ -25,6 +25,10 @@ for rw in "16 4" "32 4" "64 4" "128 8"; do
 done
 cases+=(--case "{$P, \"kernel\": \"rollout\", \"compute_dtype\": \"float32\", \"block_rows\": 32, \"num_warps\": 4}")
 cases+=(--case "{$W, \"propagation\": \"expectation\", \"kernel\": \"rollout\", \"compute_dtype\": \"bfloat16\", \"block_rows\": 32, \"num_warps\": 4}")
+for rw in "32 4" "64 4" "128 8"; do   # TSinf, the walker2d target configuration
+  set -- $rw
+  cases+=(--case "{$W, \"propagation\": \"tsinf\", \"kernel\": \"rollout\", \"compute_dtype\": \"bfloat16\", \"block_rows\": $1, \"num_warps\": $2}")
+done
 python3 benchmarks/profile_planner.py --out "$OUT/kernels.jsonl" "${cases[@]}" 2>&1 | grep -v -i warn
 # KERNELS_THEN_E2E=1: in the same call, run the pendulum end-to-end experiment with the fastest
 # pendulum planner just timed (kernel, dtype, tile), limited to what is left of KERNELS_BUDGET s.

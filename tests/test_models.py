@@ -284,3 +284,36 @@ def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
   np.testing.assert_allclose(got, jnp.stack(ref), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="block_rows"):
     fused.rollout_expectation(packed, x0, acts, block_rows=24)
+
+
+def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
+  """fused.rollout_sampled (interpreted) against TSinf steps of the flax ensemble in a loop:
+  member k's rows sample its own Gaussian with the given noise (log-variance bounds included,
+  both bounds active), a normaliser, an absolute target dimension, ragged rows, H = 5."""
+  from dats_jax.models import fused
+  from dats_jax.models.dynamics import Normalizer
+  model = DynamicsModel(EnsembleConfig(4, (20, 24, 40), weight_decays=(0, 0, 0, 0),
+                                       absolute_target_dims=(0,)), 3, 2)
+  state = model.init(jax.random.key(0))
+  params = dict(model.elite_params(state))
+  out = params["output"]                    # raw log-variances about -5 / -2 / 5 per dim
+  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -1.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -3.0)
+  norm = Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]), jnp.array([2.0, 0.5, 1.5, 3.0, 1.0]))
+  k, h, r = 4, 5, 21
+  x0 = jax.random.normal(jax.random.key(1), (k, r, 3))
+  acts = jax.random.uniform(jax.random.key(2), (k, h, r, 2), minval=-1, maxval=1)
+  eps = jax.random.normal(jax.random.key(3), (k, h, r, 3))
+  packed = fused.pack_rollout(params, norm, 3, model.absolute_targets, "float32")
+  got = fused.rollout_sampled(packed, x0, acts, eps, block_rows=16)
+  s, ref, spread = x0, [], []
+  for t in range(h):
+    mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))
+    spread.append(logvar)
+    s = model.from_targets(s, mean + jnp.exp(0.5 * logvar) * eps[:, t])
+    ref.append(s)
+  spread = jnp.stack(spread)
+  assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
+  assert got.shape == (k, h, r, 3)
+  np.testing.assert_allclose(got, jnp.stack(ref, axis=1), rtol=1e-5, atol=1e-5)

@@ -277,6 +277,42 @@ def test_rollout_kernel_scores_and_plans_the_same_with_terminations(propagation,
     PlannerConfig(**{**base, "propagation": "ts1", "particles": 5}, kernel="rollout")
 
 
+def test_tsinf_rollout_kernel_keeps_each_particle_on_its_member():
+  """kernel="rollout" with TSinf against the step scan, the members' noise made negligible
+  (log-variance pinned near -30) so both are deterministic: the same member per particle
+  (p mod K) over the whole horizon gives the same scores; a shifted member map does not."""
+  from dats_jax.planning.planner import rollout_candidates
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 16), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  params = dict(state.params)
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -30.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -31.0)
+  state = state._replace(params={**params, "layer_0": jax.tree_util.tree_map(
+      lambda w: 3.0 * w, params["layer_0"])})
+  reward = lambda o, a, nxt: -jnp.sum(nxt ** 2, -1) - 0.1 * jnp.sum(a ** 2, -1)
+  stop = lambda nxt: jnp.zeros(nxt.shape[:-1])
+  seqs = jax.random.uniform(jax.random.key(3), (8, 6, 1), minval=-1, maxval=1)
+  x = jax.random.normal(jax.random.key(5), (10, 3))       # P = 10 = 2 K, distinct particles
+  scores = {}
+  for kernel in ("xla", "rollout"):
+    prop = make_model_propagator(model, "tsinf", kernel=kernel, block_rows=16)
+    scores[kernel] = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
+                                                   prop.prepare(state), x, jnp.ones(10), seqs,
+                                                   jnp.ones(6)))
+  np.testing.assert_allclose(scores["rollout"], scores["xla"], rtol=1e-5, atol=1e-5)
+  shifted = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
+                                          prop.prepare(state), jnp.roll(x, 1, axis=0),
+                                          jnp.ones(10), seqs, jnp.ones(6)))
+  assert np.abs(np.roll(shifted, -1, axis=1) - scores["xla"]).max() > 1e-3
+  planner = make_model_planner(PlannerConfig(horizon=6, population=16, elites=4, iterations=2,
+                                             propagation="tsinf", particles=5,
+                                             kernel="rollout", block_rows=16), model, reward,
+                               stop, 1)
+  a, _, m = jax.jit(planner.act)(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                                 jnp.full((2, 1), 0.5), 2)
+  assert np.all(np.isfinite(np.asarray(a))) and np.isfinite(float(m["plan/predicted_return"]))
+
+
 def test_planner_vmaps_over_seeds():
   task = envs.make("pendulum")
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)

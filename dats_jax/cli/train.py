@@ -36,7 +36,7 @@ OVERRIDES = [
     ("planner-kernel", "planner.kernel", str,
      "xla, fused, fused-split or rollout: the ensemble's layers as XLA matmuls or one Pallas "
      "kernel (GPU; fused-split pads hidden sizes to multiples of 16, not powers of two); "
-     "rollout: the whole horizon in one kernel (E and single propagation only)"),
+     "rollout: the whole horizon in one kernel (E, single and TSinf propagation)"),
     ("planner-unroll", "planner.unroll", int, "horizon steps per device-loop iteration"),
     ("planner-block-rows", "planner.block_rows", int,
      "Pallas kernels: rows per kernel instance (a power of two >= 16)"),

@@ -15,7 +15,9 @@ kernel runs in Pallas's interpreter (tests; slow).
 
 :func:`rollout_expectation` goes one step further for E propagation: one kernel rolls a block of
 candidates through the whole horizon, evaluating every member and averaging at each step, so a
-CEM iteration is one launch and the states stay on chip between steps.
+CEM iteration is one launch and the states stay on chip between steps. :func:`rollout_sampled`
+does the same for TSinf: each kernel instance rolls one member's particles, sampling its
+Gaussian with noise drawn beforehand.
 
 Letters: K members, R rows, I inputs, H hidden units, S outputs (targets).
 """
@@ -191,23 +193,29 @@ def forward(packed: PackedEnsemble, x: jax.Array, block_rows: int = 128, num_war
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)
 
 
-# ------------------------------------------------------------------ the whole horizon, E mode
+# ------------------------------------------------------------------ the whole horizon
 class PackedRollout(NamedTuple):
-  """Weights for :func:`rollout_expectation`, one entry per member (so that no kernel block has
-  the member count, rarely a power of two, as a side): layer 0 split into its state and action
-  rows, the last layer cut to the mean outputs; sizes padded to powers of two (S', A', H')."""
+  """Weights for :func:`rollout_expectation` and :func:`rollout_sampled`, leading axis K:
+  layer 0 split into its state and action rows, the output layer into its mean and log-variance
+  heads; sizes padded to powers of two (S', A', H'_l)."""
 
-  state_kernel: tuple   # per member [S', H'_0], compute dtype
-  action_kernel: tuple  # per member [A', H'_0]
-  first_bias: tuple     # per member [1, H'_0] float32
-  kernels: tuple        # per later layer, per member [H'_l, H'_{l+1}]; the last [H', S']
-  biases: tuple         # per later layer, per member [1, .] float32
-  absolute: jax.Array   # [1, S'] 1.0 where the target is the next observation itself
+  state_kernel: jax.Array   # [K, S', H'_0], compute dtype
+  action_kernel: jax.Array  # [K, A', H'_0]
+  first_bias: jax.Array     # [K, 1, H'_0] float32
+  kernels: tuple            # per hidden-to-hidden layer [K, H'_l, H'_{l+1}]
+  biases: tuple             # per hidden-to-hidden layer [K, 1, H'_{l+1}] float32
+  mean_kernel: jax.Array    # [K, H'_L, S']
+  mean_bias: jax.Array      # [K, 1, S']
+  logvar_kernel: jax.Array  # [K, H'_L, S']
+  logvar_bias: jax.Array    # [K, 1, S']
+  max_logvar: jax.Array     # [K, 1, S']
+  min_logvar: jax.Array     # [K, 1, S']
+  absolute: jax.Array       # [1, S'] 1.0 where the target is the next observation itself
 
 
 def pack_rollout(params, normalizer, obs_size: int, absolute,
                  compute_dtype: str = "bfloat16") -> PackedRollout:
-  """Packs EnsembleMLP parameters (leading axis K) for :func:`rollout_expectation`.
+  """Packs EnsembleMLP parameters (leading axis K) for the whole-horizon kernels.
 
   ``absolute`` [S] marks the target dimensions that are predicted outright (the rest are
   deltas, next = obs + target). The network's inputs must be the raw [obs, action] (no
@@ -217,49 +225,97 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
   w0, b0 = packed.kernels[0][0][0], packed.biases[0][0]
   n_inputs = params[layer_names(1)[0]]["kernel"].shape[1]
   s_pad, a_pad = _pow2(obs_size), _pow2(n_inputs - obs_size)
-  w0 = w0[:, :n_inputs]
-  kernels = [layer[0][0] for layer in packed.kernels[1:]]
-  biases = [bias[0] for bias in packed.biases[1:]]
-  kernels[-1] = _pad_to(kernels[-1][:, :, :obs_size], 2, s_pad)     # mean head only
-  biases[-1] = _pad_to(biases[-1][:, :, :obs_size], 2, s_pad)
-  members = lambda a: tuple(a[k] for k in range(a.shape[0]))  # noqa: E731
-  return PackedRollout(members(_pad_to(w0[:, :obs_size], 1, s_pad)),
-                       members(_pad_to(w0[:, obs_size:], 1, a_pad)), members(b0),
-                       tuple(members(w) for w in kernels), tuple(members(b) for b in biases),
-                       _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad))
+  w_out, b_out = packed.kernels[-1][0][0], packed.biases[-1][0]
+  head = lambda a, lo: _pad_to(a[:, :, lo:lo + obs_size], 2, s_pad)  # noqa: E731
+  bound = lambda a: _pad_to(a, 2, s_pad)  # noqa: E731
+  return PackedRollout(
+      _pad_to(w0[:, :obs_size], 1, s_pad), _pad_to(w0[:, obs_size:n_inputs], 1, a_pad), b0,
+      tuple(layer[0][0] for layer in packed.kernels[1:-1]),
+      tuple(bias[0] for bias in packed.biases[1:-1]),
+      head(w_out, 0), head(b_out, 0), head(w_out, obs_size), head(b_out, obs_size),
+      bound(packed.max_logvar), bound(packed.min_logvar),
+      _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad))
 
 
-def _rollout_kernel(x_ref, a_ref, abs_ref, *refs, members: int, num_layers: int,
-                    horizon: int):
+def _swish(h):
+  return h / (1.0 + jnp.exp(-h))
+
+
+def _softplus(x):
+  return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
+
+
+def _last_hidden(s, a, ws, wa, b0, layers):
+  """One member's last hidden activations [B, H'_L] from states s and actions a (refs)."""
+  dot = lambda x, w: jnp.dot(x.astype(w.dtype), w[...],  # noqa: E731
+                             preferred_element_type=jnp.float32)
+  h = dot(s, ws) + dot(a, wa) + b0[...]
+  for w, b in layers:
+    h = dot(_swish(h), w) + b[...]
+  return _swish(h)
+
+
+def _head(h, w, b):
+  return jnp.dot(h.astype(w.dtype), w[...], preferred_element_type=jnp.float32) + b[...]
+
+
+def _rollout_mean_kernel(x_ref, a_ref, abs_ref, *refs, members: int, num_hidden: int,
+                         horizon: int):
   """One row block through the whole horizon under the ensemble mean (E). refs: per member
-  (state kernel, action kernel, first bias), then per later layer per member (kernel, bias);
-  the output last."""
+  (state kernel, action kernel, first bias, (kernel, bias) per hidden layer, mean kernel, mean
+  bias); the output last."""
   o_ref = refs[-1]
-  first = [refs[3 * k:3 * k + 3] for k in range(members)]
-  rest = refs[3 * members:-1]
-  layers = [[rest[2 * (l * members + k):2 * (l * members + k) + 2] for k in range(members)]
-            for l in range(num_layers)]
+  per = 5 + 2 * num_hidden
+  nets = [refs[per * k:per * (k + 1)] for k in range(members)]
   absolute = abs_ref[...]
-  dtype = first[0][0].dtype
 
   def step(t, s):
-    a = a_ref[t].astype(dtype)
+    a = a_ref[t]
     total = jnp.zeros_like(s)
-    for k in range(members):
-      ws, wa, b0 = first[k]
-      h = (jnp.dot(s.astype(dtype), ws[...], preferred_element_type=jnp.float32)
-           + jnp.dot(a, wa[...], preferred_element_type=jnp.float32) + b0[...])
-      for layer in layers:
-        w, b = layer[k]
-        h = h / (1.0 + jnp.exp(-h))   # swish
-        h = jnp.dot(h.astype(dtype), w[...], preferred_element_type=jnp.float32) + b[...]
-      total = total + h
+    for net in nets:
+      layers = [net[3 + 2 * i:5 + 2 * i] for i in range(num_hidden)]
+      total = total + _head(_last_hidden(s, a, *net[:3], layers), *net[-2:])
     mean = total / members
     nxt = absolute * mean + (1.0 - absolute) * (s + mean)
     o_ref[t] = nxt
     return nxt
 
   jax.lax.fori_loop(0, horizon, step, x_ref[...].astype(jnp.float32))
+
+
+def _rollout_sampled_kernel(x_ref, a_ref, eps_ref, abs_ref, *refs, num_hidden: int,
+                            horizon: int):
+  """One row block of one member through the whole horizon, sampling its Gaussian (TSinf).
+  refs: state kernel, action kernel, first bias, (kernel, bias) per hidden layer, mean and
+  log-variance heads (kernel, bias each), max and min log-variance; the output last."""
+  o_ref = refs[-1]
+  ws, wa, b0 = refs[:3]
+  layers = [refs[3 + 2 * i:5 + 2 * i] for i in range(num_hidden)]
+  mw, mb, lw, lb, max_lv, min_lv = refs[3 + 2 * num_hidden:-1]
+  absolute = abs_ref[...]
+
+  def step(t, s):
+    h = _last_hidden(s, a_ref[t], ws, wa, b0, layers)
+    logvar = max_lv[...] - _softplus(max_lv[...] - _head(h, lw, lb))
+    logvar = min_lv[...] + _softplus(logvar - min_lv[...])
+    target = _head(h, mw, mb) + jnp.exp(0.5 * logvar) * eps_ref[t]
+    nxt = absolute * target + (1.0 - absolute) * (s + target)
+    o_ref[t] = nxt
+    return nxt
+
+  jax.lax.fori_loop(0, horizon, step, x_ref[...].astype(jnp.float32))
+
+
+def _member_weights(packed: PackedRollout) -> list:
+  """One member-stacked array [K, ...] per kernel operand, in the kernels' ref order."""
+  out = [packed.state_kernel, packed.action_kernel, packed.first_bias]
+  for w, b in zip(packed.kernels, packed.biases):
+    out += [w, b]
+  return out + [packed.mean_kernel, packed.mean_bias]
+
+
+def _padded_horizon(h: int) -> int:
+  return 1 << (h - 1).bit_length()  # Triton blocks have power-of-two sides; steps >= h unused
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
@@ -282,30 +338,70 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   interpret, params = _launch(block_rows, num_warps, interpret)
   h, r, _ = actions.shape
   s = x0.shape[-1]
-  members = len(packed.state_kernel)
-  s_pad, a_pad = packed.state_kernel[0].shape[0], packed.action_kernel[0].shape[0]
-  r_pad = -(-r // block_rows) * block_rows
-  h_pad = 1 << (h - 1).bit_length()  # Triton blocks have power-of-two sides; steps >= h unused
+  members = packed.state_kernel.shape[0]
+  s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
+  r_pad, h_pad = -(-r // block_rows) * block_rows, _padded_horizon(h)
   x0 = _pad_to(_pad_to(x0, 1, s_pad), 0, r_pad)
   actions = _pad_to(_pad_to(_pad_to(actions, 2, a_pad), 1, r_pad), 0, h_pad)
-  weights = [packed.absolute]
-  for k in range(members):
-    weights += [packed.state_kernel[k], packed.action_kernel[k], packed.first_bias[k]]
-  for kernel, bias in zip(packed.kernels, packed.biases):
-    for k in range(members):
-      weights += [kernel[k], bias[k]]
+  # one operand per member, so that no block has K (rarely a power of two) as a side
+  weights = [w[k] for k in range(members) for w in _member_weights(packed)]
   whole = lambda a: pl.BlockSpec(a.shape, lambda j: (0, 0))  # noqa: E731  (2-D weights)
   out = pl.pallas_call(
-      functools.partial(_rollout_kernel, members=members, num_layers=len(packed.kernels),
-                        horizon=h),
+      functools.partial(_rollout_mean_kernel, members=members,
+                        num_hidden=len(packed.kernels), horizon=h),
       out_shape=jax.ShapeDtypeStruct((h_pad, r_pad, s_pad), jnp.float32),
       grid=(r_pad // block_rows,),
       in_specs=[pl.BlockSpec((block_rows, s_pad), lambda j: (j, 0)),
-                pl.BlockSpec((h_pad, block_rows, a_pad), lambda j: (0, j, 0))]
-               + [whole(w) for w in weights],
+                pl.BlockSpec((h_pad, block_rows, a_pad), lambda j: (0, j, 0)),
+                whole(packed.absolute)] + [whole(w) for w in weights],
       out_specs=pl.BlockSpec((h_pad, block_rows, s_pad), lambda j: (0, j, 0)),
       interpret=interpret,
       compiler_params=params,
-      name="ensemble_rollout",
-  )(x0, actions, *weights)
+      name="ensemble_rollout_mean",
+  )(x0, actions, packed.absolute, *weights)
   return out[:h, :r, :s]
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
+def rollout_sampled(packed: PackedRollout, x0: jax.Array, actions: jax.Array, noise: jax.Array,
+                    block_rows: int = 32, num_warps: int = 4,
+                    interpret: bool | None = None) -> jax.Array:
+  """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
+
+  Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]), as TSinf
+  propagation does step by step with the particles of member k; one kernel for the horizon.
+
+  Args:
+    packed: from :func:`pack_rollout`.
+    x0: [K, R, S] start states of each member's rows.
+    actions: [K, H, R, A].
+    noise: [K, H, R, S] standard normal draws.
+    block_rows, num_warps, interpret: as for :func:`rollout_expectation`.
+  """
+  interpret, params = _launch(block_rows, num_warps, interpret)
+  k, h, r, _ = actions.shape
+  s = x0.shape[-1]
+  s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
+  r_pad, h_pad = -(-r // block_rows) * block_rows, _padded_horizon(h)
+  x0 = _pad_to(_pad_to(x0, 2, s_pad), 1, r_pad)
+  pad_steps = lambda x, size: _pad_to(_pad_to(_pad_to(x, 3, size), 2, r_pad), 1, h_pad)  # noqa: E731
+  actions, noise = pad_steps(actions, a_pad), pad_steps(noise, s_pad)
+  weights = _member_weights(packed) + [packed.logvar_kernel, packed.logvar_bias,
+                                       packed.max_logvar, packed.min_logvar]
+  member = lambda a: pl.BlockSpec((None,) + a.shape[1:], lambda e, j: (e, 0, 0))  # noqa: E731
+  steps = lambda size: pl.BlockSpec((None, h_pad, block_rows, size),  # noqa: E731
+                                    lambda e, j: (e, 0, j, 0))
+  out = pl.pallas_call(
+      functools.partial(_rollout_sampled_kernel, num_hidden=len(packed.kernels), horizon=h),
+      out_shape=jax.ShapeDtypeStruct((k, h_pad, r_pad, s_pad), jnp.float32),
+      grid=(k, r_pad // block_rows),
+      in_specs=[pl.BlockSpec((None, block_rows, s_pad), lambda e, j: (e, j, 0)),
+                steps(a_pad), steps(s_pad),
+                pl.BlockSpec(packed.absolute.shape, lambda e, j: (0, 0))]
+               + [member(w) for w in weights],
+      out_specs=steps(s_pad),
+      interpret=interpret,
+      compiler_params=params,
+      name="ensemble_rollout_sampled",
+  )(x0, actions, noise, packed.absolute, *weights)
+  return out[:, :h, :r, :s]

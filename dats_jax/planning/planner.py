@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
-from dats_jax.planning.propagation import (COMPUTE_DTYPES, KERNELS, canonical_propagation,
-                                           make_model_propagator)
+from dats_jax.planning.propagation import (COMPUTE_DTYPES, KERNELS, ROLLOUT_PROPAGATIONS,
+                                           canonical_propagation, make_model_propagator)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +49,7 @@ class PlannerConfig:
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
   kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "rollout":
-                           # the whole horizon in one (E / single only)
+                           # the whole horizon in one (E, single, TSinf)
   block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
@@ -65,9 +65,9 @@ class PlannerConfig:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
-    if self.kernel == "rollout" and self.propagation not in ("expectation", "single"):
-      raise ValueError("kernel 'rollout' needs propagation expectation or single, got "
-                       f"{self.propagation!r}")
+    if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
+      raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
+                       f"got {self.propagation!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
     if self.block_rows < 16 or self.block_rows & (self.block_rows - 1):
@@ -127,7 +127,7 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
 
   ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights;
   ``unroll`` steps run per loop iteration (the result does not depend on it). A propagator
-  with a ``rollout(params, obs [N, P, S], actions [H, N, P, A]) -> [H, N, P, S]`` attribute
+  with a ``rollout(key, params, obs [N, P, S], actions [H, N, P, A]) -> [H, N, P, S]`` attribute
   rolls the whole horizon at once; rewards and terminations are then scored in one batch.
   """
   n, h, a = seqs.shape
@@ -137,7 +137,7 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
   whole = getattr(propagate, "rollout", None)
   if whole is not None:
     acts = jnp.broadcast_to(jnp.swapaxes(seqs, 0, 1)[:, :, None, :], (h, n, p, a))
-    traj = whole(params, xs, acts)                                  # [H, N, P, S]
+    traj = whole(key, params, xs, acts)                             # [H, N, P, S]
     prev = jnp.concatenate([xs[None], traj[:-1]], axis=0)
     r = reward_fn(prev, acts, traj)                                 # [H, N, P]
     survive = 1.0 - termination_fn(traj)

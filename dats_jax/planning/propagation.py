@@ -45,6 +45,7 @@ def canonical_propagation(name: str) -> str:
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
 KERNELS = ("xla", "fused", "fused-split", "rollout")
+ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
@@ -64,17 +65,19 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
       "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
-      blocks instead of to a power of two), or "rollout" (E and single only: the planner rolls
+      blocks instead of to a power of two), or "rollout" (E, single and TSinf: the planner rolls
       the whole horizon in one Pallas kernel per CEM iteration through ``propagate.rollout``;
-      single steps, e.g. the DATS prefix, stay on XLA).
+      single steps, e.g. the DATS prefix, stay on XLA; TSinf's noise is drawn once per
+      roll-out, so its samples differ from the step-by-step propagator's).
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-  if kernel == "rollout" and mode not in ("expectation", "single"):
-    raise ValueError(f"kernel 'rollout' needs propagation expectation or single, got {mode!r}")
+  if kernel == "rollout" and mode not in ROLLOUT_PROPAGATIONS:
+    raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
+                     f"got {mode!r}")
   if kernel == "rollout" and model.obs_preproc is not None:
     raise ValueError("kernel 'rollout' needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
@@ -136,14 +139,27 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
     return nxt.reshape(n, p, s)
 
-  def rollout(params, obs, actions):
+  def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A], one kernel."""
-    params = prepare(params)
+    packed = prepare(params)[2]
     h, n, p, a = actions.shape
-    traj = fused.rollout_expectation(params[2], obs.reshape(n * p, -1),
-                                     actions.reshape(h, n * p, a), block_rows=block_rows,
-                                     num_warps=num_warps)
-    return traj.reshape(h, n, p, -1)
+    s = obs.shape[-1]
+    if mode != "tsinf":
+      traj = fused.rollout_expectation(packed, obs.reshape(n * p, s),
+                                       actions.reshape(h, n * p, a), block_rows=block_rows,
+                                       num_warps=num_warps)
+      return traj.reshape(h, n, p, s)
+    if p % k:
+      raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
+                       f"for {mode}")
+    # particle p -> member p mod K, as in propagate: [., N, P/K, K, .] -> [K, ., N * P/K, .]
+    by_member = lambda x: jnp.moveaxis(  # noqa: E731
+        x.reshape(x.shape[:-3] + (n, p // k, k, x.shape[-1])), -2, 0).reshape(
+            (k,) + x.shape[:-3] + (n * p // k, x.shape[-1]))
+    noise = jax.random.normal(key, (k, h, n * p // k, s))
+    traj = fused.rollout_sampled(packed, by_member(obs), by_member(actions), noise,
+                                 block_rows=block_rows, num_warps=num_warps)  # [K, H, R/K, S]
+    return jnp.moveaxis(traj.reshape(k, h, n, p // k, s), 0, 3).reshape(h, n, p, s)
 
   propagate.prepare = prepare
   if kernel == "rollout":
