@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One GPU call per experiment piece: `dats-jax train` with the given options, its small outputs
 # (config, metrics, summary, plot; not the checkpoint) copied to $OUT/NAME. For example, the
-# remaining paper-budget Fig. 3 pieces on pendulum-mbbl, one call each (about 6 min on an H100):
+# remaining paper-budget Fig. 3 pieces on pendulum-mbbl, one call each (about 4.5 min on an H200
+# with the fastest measured planner):
 #   bash experiments/gpu_train.sh pets-d0 --algo pets --env pendulum-mbbl --delay 0 --preset paper \
-#     --seeds 10 --planner-kernel fused --planner-dtype bfloat16
+#     --seeds 10 --planner-kernel fused-split --planner-dtype bfloat16
 # GPU_TRAIN_LIMIT (seconds, default 560) stops the run in time for the copy; a cut-off run still
 # returns the trials it finished.
 set -uo pipefail
