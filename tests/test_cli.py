@@ -178,3 +178,27 @@ def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   assert record["benchmark"] == which
   assert {"device", "jax", "commit", "date"} <= set(record["environment"])
   assert all(r[key] > 0 for r in record["results"]) and record["results"]
+
+
+def test_plot_planner_draws_the_rows_that_ran(tmp_path):
+  """benchmarks/plot_planner.py: one panel per problem/propagation, failed rows left out, a
+  clear exit when nothing ran."""
+  script = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "plot_planner.py")
+  env = {"device": "gpu:Test GPU"}
+  rows = [dict(problem="walker2d", propagation="tsinf", kernel="fused-split",
+               compute_dtype="bfloat16", block_rows=128, num_warps=8, ms_per_call=7.9,
+               environment=env),
+          dict(problem="pendulum", propagation="expectation", seeds=10, kernel="xla",
+               compute_dtype="float32", ms_per_call=42.0, environment=env),
+          dict(problem="walker2d", propagation="tsinf", kernel="rollout", error="boom")]
+  src = tmp_path / "rows.jsonl"
+  src.write_text("".join(json.dumps(r) + "\n" for r in rows))
+  out = tmp_path / "p.png"
+  subprocess.run([sys.executable, script, str(src), "--out", str(out)], check=True,
+                 capture_output=True)
+  assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+  bad = tmp_path / "bad.jsonl"
+  bad.write_text(json.dumps(rows[2]) + "\n")
+  res = subprocess.run([sys.executable, script, str(bad), "--out", str(tmp_path / "q.png")],
+                       capture_output=True, text=True)
+  assert res.returncode != 0 and "no successful rows" in res.stderr
