@@ -48,6 +48,20 @@ KERNELS = ("xla", "fused", "fused-split", "rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
 
+def _to_members(x: jax.Array, k: int) -> jax.Array:
+  """[..., N, P, D] -> [K, ..., N * P/K, D]: particle p goes to member p mod K (TSinf)."""
+  *lead, n, p, d = x.shape
+  x = jnp.moveaxis(x.reshape(*lead, n, p // k, k, d), -2, 0)
+  return x.reshape(k, *lead, n * p // k, d)
+
+
+def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
+  """Inverse of :func:`_to_members`: [K, ..., N * P/K, D] -> [..., N, P, D]."""
+  k, *lead, _, d = y.shape
+  y = jnp.moveaxis(y.reshape(k, *lead, n, p // k, d), 0, -2)
+  return y.reshape(*lead, n, p, d)
+
+
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
@@ -81,6 +95,11 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
   if kernel == "rollout" and model.obs_preproc is not None:
     raise ValueError("kernel 'rollout' needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
+
+  def check_particles(p):
+    if p % k:
+      raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
+                       f"for {mode}")
 
   def prepare(state):
     if not isinstance(state, ModelState):
@@ -119,15 +138,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if mode in ("expectation", "single"):
       nxt = predict(key, params, obs.reshape(n * p, s), action.reshape(n * p, a), False)
       return nxt.mean(0).reshape(n, p, s)
-    if p % k:
-      raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
-                       f"for {mode}")
+    check_particles(p)
     if mode == "tsinf":
-      # particle p -> member p mod K: [N, P/K, K, .] -> [K, N * P/K, .]
-      group = lambda x: jnp.moveaxis(x.reshape(n, p // k, k, -1), 2, 0).reshape(k, -1,
-                                                                             x.shape[-1])
-      nxt = predict(key, params, group(obs), group(action), True)
-      return jnp.moveaxis(nxt.reshape(k, n, p // k, s), 0, 2).reshape(n, p, s)
+      nxt = predict(key, params, _to_members(obs, k), _to_members(action, k), True)
+      return _from_members(nxt, n, p)
     key_perm, key_noise = jax.random.split(key)
     g = n * p // k
     # sigma[g, j]: member of particle j of block g; inv[g, e]: the particle member e takes.
@@ -149,17 +163,11 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                        actions.reshape(h, n * p, a), block_rows=block_rows,
                                        num_warps=num_warps)
       return traj.reshape(h, n, p, s)
-    if p % k:
-      raise ValueError(f"particles ({p}) must be a multiple of the elite members ({k}) "
-                       f"for {mode}")
-    # particle p -> member p mod K, as in propagate: [., N, P/K, K, .] -> [K, ., N * P/K, .]
-    by_member = lambda x: jnp.moveaxis(  # noqa: E731
-        x.reshape(x.shape[:-3] + (n, p // k, k, x.shape[-1])), -2, 0).reshape(
-            (k,) + x.shape[:-3] + (n * p // k, x.shape[-1]))
+    check_particles(p)
     noise = jax.random.normal(key, (k, h, n * p // k, s))
-    traj = fused.rollout_sampled(packed, by_member(obs), by_member(actions), noise,
+    traj = fused.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k), noise,
                                  block_rows=block_rows, num_warps=num_warps)  # [K, H, R/K, S]
-    return jnp.moveaxis(traj.reshape(k, h, n, p // k, s), 0, 3).reshape(h, n, p, s)
+    return _from_members(traj, n, p)
 
   propagate.prepare = prepare
   if kernel == "rollout":
