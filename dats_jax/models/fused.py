@@ -104,6 +104,10 @@ def pack(params, normalizer, compute_dtype: str = "bfloat16",
                         params["min_logvar"])
 
 
+def _swish(h):
+  return h / (1.0 + jnp.exp(-h))
+
+
 def _mlp_kernel(x_ref, *refs, layout):
   """layout: per layer (input chunks, output chunks); refs: per layer its kernel blocks
   (row-major), then its bias chunks; the output last."""
@@ -120,7 +124,7 @@ def _mlp_kernel(x_ref, *refs, layout):
         blk = w[i * n_out + j]
         acc = acc + jnp.dot(h[i].astype(blk.dtype), blk[...], preferred_element_type=jnp.float32)
       if layer < len(layout) - 1:
-        acc = acc / (1.0 + jnp.exp(-acc))   # swish
+        acc = _swish(acc)
       out.append(acc)
     h = out
   o_ref[...] = h[0]
@@ -237,10 +241,6 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
       _pad_to(jnp.asarray(absolute, jnp.float32)[None], 1, s_pad))
 
 
-def _swish(h):
-  return h / (1.0 + jnp.exp(-h))
-
-
 def _softplus(x):
   return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
 
@@ -314,10 +314,6 @@ def _member_weights(packed: PackedRollout) -> list:
   return out + [packed.mean_kernel, packed.mean_bias]
 
 
-def _padded_horizon(h: int) -> int:
-  return 1 << (h - 1).bit_length()  # Triton blocks have power-of-two sides; steps >= h unused
-
-
 @functools.partial(jax.jit, static_argnames=("block_rows", "num_warps", "interpret"))
 def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array,
                         block_rows: int = 32, num_warps: int = 4,
@@ -340,7 +336,8 @@ def rollout_expectation(packed: PackedRollout, x0: jax.Array, actions: jax.Array
   s = x0.shape[-1]
   members = packed.state_kernel.shape[0]
   s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
-  r_pad, h_pad = -(-r // block_rows) * block_rows, _padded_horizon(h)
+  # Triton block sides are powers of two: the horizon too (steps >= h are left unused)
+  r_pad, h_pad = -(-r // block_rows) * block_rows, _pow2(h, 1)
   x0 = _pad_to(_pad_to(x0, 1, s_pad), 0, r_pad)
   actions = _pad_to(_pad_to(_pad_to(actions, 2, a_pad), 1, r_pad), 0, h_pad)
   # one operand per member, so that no block has K (rarely a power of two) as a side
@@ -382,7 +379,8 @@ def rollout_sampled(packed: PackedRollout, x0: jax.Array, actions: jax.Array, no
   k, h, r, _ = actions.shape
   s = x0.shape[-1]
   s_pad, a_pad = packed.state_kernel.shape[1], packed.action_kernel.shape[1]
-  r_pad, h_pad = -(-r // block_rows) * block_rows, _padded_horizon(h)
+  # Triton block sides are powers of two: the horizon too (steps >= h are left unused)
+  r_pad, h_pad = -(-r // block_rows) * block_rows, _pow2(h, 1)
   x0 = _pad_to(_pad_to(x0, 2, s_pad), 1, r_pad)
   pad_steps = lambda x, size: _pad_to(_pad_to(_pad_to(x, 3, size), 2, r_pad), 1, h_pad)  # noqa: E731
   actions, noise = pad_steps(actions, a_pad), pad_steps(noise, s_pad)
