@@ -39,6 +39,8 @@ from dats_jax.planning import PlannerConfig, make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
+# Observation delays (TrainConfig.obs_delay) for the agents that model the bare plant.
+OBS_DELAY_ALGOS = ("dats", "pets-blind")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +51,7 @@ class TrainConfig:
   env: str = "pendulum"
   delay: int = 1
   max_delay: int | None = None        # D_max (default: delay); transfer runs share one
+  obs_delay: int = 0                  # k: observations arrive k steps late (beyond the paper)
   trials: int = 10                    # planning trials after the one random trial
   episode_length: int | None = None   # T (default: the task's)
   seeds: int = 1
@@ -62,7 +65,7 @@ class TrainConfig:
     model_free = self.algo in MODEL_FREE_ALGOS
     if not model_free:
       variant(self.algo)  # validates the name
-    for name in ("delay", "trials", "seeds", "seed"):
+    for name in ("delay", "obs_delay", "trials", "seeds", "seed"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -70,6 +73,11 @@ class TrainConfig:
       raise ValueError("seeds must be >= 1")
     if self.algo == "pets" and self.delay != 0:
       raise ValueError("pets runs on the undelayed task: use --delay 0 (or pets-blind / dats)")
+    if self.obs_delay and self.algo not in OBS_DELAY_ALGOS:
+      hint = "pets is the undelayed reference: use dats" if self.algo == "pets" else (
+          "its state would have to include the observation lag (not built)")
+      raise ValueError(f"obs_delay is supported by {' and '.join(OBS_DELAY_ALGOS)}, not by "
+                       f"{self.algo}: {hint}")
     if self.max_delay is not None and self.max_delay < self.delay:
       raise ValueError(f"max_delay ({self.max_delay}) must be >= delay ({self.delay})")
     if self.episode_length is not None and self.episode_length < 1:
@@ -152,7 +160,8 @@ class Experiment:
     self.T = config.episode_length or self.task.episode_length
     self.max_delay = config.delay if config.max_delay is None else config.max_delay
     self.env = DelayedEnv(self.task, config.delay, max_delay=self.max_delay,
-                          initial_actions=config.initial_actions, observe=self.variant.observe)
+                          initial_actions=config.initial_actions, observe=self.variant.observe,
+                          obs_delay=config.obs_delay)
     s_model = self.env.observation_size
     a = self.task.action_size
     self.model = DynamicsModel(config.ensemble, s_model, a)
@@ -170,7 +179,14 @@ class Experiment:
 
   # ------------------------------------------------------------------ one seed, pure
   def _rollout_one(self, key, model_state, delay, random_actions: bool):
-    """One trial of T steps. Returns (Trajectory, plan metrics averaged over steps)."""
+    """One trial of T steps. Returns (Trajectory, plan metrics averaged over steps).
+
+    With an observation delay k the planner gets what the agent has at t: s_{t-k}, the k
+    actions executed since then followed by the pending buffer, and the delay k + n. DATS
+    records the plant's transitions (s_t, executed a_t, s_{t+1}), which it can line up once
+    the observations have arrived (all of them have by the end of the trial, when the model
+    is trained); the delay-blind agent records what it saw at t and t + 1 with its choice.
+    """
     env, planner, a_size = self.env, self.planner, self.task.action_size
     key_reset, key_steps = jax.random.split(key)
     s0 = env.reset(key_reset, delay=delay)
@@ -185,13 +201,14 @@ class Experiment:
         if aug:
           obs, pending, n = s.obs, jnp.zeros((0, a_size)), jnp.zeros((), jnp.int32)
         else:
-          obs, pending, n = s.info["true_obs"], s.info["pending"], s.info["delay"]
+          obs, pending, n = env.plan_inputs(s)
         a, ps, metrics = planner.act(k, model_state, ps, obs, pending, n)
         metrics = {"plan/predicted_return": metrics["plan/predicted_return"]}
       nxt = env.step(s, a)
       rec_act = nxt.info["executed_action"] if self.variant.record_executed else a
-      before = s.obs if aug else s.info["true_obs"]
-      after = nxt.obs if aug else nxt.info["true_obs"]
+      realign = self.variant.delay_aware and not aug
+      before = s.info["true_obs"] if realign else s.obs
+      after = nxt.info["true_obs"] if realign else nxt.obs
       out = Trajectory(before, rec_act, after, alive > 0, nxt.reward * alive)
       return (nxt, ps, alive * (1.0 - nxt.done)), (out, metrics)
 

@@ -21,15 +21,18 @@ def _run(args, capsys):
   return code, err
 
 
-@pytest.mark.parametrize("algo, delay", [("dats", 2), ("pets", 0), ("pets-blind", 1),
-                                         ("wpets", 1)])
-def test_train_writes_every_output(tmp_path, capsys, algo, delay):
+@pytest.mark.parametrize("algo, delay, obs_delay", [
+    ("dats", 2, 0), ("pets", 0, 0), ("pets-blind", 1, 0), ("wpets", 1, 0), ("dats", 1, 2)])
+def test_train_writes_every_output(tmp_path, capsys, algo, delay, obs_delay):
   out = tmp_path / "run"
+  lag = ["--obs-delay", str(obs_delay)] if obs_delay else []
   code, err = _run(["train", "--algo", algo, "--delay", str(delay), "--trials", "1",
-                    "--seeds", "2", "--out", str(out)] + TINY, capsys)
+                    "--seeds", "2", "--out", str(out)] + lag + TINY, capsys)
   assert code == 0, err
+  assert ("observation delay 2" in err) == (obs_delay == 2)
   cfg = json.loads((out / "config.json").read_text())
   assert cfg["algo"] == algo and cfg["delay"] == delay and cfg["seeds"] == 2
+  assert cfg["obs_delay"] == obs_delay
   rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   assert [r["trial"] for r in rows] == [0, 1]
   assert all(len(r["eval/returns"]) == 2 for r in rows)
@@ -74,6 +77,8 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--planner-unroll", "0"], "unroll must be >= 1"),
     (["--planner-block-rows", "24"], "block_rows must be a power of two >= 16"),
     (["--planner-warps", "3"], "num_warps must be a power of two"),
+    (["--obs-delay", "-2"], "obs_delay must be a non-negative integer"),
+    (["--algo", "wpets", "--obs-delay", "1"], "obs_delay is supported by dats and pets-blind"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
   code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)
@@ -119,6 +124,8 @@ def test_corrupt_checkpoint_on_resume(tmp_path, capsys):
 def test_resume_refuses_changed_options(tmp_path, capsys):
   code, err = _run(["train", "--resume", str(tmp_path), "--horizon", "3"], capsys)
   assert code == 2 and "cannot change on --resume" in err
+  code, err = _run(["train", "--resume", str(tmp_path), "--obs-delay", "1"], capsys)
+  assert code == 2 and "--obs-delay cannot change on --resume" in err
 
 
 def test_plot_and_version(tmp_path, capsys):

@@ -1,13 +1,16 @@
 """The outer training loop: variants, resume equivalence, transfer."""
 
 import dataclasses
+from collections import deque
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
+from dats_jax.planning.planner import Planner
 from dats_jax.trainer import Experiment, TrainConfig, run, transfer_matrix
 
 TINY = dict(episode_length=20, seeds=2,
@@ -92,8 +95,57 @@ def test_planning_at_another_delay_compiles_nothing(compile_count):
   assert compile_count() == before
 
 
+def _policy(xp, obs, pending, delay):
+  """A stand-in for the planner: an action that depends on every input it should see."""
+  rows = xp.arange(pending.shape[0])[:, None]
+  weights = (rows + 1) * (rows < delay)
+  return xp.tanh(0.7 * obs[:1] - 0.4 * obs[2:3] + 0.3 * xp.sum(weights * pending, axis=0)
+                 + 0.05 * delay)
+
+
+@pytest.mark.parametrize("algo", ["dats", "pets-blind"])
+def test_observation_delay_feeds_the_planner_what_the_agent_has(algo):
+  # k = 2 observation delay on top of n = 1 action delay, checked against deques: at t the
+  # planner gets s_{t-k}, the k executed actions since then and the pending one, and k + n.
+  k, n, T = 2, 1, 9
+  exp = Experiment(TrainConfig(algo=algo, env="pendulum", delay=n, obs_delay=k, trials=1,
+                               **dict(TINY, episode_length=T, seeds=1)))
+  real = exp.planner
+  exp.planner = Planner(real.config, real.init, lambda key, params, ps, obs, pending, delay: (
+      _policy(jnp, obs, pending, delay), ps, {"plan/predicted_return": jnp.zeros(())}))
+  state = exp.init()
+  traj, _ = exp._rollout(jax.random.split(jax.random.key(4), 1), state.model,
+                         jnp.array([n], jnp.int32), False)
+  obs, act, nxt = (np.asarray(x[0], np.float64) for x in (traj.obs, traj.action, traj.next_obs))
+  s0 = obs[0]  # DATS records the plant's s_0; the blind agent's first sight is s_0 too
+  s, seen, since = s0, deque([s0] * (k + 1)), deque([np.zeros(1)] * k)
+  queue = deque([np.zeros(1)] * n)
+  for t in range(T):
+    # (The blind planner drops the pending actions itself; the stand-in sees them.)
+    chosen = _policy(np, seen[0], np.array(list(since) + list(queue)), k + n)
+    queue.append(chosen)
+    executed = queue.popleft()
+    s_next = np.asarray(exp.task.true_dynamics(jnp.asarray(s, jnp.float32),
+                                               jnp.asarray(executed, jnp.float32)))
+    if algo == "pets-blind":   # what it saw at t and t + 1, with its choice
+      want = (seen[0], chosen, seen[1])
+    else:       # the plant's transition, lined up after the fact
+      want = (s, executed, s_next)
+    for got, ref in zip((obs[t], act[t], nxt[t]), want):
+      np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
+    seen.append(s_next)
+    seen.popleft()
+    since.append(executed)
+    since.popleft()
+    s = s_next
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(algo="nope"), "unknown algorithm"),
+    (dict(obs_delay=-1), "non-negative"),
+    (dict(algo="wpets", obs_delay=1), "obs_delay is supported by dats and pets-blind"),
+    (dict(algo="pets", delay=0, obs_delay=1), "use dats"),
+    (dict(algo="sac", delay=0, obs_delay=1), "not by sac"),
     (dict(algo="pets", delay=2), "undelayed"),
     (dict(delay=-1), "non-negative"),
     (dict(delay=3, max_delay=2), "max_delay"),

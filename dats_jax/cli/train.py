@@ -64,6 +64,9 @@ def add_run_options(p, with_delay=True):
   if with_delay:
     p.add_argument("--delay", type=int, default=None, help="action delay n (default 1; "
                    "pets: 0)")
+    p.add_argument("--obs-delay", type=int, default=None,
+                   help="observation delay k: the agent sees s_{t-k} (dats, pets-blind; "
+                   "default 0; beyond the paper)")
   p.add_argument("--preset", default="quick", choices=presets.PRESETS,
                  help="hyperparameters: quick (CPU minutes) or paper (the paper's code)")
   for flag, _, typ, text in OVERRIDES:
@@ -95,6 +98,8 @@ def resolve_config(args, algo: str, delay: int):
     raise UsageError(f"unknown task {args.env!r}; valid tasks: {', '.join(names())}")
   d = presets.preset(args.preset, args.env, algo)
   d.update(algo=algo, env=args.env, delay=delay)
+  if getattr(args, "obs_delay", None) is not None:
+    d["obs_delay"] = args.obs_delay
   for flag, path, _, _ in OVERRIDES:
     value = getattr(args, flag.replace("-", "_"))
     if value is None:
@@ -147,6 +152,12 @@ def _write_summary(out: Path, rows):
   os.replace(tmp, out / SUMMARY)
 
 
+def run_label(cfg: dict) -> str:
+  """'dats (n=1)', or 'dats (n=1, k=2)' with an observation delay k, for legends."""
+  lag = f", k={cfg['obs_delay']}" if cfg.get("obs_delay") else ""
+  return f"{cfg['algo']} (n={cfg['delay']}{lag})"
+
+
 def _progress(total, initial, desc):
   from tqdm import tqdm
   return tqdm(total=total, initial=initial, desc=desc, unit="trial", file=sys.stderr,
@@ -163,8 +174,8 @@ def cmd_train(args) -> int:
       raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
     given = [f"--{f}" for f, _, _, _ in OVERRIDES
              if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
-    if args.delay is not None:
-      given.append("--delay")
+    given += [f for f, v in (("--delay", args.delay), ("--obs-delay", args.obs_delay))
+              if v is not None]
     if given:
       raise UsageError(f"{', '.join(given)} cannot change on --resume (only --trials can)")
     try:
@@ -179,7 +190,8 @@ def cmd_train(args) -> int:
     delay = args.delay if args.delay is not None else (
         0 if args.algo in ("pets", "sac") else 1)
     config = resolve_config(args, args.algo, delay)
-    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{config.delay}-"
+    lag = f"-k{config.obs_delay}" if config.obs_delay else ""
+    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{config.delay}{lag}-"
                f"{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
 
@@ -201,7 +213,8 @@ def cmd_train(args) -> int:
     state = exp.init()
     rows = []
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-  print(f"dats-jax: {config.algo} on {config.env}, delay {config.delay}, {config.seeds} "
+  lag = f", observation delay {config.obs_delay}" if config.obs_delay else ""
+  print(f"dats-jax: {config.algo} on {config.env}, delay {config.delay}{lag}, {config.seeds} "
         f"seed(s), {config.trials} trials x {exp.T} steps -> {out}", file=sys.stderr)
   start = time.perf_counter() - (rows[-1].get("time/wall_s", 0.0) if rows else 0.0)
   bar = _progress(config.trials + 1, state.trial, f"{config.algo} {config.env} n={config.delay}")
@@ -215,7 +228,7 @@ def cmd_train(args) -> int:
         f.write(json.dumps(metrics) + "\n")
       rows.append(metrics)
       _write_summary(out, rows)
-      learning_curves([(f"{config.algo} (n={config.delay})", rows)], out / CURVE,
+      learning_curves([(run_label(config.to_dict()), rows)], out / CURVE,
                       title=f"{config.env}")
       bar.set_postfix(ret=f"{metrics['eval/return_mean']:.1f}",
                       ms_act=f"{metrics['time/ms_per_action']:.1f}")
@@ -299,7 +312,7 @@ def cmd_plot(args) -> int:
       raise UsageError(f"{d} is not a run folder (missing {Path(err.filename).name})") from None
     except ValueError as err:
       raise UsageError(f"{d}: unreadable run files ({err})") from None
-    runs.append((f"{cfg['algo']} (n={cfg['delay']})", rows))
+    runs.append((run_label(cfg), rows))
   out = args.out or str(Path(args.runs[0]) / "comparison.png")
   learning_curves(runs, out, title=args.title)
   print(f"wrote {out}", file=sys.stderr)
