@@ -258,9 +258,9 @@ def test_fused_split_hidden_blocks_match_the_flax_ensemble():
 
 
 def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
-  """fused.rollout_expectation (interpreted) against E steps of the flax ensemble in a loop,
+  """fused_rollout.rollout_expectation (interpreted) against E steps of the flax ensemble in a loop,
   with a normaliser, an absolute target dimension and rows that do not fill a block."""
-  from dats_jax.models import fused
+  from dats_jax.models import fused_rollout
   from dats_jax.models.dynamics import Normalizer
   model = DynamicsModel(EnsembleConfig(5, (20, 40), weight_decays=(0, 0, 0),
                                        absolute_target_dims=(1,)), 3, 2)
@@ -271,8 +271,9 @@ def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
   h, r = 6, 37
   x0 = jax.random.normal(jax.random.key(1), (r, 3))
   acts = jax.random.uniform(jax.random.key(2), (h, r, 2), minval=-1, maxval=1)
-  packed = fused.pack_rollout(params, state.normalizer, 3, model.absolute_targets, "float32")
-  got = fused.rollout_expectation(packed, x0, acts, block_rows=16)
+  packed = fused_rollout.pack_rollout(params, state.normalizer, 3, model.absolute_targets,
+                                      "float32")
+  got = fused_rollout.rollout_expectation(packed, x0, acts, block_rows=16)
   s, ref = x0, []
   for t in range(h):
     x = model.inputs(s, acts[t])
@@ -283,14 +284,14 @@ def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
   assert got.shape == (h, r, 3)
   np.testing.assert_allclose(got, jnp.stack(ref), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="block_rows"):
-    fused.rollout_expectation(packed, x0, acts, block_rows=24)
+    fused_rollout.rollout_expectation(packed, x0, acts, block_rows=24)
 
 
 def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
-  """fused.rollout_sampled (interpreted) against TSinf steps of the flax ensemble in a loop:
+  """fused_rollout.rollout_sampled (interpreted) against TSinf steps of the flax ensemble in a loop:
   member k's rows sample its own Gaussian with the given noise (log-variance bounds included,
   both bounds active), a normaliser, an absolute target dimension, ragged rows, H = 5."""
-  from dats_jax.models import fused
+  from dats_jax.models import fused_rollout
   from dats_jax.models.dynamics import Normalizer
   model = DynamicsModel(EnsembleConfig(4, (20, 24, 40), weight_decays=(0, 0, 0, 0),
                                        absolute_target_dims=(0,)), 3, 2)
@@ -305,8 +306,8 @@ def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
   x0 = jax.random.normal(jax.random.key(1), (k, r, 3))
   acts = jax.random.uniform(jax.random.key(2), (k, h, r, 2), minval=-1, maxval=1)
   eps = jax.random.normal(jax.random.key(3), (k, h, r, 3))
-  packed = fused.pack_rollout(params, norm, 3, model.absolute_targets, "float32")
-  got = fused.rollout_sampled(packed, x0, acts, eps, block_rows=16)
+  packed = fused_rollout.pack_rollout(params, norm, 3, model.absolute_targets, "float32")
+  got = fused_rollout.rollout_sampled(packed, x0, acts, eps, block_rows=16)
   s, ref, spread = x0, [], []
   for t in range(h):
     mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))

@@ -27,7 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dats_jax.models import fused
+from dats_jax.models import fused, fused_rollout
 from dats_jax.models.dynamics import ModelState
 
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
@@ -108,7 +108,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if mode == "single":
       params = jax.tree_util.tree_map(lambda x: x[:1], params)
     if kernel == "rollout":
-      return params, state.normalizer, fused.pack_rollout(
+      return params, state.normalizer, fused_rollout.pack_rollout(
           params, state.normalizer, model.obs_size, model.absolute_targets, compute_dtype)
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
@@ -159,13 +159,13 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     h, n, p, a = actions.shape
     s = obs.shape[-1]
     if mode != "tsinf":
-      traj = fused.rollout_expectation(packed, obs.reshape(n * p, s),
+      traj = fused_rollout.rollout_expectation(packed, obs.reshape(n * p, s),
                                        actions.reshape(h, n * p, a), block_rows=block_rows,
                                        num_warps=num_warps)
       return traj.reshape(h, n, p, s)
     check_particles(p)
     noise = jax.random.normal(key, (k, h, n * p // k, s))
-    traj = fused.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k), noise,
+    traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k), noise,
                                  block_rows=block_rows, num_warps=num_warps)  # [K, H, R/K, S]
     return _from_members(traj, n, p)
 
