@@ -150,16 +150,17 @@ def test_transfer_command_writes_matrix(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_dats_learns_pendulum_with_delay_2(tmp_path):
-  """DATS at delay 2 beats uniform random actions (its own trial 0) by at least 400.
+def test_dats_learns_pendulum_with_action_and_observation_delay(tmp_path):
+  """DATS with a total lag of 2 (action delay 1, observations 1 step late) beats uniform random
+  actions (its own trial 0) by at least 400.
 
   Uniform random actions score about -900..-1200 on pendulum; a learnt swing-up about -150..-400.
   Runs the installed CLI in a subprocess, with XLA's default optimisation (fast to run).
   """
   out = tmp_path / "learn"
   env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-  cmd = [sys.executable, "-m", "dats_jax.cli", "train", "--env", "pendulum", "--delay", "2",
-         "--trials", "6", "--seeds", "2", "--population", "80", "--elites", "8",
+  cmd = [sys.executable, "-m", "dats_jax.cli", "train", "--env", "pendulum", "--delay", "1",
+         "--obs-delay", "1", "--trials", "6", "--seeds", "2", "--population", "80", "--elites", "8",
          "--horizon", "20", "--out", str(out)]
   proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stderr
