@@ -15,7 +15,8 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {"envs": "dats_jax.envs", "models": "dats_jax.models", "planning": "dats_jax.planning",
-         "delay": "dats_jax.delay", "presets": "dats_jax.presets", "trainer": "dats_jax.trainer"}
+         "delay": "dats_jax.delay", "presets": "dats_jax.presets", "trainer": "dats_jax.trainer",
+         "transfer": "dats_jax.transfer"}
 
 
 def __getattr__(name):
@@ -26,5 +27,5 @@ def __getattr__(name):
   raise AttributeError(f"module 'dats_jax' has no attribute {name!r}")
 
 
-__all__ = ["__version__", "envs", "models", "planning", "delay", "presets", "trainer",
+__all__ = ["__version__", "envs", "models", "planning", "delay", "presets", "trainer", "transfer",
            "DelayedEnv"]

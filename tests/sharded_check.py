@@ -8,7 +8,8 @@ import numpy as np
 
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
-from dats_jax.trainer import Experiment, TrainConfig, run, transfer_matrix
+from dats_jax.trainer import Experiment, TrainConfig, run
+from dats_jax.transfer import transfer_matrix
 
 assert jax.device_count() == 4, jax.devices()
 cfg = TrainConfig(algo="dats", env="pendulum", delay=2, trials=2, seeds=4, episode_length=20,

@@ -11,7 +11,8 @@ import pytest
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
 from dats_jax.planning.planner import Planner
-from dats_jax.trainer import Experiment, TrainConfig, run, transfer_matrix
+from dats_jax.trainer import Experiment, TrainConfig, run
+from dats_jax.transfer import transfer_matrix
 
 TINY = dict(episode_length=20, seeds=2,
             ensemble=EnsembleConfig(hidden_sizes=(16,), weight_decays=(0.0, 0.0), epochs=2),

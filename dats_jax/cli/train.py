@@ -257,7 +257,7 @@ def _devices(args):
 
 def cmd_transfer(args) -> int:
   from dats_jax.cli.plots import transfer_heatmap
-  from dats_jax.trainer import transfer_matrix
+  from dats_jax.transfer import transfer_matrix
 
   if min(args.train_delays + args.test_delays) < 0:
     raise UsageError("delays must be >= 0")
