@@ -12,6 +12,7 @@ to a multiple of 16 cut into power-of-two blocks (200 -> 128 + 64 + 16: 1.5x few
 multiply-adds than 256, and a float32 layer fits shared memory) -- and the kernels are cast to
 the compute dtype; products accumulate in float32 and leave as float32. Off a GPU the same
 kernel runs in Pallas's interpreter (tests; slow).
+
 The whole-horizon kernels that build on these helpers are in :mod:`dats_jax.models.fused_rollout`.
 
 Letters: K members, R rows, I inputs, H hidden units, S outputs (targets).

@@ -23,6 +23,7 @@ from jax.experimental import pallas as pl
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import _launch, _pad_to, _pow2, _swish, pack
 
+
 class PackedRollout(NamedTuple):
   """Weights for :func:`rollout_expectation` and :func:`rollout_sampled`, leading axis K:
   layer 0 split into its state and action rows, the output layer into its mean and log-variance
@@ -207,6 +208,7 @@ def rollout_sampled(packed: PackedRollout, x0: jax.Array, actions: jax.Array, no
   # Triton block sides are powers of two: the horizon too (steps >= h are left unused)
   r_pad, h_pad = -(-r // block_rows) * block_rows, _pow2(h, 1)
   x0 = _pad_to(_pad_to(x0, 2, s_pad), 1, r_pad)
+
   def pad_steps(x, size):
     return _pad_to(_pad_to(_pad_to(x, 3, size), 2, r_pad), 1, h_pad)
   actions, noise = pad_steps(actions, a_pad), pad_steps(noise, s_pad)
