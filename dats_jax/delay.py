@@ -126,8 +126,12 @@ class DelayedEnv(Wrapper):
       return s + (self.obs_delay + self.max_delay) * self.env.action_size
     return s
 
+  def _seen(self, info) -> jax.Array:
+    """[S] the task observation the agent has now: s_{t-k} (s_t without an observation delay)."""
+    return info["obs_history"][0] if self.obs_delay else info["true_obs"]
+
   def _observe(self, info) -> jax.Array:
-    seen = info["obs_history"][0] if self.obs_delay else info["true_obs"]
+    seen = self._seen(info)
     if self.observe == "state":
       return seen
     return jnp.concatenate([seen, self.pending_actions(info).reshape(-1)])
@@ -140,8 +144,8 @@ class DelayedEnv(Wrapper):
 
   def plan_inputs(self, state: State):
     """(observation seen [S], pending actions [k + D_max, A], effective delay k + n)."""
-    obs = state.info["obs_history"][0] if self.obs_delay else state.info["true_obs"]
-    return obs, self.pending_actions(state.info), state.info["delay"] + self.obs_delay
+    return (self._seen(state.info), self.pending_actions(state.info),
+            state.info["delay"] + self.obs_delay)
 
   def reset(self, rng: jax.Array, delay=None) -> State:
     if delay is None:

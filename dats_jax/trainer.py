@@ -191,6 +191,7 @@ class Experiment:
     key_reset, key_steps = jax.random.split(key)
     s0 = env.reset(key_reset, delay=delay)
     aug = self.variant.observe == "augmented"
+    realign = self.variant.delay_aware and not aug   # record the plant's transitions
 
     def body(carry, k):
       s, ps, alive = carry
@@ -206,7 +207,6 @@ class Experiment:
         metrics = {"plan/predicted_return": metrics["plan/predicted_return"]}
       nxt = env.step(s, a)
       rec_act = nxt.info["executed_action"] if self.variant.record_executed else a
-      realign = self.variant.delay_aware and not aug
       before = s.info["true_obs"] if realign else s.obs
       after = nxt.info["true_obs"] if realign else nxt.obs
       out = Trajectory(before, rec_act, after, alive > 0, nxt.reward * alive)
