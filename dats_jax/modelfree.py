@@ -243,7 +243,7 @@ class ModelFreeExperiment(Experiment):
 
   def __init__(self, config: TrainConfig, devices: int | str | None = None):
     self.config = config
-    self.mesh = make_seed_mesh(devices, config.seeds)
+    self.mesh = make_seed_mesh(devices, config.runs)
     self.task = envs.make(config.env)
     self.T = config.episode_length or self.task.episode_length
     self.max_delay = config.delay

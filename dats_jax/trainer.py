@@ -13,6 +13,11 @@ k continues exactly as the uninterrupted run would (bit for bit on the CPU).
     while state.trial <= exp.config.trials:
       state, metrics = exp.run_trial(state)   # metrics: eval/..., model/..., plan/..., time/...
 
+A delay sweep (the paper's Fig. 5 for DATS) runs ``seeds`` runs at each delay in one computation:
+``TrainConfig(delays=(1, 2, 4, 8, 16), seeds=10)`` vmaps 50 runs (delay is a traced number, the
+pending buffer is sized for the largest), and ``metrics_at_delay(metrics, config, 4)`` picks the
+runs at n = 4 out of a trial's metrics.
+
 No printing and no files other than the checkpoints that are asked for.
 """
 
@@ -39,8 +44,10 @@ from dats_jax.planning import PlannerConfig, make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
-# Observation delays (TrainConfig.obs_delay) for the agents that model the bare plant.
+# Observation delays (TrainConfig.obs_delay) and delay sweeps (TrainConfig.delays) for the
+# agents that model the bare plant (their state does not depend on the delay).
 OBS_DELAY_ALGOS = ("dats", "pets-blind")
+SWEEP_ALGOS = OBS_DELAY_ALGOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,8 +57,9 @@ class TrainConfig:
   algo: str = "dats"
   env: str = "pendulum"
   delay: int = 1
-  max_delay: int | None = None        # D_max (default: delay); transfer runs share one
+  max_delay: int | None = None        # D_max (default: the largest delay)
   obs_delay: int = 0                  # k: observations arrive k steps late (beyond the paper)
+  delays: tuple | None = None         # a sweep: ``seeds`` runs at each of these delays at once
   trials: int = 10                    # planning trials after the one random trial
   episode_length: int | None = None   # T (default: the task's)
   seeds: int = 1
@@ -78,8 +86,12 @@ class TrainConfig:
           "its state would have to include the observation lag (not built)")
       raise ValueError(f"obs_delay is supported by {' and '.join(OBS_DELAY_ALGOS)}, not by "
                        f"{self.algo}: {hint}")
-    if self.max_delay is not None and self.max_delay < self.delay:
-      raise ValueError(f"max_delay ({self.max_delay}) must be >= delay ({self.delay})")
+    if self.delays is not None:
+      self._check_delays()
+    top = self.delay if self.delays is None else max(self.delays)
+    if self.max_delay is not None and self.max_delay < top:
+      what = "delay" if self.delays is None else "the largest of delays"
+      raise ValueError(f"max_delay ({self.max_delay}) must be >= {what} ({top})")
     if self.episode_length is not None and self.episode_length < 1:
       raise ValueError("episode_length must be >= 1")
     if model_free:
@@ -96,6 +108,32 @@ class TrainConfig:
     if self.initial_actions is not None:
       object.__setattr__(self, "initial_actions",
                          tuple(tuple(float(v) for v in row) for row in self.initial_actions))
+
+  def _check_delays(self):
+    d = self.delays
+    if isinstance(d, (str, bytes)) or not hasattr(d, "__iter__"):
+      raise ValueError(f"delays must be a sequence of non-negative integers, got {d!r}")
+    d = tuple(d)
+    if not d or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in d):
+      raise ValueError(f"delays must be a non-empty sequence of non-negative integers, got {d!r}")
+    if len(set(d)) != len(d):
+      raise ValueError(f"delays must be distinct, got {list(d)}")
+    if self.algo not in SWEEP_ALGOS:
+      raise ValueError(f"a delay sweep is supported by {' and '.join(SWEEP_ALGOS)}, not by "
+                       f"{self.algo} (its model or state is tied to one delay)")
+    if self.delay not in d:
+      raise ValueError(f"delay ({self.delay}) must be one of delays {list(d)} (reset's default)")
+    object.__setattr__(self, "delays", d)
+
+  @property
+  def runs(self) -> int:
+    """How many runs are vmapped: ``seeds``, times ``len(delays)`` for a sweep."""
+    return self.seeds * (1 if self.delays is None else len(self.delays))
+
+  @property
+  def run_delays(self) -> tuple:
+    """[runs] the delay of each run: ``seeds`` runs per entry of ``delays``, in order."""
+    return tuple(np.repeat(self.delays or (self.delay,), self.seeds).tolist())
 
   def to_dict(self) -> dict:
     return dataclasses.asdict(self)
@@ -124,8 +162,25 @@ def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays
   }
 
 
+def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:
+  """A trial's metrics restricted to the runs at ``delay`` (for a sweep; see module doc).
+
+  ``eval/returns`` keeps those runs', ``eval/return_mean``/``_std`` are recomputed over them
+  and ``train/delay`` is ``delay``; the other entries (time, model and planner averages) stay
+  those of the whole batched computation.
+  """
+  if delay not in (config.delays or (config.delay,)):
+    raise ValueError(f"no runs at delay {delay}; the run's delays: "
+                     f"{list(config.delays or (config.delay,))}")
+  pick = np.asarray(config.run_delays) == delay
+  returns = np.asarray(metrics["eval/returns"])[pick]
+  return {**metrics, "eval/returns": returns.tolist(), "eval/return_mean": float(returns.mean()),
+          "eval/return_std": float(returns.std()), "train/delay": delay}
+
+
 class RunState(NamedTuple):
-  """What a run carries between trials; every array has a leading [seeds] axis."""
+  """What a run carries between trials; every array has a leading [runs] axis (the seeds, times
+  the delays of a sweep)."""
 
   seed_keys: jax.Array
   model: ModelState
@@ -154,11 +209,12 @@ class Experiment:
 
   def __init__(self, config: TrainConfig, devices: int | str | None = None):
     self.config = config
-    self.mesh = make_seed_mesh(devices, config.seeds)
+    self.mesh = make_seed_mesh(devices, config.runs)
     self.variant = variant(config.algo)
     self.task = envs.make(config.env)
     self.T = config.episode_length or self.task.episode_length
-    self.max_delay = config.delay if config.max_delay is None else config.max_delay
+    self.max_delay = (max(config.run_delays) if config.max_delay is None
+                      else config.max_delay)
     self.env = DelayedEnv(self.task, config.delay, max_delay=self.max_delay,
                           initial_actions=config.initial_actions, observe=self.variant.observe,
                           obs_delay=config.obs_delay)
@@ -227,11 +283,11 @@ class Experiment:
 
   def init(self) -> RunState:
     cfg = self.config
-    seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
+    seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.runs)
     learner_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
     learners = jax.vmap(self._init_learner)(learner_keys)
     s, a, n = self.env.observation_size, self.task.action_size, self._next_obs_size()
-    buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, n))(jnp.arange(cfg.seeds))
+    buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, n))(jnp.arange(cfg.runs))
     return self.place(RunState(seed_keys, learners, buffers, 0, ()))
 
   def place(self, state: RunState) -> RunState:
@@ -243,9 +299,9 @@ class Experiment:
     return RunState(*placed, state.trial, state.history)
 
   def _delays(self, delay) -> jax.Array:
-    """[seeds] int32 delays from a scalar or a per-seed sequence."""
-    d = np.broadcast_to(np.asarray(self.config.delay if delay is None else delay, np.int32),
-                        (self.config.seeds,))
+    """[runs] int32 delays from a scalar or a per-run sequence (None: the config's)."""
+    d = np.broadcast_to(np.asarray(self.config.run_delays if delay is None else delay,
+                                   np.int32), (self.config.runs,))
     if d.min() < 0 or d.max() > self.max_delay:
       raise ValueError(f"delays must be in [0, max_delay={self.max_delay}], got {d.tolist()}")
     d = jnp.asarray(d)
@@ -258,7 +314,8 @@ class Experiment:
   def run_trial(self, state: RunState, delay=None):
     """Runs trial ``state.trial`` (0: random actions) and returns (state, metrics).
 
-    ``delay``: the config's by default, or any n <= max_delay, or one per seed ([seeds]).
+    ``delay``: the config's by default (one per run for a sweep), or any n <= max_delay, or
+    one per run ([runs]).
     """
     delays = self._delays(delay)
     trial = state.trial
@@ -286,7 +343,7 @@ class Experiment:
     return new, metrics
 
   def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
-    """Planning returns [seeds] at ``delay`` with the current models, no training, no data."""
+    """Planning returns [runs] at ``delay`` with the current models, no training, no data."""
     key_roll = self._trial_keys(state, trial_tag + int(delay))[1]
     traj, _ = self._rollout(key_roll, state.model, self._delays(delay), False)
     return gather(jnp.sum(traj.reward, axis=1))

@@ -28,15 +28,14 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
   if config.algo != "dats":
     raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
   train_delays, test_delays = list(train_delays), list(test_delays)
-  d_max = max(train_delays + test_delays)
   k = config.seeds
-  base = dataclasses.replace(config, max_delay=d_max, delay=min(train_delays),
-                             seeds=k * len(train_delays))
+  # Run r trains at train_delays[r // k]: a delay sweep (TrainConfig.delays).
+  base = dataclasses.replace(config, max_delay=max(train_delays + test_delays),
+                             delay=train_delays[0], delays=tuple(train_delays))
   exp = Experiment(base, devices=devices)
-  per_run = np.repeat(np.asarray(train_delays, np.int32), k)   # run r trains at per_run[r]
   state = exp.init()
   while state.trial <= base.trials:
-    state, m = exp.run_trial(state, delay=per_run)
+    state, m = exp.run_trial(state)
     if progress_fn:
       progress_fn("train", m)
   mean = np.zeros((len(test_delays), len(train_delays)))

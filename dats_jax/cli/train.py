@@ -64,6 +64,9 @@ def add_run_options(p, with_delay=True):
   if with_delay:
     p.add_argument("--delay", type=int, default=None, help="action delay n (default 1; "
                    "pets: 0)")
+    p.add_argument("--delays", type=int, nargs="+", default=None, metavar="N",
+                   help="a delay sweep: --seeds runs at each of these delays, vmapped in one "
+                   "computation (dats, pets-blind; instead of --delay); writes by_delay/nN/")
     p.add_argument("--obs-delay", type=int, default=None,
                    help="observation delay k: the agent sees s_{t-k} (dats, pets-blind; "
                    "default 0; beyond the paper)")
@@ -98,6 +101,8 @@ def resolve_config(args, algo: str, delay: int):
     raise UsageError(f"unknown task {args.env!r}; valid tasks: {', '.join(names())}")
   d = presets.preset(args.preset, args.env, algo)
   d.update(algo=algo, env=args.env, delay=delay)
+  if getattr(args, "delays", None) is not None:
+    d["delays"] = list(args.delays)
   if getattr(args, "obs_delay", None) is not None:
     d["obs_delay"] = args.obs_delay
   for flag, path, _, _ in OVERRIDES:
@@ -116,7 +121,8 @@ def resolve_config(args, algo: str, delay: int):
   if args.initial_action is not None:
     from dats_jax import envs
     a = envs.make(args.env).action_size
-    d["initial_actions"] = [[args.initial_action] * a] * delay
+    rows = max(args.delays) if getattr(args, "delays", None) else delay
+    d["initial_actions"] = [[args.initial_action] * a] * rows
   try:
     return TrainConfig.from_dict(d)
   except (ValueError, TypeError) as err:
@@ -153,9 +159,37 @@ def _write_summary(out: Path, rows):
 
 
 def run_label(cfg: dict) -> str:
-  """'dats (n=1)', or 'dats (n=1, k=2)' with an observation delay k, for legends."""
+  """'dats (n=1)', or 'dats (n=1, k=2)' with an observation delay k, for legends; a sweep:
+  'dats (n=1,2,4)'."""
   lag = f", k={cfg['obs_delay']}" if cfg.get("obs_delay") else ""
-  return f"{cfg['algo']} (n={cfg['delay']}{lag})"
+  n = ",".join(map(str, cfg["delays"])) if cfg.get("delays") else cfg["delay"]
+  return f"{cfg['algo']} (n={n}{lag})"
+
+
+def _write_run_files(out: Path, config, rows):
+  """summary.csv and learning_curve.png of a run folder; a sweep also gets by_delay/nN/ (its
+  config, metrics.jsonl and summary.csv: the runs at delay N, a folder `dats-jax plot` reads)
+  and one curve per delay."""
+  from dats_jax.cli.plots import learning_curves
+  from dats_jax.trainer import metrics_at_delay
+  _write_summary(out, rows)
+  cfg = config.to_dict()
+  if not config.delays:
+    learning_curves([(run_label(cfg), rows)], out / CURVE, title=config.env)
+    return
+  curves = []
+  for n in config.delays:
+    sub = out / "by_delay" / f"n{n}"
+    sub.mkdir(parents=True, exist_ok=True)
+    part = [metrics_at_delay(r, config, n) for r in rows]
+    one = {**cfg, "delay": n, "delays": None}
+    (sub / CONFIG).write_text(json.dumps(one, indent=2) + "\n")
+    tmp = sub / (METRICS + ".tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in part))
+    os.replace(tmp, sub / METRICS)
+    _write_summary(sub, part)
+    curves.append((run_label(one), part))
+  learning_curves(curves, out / CURVE, title=f"{config.env}: delay sweep")
 
 
 def _progress(total, initial, desc):
@@ -165,7 +199,6 @@ def _progress(total, initial, desc):
 
 
 def cmd_train(args) -> int:
-  from dats_jax.cli.plots import learning_curves
   from dats_jax.trainer import TrainConfig, make_experiment
 
   if args.resume:
@@ -174,8 +207,8 @@ def cmd_train(args) -> int:
       raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
     given = [f"--{f}" for f, _, _, _ in OVERRIDES
              if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
-    given += [f for f, v in (("--delay", args.delay), ("--obs-delay", args.obs_delay))
-              if v is not None]
+    given += [f for f, v in (("--delay", args.delay), ("--delays", args.delays),
+                             ("--obs-delay", args.obs_delay)) if v is not None]
     if given:
       raise UsageError(f"{', '.join(given)} cannot change on --resume (only --trials can)")
     try:
@@ -187,11 +220,14 @@ def cmd_train(args) -> int:
     if args.trials is not None:
       config = dataclasses.replace(config, trials=args.trials)
   else:
-    delay = args.delay if args.delay is not None else (
+    if args.delays is not None and args.delay is not None:
+      raise UsageError("give --delay N or --delays N [N ...], not both")
+    delay = args.delays[0] if args.delays else args.delay if args.delay is not None else (
         0 if args.algo in ("pets", "sac") else 1)
     config = resolve_config(args, args.algo, delay)
     lag = f"-k{config.obs_delay}" if config.obs_delay else ""
-    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{config.delay}{lag}-"
+    ns = "-".join(map(str, config.delays)) if config.delays else config.delay
+    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{ns}{lag}-"
                f"{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
 
@@ -214,10 +250,14 @@ def cmd_train(args) -> int:
     rows = []
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
   lag = f", observation delay {config.obs_delay}" if config.obs_delay else ""
-  print(f"dats-jax: {config.algo} on {config.env}, delay {config.delay}{lag}, {config.seeds} "
-        f"seed(s), {config.trials} trials x {exp.T} steps -> {out}", file=sys.stderr)
+  ns = (f"delays {' '.join(map(str, config.delays))}" if config.delays
+        else f"delay {config.delay}")
+  each = " at each delay" if config.delays else ""
+  print(f"dats-jax: {config.algo} on {config.env}, {ns}{lag}, {config.seeds} seed(s){each}, "
+        f"{config.trials} trials x {exp.T} steps -> {out}", file=sys.stderr)
   start = time.perf_counter() - (rows[-1].get("time/wall_s", 0.0) if rows else 0.0)
-  bar = _progress(config.trials + 1, state.trial, f"{config.algo} {config.env} n={config.delay}")
+  bar = _progress(config.trials + 1, state.trial,
+                  f"{config.algo} {config.env} {run_label(config.to_dict()).split(' ', 1)[1]}")
   with bar:
     while state.trial <= config.trials:
       state, metrics = exp.run_trial(state)
@@ -227,9 +267,7 @@ def cmd_train(args) -> int:
       with open(out / METRICS, "a") as f:
         f.write(json.dumps(metrics) + "\n")
       rows.append(metrics)
-      _write_summary(out, rows)
-      learning_curves([(run_label(config.to_dict()), rows)], out / CURVE,
-                      title=f"{config.env}")
+      _write_run_files(out, config, rows)
       bar.set_postfix(ret=f"{metrics['eval/return_mean']:.1f}",
                       ms_act=f"{metrics['time/ms_per_action']:.1f}")
       bar.update(1)
