@@ -44,6 +44,28 @@ def test_train_writes_every_output(tmp_path, capsys, algo, delay, obs_delay):
   assert model.config.hidden_sizes == (16,)
 
 
+def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys):
+  out = tmp_path / "sweep"
+  code, err = _run(["train", "--delays", "1", "3", "--trials", "1", "--seeds", "1",
+                    "--out", str(out)] + TINY, capsys)
+  assert code == 0, err
+  assert "delays 1 3, 1 seed(s) at each delay" in err
+  rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  for n, r in ((1, 0), (3, 1)):
+    sub = out / "by_delay" / f"n{n}"
+    cfg = json.loads((sub / "config.json").read_text())
+    assert cfg["delay"] == n and cfg["delays"] is None
+    part = [json.loads(line) for line in (sub / "metrics.jsonl").read_text().splitlines()]
+    assert [p["eval/returns"] for p in part] == [[row["eval/returns"][r]] for row in rows]
+  assert _run(["plot", str(out / "by_delay" / "n1"), str(out / "by_delay" / "n3"), "--out",
+               str(tmp_path / "c.png")], capsys)[0] == 0
+  code, err = _run(["train", "--resume", str(out), "--delays", "1"], capsys)
+  assert code == 2 and "--delays cannot change on --resume" in err
+  code, err = _run(["train", "--delay", "1", "--delays", "1", "2", "--out",
+                    str(tmp_path / "x")] + TINY, capsys)
+  assert code == 2 and "not both" in err
+
+
 def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monkeypatch):
   args = ["train", "--delay", "1", "--trials", "2"] + TINY
   assert _run(args + ["--out", str(tmp_path / "a")], capsys)[0] == 0

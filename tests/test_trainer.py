@@ -11,7 +11,7 @@ import pytest
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
 from dats_jax.planning.planner import Planner
-from dats_jax.trainer import Experiment, TrainConfig, run
+from dats_jax.trainer import Experiment, TrainConfig, metrics_at_delay, run
 from dats_jax.transfer import transfer_matrix
 
 TINY = dict(episode_length=20, seeds=2,
@@ -85,6 +85,31 @@ def test_transfer_matrix_plans_at_other_delays_without_retraining():
   assert result["transitions_per_model"] == 40
 
 
+def test_a_delay_sweep_is_the_batched_run_at_each_runs_delay():
+  """delays=(1, 2) with 2 seeds is the 4-run computation with delays [1, 1, 2, 2] given per run,
+  bit for bit, and each run's plant really acts n steps late (trial 0's executed actions start
+  with n zero initial actions)."""
+  sweep = Experiment(TrainConfig(algo="dats", env="pendulum", delays=(1, 2), trials=1, **TINY))
+  assert sweep.config.runs == 4 and sweep.max_delay == 2
+  state = run(sweep)
+  plain = Experiment(TrainConfig(algo="dats", env="pendulum", delay=1, max_delay=2, trials=1,
+                                 **{**TINY, "seeds": 4}))
+  ref = plain.init()
+  for _ in range(2):
+    ref, _ = plain.run_trial(ref, delay=[1, 1, 2, 2])
+  for a, b in zip(state.history, ref.history):
+    assert a["eval/returns"] == b["eval/returns"] and a["train/delay"] == [1, 1, 2, 2]
+  executed = np.asarray(state.buffer.action[:, :3, 0])   # trial 0, first three steps
+  for r, n in enumerate([1, 1, 2, 2]):
+    assert np.all(executed[r, :n] == 0.0) and np.all(executed[r, n:] != 0.0)
+  last = state.history[-1]
+  at2 = metrics_at_delay(last, sweep.config, 2)
+  assert at2["eval/returns"] == last["eval/returns"][2:] and at2["train/delay"] == 2
+  assert at2["eval/return_mean"] == pytest.approx(np.mean(last["eval/returns"][2:]))
+  with pytest.raises(ValueError, match="no runs at delay 3"):
+    metrics_at_delay(last, sweep.config, 3)
+
+
 def test_planning_at_another_delay_compiles_nothing(compile_count):
   exp = Experiment(TrainConfig(algo="dats", env="pendulum", delay=1, max_delay=4, trials=1,
                                **TINY))
@@ -150,6 +175,12 @@ def test_observation_delay_feeds_the_planner_what_the_agent_has(algo):
     (dict(algo="pets", delay=2), "undelayed"),
     (dict(delay=-1), "non-negative"),
     (dict(delay=3, max_delay=2), "max_delay"),
+    (dict(delays=(1, 1)), "distinct"),
+    (dict(delays=()), "non-empty"),
+    (dict(delays=(1, -2)), "non-negative"),
+    (dict(algo="wpets", delays=(1, 2)), "delay sweep is supported by dats and pets-blind"),
+    (dict(delay=3, delays=(1, 2)), "one of delays"),
+    (dict(delays=(1, 4), max_delay=2), "largest of delays"),
 ])
 def test_train_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
