@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One GPU call per experiment piece: `dats-jax train` with the given options, its small outputs
-# (config, metrics, summary, plot; not the checkpoint) copied to $OUT/NAME. For example, the
+# (config, metrics, summary, plot, a sweep's by_delay/; not the checkpoint) copied to $OUT/NAME. For example, the
 # remaining paper-budget Fig. 3 pieces on pendulum-mbbl, one call each (about 4.5 min on an H200
 # with the fastest measured planner):
 #   bash experiments/gpu_train.sh pets-d0 --algo pets --env pendulum-mbbl --delay 0 --preset paper \
@@ -16,6 +16,6 @@ start=$SECONDS
 timeout "${GPU_TRAIN_LIMIT:-560}" python3 -m dats_jax.cli train --out "/tmp/runs/$name" "$@" 2>&1 \
   | tr '\r' '\n' | grep -v -i warn | tail -n 3
 echo "$name: wall $((SECONDS - start)) s (process start and compiles included)" | tee "$OUT/$name.wall.txt"
-mkdir -p "$OUT/$name"
-cp /tmp/runs/$name/{config.json,metrics.jsonl,summary.csv,learning_curve.png} "$OUT/$name/" 2>/dev/null
+cp -r "/tmp/runs/$name" "$OUT/$name" 2>/dev/null || mkdir -p "$OUT/$name"
+rm -f "$OUT/$name"/*.msgpack   # checkpoint and model: too large to bring back
 exit 0
