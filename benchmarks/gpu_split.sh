@@ -2,13 +2,16 @@
 # fastest measured, benchmarks/README.md "Kernels timed on one NVIDIA H200") side by side with
 # mbrl-lib on the same card (the issue's 100x comparison), its tiles, and XLA command buffers
 # (CUDA graphs) over the planner's loops, on walker2d TSinf and the pendulum-mbbl e2e planner.
+# SPLIT_PEER=0 skips the mbrl-lib part (then .whl-peer need not be carried).
 . benchmarks/gpu_setup.sh
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target /tmp/site .whl-peer/*.whl
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
-python3 benchmarks/peer_mbrl_lib.py --out "$OUT/peer_mbrl_lib.json" \
-  --ours fused-split,bfloat16,1,128,8 fused-split,bfloat16,1,32,4 xla,float32,1 2>&1 \
-  | grep -v -i warn | grep -v '^ *[]{}"0-9]'
+if [[ ${SPLIT_PEER:-1} != 0 ]]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target /tmp/site .whl-peer/*.whl
+  python3 benchmarks/peer_mbrl_lib.py --out "$OUT/peer_mbrl_lib.json" \
+    --ours fused-split,bfloat16,1,128,8 fused-split,bfloat16,1,32,4 xla,float32,1 2>&1 \
+    | grep -v -i warn | grep -v '^ *[]{}"0-9]'
+fi
 W='"problem": "walker2d", "propagation": "tsinf", "kernel": "fused-split", "compute_dtype": "bfloat16"'
 P='"problem": "pendulum", "propagation": "expectation", "seeds": 10, "delay": 1, "kernel": "fused-split", "compute_dtype": "bfloat16"'
 cases=()
