@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call per experiment piece: `dats-jax train` with the given options, its small outputs
-# (config, metrics, summary, plot, a sweep's by_delay/; not the checkpoint) copied to $OUT/NAME. For example, the
+# (config, metrics, summary, plot, a sweep's by_delay/, wall.txt; not the checkpoint) packed
+# into $OUT/NAME.tgz. For example, the
 # remaining paper-budget Fig. 3 pieces on pendulum-mbbl, one call each (about 4.5 min on an H200
 # with the fastest measured planner):
 #   bash experiments/gpu_train.sh pets-d0 --algo pets --env pendulum-mbbl --delay 0 --preset paper \
@@ -15,7 +16,10 @@ nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 start=$SECONDS
 timeout "${GPU_TRAIN_LIMIT:-560}" python3 -m dats_jax.cli train --out "/tmp/runs/$name" "$@" 2>&1 \
   | tr '\r' '\n' | grep -v -i warn | tail -n 3
-echo "$name: wall $((SECONDS - start)) s (process start and compiles included)" | tee "$OUT/$name.wall.txt"
-cp -r "/tmp/runs/$name" "$OUT/$name" 2>/dev/null || mkdir -p "$OUT/$name"
-rm -f "$OUT/$name"/*.msgpack   # checkpoint and model: too large to bring back
+mkdir -p "/tmp/runs/$name"
+echo "$name: wall $((SECONDS - start)) s (process start and compiles included)" \
+  | tee "/tmp/runs/$name/wall.txt"
+# One archive per piece: a call brings back only a few files, and a sweep writes many.
+# Unpack here with `tar xzf NAME.tgz` (checkpoint and model are left out: too large).
+tar czf "$OUT/$name.tgz" -C /tmp/runs --exclude='*.msgpack' "$name"
 exit 0
