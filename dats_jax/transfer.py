@@ -2,6 +2,10 @@
 
     result = transfer_matrix(TrainConfig(env="pendulum", seeds=3), [1, 2, 4, 8], [1, 2, 4, 8, 16])
     result["mean"][r][c]   # return planning at test_delays[r] with models trained at train_delays[c]
+
+The pieces, for a caller that checkpoints the training (as ``dats-jax transfer`` does):
+``transfer_config`` (the sweep to train), ``transfer_table`` (the evaluation) and
+``baseline_config`` (a model-free baseline at one test delay).
 """
 
 from __future__ import annotations
@@ -14,53 +18,73 @@ import numpy as np
 from dats_jax.trainer import Experiment, TrainConfig, make_experiment, run
 
 
+def transfer_config(config: TrainConfig, train_delays, test_delays) -> TrainConfig:
+  """The run that trains Table 1's models: a delay sweep, ``config.seeds`` runs at each train
+  delay, with a pending buffer sized for the largest train or test delay."""
+  if config.algo != "dats":
+    raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
+  train_delays, test_delays = list(train_delays), list(test_delays)
+  if not train_delays or not test_delays:
+    raise ValueError("give at least one train delay and one test delay")
+  if min(train_delays + test_delays) < 0:
+    raise ValueError("delays must be >= 0")
+  return dataclasses.replace(config, max_delay=max(train_delays + test_delays),
+                             delay=train_delays[0], delays=tuple(train_delays))
+
+
+def transfer_table(exp: Experiment, state, test_delays,
+                   progress_fn: Callable[[str, dict], None] | None = None) -> dict:
+  """Plans at every test delay n with the trained sweep's models (no retraining, no data).
+
+  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i],
+  "transitions_per_model"}: rows n, columns i, mean/std over seeds.
+  """
+  train_delays, test_delays = list(exp.config.delays), list(test_delays)
+  k = exp.config.seeds
+  mean = np.zeros((len(test_delays), len(train_delays)))
+  std = np.zeros_like(mean)
+  for r, n in enumerate(test_delays):
+    returns = exp.evaluate(state, n).reshape(len(train_delays), k)  # run j trains at [j // k]
+    mean[r], std[r] = returns.mean(1), returns.std(1)
+    if progress_fn:
+      progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
+  return {"train_delays": train_delays, "test_delays": test_delays,
+          "mean": mean.tolist(), "std": std.tolist(),
+          "transitions_per_model": (exp.config.trials + 1) * exp.T, "baselines": {}}
+
+
+def baseline_config(config: TrainConfig, name: str, delay: int) -> TrainConfig | None:
+  """A model-free baseline retrained at ``delay`` with the transfer run's settings, or None
+  where it is not defined (e.g. RTAC at n = 0)."""
+  try:
+    return dataclasses.replace(config, algo=name, delay=delay, delays=None, max_delay=None)
+  except ValueError:
+    return None
+
+
 def transfer_matrix(config: TrainConfig, train_delays, test_delays,
                     progress_fn: Callable[[str, dict], None] | None = None,
                     devices: int | str | None = None, baselines: tuple[str, ...] = ()) -> dict:
   """The paper's Table 1: models trained by DATS at delay i, planning at delay n.
 
-  Every (train delay, seed) pair is one run of a single batched computation (the delay is a
-  per-run traced value), so the whole grid trains at once and can be sharded over devices;
-  all delays share one ``max_delay`` and one compiled program. Testing at delay n reuses the
-  trained models without retraining. Returns {"train_delays", "test_delays", "mean" [n][i],
-  "std" [n][i], "transitions_per_model"} (rows n, columns i; mean/std over seeds).
+  Every (train delay, seed) pair is one run of a single batched computation
+  (:func:`transfer_config`, a delay sweep), so the whole grid trains at once and can be sharded
+  over devices; testing at delay n reuses the trained models (:func:`transfer_table`).
+  ``baselines`` are retrained at every test delay. Returns the table with "baselines":
+  {name: {"mean": [n], "std": [n]}} (None where undefined).
   """
-  if config.algo != "dats":
-    raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
-  train_delays, test_delays = list(train_delays), list(test_delays)
-  k = config.seeds
-  # Run r trains at train_delays[r // k]: a delay sweep (TrainConfig.delays).
-  base = dataclasses.replace(config, max_delay=max(train_delays + test_delays),
-                             delay=train_delays[0], delays=tuple(train_delays))
-  exp = Experiment(base, devices=devices)
-  state = exp.init()
-  while state.trial <= base.trials:
-    state, m = exp.run_trial(state)
-    if progress_fn:
-      progress_fn("train", m)
-  mean = np.zeros((len(test_delays), len(train_delays)))
-  std = np.zeros_like(mean)
-  for r, n in enumerate(test_delays):
-    returns = exp.evaluate(state, n).reshape(len(train_delays), k)
-    mean[r], std[r] = returns.mean(1), returns.std(1)
-    if progress_fn:
-      progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
-  result = {"train_delays": train_delays, "test_delays": test_delays,
-            "mean": mean.tolist(), "std": std.tolist(),
-            "transitions_per_model": (base.trials + 1) * exp.T, "baselines": {}}
+  exp = Experiment(transfer_config(config, train_delays, test_delays), devices=devices)
+  train_progress = (lambda _, m: progress_fn("train", m)) if progress_fn else None
+  state = run(exp, progress_fn=train_progress)
+  result = transfer_table(exp, state, test_delays, progress_fn)
   for name in baselines:
     rows = {"mean": [], "std": []}
     for n in test_delays:
-      try:
-        cfg_b = dataclasses.replace(config, algo=name, delay=n, max_delay=None)
-      except ValueError:
-        rows["mean"].append(None)
-        rows["std"].append(None)
-        continue
-      final = run(make_experiment(cfg_b, devices=devices)).history[-1]
-      rows["mean"].append(final["eval/return_mean"])
-      rows["std"].append(final["eval/return_std"])
-      if progress_fn:
+      cfg_b = baseline_config(config, name, n)
+      final = None if cfg_b is None else run(make_experiment(cfg_b, devices=devices)).history[-1]
+      rows["mean"].append(None if final is None else final["eval/return_mean"])
+      rows["std"].append(None if final is None else final["eval/return_std"])
+      if progress_fn and final is not None:
         progress_fn("baseline", {"algo": name, "test_delay": n,
                                  "return_mean": final["eval/return_mean"]})
     result["baselines"][name] = rows

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from dats_jax.cli import main
@@ -161,14 +162,47 @@ def test_plot_and_version(tmp_path, capsys):
   assert exc.value.code == 0 and "dats-jax" in capsys.readouterr().out
 
 
-def test_transfer_command_writes_matrix(tmp_path, capsys):
-  out = tmp_path / "t"
-  code, err = _run(["transfer", "--train-delays", "1", "2", "--test-delays", "1", "3",
-                    "--trials", "1", "--out", str(out)] + TINY, capsys)
+def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path, capsys,
+                                                                        monkeypatch):
+  args = ["transfer", "--train-delays", "1", "2", "--test-delays", "1", "3", "--trials", "1",
+          "--baselines", "rtac"] + TINY
+  code, err = _run(args + ["--out", str(tmp_path / "a")], capsys)
   assert code == 0, err
-  result = json.loads((out / "transfer.json").read_text())
-  assert len(result["mean"]) == 2 and len(result["mean"][0]) == 2
-  assert (out / "transfer.png").exists() and (out / "transfer.csv").exists()
+  result = json.loads((tmp_path / "a" / "transfer.json").read_text())
+  assert np.shape(result["mean"]) == (2, 2) and len(result["baselines"]["rtac"]["mean"]) == 2
+  assert (tmp_path / "a" / "transfer.png").exists() and (tmp_path / "a" / "transfer.csv").exists()
+  train = json.loads((tmp_path / "a" / "train" / "config.json").read_text())
+  assert train["delays"] == [1, 2] and train["max_delay"] == 3
+  assert (tmp_path / "a" / "baselines" / "rtac-d3" / "summary.csv").exists()
+  # Interrupted during the DATS sweep's second trial: --resume finishes the same table.
+  from dats_jax import trainer
+  real, calls = trainer.Experiment.run_trial, {"n": 0}
+
+  def flaky(self, state, delay=None):
+    calls["n"] += 1
+    if calls["n"] == 2:
+      raise KeyboardInterrupt
+    return real(self, state, delay)
+
+  monkeypatch.setattr(trainer.Experiment, "run_trial", flaky)
+  code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
+  assert code == 130 and "--resume" in err and not (tmp_path / "b" / "transfer.json").exists()
+  sweep_trials = []
+
+  def counted(self, state, delay=None):
+    sweep_trials.extend([state.trial] if self.config.delays else [])
+    return real(self, state, delay)
+
+  monkeypatch.setattr(trainer.Experiment, "run_trial", counted)
+  code, err = _run(["transfer", "--resume", str(tmp_path / "b")], capsys)
+  assert code == 0, err
+  assert sweep_trials == [1]   # trial 0 came from the checkpoint
+  again = json.loads((tmp_path / "b" / "transfer.json").read_text())
+  assert again["mean"] == result["mean"] and again["baselines"] == result["baselines"]
+  code, err = _run(["transfer", "--resume", str(tmp_path / "b"), "--test-delays", "4"], capsys)
+  assert code == 2 and "--test-delays cannot change on --resume" in err
+  code, err = _run(["transfer", "--resume", str(tmp_path)], capsys)
+  assert code == 2 and "not a transfer folder" in err
 
 
 @pytest.mark.slow

@@ -97,13 +97,20 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", help="output folder (must be new or empty); default runs/...")
   p.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
   p.set_defaults(func=train.cmd_train)
-  p = sub.add_parser("transfer", help="Table 1: models trained at delay i planning at delay n")
+  p = sub.add_parser("transfer", help="Table 1: models trained at delay i planning at delay n",
+                     description="Trains DATS at every train delay in one batched run "
+                     "(OUT/train), retrains any baselines per test delay (OUT/baselines/), "
+                     "then plans at every test delay. Writes transfer.json, transfer.csv and "
+                     "transfer.png into --out; every run folder is checkpointed per trial.")
   train.add_run_options(p, with_delay=False)
-  p.add_argument("--train-delays", type=int, nargs="+", default=[1, 2, 4, 8])
-  p.add_argument("--test-delays", type=int, nargs="+", default=[1, 2, 4, 8, 16])
-  p.add_argument("--baselines", nargs="*", default=[], choices=["rtac", "sac-aug"],
+  p.add_argument("--train-delays", type=int, nargs="+", default=None, metavar="I",
+                 help="delays the models are trained at (default 1 2 4 8)")
+  p.add_argument("--test-delays", type=int, nargs="+", default=None, metavar="N",
+                 help="delays they plan at (default 1 2 4 8 16)")
+  p.add_argument("--baselines", nargs="*", default=None, choices=["rtac", "sac-aug"],
                  help="model-free baselines, retrained at every test delay")
   p.add_argument("--out", help="output folder (must be new or empty)")
+  p.add_argument("--resume", metavar="DIR", help="continue the interrupted table in DIR")
   p.set_defaults(func=train.cmd_transfer)
   p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")
   p.add_argument("runs", nargs="+", metavar="DIR")

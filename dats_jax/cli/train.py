@@ -198,44 +198,17 @@ def _progress(total, initial, desc):
               dynamic_ncols=True, disable=None)
 
 
-def cmd_train(args) -> int:
-  from dats_jax.trainer import TrainConfig, make_experiment
-
-  if args.resume:
-    out = Path(args.resume)
-    if args.out and Path(args.out) != out:
-      raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
-    given = [f"--{f}" for f, _, _, _ in OVERRIDES
-             if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
-    given += [f for f, v in (("--delay", args.delay), ("--delays", args.delays),
-                             ("--obs-delay", args.obs_delay)) if v is not None]
-    if given:
-      raise UsageError(f"{', '.join(given)} cannot change on --resume (only --trials can)")
-    try:
-      config = TrainConfig.from_dict(json.loads((out / CONFIG).read_text()))
-    except FileNotFoundError:
-      raise UsageError(f"--resume {out}: no {CONFIG} there") from None
-    except (ValueError, TypeError) as err:
-      raise UsageError(f"--resume {out}: unreadable {CONFIG} ({err})") from None
-    if args.trials is not None:
-      config = dataclasses.replace(config, trials=args.trials)
-  else:
-    if args.delays is not None and args.delay is not None:
-      raise UsageError("give --delay N or --delays N [N ...], not both")
-    delay = args.delays[0] if args.delays else args.delay if args.delay is not None else (
-        0 if args.algo in ("pets", "sac") else 1)
-    config = resolve_config(args, args.algo, delay)
-    lag = f"-k{config.obs_delay}" if config.obs_delay else ""
-    ns = "-".join(map(str, config.delays)) if config.delays else config.delay
-    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{ns}{lag}-"
-               f"{time.strftime('%Y%m%d-%H%M%S')}")
-    _prepare_out(out)
+def _train_folder(out: Path, config, devices, resume: bool):
+  """Runs ``config`` in the run folder ``out`` to its last trial (``resume``: from the folder's
+  checkpoint), checkpointing and rewriting the metrics, summary and plot after every trial,
+  with a progress bar. Returns (experiment, final state)."""
+  from dats_jax.trainer import make_experiment
 
   try:
-    exp = make_experiment(config, devices=_devices(args))
+    exp = make_experiment(config, devices=devices)
   except ValueError as err:
     raise UsageError(str(err)) from None
-  if args.resume:
+  if resume:
     try:
       state = exp.load_checkpoint(out / CHECKPOINT)
     except ValueError as err:
@@ -272,6 +245,44 @@ def cmd_train(args) -> int:
                       ms_act=f"{metrics['time/ms_per_action']:.1f}")
       bar.update(1)
   exp.save_models(out / MODEL, state)
+  return exp, state
+
+
+def cmd_train(args) -> int:
+  from dats_jax.trainer import TrainConfig
+
+  if args.resume:
+    out = Path(args.resume)
+    if args.out and Path(args.out) != out:
+      raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
+    given = [f"--{f}" for f, _, _, _ in OVERRIDES
+             if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
+    given += [f for f, v in (("--delay", args.delay), ("--delays", args.delays),
+                             ("--obs-delay", args.obs_delay)) if v is not None]
+    if given:
+      raise UsageError(f"{', '.join(given)} cannot change on --resume (only --trials can)")
+    try:
+      config = TrainConfig.from_dict(json.loads((out / CONFIG).read_text()))
+    except FileNotFoundError:
+      raise UsageError(f"--resume {out}: no {CONFIG} there") from None
+    except (ValueError, TypeError) as err:
+      raise UsageError(f"--resume {out}: unreadable {CONFIG} ({err})") from None
+    if args.trials is not None:
+      config = dataclasses.replace(config, trials=args.trials)
+  else:
+    if args.delays is not None and args.delay is not None:
+      raise UsageError("give --delay N or --delays N [N ...], not both")
+    delay = args.delays[0] if args.delays else args.delay if args.delay is not None else (
+        0 if args.algo in ("pets", "sac") else 1)
+    config = resolve_config(args, args.algo, delay)
+    lag = f"-k{config.obs_delay}" if config.obs_delay else ""
+    ns = "-".join(map(str, config.delays)) if config.delays else config.delay
+    out = Path(args.out or f"runs/{config.env}-{config.algo}-d{ns}{lag}-"
+               f"{time.strftime('%Y%m%d-%H%M%S')}")
+    _prepare_out(out)
+
+  state = _train_folder(out, config, _devices(args), resume=bool(args.resume))[1]
+  rows = list(state.history)
   last = rows[-1]
   print(f"final trial return {last['eval/return_mean']:.1f} ± {last['eval/return_std']:.1f} "
         f"(random trial: {rows[0]['eval/return_mean']:.1f}); wrote {out}/{CURVE}",
@@ -293,33 +304,65 @@ def _devices(args):
         from None
 
 
+TRANSFER_SPEC = "transfer_args.json"
+
+
 def cmd_transfer(args) -> int:
+  """Table 1 as run folders: OUT/train (the DATS sweep at the train delays), OUT/baselines/
+  ALGO-dN (model-free baselines retrained at each test delay), each checkpointed after every
+  trial, so ``--resume OUT`` continues an interrupted table; then the evaluation."""
   from dats_jax.cli.plots import transfer_heatmap
-  from dats_jax.transfer import transfer_matrix
+  from dats_jax.trainer import TrainConfig
+  from dats_jax.transfer import baseline_config, transfer_config, transfer_table
 
-  if min(args.train_delays + args.test_delays) < 0:
-    raise UsageError("delays must be >= 0")
-  config = resolve_config(args, "dats", min(args.train_delays))
-  out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
-  _prepare_out(out)
-  (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-  bar = _progress(config.trials + 1 + len(args.test_delays) * (1 + len(args.baselines)), 0,
-                  f"transfer {config.env}")
-
-  def progress(kind, m):
-    bar.update(1)
-    if kind == "train":
-      bar.set_postfix(trial=m["trial"], ret=f"{m['eval/return_mean']:.1f}")
-    else:
-      bar.set_postfix(kind=kind, n=m["test_delay"])
-
-  with bar:
+  if args.resume:
+    out = Path(args.resume)
+    if args.out and Path(args.out) != out:
+      raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
+    given = [f"--{f}" for f, _, _, _ in OVERRIDES if getattr(args, f.replace("-", "_"))
+             is not None] + [f for f, v in (("--train-delays", args.train_delays),
+                                            ("--test-delays", args.test_delays),
+                                            ("--baselines", args.baselines)) if v is not None]
+    if given:
+      raise UsageError(f"{', '.join(given)} cannot change on --resume")
     try:
-      result = transfer_matrix(config, args.train_delays, args.test_delays, progress,
-                               devices=_devices(args), baselines=tuple(args.baselines))
+      spec = json.loads((out / TRANSFER_SPEC).read_text())
+      config = TrainConfig.from_dict(json.loads((out / "train" / CONFIG).read_text()))
+    except FileNotFoundError as err:
+      raise UsageError(f"--resume {out}: not a transfer folder (no "
+                       f"{Path(err.filename).name})") from None
+    except (ValueError, TypeError, KeyError) as err:
+      raise UsageError(f"--resume {out}: unreadable transfer files ({err})") from None
+  else:
+    spec = {"train_delays": args.train_delays or [1, 2, 4, 8],
+            "test_delays": args.test_delays or [1, 2, 4, 8, 16],
+            "baselines": args.baselines or [], "preset": args.preset}
+    base = resolve_config(args, "dats", spec["train_delays"][0])
+    try:
+      config = transfer_config(base, spec["train_delays"], spec["test_delays"])
     except ValueError as err:
       raise UsageError(str(err)) from None
-  result.update(env=config.env, seeds=config.seeds, preset=args.preset)
+    out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
+    _prepare_out(out)
+    (out / TRANSFER_SPEC).write_text(json.dumps(spec, indent=2) + "\n")
+    (out / "train").mkdir()
+  devices = _devices(args)
+  exp, state = _train_folder(out / "train", config, devices,
+                             resume=(out / "train" / CHECKPOINT).exists())
+  result = transfer_table(exp, state, spec["test_delays"])
+  for name in spec["baselines"]:
+    rows = result["baselines"][name] = {"mean": [], "std": []}
+    for n in spec["test_delays"]:
+      cfg_b = baseline_config(config, name, n)
+      final = None
+      if cfg_b is not None:
+        folder = out / "baselines" / f"{name}-d{n}"
+        folder.mkdir(parents=True, exist_ok=True)
+        final = _train_folder(folder, cfg_b, devices,
+                              resume=(folder / CHECKPOINT).exists())[1].history[-1]
+      rows["mean"].append(None if final is None else final["eval/return_mean"])
+      rows["std"].append(None if final is None else final["eval/return_std"])
+  result.update(env=config.env, seeds=config.seeds, preset=spec.get("preset"))
   (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
   with open(out / "transfer.csv", "w", newline="") as f:
     w = csv.writer(f)
