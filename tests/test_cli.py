@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from dats_jax import trainer
 from dats_jax.cli import main
 from dats_jax.models import load_model
 
@@ -67,12 +68,10 @@ def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys):
   assert code == 2 and "not both" in err
 
 
-def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monkeypatch):
-  args = ["train", "--delay", "1", "--trials", "2"] + TINY
-  assert _run(args + ["--out", str(tmp_path / "a")], capsys)[0] == 0
-  from dats_jax import trainer
-  real = trainer.Experiment.run_trial
-  calls = {"n": 0}
+def _interrupt_second_trial(monkeypatch):
+  """Makes the second Experiment.run_trial call raise KeyboardInterrupt (Ctrl-C); returns the
+  real method."""
+  real, calls = trainer.Experiment.run_trial, {"n": 0}
 
   def flaky(self, state, delay=None):
     calls["n"] += 1
@@ -81,6 +80,13 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     return real(self, state, delay)
 
   monkeypatch.setattr(trainer.Experiment, "run_trial", flaky)
+  return real
+
+
+def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monkeypatch):
+  args = ["train", "--delay", "1", "--trials", "2"] + TINY
+  assert _run(args + ["--out", str(tmp_path / "a")], capsys)[0] == 0
+  real = _interrupt_second_trial(monkeypatch)
   code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
   assert code == 130 and "--resume" in err
   monkeypatch.setattr(trainer.Experiment, "run_trial", real)
@@ -175,16 +181,7 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert train["delays"] == [1, 2] and train["max_delay"] == 3
   assert (tmp_path / "a" / "baselines" / "rtac-d3" / "summary.csv").exists()
   # Interrupted during the DATS sweep's second trial: --resume finishes the same table.
-  from dats_jax import trainer
-  real, calls = trainer.Experiment.run_trial, {"n": 0}
-
-  def flaky(self, state, delay=None):
-    calls["n"] += 1
-    if calls["n"] == 2:
-      raise KeyboardInterrupt
-    return real(self, state, delay)
-
-  monkeypatch.setattr(trainer.Experiment, "run_trial", flaky)
+  real = _interrupt_second_trial(monkeypatch)
   code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
   assert code == 130 and "--resume" in err and not (tmp_path / "b" / "transfer.json").exists()
   sweep_trials = []
