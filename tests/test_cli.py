@@ -46,7 +46,7 @@ def test_train_writes_every_output(tmp_path, capsys, algo, delay, obs_delay):
   assert model.config.hidden_sizes == (16,)
 
 
-def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys):
+def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys, monkeypatch):
   out = tmp_path / "sweep"
   code, err = _run(["train", "--delays", "1", "3", "--trials", "1", "--seeds", "1",
                     "--out", str(out)] + TINY, capsys)
@@ -61,6 +61,12 @@ def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys):
     assert [p["eval/returns"] for p in part] == [[row["eval/returns"][r]] for row in rows]
   assert _run(["plot", str(out / "by_delay" / "n1"), str(out / "by_delay" / "n3"), "--out",
                str(tmp_path / "c.png")], capsys)[0] == 0
+  from dats_jax.cli import plots
+  drawn = []
+  monkeypatch.setattr(plots, "learning_curves", lambda runs, *a, **k: drawn.extend(runs))
+  assert _run(["plot", str(out)], capsys)[0] == 0   # the sweep's folder: a curve per delay
+  assert [label for label, _ in drawn] == ["dats (n=1)", "dats (n=3)"]
+  assert [r["eval/returns"] for r in drawn[1][1]] == [[row["eval/returns"][1]] for row in rows]
   code, err = _run(["train", "--resume", str(out), "--delays", "1"], capsys)
   assert code == 2 and "--delays cannot change on --resume" in err
   code, err = _run(["train", "--delay", "1", "--delays", "1", "2", "--out",

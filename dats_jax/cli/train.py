@@ -166,30 +166,37 @@ def run_label(cfg: dict) -> str:
   return f"{cfg['algo']} (n={n}{lag})"
 
 
+def _by_delay(config, rows):
+  """A sweep's runs split by delay: [(n, config dict of the runs at n, their metrics rows)]."""
+  from dats_jax.trainer import metrics_at_delay
+  cfg = config.to_dict()
+  return [(n, {**cfg, "delay": n, "delays": None},
+           [metrics_at_delay(r, config, n) for r in rows]) for n in config.delays]
+
+
+def _curves(config, rows):
+  """(label, rows) per curve: one for a run, one per delay for a sweep."""
+  if not config.delays:
+    return [(run_label(config.to_dict()), rows)]
+  return [(run_label(one), part) for _, one, part in _by_delay(config, rows)]
+
+
 def _write_run_files(out: Path, config, rows):
   """summary.csv and learning_curve.png of a run folder; a sweep also gets by_delay/nN/ (its
   config, metrics.jsonl and summary.csv: the runs at delay N, a folder `dats-jax plot` reads)
   and one curve per delay."""
   from dats_jax.cli.plots import learning_curves
-  from dats_jax.trainer import metrics_at_delay
   _write_summary(out, rows)
-  cfg = config.to_dict()
-  if not config.delays:
-    learning_curves([(run_label(cfg), rows)], out / CURVE, title=config.env)
-    return
-  curves = []
-  for n in config.delays:
+  for n, one, part in _by_delay(config, rows) if config.delays else ():
     sub = out / "by_delay" / f"n{n}"
     sub.mkdir(parents=True, exist_ok=True)
-    part = [metrics_at_delay(r, config, n) for r in rows]
-    one = {**cfg, "delay": n, "delays": None}
     (sub / CONFIG).write_text(json.dumps(one, indent=2) + "\n")
     tmp = sub / (METRICS + ".tmp")
     tmp.write_text("".join(json.dumps(r) + "\n" for r in part))
     os.replace(tmp, sub / METRICS)
     _write_summary(sub, part)
-    curves.append((run_label(one), part))
-  learning_curves(curves, out / CURVE, title=f"{config.env}: delay sweep")
+  title = f"{config.env}: delay sweep" if config.delays else config.env
+  learning_curves(_curves(config, rows), out / CURVE, title=title)
 
 
 def _progress(total, initial, desc):
@@ -393,7 +400,11 @@ def cmd_plot(args) -> int:
       raise UsageError(f"{d} is not a run folder (missing {Path(err.filename).name})") from None
     except ValueError as err:
       raise UsageError(f"{d}: unreadable run files ({err})") from None
-    runs.append((run_label(cfg), rows))
+    if cfg.get("delays"):  # a sweep: one curve per delay
+      from dats_jax.trainer import TrainConfig
+      runs += _curves(TrainConfig.from_dict(cfg), rows)
+    else:
+      runs.append((run_label(cfg), rows))
   out = args.out or str(Path(args.runs[0]) / "comparison.png")
   learning_curves(runs, out, title=args.title)
   print(f"wrote {out}", file=sys.stderr)
