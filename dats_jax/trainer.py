@@ -178,6 +178,16 @@ def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:
           "eval/return_std": float(returns.std()), "train/delay": delay}
 
 
+def _filled_rows(buffer: ReplayBuffer) -> dict:
+  """The buffer as host arrays cut to its longest seed's filled rows: rows past a seed's size
+  were never written (a buffer that wrapped around is full, and kept whole)."""
+  host = {k: gather(v) for k, v in buffer._asdict().items()}
+  rows = max(int(np.max(host["size"])), 1)
+  for k in ("obs", "action", "next_obs"):
+    host[k] = host[k][:, :rows]
+  return host
+
+
 class RunState(NamedTuple):
   """What a run carries between trials; every array has a leading [runs] axis (the seeds, times
   the delays of a sweep)."""
@@ -350,14 +360,18 @@ class Experiment:
 
   # ------------------------------------------------------------------ checkpoints
   def save_checkpoint(self, path: str | os.PathLike, state: RunState) -> None:
-    """Model, optimiser state, replay buffer, keys, trial counter and history, atomically."""
+    """Model, optimiser state, replay buffer, keys, trial counter and history, atomically.
+
+    Only the buffer's filled rows are written (the capacity is for the whole run), so a
+    checkpoint grows with the data; loading pads them back to the capacity.
+    """
     payload = {
         "format": CHECKPOINT_FORMAT, "version": 1,
         "config": json.dumps(self.config.to_dict()), "trial": state.trial,
         "history": json.dumps(list(state.history)),
         "seed_keys": gather(jax.random.key_data(state.seed_keys)),
         "model": jax.tree_util.tree_map(gather, serialization.to_state_dict(state.model)),
-        "buffer": jax.tree_util.tree_map(gather, state.buffer._asdict()),
+        "buffer": _filled_rows(state.buffer),
     }
     tmp = f"{os.fspath(path)}.tmp"
     with open(tmp, "wb") as f:
@@ -388,7 +402,10 @@ class Experiment:
       buffer = ReplayBuffer(**{k: jnp.asarray(buf[k]) for k in ReplayBuffer._fields})
     except (KeyError, ValueError, TypeError) as err:
       raise ValueError(f"{path} is damaged ({err})") from None
-    # A longer run has a larger buffer: copy the saved rows into the new capacity.
+    # The checkpoint holds the filled rows only (and a longer run has a larger capacity):
+    # copy them into this run's capacity.
+    if buffer.obs.shape[1] > template.buffer.obs.shape[1]:
+      raise ValueError(f"{path} is damaged (more buffer rows than the run's capacity)")
     if buffer.obs.shape[1] != template.buffer.obs.shape[1]:
       pad = lambda new, old: new.at[:, : old.shape[1]].set(old)
       buffer = template.buffer._replace(obs=pad(template.buffer.obs, buffer.obs),

@@ -54,6 +54,10 @@ def test_resume_gives_the_same_results_as_an_uninterrupted_run(tmp_path):
   state, _ = exp.run_trial(state)
   state, _ = exp.run_trial(state)
   exp.save_checkpoint(tmp_path / "ckpt", state)
+  # Only the filled rows are written: 2 trials of 20 steps out of a capacity of 3 x 20.
+  from flax import serialization
+  saved = serialization.msgpack_restore((tmp_path / "ckpt").read_bytes())["buffer"]
+  assert saved["obs"].shape[:2] == (2, 40) and state.buffer.obs.shape[:2] == (2, 60)
   del exp, state
   exp2 = Experiment(cfg)
   resumed = run(exp2, exp2.load_checkpoint(tmp_path / "ckpt"))
