@@ -48,10 +48,13 @@ def variant(name: str) -> Variant:
 
 
 def augmented_task_fns(task, delay: int):
-  """Reward and termination over W-PETS's augmented states x = (s, pending [n, A]).
+  """Reward and termination over W-PETS's augmented states x = (s, actions [delay, A]).
 
-  The transition x_t -> x_{t+1} under the chosen action executes x_t's first pending action
-  (or the chosen one when n = 0); rewards and terminations are the task's on the s part.
+  The transition x_t -> x_{t+1} under the chosen action executes x_t's first action slot (or
+  the chosen one when the delay is 0); rewards and terminations are the task's on the s part.
+  With observations k steps late, x = (s_{t-k}, the k actions executed since, the n pending)
+  and ``delay`` is k + n: the first slot is the action that ran at the seen state s_{t-k}, so
+  the scored rewards are the plant's, k steps behind.
   """
   s, a = task.observation_size, task.action_size
 

@@ -17,6 +17,10 @@
   reading above is the same either way). As in the RTAC paper, this is exact for n = 1; for
   n > 1 the same update still holds on the augmented state, but x grows with n (Sec. 5).
 
+With observations k steps late (``TrainConfig.obs_delay``), ``sac-aug`` and ``rtac`` take
+x_t = (s_{t-k}, the k actions executed since, the n pending): the newest slot is still the
+chosen action's, so RTAC's known transition part is unchanged.
+
 Why not brax's SAC trainer: its auto-reset wrapper restores only the physics state and the
 observation, not ``state.info``, so a delayed task's pending buffer would leak from one
 episode into the next (the very defect of the paper's code that facts.md records); it also runs
@@ -249,7 +253,8 @@ class ModelFreeExperiment(Experiment):
     self.max_delay = config.delay
     observe = "state" if config.algo == "sac" else "augmented"
     self.env = DelayedEnv(self.task, config.delay, max_delay=config.delay,
-                          initial_actions=config.initial_actions, observe=observe)
+                          initial_actions=config.initial_actions, observe=observe,
+                          obs_delay=config.obs_delay)
     self.agent = SACAgent(config.algo, config.sac, self.env.observation_size,
                           self.task.action_size, config.delay)
     self.capacity = (config.trials + 1) * self.T * config.sac.num_envs

@@ -44,10 +44,11 @@ from dats_jax.planning import PlannerConfig, make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
-# Observation delays (TrainConfig.obs_delay) and delay sweeps (TrainConfig.delays) for the
-# agents that model the bare plant (their state does not depend on the delay).
-OBS_DELAY_ALGOS = ("dats", "pets-blind")
-SWEEP_ALGOS = OBS_DELAY_ALGOS
+# Observation delays (TrainConfig.obs_delay): the agents of the delayed task (the augmented
+# state x_t = (s_{t-k}, the k executed actions since, the n pending) for wpets, sac-aug, rtac).
+OBS_DELAY_ALGOS = ("dats", "pets-blind", "wpets", "sac-aug", "rtac")
+# Delay sweeps (TrainConfig.delays): the agents whose state does not depend on the delay.
+SWEEP_ALGOS = ("dats", "pets-blind")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,10 +83,9 @@ class TrainConfig:
     if self.algo == "pets" and self.delay != 0:
       raise ValueError("pets runs on the undelayed task: use --delay 0 (or pets-blind / dats)")
     if self.obs_delay and self.algo not in OBS_DELAY_ALGOS:
-      hint = "pets is the undelayed reference: use dats" if self.algo == "pets" else (
-          "its state would have to include the observation lag (not built)")
-      raise ValueError(f"obs_delay is supported by {' and '.join(OBS_DELAY_ALGOS)}, not by "
-                       f"{self.algo}: {hint}")
+      hint = "dats" if self.algo == "pets" else "sac-aug or rtac"
+      raise ValueError(f"obs_delay is supported by {', '.join(OBS_DELAY_ALGOS)}, not by "
+                       f"{self.algo}, the undelayed reference: use {hint}")
     if self.delays is not None:
       self._check_delays()
     top = self.delay if self.delays is None else max(self.delays)
@@ -232,11 +232,13 @@ class Experiment:
     a = self.task.action_size
     self.model = DynamicsModel(config.ensemble, s_model, a)
     if self.variant.name == "wpets":
-      reward_fn, term_fn = augmented_task_fns(self.task, config.delay)
+      # x = (s_{t-k}, a_{t-k} .. a_{t-1}, pending): its first action ran at the seen state.
+      fns = augmented_task_fns(self.task, config.delay + config.obs_delay)
     else:
-      reward_fn, term_fn = self.task.reward_fn, self.task.termination_fn
+      fns = self.task.reward_fn, self.task.termination_fn
+    self.plan_reward_fn, self.plan_termination_fn = fns   # what the planner scores with
     pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
-    self.planner = make_model_planner(pcfg, self.model, reward_fn, term_fn, a)
+    self.planner = make_model_planner(pcfg, self.model, *fns, a)
     self.capacity = (config.trials + 1) * self.T
     self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, 0, None)),
                             static_argnums=3)

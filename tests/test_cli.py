@@ -113,7 +113,7 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--planner-block-rows", "24"], "block_rows must be a power of two >= 16"),
     (["--planner-warps", "3"], "num_warps must be a power of two"),
     (["--obs-delay", "-2"], "obs_delay must be a non-negative integer"),
-    (["--algo", "wpets", "--obs-delay", "1"], "obs_delay is supported by dats and pets-blind"),
+    (["--algo", "pets", "--delay", "0", "--obs-delay", "1"], "not by pets, the undelayed"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
   code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)

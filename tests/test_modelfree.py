@@ -65,6 +65,29 @@ def test_model_free_resume_matches_uninterrupted(tmp_path):
       [h["eval/returns"] for h in resumed.history]
 
 
+def test_model_free_agents_learn_on_the_lagged_augmented_state():
+  # Observations k = 2 steps late, n = 1: x_t = (s_{t-2}, a_{t-2}, a_{t-1}, the pending one),
+  # S + (k + n) A wide, and each recorded x_{t+1} is x_t's actions shifted by one with the
+  # chosen action last (the known part RTAC's critic relies on).
+  cfg = TrainConfig(algo="rtac", env="pendulum", delay=1, obs_delay=2, trials=1, seeds=1,
+                    episode_length=12, sac=SACConfig(hidden_sizes=(16,), batch_size=8))
+  exp = ModelFreeExperiment(cfg)
+  assert exp.env.observation_size == 3 + 3 * 1
+  state = run(exp)
+  size = int(state.buffer.size[0])
+  x, a, packed = (np.asarray(v[0, :size]) for v in (state.buffer.obs, state.buffer.action,
+                                                     state.buffer.next_obs))
+  x_next = packed[:, :-2]
+  np.testing.assert_allclose(x_next[:, 3:5], x[:, 4:6], atol=1e-6)
+  np.testing.assert_allclose(x_next[:, 5], a[:, 0], atol=1e-6)
+  T = cfg.episode_length
+  np.testing.assert_allclose(x[1:T], x_next[:T - 1], atol=1e-6)   # trial 0's episode, in order
+  np.testing.assert_allclose(x[:3, :3], np.repeat(x[:1, :3], 3, 0))  # s_0 seen until t = k
+  assert not np.allclose(x[3, :3], x[0, :3])
+  with pytest.raises(ValueError, match="not by sac"):
+    TrainConfig(algo="sac", delay=0, obs_delay=1)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(algo="sac", delay=2), "undelayed"),
     (dict(algo="rtac", delay=0), "at least 1"),

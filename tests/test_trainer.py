@@ -133,11 +133,13 @@ def _policy(xp, obs, pending, delay):
                  + 0.05 * delay)
 
 
-@pytest.mark.parametrize("algo", ["dats", "pets-blind"])
-def test_observation_delay_feeds_the_planner_what_the_agent_has(algo):
-  # k = 2 observation delay on top of n = 1 action delay, checked against deques: at t the
-  # planner gets s_{t-k}, the k executed actions since then and the pending one, and k + n.
-  k, n, T = 2, 1, 9
+@pytest.mark.parametrize("algo, n", [("dats", 1), ("pets-blind", 1), ("wpets", 1),
+                                     ("wpets", 0)])
+def test_observation_delay_feeds_the_planner_what_the_agent_has(algo, n):
+  # k = 2 observation delay on top of an n-step action delay, checked against deques: at t the
+  # planner gets s_{t-k}, the k executed actions since then and the n pending, and k + n
+  # (W-PETS: all of it as one augmented state x_t, planned from with no prefix).
+  k, T = 2, 9
   exp = Experiment(TrainConfig(algo=algo, env="pendulum", delay=n, obs_delay=k, trials=1,
                                **dict(TINY, episode_length=T, seeds=1)))
   real = exp.planner
@@ -146,36 +148,42 @@ def test_observation_delay_feeds_the_planner_what_the_agent_has(algo):
   state = exp.init()
   traj, _ = exp._rollout(jax.random.split(jax.random.key(4), 1), state.model,
                          jnp.array([n], jnp.int32), False)
-  obs, act, nxt = (np.asarray(x[0], np.float64) for x in (traj.obs, traj.action, traj.next_obs))
-  s0 = obs[0]  # DATS records the plant's s_0; the blind agent's first sight is s_0 too
+  obs, act, nxt, rew = (np.asarray(x[0], np.float64)
+                        for x in (traj.obs, traj.action, traj.next_obs, traj.reward))
+  s0 = obs[0, :3]  # every agent's first sight is the plant's s_0
   s, seen, since = s0, deque([s0] * (k + 1)), deque([np.zeros(1)] * k)
   queue = deque([np.zeros(1)] * n)
+  augmented = lambda: np.concatenate([seen[0], *since, *queue])   # x_t = (s_{t-k}, k + n acts)
   for t in range(T):
-    # (The blind planner drops the pending actions itself; the stand-in sees them.)
-    chosen = _policy(np, seen[0], np.array(list(since) + list(queue)), k + n)
+    x, seen_now = augmented(), seen[0]
+    if algo == "wpets":
+      chosen = _policy(np, x, np.zeros((0, 1)), 0)
+    else:  # (the blind planner drops the pending actions itself; the stand-in sees them)
+      chosen = _policy(np, seen_now, np.array(list(since) + list(queue)), k + n)
     queue.append(chosen)
     executed = queue.popleft()
     s_next = np.asarray(exp.task.true_dynamics(jnp.asarray(s, jnp.float32),
                                                jnp.asarray(executed, jnp.float32)))
-    if algo == "pets-blind":   # what it saw at t and t + 1, with its choice
-      want = (seen[0], chosen, seen[1])
-    else:       # the plant's transition, lined up after the fact
-      want = (s, executed, s_next)
-    for got, ref in zip((obs[t], act[t], nxt[t]), want):
-      np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
     seen.append(s_next)
     seen.popleft()
     since.append(executed)
     since.popleft()
+    want = {"pets-blind": (seen_now, chosen, seen[0]),   # what it saw at t and t + 1, its choice
+            "wpets": (x, chosen, augmented()),           # the augmented transition
+            "dats": (s, executed, s_next)}[algo]         # the plant's, lined up after the fact
+    for got, ref in zip((obs[t], act[t], nxt[t]), want):
+      np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
+    if algo == "wpets" and t >= k:   # W-PETS scores the plant's reward of step t - k
+      r = exp.plan_reward_fn(jnp.asarray(x), jnp.asarray(chosen), jnp.asarray(augmented()))
+      np.testing.assert_allclose(r, rew[t - k], rtol=1e-4, atol=1e-5, err_msg=f"step {t}")
     s = s_next
 
 
 @pytest.mark.parametrize("kwargs, match", [
     (dict(algo="nope"), "unknown algorithm"),
     (dict(obs_delay=-1), "non-negative"),
-    (dict(algo="wpets", obs_delay=1), "obs_delay is supported by dats and pets-blind"),
     (dict(algo="pets", delay=0, obs_delay=1), "use dats"),
-    (dict(algo="sac", delay=0, obs_delay=1), "not by sac"),
+    (dict(algo="sac", delay=0, obs_delay=1), "not by sac, the undelayed reference: use sac-aug"),
     (dict(algo="pets", delay=2), "undelayed"),
     (dict(delay=-1), "non-negative"),
     (dict(delay=3, max_delay=2), "max_delay"),

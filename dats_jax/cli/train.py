@@ -68,8 +68,8 @@ def add_run_options(p, with_delay=True):
                    help="a delay sweep: --seeds runs at each of these delays, vmapped in one "
                    "computation (dats, pets-blind; instead of --delay); writes by_delay/nN/")
     p.add_argument("--obs-delay", type=int, default=None,
-                   help="observation delay k: the agent sees s_{t-k} (dats, pets-blind; "
-                   "default 0; beyond the paper)")
+                   help="observation delay k: the agent sees s_{t-k} (dats, pets-blind, "
+                   "wpets, sac-aug, rtac; default 0; beyond the paper)")
   p.add_argument("--preset", default="quick", choices=presets.PRESETS,
                  help="hyperparameters: quick (CPU minutes) or paper (the paper's code)")
   for flag, _, typ, text in OVERRIDES:
