@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 import time
 from typing import Any, Callable, NamedTuple
@@ -114,8 +115,10 @@ class TrainConfig:
     if isinstance(d, (str, bytes)) or not hasattr(d, "__iter__"):
       raise ValueError(f"delays must be a sequence of non-negative integers, got {d!r}")
     d = tuple(d)
-    if not d or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in d):
+    if not d or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0
+                    for v in d):
       raise ValueError(f"delays must be a non-empty sequence of non-negative integers, got {d!r}")
+    d = tuple(int(v) for v in d)
     if len(set(d)) != len(d):
       raise ValueError(f"delays must be distinct, got {list(d)}")
     if self.algo not in SWEEP_ALGOS:
