@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import numbers
 import os
 import time
 from typing import Any, Callable, NamedTuple
@@ -36,120 +35,16 @@ import numpy as np
 from flax import serialization
 
 from dats_jax import envs
-from dats_jax.agents import (MODEL_FREE_ALGOS, SACConfig, augmented_task_fns,
-                             check_model_free_config, variant)
+from dats_jax.agents import MODEL_FREE_ALGOS, augmented_task_fns, variant
+from dats_jax.config import (OBS_DELAY_ALGOS, SWEEP_ALGOS, TrainConfig,
+                             metrics_at_delay)
 from dats_jax.delay import DelayedEnv
-from dats_jax.models import (DynamicsModel, EnsembleConfig, ModelState, ReplayBuffer,
-                             replay_add, replay_init, save_model)
-from dats_jax.planning import PlannerConfig, make_model_planner
+from dats_jax.models import (DynamicsModel, ModelState, ReplayBuffer, replay_add, replay_init,
+                             save_model)
+from dats_jax.planning import make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
-# Observation delays (TrainConfig.obs_delay): the agents of the delayed task (the augmented
-# state x_t = (s_{t-k}, the k executed actions since, the n pending) for wpets, sac-aug, rtac).
-OBS_DELAY_ALGOS = ("dats", "pets-blind", "wpets", "sac-aug", "rtac")
-# Delay sweeps (TrainConfig.delays): the agents whose state does not depend on the delay.
-SWEEP_ALGOS = ("dats", "pets-blind")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-  """Everything that defines a run (JSON round-trips through :meth:`to_dict`)."""
-
-  algo: str = "dats"
-  env: str = "pendulum"
-  delay: int = 1
-  max_delay: int | None = None        # D_max (default: the largest delay)
-  obs_delay: int = 0                  # k: observations arrive k steps late (beyond the paper)
-  delays: tuple | None = None         # a sweep: ``seeds`` runs at each of these delays at once
-  trials: int = 10                    # planning trials after the one random trial
-  episode_length: int | None = None   # T (default: the task's)
-  seeds: int = 1
-  seed: int = 0
-  initial_actions: tuple | None = None  # [delay, A] nested tuples; default zeros
-  ensemble: EnsembleConfig = EnsembleConfig()
-  planner: PlannerConfig = PlannerConfig()
-  sac: SACConfig = SACConfig()        # the model-free baselines' settings
-
-  def __post_init__(self):
-    model_free = self.algo in MODEL_FREE_ALGOS
-    if not model_free:
-      variant(self.algo)  # validates the name
-    for name in ("delay", "obs_delay", "trials", "seeds", "seed"):
-      value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-    if self.seeds < 1:
-      raise ValueError("seeds must be >= 1")
-    if self.algo == "pets" and self.delay != 0:
-      raise ValueError("pets runs on the undelayed task: use --delay 0 (or pets-blind / dats)")
-    if self.obs_delay and self.algo not in OBS_DELAY_ALGOS:
-      hint = "dats" if self.algo == "pets" else "sac-aug or rtac"
-      raise ValueError(f"obs_delay is supported by {', '.join(OBS_DELAY_ALGOS)}, not by "
-                       f"{self.algo}, the undelayed reference: use {hint}")
-    if self.delays is not None:
-      self._check_delays()
-    top = self.delay if self.delays is None else max(self.delays)
-    if self.max_delay is not None and self.max_delay < top:
-      what = "delay" if self.delays is None else "the largest of delays"
-      raise ValueError(f"max_delay ({self.max_delay}) must be >= {what} ({top})")
-    if self.episode_length is not None and self.episode_length < 1:
-      raise ValueError("episode_length must be >= 1")
-    if model_free:
-      check_model_free_config(self.algo, self.delay)
-    if self.algo in ("wpets", "sac-aug", "rtac") and self.max_delay not in (None, self.delay):
-      raise ValueError(f"{self.algo} learns on a state of fixed delay: max_delay must equal "
-                       "delay")
-    if isinstance(self.sac, dict):
-      object.__setattr__(self, "sac", SACConfig(**self.sac))
-    if isinstance(self.ensemble, dict):
-      object.__setattr__(self, "ensemble", EnsembleConfig(**self.ensemble))
-    if isinstance(self.planner, dict):
-      object.__setattr__(self, "planner", PlannerConfig(**self.planner))
-    if self.initial_actions is not None:
-      object.__setattr__(self, "initial_actions",
-                         tuple(tuple(float(v) for v in row) for row in self.initial_actions))
-
-  def _check_delays(self):
-    d = self.delays
-    if isinstance(d, (str, bytes)) or not hasattr(d, "__iter__"):
-      raise ValueError(f"delays must be a sequence of non-negative integers, got {d!r}")
-    d = tuple(d)
-    if not d or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0
-                    for v in d):
-      raise ValueError(f"delays must be a non-empty sequence of non-negative integers, got {d!r}")
-    d = tuple(int(v) for v in d)
-    if len(set(d)) != len(d):
-      raise ValueError(f"delays must be distinct, got {list(d)}")
-    if self.algo not in SWEEP_ALGOS:
-      raise ValueError(f"a delay sweep is supported by {' and '.join(SWEEP_ALGOS)}, not by "
-                       f"{self.algo} (its model or state is tied to one delay)")
-    if self.delay not in d:
-      raise ValueError(f"delay ({self.delay}) must be one of delays {list(d)} (reset's default)")
-    object.__setattr__(self, "delays", d)
-
-  @property
-  def runs(self) -> int:
-    """How many runs are vmapped: ``seeds``, times ``len(delays)`` for a sweep."""
-    return self.seeds * (1 if self.delays is None else len(self.delays))
-
-  @property
-  def run_delays(self) -> tuple:
-    """[runs] the delay of each run: ``seeds`` runs per entry of ``delays``, in order."""
-    return tuple(np.repeat(self.delays or (self.delay,), self.seeds).tolist())
-
-  def to_dict(self) -> dict:
-    return dataclasses.asdict(self)
-
-  @classmethod
-  def from_dict(cls, d: dict) -> "TrainConfig":
-    d = dict(d)
-    d["ensemble"] = EnsembleConfig(**d.get("ensemble", {}))
-    d["planner"] = PlannerConfig(**d.get("planner", {}))
-    d["sac"] = SACConfig(**d.get("sac", {}))
-    return cls(**d)
-
-
 def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays,
                   env_steps: int, rollout_s: float, steps_per_trial: int,
                   train_s: float = 0.0) -> dict:
@@ -163,22 +58,6 @@ def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays
       "time/train_s": train_s, "time/rollout_s": rollout_s,
       "time/ms_per_action": 1e3 * rollout_s / steps_per_trial,
   }
-
-
-def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:
-  """A trial's metrics restricted to the runs at ``delay`` (for a sweep; see module doc).
-
-  ``eval/returns`` keeps those runs', ``eval/return_mean``/``_std`` are recomputed over them
-  and ``train/delay`` is ``delay``; the other entries (time, model and planner averages) stay
-  those of the whole batched computation.
-  """
-  if delay not in (config.delays or (config.delay,)):
-    raise ValueError(f"no runs at delay {delay}; the run's delays: "
-                     f"{list(config.delays or (config.delay,))}")
-  pick = np.asarray(config.run_delays) == delay
-  returns = np.asarray(metrics["eval/returns"])[pick]
-  return {**metrics, "eval/returns": returns.tolist(), "eval/return_mean": float(returns.mean()),
-          "eval/return_std": float(returns.std()), "train/delay": delay}
 
 
 def _filled_rows(buffer: ReplayBuffer) -> dict:
@@ -452,3 +331,8 @@ def run(experiment: Experiment, state: RunState | None = None,
     if progress_fn is not None:
       progress_fn(state.trial - 1, metrics)
   return state
+
+
+# TrainConfig and the sweep helpers live in dats_jax.config; they are re-exported here.
+__all__ = ["CHECKPOINT_FORMAT", "OBS_DELAY_ALGOS", "SWEEP_ALGOS", "TrainConfig", "metrics_at_delay",
+           "trial_metrics", "RunState", "Trajectory", "Experiment", "make_experiment", "run"]
