@@ -82,7 +82,7 @@ def _cmd_bench(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
   from dats_jax.agents import ALGOS
   from dats_jax.agents import MODEL_FREE_ALGOS
-  from dats_jax.cli import train
+  from dats_jax.cli import train, transfer
 
   ap = _Parser(prog="dats-jax", description="Delay-aware model-based RL (DATS) in JAX.")
   ap.add_argument("--version", action="version", version=f"dats-jax {dats_jax.__version__}")
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="model-free baselines, retrained at every test delay")
   p.add_argument("--out", help="output folder (must be new or empty)")
   p.add_argument("--resume", metavar="DIR", help="continue the interrupted table in DIR")
-  p.set_defaults(func=train.cmd_transfer)
+  p.set_defaults(func=transfer.cmd_transfer)
   p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")
   p.add_argument("runs", nargs="+", metavar="DIR")
   p.add_argument("--out", help="PNG path (default DIR/comparison.png of the first run)")

@@ -1,4 +1,4 @@
-"""``dats-jax train`` and ``dats-jax transfer``: runs, their output folders and progress bars."""
+"""``dats-jax train`` and ``dats-jax plot``: runs, their output folders and progress bars."""
 
 from __future__ import annotations
 
@@ -309,83 +309,6 @@ def _devices(args):
   except ValueError:
     raise UsageError(f"--devices takes a positive integer or 'all', got {args.devices!r}") \
         from None
-
-
-TRANSFER_SPEC = "transfer_args.json"
-
-
-def cmd_transfer(args) -> int:
-  """Table 1 as run folders: OUT/train (the DATS sweep at the train delays), OUT/baselines/
-  ALGO-dN (model-free baselines retrained at each test delay), each checkpointed after every
-  trial, so ``--resume OUT`` continues an interrupted table; then the evaluation."""
-  from dats_jax.cli.plots import transfer_heatmap
-  from dats_jax.trainer import TrainConfig
-  from dats_jax.transfer import baseline_config, transfer_config, transfer_table
-
-  if args.resume:
-    out = Path(args.resume)
-    if args.out and Path(args.out) != out:
-      raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
-    given = [f"--{f}" for f, _, _, _ in OVERRIDES if getattr(args, f.replace("-", "_"))
-             is not None] + [f for f, v in (("--train-delays", args.train_delays),
-                                            ("--test-delays", args.test_delays),
-                                            ("--baselines", args.baselines)) if v is not None]
-    if given:
-      raise UsageError(f"{', '.join(given)} cannot change on --resume")
-    try:
-      spec = json.loads((out / TRANSFER_SPEC).read_text())
-      config = TrainConfig.from_dict(json.loads((out / "train" / CONFIG).read_text()))
-    except FileNotFoundError as err:
-      raise UsageError(f"--resume {out}: not a transfer folder (no "
-                       f"{Path(err.filename).name})") from None
-    except (ValueError, TypeError, KeyError) as err:
-      raise UsageError(f"--resume {out}: unreadable transfer files ({err})") from None
-  else:
-    spec = {"train_delays": args.train_delays or [1, 2, 4, 8],
-            "test_delays": args.test_delays or [1, 2, 4, 8, 16],
-            "baselines": args.baselines or [], "preset": args.preset}
-    base = resolve_config(args, "dats", spec["train_delays"][0])
-    try:
-      config = transfer_config(base, spec["train_delays"], spec["test_delays"])
-    except ValueError as err:
-      raise UsageError(str(err)) from None
-    out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
-    _prepare_out(out)
-    (out / TRANSFER_SPEC).write_text(json.dumps(spec, indent=2) + "\n")
-    (out / "train").mkdir()
-  devices = _devices(args)
-  exp, state = _train_folder(out / "train", config, devices,
-                             resume=(out / "train" / CHECKPOINT).exists())
-  result = transfer_table(exp, state, spec["test_delays"])
-  for name in spec["baselines"]:
-    rows = result["baselines"][name] = {"mean": [], "std": []}
-    for n in spec["test_delays"]:
-      cfg_b = baseline_config(config, name, n)
-      final = None
-      if cfg_b is not None:
-        folder = out / "baselines" / f"{name}-d{n}"
-        folder.mkdir(parents=True, exist_ok=True)
-        final = _train_folder(folder, cfg_b, devices,
-                              resume=(folder / CHECKPOINT).exists())[1].history[-1]
-      rows["mean"].append(None if final is None else final["eval/return_mean"])
-      rows["std"].append(None if final is None else final["eval/return_std"])
-  result.update(env=config.env, seeds=config.seeds, preset=spec.get("preset"))
-  (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
-  with open(out / "transfer.csv", "w", newline="") as f:
-    w = csv.writer(f)
-    names = list(result["baselines"])
-    w.writerow(["test_delay \\ train_delay"] + [str(i) for i in result["train_delays"]] + names)
-    for r, (n, row, srow) in enumerate(zip(result["test_delays"], result["mean"],
-                                           result["std"])):
-      extra = []
-      for b in names:
-        m, s_ = result["baselines"][b]["mean"][r], result["baselines"][b]["std"][r]
-        extra.append("n/a" if m is None else f"{m:.2f} ± {s_:.2f}")
-      w.writerow([n] + [f"{m:.2f} ± {s:.2f}" for m, s in zip(row, srow)] + extra)
-  transfer_heatmap(result, out / "transfer.png",
-                   title=f"{config.env}: DATS, {result['transitions_per_model']} transitions")
-  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)
-  return 0
 
 
 def cmd_plot(args) -> int:
