@@ -52,7 +52,8 @@ def cmd_transfer(args) -> int:
     out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
     (out / TRANSFER_SPEC).write_text(json.dumps(spec, indent=2) + "\n")
-    (out / "train").mkdir()
+    (out / "train").mkdir()   # its config now, so that a Ctrl-C during compiles can resume
+    (out / "train" / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
   devices = _devices(args)
   exp, state = _train_folder(out / "train", config, devices,
                              resume=(out / "train" / CHECKPOINT).exists())
