@@ -5,7 +5,8 @@
 
 The pieces, for a caller that checkpoints the training (as ``dats-jax transfer`` does):
 ``transfer_config`` (the sweep to train), ``transfer_table`` (the evaluation) and
-``baseline_config`` (a model-free baseline at one test delay).
+``baseline_config`` (a model-free baseline at one test delay) and ``baseline_rows`` (all
+baselines at all test delays, trained by a function the caller gives).
 """
 
 from __future__ import annotations
@@ -62,6 +63,22 @@ def baseline_config(config: TrainConfig, name: str, delay: int) -> TrainConfig |
     return None
 
 
+def baseline_rows(config: TrainConfig, names, test_delays,
+                  final_metrics: Callable[[str, int, TrainConfig], dict]) -> dict:
+  """{name: {"mean": [n], "std": [n]}} of model-free baselines retrained at every test delay;
+  ``final_metrics(name, n, config)`` trains one and returns its last trial's metrics. None
+  where a baseline is undefined (e.g. RTAC at n = 0)."""
+  out = {}
+  for name in names:
+    rows = out[name] = {"mean": [], "std": []}
+    for n in test_delays:
+      cfg_b = baseline_config(config, name, n)
+      final = None if cfg_b is None else final_metrics(name, n, cfg_b)
+      rows["mean"].append(None if final is None else final["eval/return_mean"])
+      rows["std"].append(None if final is None else final["eval/return_std"])
+  return out
+
+
 def transfer_matrix(config: TrainConfig, train_delays, test_delays,
                     progress_fn: Callable[[str, dict], None] | None = None,
                     devices: int | str | None = None, baselines: tuple[str, ...] = ()) -> dict:
@@ -77,15 +94,13 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
   train_progress = (lambda _, m: progress_fn("train", m)) if progress_fn else None
   state = run(exp, progress_fn=train_progress)
   result = transfer_table(exp, state, test_delays, progress_fn)
-  for name in baselines:
-    rows = {"mean": [], "std": []}
-    for n in test_delays:
-      cfg_b = baseline_config(config, name, n)
-      final = None if cfg_b is None else run(make_experiment(cfg_b, devices=devices)).history[-1]
-      rows["mean"].append(None if final is None else final["eval/return_mean"])
-      rows["std"].append(None if final is None else final["eval/return_std"])
-      if progress_fn and final is not None:
-        progress_fn("baseline", {"algo": name, "test_delay": n,
-                                 "return_mean": final["eval/return_mean"]})
-    result["baselines"][name] = rows
+
+  def final_metrics(name, n, cfg_b):
+    final = run(make_experiment(cfg_b, devices=devices)).history[-1]
+    if progress_fn:
+      progress_fn("baseline", {"algo": name, "test_delay": n,
+                               "return_mean": final["eval/return_mean"]})
+    return final
+
+  result["baselines"] = baseline_rows(config, baselines, test_delays, final_metrics)
   return result

@@ -20,7 +20,7 @@ def cmd_transfer(args) -> int:
   trial, so ``--resume OUT`` continues an interrupted table; then the evaluation."""
   from dats_jax.cli.plots import transfer_heatmap
   from dats_jax.trainer import TrainConfig
-  from dats_jax.transfer import baseline_config, transfer_config, transfer_table
+  from dats_jax.transfer import baseline_rows, transfer_config, transfer_table
 
   if args.resume:
     out = Path(args.resume)
@@ -58,18 +58,15 @@ def cmd_transfer(args) -> int:
   exp, state = _train_folder(out / "train", config, devices,
                              resume=(out / "train" / CHECKPOINT).exists())
   result = transfer_table(exp, state, spec["test_delays"])
-  for name in spec["baselines"]:
-    rows = result["baselines"][name] = {"mean": [], "std": []}
-    for n in spec["test_delays"]:
-      cfg_b = baseline_config(config, name, n)
-      final = None
-      if cfg_b is not None:
-        folder = out / "baselines" / f"{name}-d{n}"
-        folder.mkdir(parents=True, exist_ok=True)
-        final = _train_folder(folder, cfg_b, devices,
-                              resume=(folder / CHECKPOINT).exists())[1].history[-1]
-      rows["mean"].append(None if final is None else final["eval/return_mean"])
-      rows["std"].append(None if final is None else final["eval/return_std"])
+
+  def final_metrics(name, n, cfg_b):   # each baseline in its own resumable run folder
+    folder = out / "baselines" / f"{name}-d{n}"
+    folder.mkdir(parents=True, exist_ok=True)
+    return _train_folder(folder, cfg_b, devices,
+                         resume=(folder / CHECKPOINT).exists())[1].history[-1]
+
+  result["baselines"] = baseline_rows(config, spec["baselines"], spec["test_delays"],
+                                      final_metrics)
   result.update(env=config.env, seeds=config.seeds, preset=spec.get("preset"))
   (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
   with open(out / "transfer.csv", "w", newline="") as f:
