@@ -220,6 +220,36 @@ def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 
           "member_samples_per_s": steps * batch_size * ensemble_size / sec}
 
 
+def env_stepping(env: str = "pendulum-mbbl", num_envs: int = 1, steps: int = 200,
+                 repeats: int = 3) -> dict:
+  """Milliseconds per environment step of ``num_envs`` vmapped copies of task ``env``.
+
+  One jitted call runs ``steps`` steps of uniform random actions in a ``lax.scan`` (the shape
+  of a trial's rollout, without the planner), so ``ms_per_step`` is what the plant alone adds
+  to every planned action.
+  """
+  from dats_jax import envs
+  task = envs.make(env)
+  a = task.action_size
+
+  def rollout(key):
+    k0, k1 = jax.random.split(key)
+    state = jax.vmap(task.reset)(jax.random.split(k0, num_envs))
+    actions = jax.random.uniform(k1, (steps, num_envs, a), minval=-1.0, maxval=1.0)
+    final, rewards = jax.lax.scan(
+        lambda st, act: (lambda nx: (nx, nx.reward))(jax.vmap(task.step)(st, act)),
+        state, actions)
+    return jnp.sum(rewards), final.obs
+
+  res = time_jitted(rollout, jax.random.key(0), repeats=repeats)
+  total, obs = res.pop("output")
+  return {"env": env, "num_envs": num_envs, "steps": steps, "obs_size": int(obs.shape[-1]),
+          "action_size": a, "finite": bool(jnp.isfinite(total)), "reward_sum": float(total),
+          **res,
+          "ms_per_step": res["run_ms_median"] / steps,
+          "env_steps_per_s": num_envs * steps / (res["run_ms_median"] / 1e3)}
+
+
 def precision_check(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
                     compute_dtype: str = "bfloat16", cases: int = 8, delay: int = 4,
                     population: int = 500, elites: int = 50, iterations: int = 5,

@@ -237,7 +237,8 @@ def test_importing_the_trainer_prints_nothing():
 
 
 @pytest.mark.parametrize("which, key", [("profile", "wall_ms_per_call"),
-                                        ("model", "samples_per_s")])
+                                        ("model", "samples_per_s"),
+                                        ("env", "env_steps_per_s")])
 def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   out = tmp_path / f"{which}.json"
   assert _run(["bench", which, "--small", "--out", str(out)], capsys)[0] == 0
@@ -245,6 +246,9 @@ def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   assert record["benchmark"] == which
   assert {"device", "jax", "commit", "date"} <= set(record["environment"])
   assert all(r[key] > 0 for r in record["results"]) and record["results"]
+  if which == "env":  # every case stepped its tasks and kept the state finite
+    assert [r["num_envs"] for r in record["results"]] == [1, 10]
+    assert all(r["finite"] and r["obs_size"] == 3 for r in record["results"])
 
 
 def test_plot_planner_draws_the_rows_that_ran(tmp_path):

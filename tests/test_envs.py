@@ -93,3 +93,19 @@ def test_cartpole_terminates_off_track():
   task = envs.make("cartpole")
   obs = jnp.array([[2.5, 0, 0, 0], [0, 0, 0.3, 0], [0.1, 0, 0.01, 0]])
   np.testing.assert_array_equal(task.termination_fn(obs), [1.0, 1.0, 0.0])
+
+
+def test_env_stepping_benchmark_steps_like_a_python_loop():
+  """`dats-jax bench env` times a scan of real steps: its reward sum is a Python loop's."""
+  from dats_jax import benchmarking
+  r = benchmarking.env_stepping("pendulum-mbbl", num_envs=3, steps=7, repeats=1)
+  task = envs.make("pendulum-mbbl")
+  k0, k1 = jax.random.split(jax.random.key(0))
+  state = jax.vmap(task.reset)(jax.random.split(k0, 3))
+  actions = jax.random.uniform(k1, (7, 3, task.action_size), minval=-1.0, maxval=1.0)
+  total = 0.0
+  for t in range(7):
+    state = jax.vmap(task.step)(state, actions[t])
+    total += float(np.sum(state.reward))
+  assert r["steps"] == 7 and r["num_envs"] == 3 and r["ms_per_step"] > 0
+  np.testing.assert_allclose(r["reward_sum"], total, rtol=1e-5)

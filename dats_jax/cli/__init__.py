@@ -4,7 +4,7 @@
     dats-jax train --resume DIR [--trials T]
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
     dats-jax plot DIR [DIR ...] [--out FILE]
-    dats-jax bench planner|model|profile [--small] [--out FILE]
+    dats-jax bench planner|model|profile|env [--small] [--out FILE]
     dats-jax envs
 """
 
@@ -66,6 +66,15 @@ def _cmd_bench(args) -> int:
       print(f"walker2d tsinf {case['kernel']:5s} {r['wall_ms_per_call']:9.3f} ms/plan, "
             f"{r['kernels_per_call']:.0f} kernels, busy {r['kernel_busy_ms_per_call']:.3f} ms",
             file=sys.stderr, flush=True)
+  elif args.which == "env":
+    cases = ([("pendulum-mbbl", 1, 50), ("pendulum-mbbl", 10, 50)] if args.small else
+             [("pendulum-mbbl", 10, 200), ("cartpole", 10, 200), ("walker2d-mbbl", 1, 1000),
+              ("walker2d-mbbl", 10, 1000)])
+    for env, num_envs, steps in cases:
+      r = benchmarking.env_stepping(env, num_envs, steps)
+      results.append(r)
+      print(f"{env:14s} x{num_envs:<3d} {r['ms_per_step']:9.4f} ms/step "
+            f"(compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
   else:
     kw = dict(hidden=(32, 32), data_size=1000, epochs=1, repeats=2) if args.small else {}
     for batch in (32, 256):
@@ -119,9 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.set_defaults(func=train.cmd_plot)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)
-  p = sub.add_parser("bench", help="time the planner or the model trainer, or profile a plan "
-                                    "(JSON out)")
-  p.add_argument("which", choices=["planner", "model", "profile"])
+  p = sub.add_parser("bench", help="time the planner, the model trainer or the tasks' "
+                                    "stepping, or profile a plan (JSON out)")
+  p.add_argument("which", choices=["planner", "model", "profile", "env"])
   p.add_argument("--small", action="store_true", help="CPU-sized problems")
   p.add_argument("--out", help="write the JSON to this file instead of stdout")
   p.set_defaults(func=_cmd_bench)
