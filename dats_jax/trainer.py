@@ -43,6 +43,7 @@ from dats_jax.models import (DynamicsModel, ModelState, ReplayBuffer, replay_add
                              save_model)
 from dats_jax.planning import make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
+from dats_jax.writer import BackgroundWriter
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
 def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays,
@@ -322,14 +323,20 @@ def run(experiment: Experiment, state: RunState | None = None,
         progress_fn: Callable[[int, dict], None] | None = None,
         checkpoint_path: str | os.PathLike | None = None) -> RunState:
   """Runs every remaining trial, reporting each through ``progress_fn(trial, metrics)`` and
-  checkpointing after each one when ``checkpoint_path`` is given."""
+  checkpointing after each one when ``checkpoint_path`` is given.
+
+  On an accelerator each checkpoint is written on a background thread while the next trial
+  runs (:mod:`dats_jax.writer`); the function returns (or raises, Ctrl-C included) only once
+  the last one is complete on disk.
+  """
   state = experiment.init() if state is None else state
-  while state.trial <= experiment.config.trials:
-    state, metrics = experiment.run_trial(state)
-    if checkpoint_path is not None:
-      experiment.save_checkpoint(checkpoint_path, state)
-    if progress_fn is not None:
-      progress_fn(state.trial - 1, metrics)
+  with BackgroundWriter(None if checkpoint_path is not None else False) as writer:
+    while state.trial <= experiment.config.trials:
+      state, metrics = experiment.run_trial(state)
+      if checkpoint_path is not None:
+        writer.submit(experiment.save_checkpoint, checkpoint_path, state)
+      if progress_fn is not None:
+        progress_fn(state.trial - 1, metrics)
   return state
 
 

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from dats_jax import trainer
+from dats_jax import trainer, writer
 from dats_jax.cli import main
 from dats_jax.models import load_model
 
@@ -76,7 +76,9 @@ def test_delay_sweep_writes_a_folder_per_delay(tmp_path, capsys, monkeypatch):
 
 def _interrupt_second_trial(monkeypatch):
   """Makes the second Experiment.run_trial call raise KeyboardInterrupt (Ctrl-C); returns the
-  real method."""
+  real method. The run files are written in the background, as on a GPU, so the interrupt
+  lands while trial 0's checkpoint may still be being written."""
+  monkeypatch.setattr(writer, "overlap_by_default", lambda: True)
   real, calls = trainer.Experiment.run_trial, {"n": 0}
 
   def flaky(self, state, delay=None):
@@ -95,6 +97,9 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
   real = _interrupt_second_trial(monkeypatch)
   code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
   assert code == 130 and "--resume" in err
+  # Trial 0's files were complete when the command returned.
+  assert len((tmp_path / "b" / "metrics.jsonl").read_text().splitlines()) == 1
+  assert len(list(csv.DictReader(open(tmp_path / "b" / "summary.csv")))) == 1
   monkeypatch.setattr(trainer.Experiment, "run_trial", real)
   assert _run(["train", "--resume", str(tmp_path / "b")], capsys)[0] == 0
   read = lambda d: [json.loads(x)["eval/returns"]

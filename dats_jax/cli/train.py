@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from dats_jax import presets
+from dats_jax.writer import BackgroundWriter
 
 CONFIG, METRICS, SUMMARY = "config.json", "metrics.jsonl", "summary.csv"
 CHECKPOINT, MODEL, CURVE = "checkpoint.msgpack", "model.msgpack", "learning_curve.png"
@@ -238,21 +239,30 @@ def _train_folder(out: Path, config, devices, resume: bool):
   start = time.perf_counter() - (rows[-1].get("time/wall_s", 0.0) if rows else 0.0)
   bar = _progress(config.trials + 1, state.trial,
                   f"{config.algo} {config.env} {run_label(config.to_dict()).split(' ', 1)[1]}")
-  with bar:
+  # On an accelerator the checkpoint, summary and plot of trial t are written while trial
+  # t + 1 runs; leaving the loop (Ctrl-C included) waits for them, so the folder always holds
+  # a whole trial.
+  with bar, BackgroundWriter() as writer:
     while state.trial <= config.trials:
       state, metrics = exp.run_trial(state)
       metrics["time/wall_s"] = time.perf_counter() - start
       state = state._replace(history=state.history[:-1] + (metrics,))
-      exp.save_checkpoint(out / CHECKPOINT, state)
-      with open(out / METRICS, "a") as f:
-        f.write(json.dumps(metrics) + "\n")
       rows.append(metrics)
-      _write_run_files(out, config, rows)
+      writer.submit(_write_trial, exp, out, config, state, list(rows))
       bar.set_postfix(ret=f"{metrics['eval/return_mean']:.1f}",
                       ms_act=f"{metrics['time/ms_per_action']:.1f}")
       bar.update(1)
   exp.save_models(out / MODEL, state)
   return exp, state
+
+
+def _write_trial(exp, out: Path, config, state, rows):
+  """A finished trial's files: checkpoint first (the record a resume trusts), then its
+  metrics line, the summary and the plot."""
+  exp.save_checkpoint(out / CHECKPOINT, state)
+  with open(out / METRICS, "a") as f:
+    f.write(json.dumps(rows[-1]) + "\n")
+  _write_run_files(out, config, rows)
 
 
 def cmd_train(args) -> int:
