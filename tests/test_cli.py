@@ -91,6 +91,21 @@ def _interrupt_second_trial(monkeypatch):
   return real
 
 
+def test_a_run_folder_in_use_by_another_process_is_refused(tmp_path, capsys):
+  """A second process (here: a lock held by this one) cannot train into a folder in use."""
+  fcntl = pytest.importorskip("fcntl")
+  out = tmp_path / "run"
+  out.mkdir()
+  (out / "config.json").write_text(json.dumps(trainer.TrainConfig(env="pendulum").to_dict()))
+  with open(out / ".lock", "a+") as held:
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    held.write("12345\n")
+    held.flush()
+    code, err = _run(["train", "--resume", str(out)], capsys)
+  assert code == 2 and "in use by another dats-jax process (pid 12345)" in err
+  assert not (out / "metrics.jsonl").exists()
+
+
 def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monkeypatch):
   args = ["train", "--delay", "1", "--trials", "2"] + TINY
   assert _run(args + ["--out", str(tmp_path / "a")], capsys)[0] == 0

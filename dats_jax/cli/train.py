@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -15,6 +16,7 @@ from dats_jax.writer import BackgroundWriter
 
 CONFIG, METRICS, SUMMARY = "config.json", "metrics.jsonl", "summary.csv"
 CHECKPOINT, MODEL, CURVE = "checkpoint.msgpack", "model.msgpack", "learning_curve.png"
+LOCK = ".lock"
 SUMMARY_FIELDS = ["trial", "env_steps", "return_mean", "return_std", "model_train_nll",
                   "ms_per_action", "train_s", "rollout_s", "wall_s"]
 
@@ -206,10 +208,49 @@ def _progress(total, initial, desc):
               dynamic_ncols=True, disable=None)
 
 
+@contextlib.contextmanager
+def _folder_lock(out: Path):
+  """Holds an exclusive lock on ``out/.lock`` while a run writes to ``out``.
+
+  Two processes training into one folder (say a ``--resume`` while the first run still goes)
+  would overwrite each other's checkpoint; the second one gets a UsageError instead. The lock
+  is the operating system's (``flock``), so it goes with the process, crashed or killed; the
+  file stays behind, holding the last holder's pid. No lock where ``fcntl`` is missing.
+  """
+  try:
+    import fcntl
+  except ImportError:  # not POSIX: run unlocked
+    yield
+    return
+  f = open(out / LOCK, "a+")
+  try:
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except OSError:
+    f.seek(0)
+    pid = f.read().strip()
+    f.close()
+    raise UsageError(f"{out} is in use by another dats-jax process"
+                     f"{f' (pid {pid})' if pid else ''}; wait for it or stop it first") from None
+  try:
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    yield
+  finally:
+    f.close()   # closing releases the lock
+
+
 def _train_folder(out: Path, config, devices, resume: bool):
   """Runs ``config`` in the run folder ``out`` to its last trial (``resume``: from the folder's
   checkpoint), checkpointing and rewriting the metrics, summary and plot after every trial,
-  with a progress bar. Returns (experiment, final state)."""
+  with a progress bar; ``out`` is locked against a second process meanwhile. Returns
+  (experiment, final state)."""
+  with _folder_lock(out):
+    return _train_locked_folder(out, config, devices, resume)
+
+
+def _train_locked_folder(out: Path, config, devices, resume: bool):
   from dats_jax.trainer import make_experiment
 
   try:
