@@ -330,7 +330,7 @@ def run(experiment: Experiment, state: RunState | None = None,
   the last one is complete on disk.
   """
   state = experiment.init() if state is None else state
-  with BackgroundWriter(None if checkpoint_path is not None else False) as writer:
+  with BackgroundWriter() as writer:
     while state.trial <= experiment.config.trials:
       state, metrics = experiment.run_trial(state)
       if checkpoint_path is not None:
