@@ -5,9 +5,9 @@ filled replay rows); serialising and writing it took 0.4-0.6 s per trial on the 
 tenth of a GPU trial of that run. :class:`BackgroundWriter` runs such jobs one at a time, in
 submission order, while the caller goes on with the next trial. At most one job is in
 flight: ``submit`` first waits for the previous one, so a run holds at most one extra copy of
-its state, and a job's error surfaces at the next ``submit`` or at ``close``. ``close`` (also on leaving the
-``with`` block, exceptions and Ctrl-C included) waits for the job in flight, so the files on
-disk always describe a completed trial.
+its state, and a job's error surfaces at the next ``submit`` or at ``close``. ``close`` (also
+on leaving the ``with`` block, exceptions and Ctrl-C included) waits for the job in flight, so
+the files on disk always describe a completed trial.
 """
 
 from __future__ import annotations
