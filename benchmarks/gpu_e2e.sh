@@ -2,6 +2,8 @@
 # One GPU call: end-to-end wall times with the planner settings given as extra CLI flags, e.g.
 #   bash benchmarks/gpu_e2e.sh --planner-kernel fused --planner-dtype bfloat16 --planner-unroll 50
 # E2E_PARTS="pendulum walker" (the default) picks the parts, so each fits one 10-minute call;
+# "env" adds `dats-jax bench env` first (the tasks stepped alone, about 1-2 min), e.g.
+#   E2E_PARTS="env pendulum" bash benchmarks/gpu_e2e.sh --planner-kernel fused-split --planner-dtype bfloat16
 # E2E_WALKER_SEEDS (default "1 10") and E2E_*_LIMIT (seconds) bound the walker and pendulum runs.
 # (1) the paper's pendulum-mbbl experiment: DATS n = 1, 10 seeds vmapped, 50 trials x 200 steps,
 #     compile included; (2) walker2d-mbbl, paper preset, 2 trials of 1000 steps, 1 and 10 seeds.
@@ -10,6 +12,10 @@ set -uo pipefail
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 parts=${E2E_PARTS:-pendulum walker}
+if [[ $parts == *env* ]]; then
+  timeout ${E2E_ENV_LIMIT:-180} python3 -m dats_jax.cli bench env --out "$OUT/env_stepping.json" 2>&1 \
+    | grep -v -i warn | grep -v '^ *[]{}"0-9]'
+fi
 if [[ $parts == *pendulum* ]]; then
 start=$SECONDS
 timeout ${E2E_PENDULUM_LIMIT:-540} python3 -m dats_jax.cli train --algo dats --env pendulum-mbbl --delay 1 --preset paper --seeds 10 \
