@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import dats_jax
 from dats_jax.models import DynamicsModel, EnsembleConfig, replay_add, replay_init
 from dats_jax.planning import (PlannerConfig, make_model_planner, make_model_propagator,
                                make_planner)
@@ -49,7 +50,7 @@ def environment() -> dict:
   return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
           "device_count": jax.device_count(), "python": platform.python_version(),
           "jax": jax.__version__, "jaxlib": version("jaxlib"), "flax": version("flax"),
-          "optax": version("optax"), "dats_jax": version("dats-jax"), "commit": commit,
+          "optax": version("optax"), "dats_jax": dats_jax.__version__, "commit": commit,
           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 

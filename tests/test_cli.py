@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+import dats_jax
 from dats_jax import trainer, writer
 from dats_jax.cli import main
 from dats_jax.models import load_model
@@ -265,6 +266,7 @@ def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   record = json.loads(out.read_text())
   assert record["benchmark"] == which
   assert {"device", "jax", "commit", "date"} <= set(record["environment"])
+  assert record["environment"]["dats_jax"] == dats_jax.__version__  # installed or not
   assert all(r[key] > 0 for r in record["results"]) and record["results"]
   if which == "env":  # every case stepped its tasks and kept the state finite
     assert [r["num_envs"] for r in record["results"]] == [1, 10]
