@@ -257,6 +257,59 @@ def test_fused_split_hidden_blocks_match_the_flax_ensemble():
     np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
 
 
+def test_wgmma_kernel_matches_the_flax_ensemble():
+  """The Mosaic GPU kernel (its interpreter here: shared memory, TMA copies, barriers and wgmma
+  simulated) against EnsembleMLP: per-member rows, shared rows, vmapped seeds (folded into
+  the member axis), unequal hidden sizes padded to one width, normaliser folded in."""
+  from dats_jax.models import fused_wgmma
+  from dats_jax.models.dynamics import Normalizer
+  model = DynamicsModel(EnsembleConfig(3, (40, 80, 80), weight_decays=(0, 0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  state = state._replace(normalizer=Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3]),
+                                               jnp.array([2.0, 0.5, 1.5, 3.0])))
+  params = model.elite_params(state)
+  packed = fused_wgmma.pack(params, state.normalizer)
+  assert packed.ring.shape == (3, 1 + 2 * 2, 64, 128)    # layer 0: 1 chunk; 2 hidden: 2 each
+  x = 3.0 * jax.random.normal(jax.random.key(1), (3, 70, 4))   # 70 rows: two blocks, padded
+  ref = model.apply(params, state.normalizer, x)
+  got = fused_wgmma.forward(packed, x)
+  for g, r in zip(got, ref):   # bf16 operands, float32 accumulation
+    assert g.shape == r.shape == (3, 70, 3)
+    np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
+  shared = fused_wgmma.forward(packed, x[1])
+  ref = model.apply(params, state.normalizer, jnp.broadcast_to(x[1], x.shape))
+  np.testing.assert_allclose(shared[0], ref[0], rtol=0.02, atol=5e-3)
+  states = jax.vmap(model.init)(jax.random.split(jax.random.key(2), 2))
+  packs = jax.vmap(lambda s: fused_wgmma.pack(model.elite_params(s), s.normalizer))(states)
+  xs = jnp.stack([x, 0.5 * x])
+  per_member = jax.vmap(fused_wgmma.forward)(packs, xs)
+  per_seed = jax.vmap(fused_wgmma.forward)(packs, xs[:, 0])
+  for i in range(2):
+    st = jax.tree_util.tree_map(lambda a: a[i], states)
+    ref = model.apply(model.elite_params(st), st.normalizer, xs[i])
+    np.testing.assert_allclose(per_member[0][i], ref[0], rtol=0.02, atol=5e-3)
+    ref = model.apply(model.elite_params(st), st.normalizer, jnp.broadcast_to(xs[i, 0], x.shape))
+    np.testing.assert_allclose(per_seed[1][i], ref[1], rtol=0.02, atol=5e-3)
+  wide = DynamicsModel(EnsembleConfig(2, (300,), weight_decays=(0, 0)), 3, 1)
+  with pytest.raises(ValueError, match="at most 256"):
+    s = wide.init(jax.random.key(0))
+    fused_wgmma.pack(wide.elite_params(s), s.normalizer)
+
+
+def test_wgmma_kernel_lowers_for_a_gpu():
+  """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
+  (layouts, swizzles and copies checked; 220 KiB of shared memory, under the 227 KiB limit),
+  also vmapped over seeds as the planner calls it."""
+  from dats_jax.models import fused_wgmma
+  model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
+  state = model.init(jax.random.key(0))
+  packed = fused_wgmma.pack(model.elite_params(state), state.normalizer)
+  assert fused_wgmma._shared_bytes(*fused_wgmma._layout(packed)[:4], 3) <= 227 * 1024
+  call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, interpret=False), in_axes=(None, 0))
+  exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed, jnp.zeros((2, 500, 23)))
+  assert "mosaic_gpu" in exported.mlir_module()
+
+
 def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
   """fused_rollout.rollout_expectation (interpreted) against E steps of the flax ensemble in a loop,
   with a normaliser, an absolute target dimension and rows that do not fill a block."""

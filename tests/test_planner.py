@@ -239,6 +239,34 @@ def test_fused_kernel_and_unrolled_horizon_plan_the_same(propagation):
     np.testing.assert_allclose(plans[name][2], plans["xla"][2], rtol=1e-4)
 
 
+def test_wgmma_kernel_plans_like_xla_in_bf16():
+  """kernel="wgmma" (Mosaic GPU, interpreted here) predicts what XLA's bf16 path predicts, and
+  the vmapped planner (two seeds, one kernel launch per step) plans the same to bf16 rounding.
+  float32 is refused: the kernel computes in bf16."""
+  task = envs.make("pendulum")
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  obs = jax.random.normal(jax.random.key(5), (5, 10, 3))
+  act = jax.random.uniform(jax.random.key(6), (5, 10, 1), minval=-1, maxval=1)
+  preds = [make_model_propagator(model, "tsinf", "bfloat16", kernel=k)(
+      jax.random.key(7), state, obs, act) for k in ("xla", "wgmma")]
+  np.testing.assert_allclose(preds[1], preds[0], rtol=0.02, atol=0.02)
+  base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="expectation",
+              particles=1, compute_dtype="bfloat16")
+  plans = {}
+  for kernel in ("xla", "wgmma"):
+    planner = make_model_planner(PlannerConfig(**base, kernel=kernel), model, task.reward_fn,
+                                 task.termination_fn, 1)
+    act_fn = jax.jit(jax.vmap(planner.act, in_axes=(0, None, None, 0, None, None)))
+    _, ps, m = act_fn(jax.random.split(jax.random.key(1), 2), state, planner.init(),
+                      jnp.stack([jnp.ones(3), -jnp.ones(3)]), jnp.full((2, 1), 0.5), 2)
+    plans[kernel] = (np.asarray(ps.mean), np.asarray(m["plan/predicted_return"]))
+  np.testing.assert_allclose(plans["wgmma"][1], plans["xla"][1], rtol=0.02)
+  np.testing.assert_allclose(plans["wgmma"][0], plans["xla"][0], atol=0.05)
+  with pytest.raises(ValueError, match="bfloat16"):
+    PlannerConfig(kernel="wgmma")
+
+
 @pytest.mark.parametrize("propagation,sign,limit", [("expectation", -1.0, 0.6),
                                                      ("single", 1.0, 1.2)])
 def test_rollout_kernel_scores_and_plans_the_same_with_terminations(propagation, sign, limit):

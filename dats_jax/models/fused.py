@@ -72,6 +72,15 @@ def _offsets(sizes):
   return [sum(sizes[:i]) for i in range(len(sizes))]
 
 
+def fold_normalizer(w: jax.Array, b: jax.Array, normalizer):
+  """Layer 0's kernel [K, I, O] and bias [K, 1, O] with the input normaliser folded in:
+  ((x - m) / s) W + b = x (W / s) + (b - (m / s) W)."""
+  scale = 1.0 / normalizer.std
+  b = b - jnp.einsum("i,kio->ko", normalizer.mean * scale, w,
+                     precision=jax.lax.Precision.HIGHEST)[:, None, :]
+  return w * scale[None, :, None], b
+
+
 def pack(params, normalizer, compute_dtype: str = "bfloat16",
          split_hidden: bool = False) -> PackedEnsemble:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for :func:`forward`.
@@ -85,10 +94,7 @@ def pack(params, normalizer, compute_dtype: str = "bfloat16",
   for i, name in enumerate(names):
     w, b = params[name]["kernel"], params[name]["bias"]           # [K, I, O], [K, 1, O]
     if i == 0:
-      scale = 1.0 / normalizer.std
-      b = b - jnp.einsum("i,kio->ko", normalizer.mean * scale, w,
-                         precision=jax.lax.Precision.HIGHEST)[:, None, :]
-      w = w * scale[None, :, None]
+      w, b = fold_normalizer(w, b, normalizer)
     rows = _chunks(w.shape[1], split_hidden and i > 0)
     cols = _chunks(w.shape[2], split_hidden and i < len(names) - 1)
     w = _pad_to(_pad_to(w, 1, sum(rows)), 2, sum(cols)).astype(compute_dtype)

@@ -48,8 +48,9 @@ class PlannerConfig:
   delay_aware: bool = True
   horizon_includes_delay: bool = False
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
-  kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "rollout":
-                           # the whole horizon in one (E, single, TSinf)
+  kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "wgmma":
+                           # the same on Hopper's warp-group MMA (bf16); "rollout": the whole
+                           # horizon in one (E, single, TSinf)
   block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
@@ -65,6 +66,8 @@ class PlannerConfig:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
+    if self.kernel == "wgmma" and self.compute_dtype != "bfloat16":
+      raise ValueError("kernel 'wgmma' computes in bfloat16: pass compute_dtype='bfloat16'")
     if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
       raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                        f"got {self.propagation!r}")

@@ -27,7 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dats_jax.models import fused, fused_rollout
+from dats_jax.models import fused, fused_rollout, fused_wgmma
 from dats_jax.models.dynamics import ModelState
 
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
@@ -44,7 +44,7 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
-KERNELS = ("xla", "fused", "fused-split", "rollout")
+KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
 
@@ -79,7 +79,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
       "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
-      blocks instead of to a power of two), or "rollout" (E, single and TSinf: the planner rolls
+      blocks instead of to a power of two), "wgmma" (all layers in one Mosaic GPU kernel on
+      Hopper's warp-group MMA, :mod:`dats_jax.models.fused_wgmma`; bf16 only), or "rollout" (E, single and TSinf: the planner rolls
       the whole horizon in one Pallas kernel per CEM iteration through ``propagate.rollout``;
       single steps, e.g. the DATS prefix, stay on XLA; TSinf's noise is drawn once per
       roll-out, so its samples differ from the step-by-step propagator's).
@@ -89,6 +90,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+  if kernel == "wgmma" and compute_dtype != "bfloat16":
+    raise ValueError(f"kernel 'wgmma' computes in bfloat16; got compute_dtype {compute_dtype!r}")
   if kernel == "rollout" and mode not in ROLLOUT_PROPAGATIONS:
     raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                      f"got {mode!r}")
@@ -110,6 +113,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel == "rollout":
       return params, state.normalizer, fused_rollout.pack_rollout(
           params, state.normalizer, model.obs_size, model.absolute_targets, compute_dtype)
+    if kernel == "wgmma":
+      return fused_wgmma.pack(params, state.normalizer)
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
                         split_hidden=kernel == "fused-split")
@@ -119,6 +124,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     """(mean, logvar) [K', B, S] of targets; x [K', B, I] or [B, I] for every member."""
     if kernel in ("fused", "fused-split"):
       return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
+    if kernel == "wgmma":
+      return fused_wgmma.forward(prepared, x)
     params, norm = prepared[:2]
     if x.ndim == 2:
       x = jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape)
@@ -170,6 +177,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     return _from_members(traj, n, p)
 
   propagate.prepare = prepare
+  propagate.forward = forward        # (prepared, x) -> (mean, logvar) [K', B, S]
   if kernel == "rollout":
     propagate.rollout = rollout
   return propagate

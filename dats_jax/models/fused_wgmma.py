@@ -1,0 +1,260 @@
+"""The ensemble's forward pass as a Hopper warp-group MMA kernel (Pallas, Mosaic GPU backend).
+
+The Triton kernels of :mod:`dats_jax.models.fused` run the planner at about 70 TFLOP/s of an
+H100's ~800 (benchmarks/README.md). This one is written for Hopper's tensor-core path
+directly: each kernel instance takes 64 rows of one member, keeps their activations in
+shared memory, and streams that member's weights from L2 through a ring of 64-row chunks with
+TMA copies, so the next chunk loads while ``wgmma`` multiplies the current one. Biases ride
+on the tensor cores too: every layer starts with a K = 16 product of a ones block with the
+bias split into a bf16 high and low part (about 16 bits of the float32 bias), then
+accumulates the layer's chunks in float32.
+
+Operands are bf16 with float32 accumulation, as ``--planner-dtype bfloat16`` elsewhere; hidden
+sizes are padded to one multiple of 64 (at most 256), inputs to a multiple of 64, outputs to 64.
+Off a GPU the kernel runs in Pallas's Mosaic GPU interpreter (tests; slow), which simulates
+the shared memory, the TMA copies and the barriers.
+
+Letters: K members, R rows, I inputs, H hidden units, S outputs (targets), L hidden-to-hidden
+layers, C weight chunks of 64 rows.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+from dats_jax.models.ensemble import bound_logvar, layer_names
+from dats_jax.models.fused import fold_normalizer
+
+BLOCK_ROWS = 64      # rows per kernel instance: one warp group's wgmma M
+CHUNK = 64           # weight rows per ring slot (the 128-byte swizzle of bf16)
+BIAS_ROWS = 16       # K of the bias product (rows 0, 1: high and low bf16 parts)
+MAX_HIDDEN = 256     # wgmma's largest N; the float32 accumulator is 128 registers a thread
+_SHARED_MEMORY_BYTES = 227 * 1024
+
+
+class WGMMAPacked(NamedTuple):
+  """Planning-ready weights of K members for :func:`forward` (padded sizes primed)."""
+
+  ring: jax.Array        # [K, C, 64, H'] bf16: layer 0's, then each hidden layer's kernel
+  out_kernel: jax.Array  # [K, H', O'] bf16
+  bias: jax.Array        # [K, (L + 1) * 16, H'] bf16: per layer rows 0, 1 = high, low parts
+  out_bias: jax.Array    # [K, 16, O'] bf16
+  max_logvar: jax.Array  # [K, 1, S]
+  min_logvar: jax.Array  # [K, 1, S]
+
+
+def _round_up(n: int, m: int) -> int:
+  return -(-int(n) // m) * m
+
+
+def _split_bias(b: jax.Array) -> jax.Array:
+  """[K, N] float32 -> [K, 16, N] bf16 with rows 0 and 1 the high and low parts."""
+  hi = b.astype(jnp.bfloat16)
+  lo = (b - hi.astype(jnp.float32)).astype(jnp.bfloat16)
+  rest = jnp.zeros((b.shape[0], BIAS_ROWS - 2, b.shape[1]), jnp.bfloat16)
+  return jnp.concatenate([hi[:, None], lo[:, None], rest], axis=1)
+
+
+def _pad(x: jax.Array, sizes) -> jax.Array:
+  return jnp.pad(x, [(0, s - d) for d, s in zip(x.shape, sizes)])
+
+
+def pack(params, normalizer) -> WGMMAPacked:
+  """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for :func:`forward`.
+
+  Raises ValueError when a hidden layer is wider than 256 or the outputs exceed 64 columns.
+  """
+  names = layer_names(sum(1 for n in params if n.startswith("layer_")))
+  kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
+  biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
+  kernels[0], b0 = fold_normalizer(kernels[0], params[names[0]]["bias"], normalizer)
+  biases[0] = b0[:, 0, :]
+  k = kernels[0].shape[0]
+  h = _round_up(max(w.shape[2] for w in kernels[:-1]), CHUNK)
+  o = _round_up(kernels[-1].shape[2], CHUNK)
+  if h > MAX_HIDDEN:
+    raise ValueError(f"kernel 'wgmma' takes hidden layers of at most {MAX_HIDDEN} units, got "
+                     f"{max(w.shape[2] for w in kernels[:-1])}; use 'fused-split'")
+  if o > CHUNK:
+    raise ValueError(f"kernel 'wgmma' takes at most {CHUNK // 2} targets (2 x targets "
+                     f"outputs), got {kernels[-1].shape[2] // 2}; use 'fused-split'")
+  i = _round_up(kernels[0].shape[1], CHUNK)
+  ring = [_pad(kernels[0], (k, i, h))] + [_pad(w, (k, h, h)) for w in kernels[1:-1]]
+  ring = jnp.concatenate(ring, axis=1).astype(jnp.bfloat16)
+  ring = ring.reshape(k, ring.shape[1] // CHUNK, CHUNK, h)
+  bias = jnp.concatenate([_split_bias(_pad(b, (k, h))) for b in biases[:-1]], axis=1)
+  return WGMMAPacked(ring, _pad(kernels[-1], (k, h, o)).astype(jnp.bfloat16), bias,
+                     _split_bias(_pad(biases[-1], (k, o))), params["max_logvar"],
+                     params["min_logvar"])
+
+
+def _transforms(minor: int):
+  """Tiling and swizzle of a bf16 shared-memory operand whose minor tile has ``minor`` units."""
+  swizzle = plgpu.find_swizzle(minor * 16)
+  return (plgpu.TilingTransform((8, swizzle // 2)), plgpu.SwizzleTransform(swizzle))
+
+
+def _swish(h):
+  return h / (1.0 + jnp.exp(-h))
+
+
+def _layout(packed: WGMMAPacked):
+  """Static sizes (I', H', O', L, C, ring slots) read off the packed shapes."""
+  _, c, _, h = packed.ring.shape
+  o = packed.out_kernel.shape[2]
+  layers = packed.bias.shape[1] // BIAS_ROWS - 1
+  i = (c - layers * h // CHUNK) * CHUNK
+  return i, h, o, layers, c
+
+
+def _shared_bytes(i: int, h: int, o: int, layers: int, slots: int) -> int:
+  bf = 2
+  return (BLOCK_ROWS * (i + h) * bf + slots * CHUNK * h * bf + h * o * bf
+          + (layers + 1) * BIAS_ROWS * h * bf + BIAS_ROWS * o * bf + BLOCK_ROWS * BIAS_ROWS * bf
+          + BLOCK_ROWS * o * 4)
+
+
+def _interpret_params():
+  params = getattr(plgpu, "InterpretGPUParams", None)
+  if params is None:   # jax 0.10 keeps it private
+    from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams as params
+  return params()
+
+
+def _kernel_call(ring, out_kernel, bias, out_bias, ones, x, *, x_group: int, interpret: bool):
+  """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', O'] float32."""
+  k, c, _, h = ring.shape
+  o = out_kernel.shape[2]
+  layers = bias.shape[1] // BIAS_ROWS - 1
+  i = x.shape[2]
+  r = x.shape[1]
+  slots = next((s for s in (3, 2) if _shared_bytes(i, h, o, layers, s) <= _SHARED_MEMORY_BYTES),
+               None)
+  if slots is None:
+    raise ValueError(f"the packed ensemble needs {_shared_bytes(i, h, o, layers, 2) // 1024} "
+                     f"KiB of shared memory (at most {_SHARED_MEMORY_BYTES // 1024}); use "
+                     "'fused-split'")
+  schedule = [(0, j) for j in range(i // CHUNK)]
+  schedule += [(layer + 1, j) for layer in range(layers) for j in range(h // CHUNK)]
+  bf = jnp.bfloat16
+
+  def body(ring_g, out_kernel_g, bias_g, out_bias_g, ones_g, x_g, out_g,
+           x_s, h_s, ring_s, out_kernel_s, bias_s, out_bias_s, ones_s, out_s, loaded, ready):
+    member, block = lax.axis_index("k"), lax.axis_index("r")
+    rows = pl.ds(block * BLOCK_ROWS, BLOCK_ROWS)
+    for src, dst in ((x_g.at[member // x_group, rows], x_s), (out_kernel_g.at[member], out_kernel_s),
+                     (bias_g.at[member], bias_s), (out_bias_g.at[member], out_bias_s),
+                     (ones_g, ones_s)):
+      plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+
+    def fetch(f):
+      plgpu.copy_gmem_to_smem(ring_g.at[member, f], ring_s.at[f % slots], ready.at[f % slots])
+
+    for f in range(min(slots, c)):
+      fetch(f)
+    plgpu.barrier_wait(loaded.at[0])
+
+    def layer(n, src_s):
+      chunks = [f for f, (owner, _) in enumerate(schedule) if owner == n]
+
+      def run(acc):
+        plgpu.wgmma(acc, ones_s, bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)])
+        for j, f in enumerate(chunks):
+          plgpu.barrier_wait(ready.at[f % slots])
+          plgpu.wgmma(acc, src_s.at[:, pl.ds(j * CHUNK, CHUNK)], ring_s.at[f % slots])
+          plgpu.wgmma_wait(0)          # slot f is read: refill it while the next one multiplies
+          if f + slots < c:
+            fetch(f + slots)
+        return acc[...]
+
+      out = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, h), jnp.float32))
+      h_s[...] = _swish(out).astype(bf)
+      plgpu.commit_smem()
+
+    layer(0, x_s)
+    for n in range(1, layers + 1):
+      layer(n, h_s)
+
+    def last(acc):
+      plgpu.wgmma(acc, ones_s, out_bias_s)
+      plgpu.wgmma(acc, h_s, out_kernel_s)
+      plgpu.wgmma_wait(0)
+      return acc[...]
+
+    out_s[...] = pl.run_scoped(last, plgpu.ACC((BLOCK_ROWS, o), jnp.float32))
+    plgpu.commit_smem()
+    plgpu.copy_smem_to_gmem(out_s, out_g.at[member, rows])
+    plgpu.wait_smem_to_gmem(0)
+
+  scratch = [
+      plgpu.SMEM((BLOCK_ROWS, i), bf, transforms=_transforms(CHUNK)),
+      plgpu.SMEM((BLOCK_ROWS, h), bf, transforms=_transforms(CHUNK)),
+      plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
+      plgpu.SMEM((h, o), bf, transforms=_transforms(CHUNK)),
+      plgpu.SMEM(((layers + 1) * BIAS_ROWS, h), bf, transforms=_transforms(BIAS_ROWS)),
+      plgpu.SMEM((BIAS_ROWS, o), bf, transforms=_transforms(BIAS_ROWS)),
+      plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
+      plgpu.SMEM((BLOCK_ROWS, o), jnp.float32),
+      plgpu.Barrier(num_arrivals=5, num_barriers=1),
+      plgpu.Barrier(num_arrivals=1, num_barriers=slots),
+  ]
+  return plgpu.kernel(
+      body, out_type=jax.ShapeDtypeStruct((k, r, o), jnp.float32), scratch_types=scratch,
+      grid=(k, r // BLOCK_ROWS), grid_names=("k", "r"),
+      interpret=_interpret_params() if interpret else None,
+  )(ring, out_kernel, bias, out_bias, ones, x)
+
+
+@functools.lru_cache(maxsize=None)
+def _batchable(group: int, interpret: bool):
+  """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
+  batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
+  makes one kernel launch, and nested vmaps fold in turn."""
+
+  @jax.custom_batching.custom_vmap
+  def call(ring, out_kernel, bias, out_bias, x):
+    ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
+    return _kernel_call(ring, out_kernel, bias, out_bias, ones, x, x_group=group,
+                        interpret=interpret)
+
+  @call.def_vmap
+  def _batched(axis_size, in_batched, *args):
+    def merge(a, batched):
+      a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+      return a.reshape((axis_size * a.shape[1],) + a.shape[2:])
+    out = call(*(merge(a, b) for a, b in zip(args, in_batched)))
+    return out.reshape((axis_size, -1) + out.shape[1:]), True
+
+  return call
+
+
+@functools.partial(jax.jit, static_argnames=("interpret",))
+def forward(packed: WGMMAPacked, x: jax.Array, interpret: bool | None = None):
+  """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
+
+  Args:
+    packed: from :func:`pack`.
+    x: [K, R, I] (member k gets x[k]) or [R, I] (every member gets the same rows); raw,
+      un-normalised inputs.
+    interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
+  """
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
+  i, _, _, _, _ = _layout(packed)
+  s = packed.max_logvar.shape[-1]
+  r = x.shape[-2]
+  r_pad = _round_up(r, BLOCK_ROWS)
+  x = _pad(x, x.shape[:-2] + (r_pad, i)).astype(jnp.bfloat16)
+  k = packed.ring.shape[0]
+  call = _batchable(k if x.ndim == 2 else 1, interpret)
+  out = call(packed.ring, packed.out_kernel, packed.bias, packed.out_bias,
+             x[None] if x.ndim == 2 else x)
+  mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
+  return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)
