@@ -14,10 +14,12 @@ timeout ${WGMMA_CHECK_LIMIT:-200} python3 benchmarks/wgmma_check.py --out "$OUT/
 W='"problem": "walker2d", "compute_dtype": "bfloat16"'
 P='"problem": "pendulum", "propagation": "expectation", "seeds": 10, "delay": 1, "compute_dtype": "bfloat16"'
 cases=()
-for k in wgmma fused-split; do
-  cases+=(--case "{$W, \"propagation\": \"tsinf\", \"kernel\": \"$k\"}"
-          --case "{$W, \"propagation\": \"expectation\", \"particles\": 1, \"kernel\": \"$k\"}"
-          --case "{$P, \"kernel\": \"$k\"}")
+for kr in "wgmma 128" "wgmma 64" "fused-split 128"; do
+  set -- $kr
+  K="\"kernel\": \"$1\", \"block_rows\": $2"
+  cases+=(--case "{$W, \"propagation\": \"tsinf\", $K}"
+          --case "{$W, \"propagation\": \"expectation\", \"particles\": 1, $K}"
+          --case "{$P, $K}")
 done
 timeout ${WGMMA_PLANNER_LIMIT:-200} python3 benchmarks/profile_planner.py \
   --out "$OUT/wgmma_planner.jsonl" "${cases[@]}" 2>&1 | grep -v -i warn | cut -c1-600
@@ -25,6 +27,7 @@ if [[ ${WGMMA_E2E:-0} == 1 ]]; then
   start=$SECONDS
   timeout ${WGMMA_E2E_LIMIT:-300} python3 -m dats_jax.cli train --algo dats --env pendulum-mbbl \
     --delay 1 --preset paper --seeds 10 --planner-kernel wgmma --planner-dtype bfloat16 \
+    --planner-block-rows ${WGMMA_ROWS:-128} \
     --out /tmp/runs/pendulum-wgmma 2>&1 | tr '\r' '\n' | grep -v -i warn | tail -n 3
   echo "pendulum-mbbl wgmma 10 seeds x 50 trials: wall $((SECONDS - start)) s" | tee "$OUT/e2e_wall.txt"
   mkdir -p "$OUT/e2e_pendulum_wgmma"

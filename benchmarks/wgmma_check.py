@@ -3,7 +3,7 @@
     python benchmarks/wgmma_check.py --out wgmma_check.json          # paper sizes (GPU)
     python benchmarks/wgmma_check.py --small --out wgmma_check.json  # CPU: interpreter, tiny
 
-Three parts: (1) the ensemble forward of each kernel (xla / fused-split / wgmma, bf16) against
+Three parts: (1) the ensemble forward of each kernel (xla / fused-split / wgmma at 64 and 128 rows, bf16) against
 float32 at "highest" precision, max abs error of mean and logvar, and its time alone for the
 walker2d TSinf rows (500 x 20 / 5 per member) and the pendulum e2e rows (10 seeds x 500, every
 member); (2) plan quality with wgmma against float32 plans (``benchmarking.precision_check``:
@@ -21,7 +21,7 @@ from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig
 from dats_jax.planning import make_model_propagator
 
-KERNELS = (("xla", "bfloat16"), ("fused-split", "bfloat16"), ("wgmma", "bfloat16"))
+KERNELS = (("xla", 128), ("fused-split", 128), ("wgmma", 64), ("wgmma", 128))   # (kernel, block_rows)
 
 
 def forward_rows(problem: str, rows: int, shared: bool, hidden, repeats: int):
@@ -36,10 +36,11 @@ def forward_rows(problem: str, rows: int, shared: bool, hidden, repeats: int):
     xb = x if not shared else jnp.broadcast_to(x, (k,) + x.shape)
     ref = [np.asarray(r) for r in jax.jit(model.apply)(params, state.normalizer, xb)]
   out = []
-  for kernel, dtype in KERNELS:
-    prop = make_model_propagator(model, "expectation", dtype, kernel=kernel)
+  for kernel, block_rows in KERNELS:
+    prop = make_model_propagator(model, "expectation", "bfloat16", kernel=kernel,
+                                 block_rows=block_rows)
     row = {"problem": problem, "rows": rows, "shared": shared, "kernel": kernel,
-           "compute_dtype": dtype}
+           "block_rows": block_rows, "compute_dtype": "bfloat16"}
     try:
       prepared = jax.jit(prop.prepare)(state)
       t = benchmarking.time_jitted(prop.forward, prepared, x, repeats=repeats)
@@ -71,7 +72,8 @@ def main(argv=None):
       try:
         c = benchmarking.precision_check(
             propagation=prop, particles=min(p, 5) if args.small else p,
-            cases=2 if args.small else 8, kernel="wgmma", **size)
+            cases=2 if args.small else 8, kernel="wgmma", block_rows=64 if args.small else 128,
+            **size)
       except Exception as e:  # noqa: BLE001
         c = {"propagation": prop, "error": f"{type(e).__name__}: {str(e)[:600]}"}
       print(c.get("error") or f"plans {prop}: action diff {c['max_action_diff']:.3f} (f32 vs "

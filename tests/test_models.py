@@ -269,13 +269,14 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
                                                jnp.array([2.0, 0.5, 1.5, 3.0])))
   params = model.elite_params(state)
   packed = fused_wgmma.pack(params, state.normalizer)
-  assert packed.ring.shape == (3, 1 + 2 * 2, 64, 128)    # layer 0: 1 chunk; 2 hidden: 2 each
+  assert packed.ring.shape == (3, 1 + 2 * 2 + 1, 64, 128)  # layer 0: 1 chunk; 2 hidden: 2 each; out
   x = 3.0 * jax.random.normal(jax.random.key(1), (3, 70, 4))   # 70 rows: two blocks, padded
   ref = model.apply(params, state.normalizer, x)
-  got = fused_wgmma.forward(packed, x)
-  for g, r in zip(got, ref):   # bf16 operands, float32 accumulation
-    assert g.shape == r.shape == (3, 70, 3)
-    np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
+  for rows in (64, 128):        # one or two compute warp groups beside the copying one
+    got = fused_wgmma.forward(packed, x, block_rows=rows)
+    for g, r in zip(got, ref):   # bf16 operands, float32 accumulation
+      assert g.shape == r.shape == (3, 70, 3)
+      np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
   shared = fused_wgmma.forward(packed, x[1])
   ref = model.apply(params, state.normalizer, jnp.broadcast_to(x[1], x.shape))
   np.testing.assert_allclose(shared[0], ref[0], rtol=0.02, atol=5e-3)
@@ -290,6 +291,8 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
     np.testing.assert_allclose(per_member[0][i], ref[0], rtol=0.02, atol=5e-3)
     ref = model.apply(model.elite_params(st), st.normalizer, jnp.broadcast_to(xs[i, 0], x.shape))
     np.testing.assert_allclose(per_seed[1][i], ref[1], rtol=0.02, atol=5e-3)
+  with pytest.raises(ValueError, match="64 or 128"):
+    fused_wgmma.forward(packed, x, block_rows=32)
   wide = DynamicsModel(EnsembleConfig(2, (300,), weight_decays=(0, 0)), 3, 1)
   with pytest.raises(ValueError, match="at most 256"):
     s = wide.init(jax.random.key(0))
@@ -298,16 +301,19 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
 
 def test_wgmma_kernel_lowers_for_a_gpu():
   """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
-  (layouts, swizzles and copies checked; 220 KiB of shared memory, under the 227 KiB limit),
-  also vmapped over seeds as the planner calls it."""
+  (layouts, swizzles and copies checked; 212-220 KiB of shared memory, under the 227 KiB
+  limit), with one and two compute warp groups, vmapped over seeds as the planner calls it."""
   from dats_jax.models import fused_wgmma
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fused_wgmma.pack(model.elite_params(state), state.normalizer)
-  assert fused_wgmma._shared_bytes(*fused_wgmma._layout(packed)[:4], 3) <= 227 * 1024
-  call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, interpret=False), in_axes=(None, 0))
-  exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed, jnp.zeros((2, 500, 23)))
-  assert "mosaic_gpu" in exported.mlir_module()
+  assert fused_wgmma._slots(*fused_wgmma._layout(packed)[:3], groups=2) >= 2
+  for rows in (64, 128):
+    call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, block_rows=rows, interpret=False),
+                    in_axes=(None, 0))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed,
+                                                                    jnp.zeros((2, 500, 23)))
+    assert "mosaic_gpu" in exported.mlir_module()
 
 
 def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():

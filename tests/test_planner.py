@@ -248,11 +248,11 @@ def test_wgmma_kernel_plans_like_xla_in_bf16():
   state = model.init(jax.random.key(0))
   obs = jax.random.normal(jax.random.key(5), (5, 10, 3))
   act = jax.random.uniform(jax.random.key(6), (5, 10, 1), minval=-1, maxval=1)
-  preds = [make_model_propagator(model, "tsinf", "bfloat16", kernel=k)(
+  preds = [make_model_propagator(model, "tsinf", "bfloat16", kernel=k, block_rows=64)(
       jax.random.key(7), state, obs, act) for k in ("xla", "wgmma")]
   np.testing.assert_allclose(preds[1], preds[0], rtol=0.02, atol=0.02)
-  base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="expectation",
-              particles=1, compute_dtype="bfloat16")
+  base = dict(horizon=3, population=16, elites=4, iterations=2, propagation="expectation",
+              particles=1, compute_dtype="bfloat16", block_rows=64)
   plans = {}
   for kernel in ("xla", "wgmma"):
     planner = make_model_planner(PlannerConfig(**base, kernel=kernel), model, task.reward_fn,

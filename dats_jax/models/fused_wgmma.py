@@ -2,12 +2,16 @@
 
 The Triton kernels of :mod:`dats_jax.models.fused` run the planner at about 70 TFLOP/s of an
 H100's ~800 (benchmarks/README.md). This one is written for Hopper's tensor-core path
-directly: each kernel instance takes 64 rows of one member, keeps their activations in
+directly: each kernel instance takes 64 or 128 rows of one member, keeps their activations in
 shared memory, and streams that member's weights from L2 through a ring of 64-row chunks with
 TMA copies, so the next chunk loads while ``wgmma`` multiplies the current one. Biases ride
 on the tensor cores too: every layer starts with a K = 16 product of a ones block with the
 bias split into a bf16 high and low part (about 16 bits of the float32 bias), then
 accumulates the layer's chunks in float32.
+
+Each instance is warp-specialised: one or two compute warp groups of 64 rows each, and one
+more that only issues the copies. With two, both multiply every weight chunk the producer
+loads once, halving the weight traffic per row.
 
 Operands are bf16 with float32 accumulation, as ``--planner-dtype bfloat16`` elsewhere; hidden
 sizes are padded to one multiple of 64 (at most 256), inputs to a multiple of 64, outputs to 64.
@@ -42,10 +46,10 @@ _SHARED_MEMORY_BYTES = 227 * 1024
 class WGMMAPacked(NamedTuple):
   """Planning-ready weights of K members for :func:`forward` (padded sizes primed)."""
 
-  ring: jax.Array        # [K, C, 64, H'] bf16: layer 0's, then each hidden layer's kernel
-  out_kernel: jax.Array  # [K, H', O'] bf16
+  ring: jax.Array        # [K, C, 64, H'] bf16: layer 0's kernel, each hidden layer's, in 64-row
+                         # chunks; last, the output kernel's 64-row pieces side by side
   bias: jax.Array        # [K, (L + 1) * 16, H'] bf16: per layer rows 0, 1 = high, low parts
-  out_bias: jax.Array    # [K, 16, O'] bf16
+  out_bias: jax.Array    # [K, 16, 64] bf16
   max_logvar: jax.Array  # [K, 1, S]
   min_logvar: jax.Array  # [K, 1, S]
 
@@ -87,12 +91,13 @@ def pack(params, normalizer) -> WGMMAPacked:
                      f"outputs), got {kernels[-1].shape[2] // 2}; use 'fused-split'")
   i = _round_up(kernels[0].shape[1], CHUNK)
   ring = [_pad(kernels[0], (k, i, h))] + [_pad(w, (k, h, h)) for w in kernels[1:-1]]
-  ring = jnp.concatenate(ring, axis=1).astype(jnp.bfloat16)
-  ring = ring.reshape(k, ring.shape[1] // CHUNK, CHUNK, h)
+  ring = jnp.concatenate(ring, axis=1).reshape(k, -1, CHUNK, h)
+  out = _pad(kernels[-1], (k, h, CHUNK)).reshape(k, h // CHUNK, CHUNK, CHUNK)
+  out = jnp.moveaxis(out, 1, 2).reshape(k, 1, CHUNK, h)      # piece j -> columns j*64 ...
+  ring = jnp.concatenate([ring, out], axis=1).astype(jnp.bfloat16)
   bias = jnp.concatenate([_split_bias(_pad(b, (k, h))) for b in biases[:-1]], axis=1)
-  return WGMMAPacked(ring, _pad(kernels[-1], (k, h, o)).astype(jnp.bfloat16), bias,
-                     _split_bias(_pad(biases[-1], (k, o))), params["max_logvar"],
-                     params["min_logvar"])
+  return WGMMAPacked(ring, bias, _split_bias(_pad(biases[-1], (k, CHUNK))),
+                     params["max_logvar"], params["min_logvar"])
 
 
 def _transforms(minor: int):
@@ -106,19 +111,28 @@ def _swish(h):
 
 
 def _layout(packed: WGMMAPacked):
-  """Static sizes (I', H', O', L, C, ring slots) read off the packed shapes."""
+  """Static sizes (I', H', L, C) read off the packed shapes."""
   _, c, _, h = packed.ring.shape
-  o = packed.out_kernel.shape[2]
   layers = packed.bias.shape[1] // BIAS_ROWS - 1
-  i = (c - layers * h // CHUNK) * CHUNK
-  return i, h, o, layers, c
+  i = (c - 1 - layers * h // CHUNK) * CHUNK
+  return i, h, layers, c
 
 
-def _shared_bytes(i: int, h: int, o: int, layers: int, slots: int) -> int:
-  bf = 2
-  return (BLOCK_ROWS * (i + h) * bf + slots * CHUNK * h * bf + h * o * bf
-          + (layers + 1) * BIAS_ROWS * h * bf + BIAS_ROWS * o * bf + BLOCK_ROWS * BIAS_ROWS * bf
-          + BLOCK_ROWS * o * 4)
+def _shared_bytes(i: int, h: int, layers: int, groups: int, slots: int) -> int:
+  """Shared memory of one instance: inputs, activations, ring, biases, ones, outputs."""
+  rows = groups * BLOCK_ROWS
+  return 2 * (rows * (i + h) + slots * CHUNK * h + (layers + 1) * BIAS_ROWS * h
+              + BIAS_ROWS * CHUNK + BLOCK_ROWS * BIAS_ROWS) + 4 * rows * CHUNK
+
+
+def _slots(i: int, h: int, layers: int, groups: int) -> int:
+  """The most ring slots (at most 4) that fit shared memory; ValueError if not even 2."""
+  for slots in (4, 3, 2):
+    if _shared_bytes(i, h, layers, groups, slots) <= _SHARED_MEMORY_BYTES:
+      return slots
+  raise ValueError(f"the packed ensemble needs {_shared_bytes(i, h, layers, groups, 2) // 1024}"
+                   f" KiB of shared memory at {groups * BLOCK_ROWS} rows per instance (at most "
+                   f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64 or 'fused-split'")
 
 
 def _interpret_params():
@@ -128,100 +142,114 @@ def _interpret_params():
   return params()
 
 
-def _kernel_call(ring, out_kernel, bias, out_bias, ones, x, *, x_group: int, interpret: bool):
-  """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', O'] float32."""
+def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, interpret: bool):
+  """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', 64] float32.
+
+  Warp-specialised: ``groups`` compute warp groups take 64 rows each; one more issues the TMA
+  copies, refilling a ring slot once every compute group has arrived on its "consumed"
+  barrier.
+  """
   k, c, _, h = ring.shape
-  o = out_kernel.shape[2]
   layers = bias.shape[1] // BIAS_ROWS - 1
-  i = x.shape[2]
-  r = x.shape[1]
-  slots = next((s for s in (3, 2) if _shared_bytes(i, h, o, layers, s) <= _SHARED_MEMORY_BYTES),
-               None)
-  if slots is None:
-    raise ValueError(f"the packed ensemble needs {_shared_bytes(i, h, o, layers, 2) // 1024} "
-                     f"KiB of shared memory (at most {_SHARED_MEMORY_BYTES // 1024}); use "
-                     "'fused-split'")
-  schedule = [(0, j) for j in range(i // CHUNK)]
-  schedule += [(layer + 1, j) for layer in range(layers) for j in range(h // CHUNK)]
+  _, r, i = x.shape
+  block = groups * BLOCK_ROWS
+  slots = _slots(i, h, layers, groups)
+  n0 = i // CHUNK
+  owner = [0] * n0 + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [layers + 1]
   bf = jnp.bfloat16
 
-  def body(ring_g, out_kernel_g, bias_g, out_bias_g, ones_g, x_g, out_g,
-           x_s, h_s, ring_s, out_kernel_s, bias_s, out_bias_s, ones_s, out_s, loaded, ready):
-    member, block = lax.axis_index("k"), lax.axis_index("r")
-    rows = pl.ds(block * BLOCK_ROWS, BLOCK_ROWS)
-    for src, dst in ((x_g.at[member // x_group, rows], x_s), (out_kernel_g.at[member], out_kernel_s),
-                     (bias_g.at[member], bias_s), (out_bias_g.at[member], out_bias_s),
-                     (ones_g, ones_s)):
-      plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+  def body(ring_g, bias_g, out_bias_g, ones_g, x_g, out_g):
+    member, row_block = lax.axis_index("k"), lax.axis_index("r")
+    wg = lax.axis_index("wg")
 
-    def fetch(f):
-      plgpu.copy_gmem_to_smem(ring_g.at[member, f], ring_s.at[f % slots], ready.at[f % slots])
+    def scoped(x_s, h_s, ring_s, bias_s, out_bias_s, ones_s, out_s, loaded, ready, consumed):
+      @pl.when(wg == groups)
+      def _memory():
+        if groups > 1:
+          plgpu.set_max_registers(40, action="decrease")
+        rows = pl.ds(row_block * block, block)
+        for src, dst in ((x_g.at[member // x_group, rows], x_s), (bias_g.at[member], bias_s),
+                         (out_bias_g.at[member], out_bias_s), (ones_g, ones_s)):
+          plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+        for f in range(c):
+          if f >= slots:       # every compute group is done with the slot's last chunk
+            plgpu.barrier_wait(consumed.at[f % slots])
+          plgpu.copy_gmem_to_smem(ring_g.at[member, f], ring_s.at[f % slots],
+                                  ready.at[f % slots])
+        for f in range(max(c, slots), c + slots):   # the last round: every phase observed
+          plgpu.barrier_wait(consumed.at[f % slots])
 
-    for f in range(min(slots, c)):
-      fetch(f)
-    plgpu.barrier_wait(loaded.at[0])
+      @pl.when(wg < groups)
+      def _compute():
+        if groups > 1:
+          plgpu.set_max_registers(232, action="increase")
+        mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
+        plgpu.barrier_wait(loaded.at[0])
 
-    def layer(n, src_s):
-      chunks = [f for f, (owner, _) in enumerate(schedule) if owner == n]
+        def product(n, width, pieces):
+          """Layer n: its bias, then the ring chunks it owns; pieces(j, slot) -> the (A, B)
+          operand pairs of its j-th chunk."""
+          def run(acc):
+            plgpu.wgmma(acc, ones_s, (bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)]
+                                      if n <= layers else out_bias_s))
+            for j, f in enumerate(f for f in range(c) if owner[f] == n):
+              plgpu.barrier_wait(ready.at[f % slots])
+              for a, b in pieces(j, ring_s.at[f % slots]):
+                plgpu.wgmma(acc, a, b)
+              plgpu.wgmma_wait(0)
+              plgpu.barrier_arrive(consumed.at[f % slots])
+            return acc[...]
+          return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, width), jnp.float32))
 
-      def run(acc):
-        plgpu.wgmma(acc, ones_s, bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)])
-        for j, f in enumerate(chunks):
-          plgpu.barrier_wait(ready.at[f % slots])
-          plgpu.wgmma(acc, src_s.at[:, pl.ds(j * CHUNK, CHUNK)], ring_s.at[f % slots])
-          plgpu.wgmma_wait(0)          # slot f is read: refill it while the next one multiplies
-          if f + slots < c:
-            fetch(f + slots)
-        return acc[...]
+        cols = lambda j: pl.ds(j * CHUNK, CHUNK)
+        src = x_s.at[mine]
+        for n in range(layers + 1):
+          out = product(n, h, lambda j, w, src=src: [(src.at[:, cols(j)], w)])
+          h_s.at[mine][...] = _swish(out).astype(bf)
+          plgpu.commit_smem()
+          src = h_s.at[mine]
+        # The output kernel is one ring chunk: W_out's 64-row pieces side by side.
+        out_s.at[mine][...] = product(layers + 1, CHUNK, lambda j, w: [
+            (src.at[:, cols(m)], w.at[:, cols(m)]) for m in range(h // CHUNK)])
+        plgpu.commit_smem()
+        plgpu.copy_smem_to_gmem(out_s.at[mine],
+                                out_g.at[member, pl.ds(row_block * block + wg * BLOCK_ROWS,
+                                                       BLOCK_ROWS)])
+        plgpu.wait_smem_to_gmem(0)
 
-      out = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, h), jnp.float32))
-      h_s[...] = _swish(out).astype(bf)
-      plgpu.commit_smem()
+    pl.run_scoped(
+        scoped,
+        plgpu.SMEM((block, i), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM(((layers + 1) * BIAS_ROWS, h), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((BIAS_ROWS, CHUNK), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((block, CHUNK), jnp.float32),
+        plgpu.Barrier(num_arrivals=4, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=slots),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
+        collective_axes="wg",
+    )
 
-    layer(0, x_s)
-    for n in range(1, layers + 1):
-      layer(n, h_s)
-
-    def last(acc):
-      plgpu.wgmma(acc, ones_s, out_bias_s)
-      plgpu.wgmma(acc, h_s, out_kernel_s)
-      plgpu.wgmma_wait(0)
-      return acc[...]
-
-    out_s[...] = pl.run_scoped(last, plgpu.ACC((BLOCK_ROWS, o), jnp.float32))
-    plgpu.commit_smem()
-    plgpu.copy_smem_to_gmem(out_s, out_g.at[member, rows])
-    plgpu.wait_smem_to_gmem(0)
-
-  scratch = [
-      plgpu.SMEM((BLOCK_ROWS, i), bf, transforms=_transforms(CHUNK)),
-      plgpu.SMEM((BLOCK_ROWS, h), bf, transforms=_transforms(CHUNK)),
-      plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
-      plgpu.SMEM((h, o), bf, transforms=_transforms(CHUNK)),
-      plgpu.SMEM(((layers + 1) * BIAS_ROWS, h), bf, transforms=_transforms(BIAS_ROWS)),
-      plgpu.SMEM((BIAS_ROWS, o), bf, transforms=_transforms(BIAS_ROWS)),
-      plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
-      plgpu.SMEM((BLOCK_ROWS, o), jnp.float32),
-      plgpu.Barrier(num_arrivals=5, num_barriers=1),
-      plgpu.Barrier(num_arrivals=1, num_barriers=slots),
-  ]
   return plgpu.kernel(
-      body, out_type=jax.ShapeDtypeStruct((k, r, o), jnp.float32), scratch_types=scratch,
-      grid=(k, r // BLOCK_ROWS), grid_names=("k", "r"),
+      body, out_type=jax.ShapeDtypeStruct((k, r, CHUNK), jnp.float32),
+      grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
+      compiler_params=plgpu.CompilerParams(approx_math=True),
       interpret=_interpret_params() if interpret else None,
-  )(ring, out_kernel, bias, out_bias, ones, x)
+  )(ring, bias, out_bias, ones, x)
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(group: int, interpret: bool):
+def _batchable(group: int, groups: int, interpret: bool):
   """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
   makes one kernel launch, and nested vmaps fold in turn."""
 
   @jax.custom_batching.custom_vmap
-  def call(ring, out_kernel, bias, out_bias, x):
+  def call(ring, bias, out_bias, x):
     ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
-    return _kernel_call(ring, out_kernel, bias, out_bias, ones, x, x_group=group,
+    return _kernel_call(ring, bias, out_bias, ones, x, x_group=group, groups=groups,
                         interpret=interpret)
 
   @call.def_vmap
@@ -235,26 +263,31 @@ def _batchable(group: int, interpret: bool):
   return call
 
 
-@functools.partial(jax.jit, static_argnames=("interpret",))
-def forward(packed: WGMMAPacked, x: jax.Array, interpret: bool | None = None):
+@functools.partial(jax.jit, static_argnames=("block_rows", "interpret"))
+def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128,
+            interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
   Args:
     packed: from :func:`pack`.
     x: [K, R, I] (member k gets x[k]) or [R, I] (every member gets the same rows); raw,
       un-normalised inputs.
+    block_rows: rows per kernel instance, 64 (one compute warp group) or 128 (two, sharing
+      each weight chunk: half the weight traffic).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
+  if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
+    raise ValueError(f"kernel 'wgmma' takes block_rows 64 or 128, got {block_rows}")
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
-  i, _, _, _, _ = _layout(packed)
+  i, h, layers, _ = _layout(packed)
+  groups = block_rows // BLOCK_ROWS
+  _slots(i, h, layers, groups)        # fails early, with the sizes, if shared memory is short
   s = packed.max_logvar.shape[-1]
   r = x.shape[-2]
-  r_pad = _round_up(r, BLOCK_ROWS)
-  x = _pad(x, x.shape[:-2] + (r_pad, i)).astype(jnp.bfloat16)
+  x = _pad(x, x.shape[:-2] + (_round_up(r, block_rows), i)).astype(jnp.bfloat16)
   k = packed.ring.shape[0]
-  call = _batchable(k if x.ndim == 2 else 1, interpret)
-  out = call(packed.ring, packed.out_kernel, packed.bias, packed.out_bias,
-             x[None] if x.ndim == 2 else x)
+  call = _batchable(k if x.ndim == 2 else 1, groups, interpret)
+  out = call(packed.ring, packed.bias, packed.out_bias, x[None] if x.ndim == 2 else x)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)

@@ -51,7 +51,8 @@ class PlannerConfig:
   kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "wgmma":
                            # the same on Hopper's warp-group MMA (bf16); "rollout": the whole
                            # horizon in one (E, single, TSinf)
-  block_rows: int = 128    # fused kernel: rows per kernel instance (power of two >= 16)
+  block_rows: int = 128    # fused kernels: rows per kernel instance (power of two >= 16;
+                           # wgmma: 64 or 128, one or two compute warp groups)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
@@ -68,6 +69,8 @@ class PlannerConfig:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
     if self.kernel == "wgmma" and self.compute_dtype != "bfloat16":
       raise ValueError("kernel 'wgmma' computes in bfloat16: pass compute_dtype='bfloat16'")
+    if self.kernel == "wgmma" and self.block_rows not in (64, 128):
+      raise ValueError(f"kernel 'wgmma' takes block_rows 64 or 128, got {self.block_rows}")
     if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
       raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                        f"got {self.propagation!r}")

@@ -125,7 +125,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel in ("fused", "fused-split"):
       return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
     if kernel == "wgmma":
-      return fused_wgmma.forward(prepared, x)
+      return fused_wgmma.forward(prepared, x, block_rows=block_rows)
     params, norm = prepared[:2]
     if x.ndim == 2:
       x = jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape)
