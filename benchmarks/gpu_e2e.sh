@@ -4,6 +4,8 @@
 # E2E_PARTS="pendulum walker" (the default) picks the parts, so each fits one 10-minute call;
 # "env" adds `dats-jax bench env` first (the tasks stepped alone, about 1-2 min), e.g.
 #   E2E_PARTS="env pendulum" bash benchmarks/gpu_e2e.sh --planner-kernel fused-split --planner-dtype bfloat16
+# "graphs" times the same with XLA command buffers (CUDA graphs, conditionals and loops included)
+# over the MJX step, whose 9.5 ms per walker2d step is launches and host round trips, not math.
 # E2E_WALKER_SEEDS (default "1 10") and E2E_*_LIMIT (seconds) bound the walker and pendulum runs.
 # (1) the paper's pendulum-mbbl experiment: DATS n = 1, 10 seeds vmapped, 50 trials x 200 steps,
 #     compile included; (2) walker2d-mbbl, paper preset, 2 trials of 1000 steps, 1 and 10 seeds.
@@ -14,6 +16,11 @@ nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 parts=${E2E_PARTS:-pendulum walker}
 if [[ $parts == *env* ]]; then
   timeout ${E2E_ENV_LIMIT:-180} python3 -m dats_jax.cli bench env --out "$OUT/env_stepping.json" 2>&1 \
+    | grep -v -i warn | grep -v '^ *[]{}"0-9]'
+fi
+if [[ $parts == *graphs* ]]; then
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL" \
+    timeout ${E2E_ENV_LIMIT:-180} python3 -m dats_jax.cli bench env --out "$OUT/env_stepping_graphs.json" 2>&1 \
     | grep -v -i warn | grep -v '^ *[]{}"0-9]'
 fi
 if [[ $parts == *pendulum* ]]; then
