@@ -1,0 +1,95 @@
+"""The DATS planner with the task's true dynamics: what each delay and horizon allows at best.
+
+    python experiments/oracle_horizon.py --env pendulum-mbbl --delays 1 4 8 16 \
+        --horizons 50 --out experiments/results/oracle_pendulum-mbbl/paper_horizon.json
+    python experiments/oracle_horizon.py --env pendulum-mbbl --delays 16 \
+        --horizons 25 40 50 60 66 --out experiments/results/oracle_pendulum-mbbl/n16_horizons.json
+
+No model is learned: the planner (CEM as in the paper's preset: 500/50/5, alpha 0.1, E) rolls
+the true dynamics through the pending actions, so a shortfall here is the planner's or the
+control problem's, not the model's. Horizons count the pending steps (the paper's convention),
+so horizon H at delay n optimises H - n actions. One JSON row per (delay, horizon): mean, std,
+min, max and the count of episodes below 0 over ``--episodes`` random starts.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from dats_jax import envs
+from dats_jax.delay import DelayedEnv
+from dats_jax.planning import PlannerConfig, make_planner, true_propagator
+
+
+def episode_returns(task, delay: int, horizon: int, episodes: int, seed: int, population: int,
+                    steps: int) -> np.ndarray:
+  env = DelayedEnv(task, 0, max_delay=max(delay, 1))
+  cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
+                      iterations=5, particles=1, propagation="expectation",
+                      horizon_includes_delay=True)
+  planner = make_planner(cfg, true_propagator(task.true_dynamics), task.reward_fn,
+                         task.termination_fn, task.action_size)
+
+  def episode(key):
+    key_env, key_plan = jax.random.split(key)
+    s = env.reset(key_env, delay=delay)
+
+    def body(carry, k):
+      s, ps = carry
+      obs, pending, n = env.plan_inputs(s)
+      a, ps, _ = planner.act(k, None, ps, obs, pending, n)
+      s = env.step(s, a)
+      return (s, ps), s.reward
+
+    _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
+    return r.sum()
+
+  keys = jax.random.split(jax.random.key(seed), episodes)
+  return np.asarray(jax.jit(jax.vmap(episode))(keys))
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--env", default="pendulum-mbbl")
+  ap.add_argument("--delays", type=int, nargs="+", default=[1, 4, 8, 16])
+  ap.add_argument("--horizons", type=int, nargs="+", default=[50],
+                  help="planning horizons, pending steps included")
+  ap.add_argument("--episodes", type=int, default=32)
+  ap.add_argument("--population", type=int, default=500)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--out", help="JSON file (rows and the settings)")
+  args = ap.parse_args(argv)
+  task = envs.make(args.env)
+  if not hasattr(task, "true_dynamics"):
+    sys.exit(f"{args.env} has no true_dynamics to plan with")
+  rows = []
+  for n in args.delays:
+    for h in args.horizons:
+      if h <= n:
+        sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
+      t = time.perf_counter()
+      r = episode_returns(task, n, h, args.episodes, args.seed, args.population,
+                          task.episode_length)
+      row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
+                 std=float(r.std()), min=float(r.min()), max=float(r.max()),
+                 below_zero=int((r < 0).sum()), episodes=int(r.size),
+                 seconds=time.perf_counter() - t)
+      rows.append(row)
+      print(f"n={n:2d} H={h:3d} ({h - n:2d} optimised): {row['mean']:7.1f} ± {row['std']:5.1f}"
+            f"  min {row['min']:7.1f}  below 0: {row['below_zero']}/{row['episodes']}",
+            flush=True)
+  if args.out:
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+      json.dump(dict(env=args.env, population=args.population, episodes=args.episodes,
+                     seed=args.seed, propagation="expectation (true dynamics)",
+                     rows=rows), f, indent=2)
+
+
+if __name__ == "__main__":
+  main()
