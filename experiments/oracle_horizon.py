@@ -22,35 +22,16 @@ import jax
 import numpy as np
 
 from dats_jax import envs
-from dats_jax.delay import DelayedEnv
-from dats_jax.planning import PlannerConfig, make_planner, true_propagator
+from dats_jax.planning import PlannerConfig, make_true_model_episodes
 
 
-def episode_returns(task, delay: int, horizon: int, episodes: int, seed: int, population: int,
-                    steps: int) -> np.ndarray:
-  env = DelayedEnv(task, 0, max_delay=max(delay, 1))
+def episode_returns(task, delay: int, horizon: int, episodes: int, seed: int,
+                    population: int) -> np.ndarray:
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=5, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
-  planner = make_planner(cfg, true_propagator(task.true_dynamics), task.reward_fn,
-                         task.termination_fn, task.action_size)
-
-  def episode(key):
-    key_env, key_plan = jax.random.split(key)
-    s = env.reset(key_env, delay=delay)
-
-    def body(carry, k):
-      s, ps = carry
-      obs, pending, n = env.plan_inputs(s)
-      a, ps, _ = planner.act(k, None, ps, obs, pending, n)
-      s = env.step(s, a)
-      return (s, ps), s.reward
-
-    _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
-    return r.sum()
-
-  keys = jax.random.split(jax.random.key(seed), episodes)
-  return np.asarray(jax.jit(jax.vmap(episode))(keys))
+  returns = make_true_model_episodes(task, cfg, max_delay=max(delay, 1))
+  return np.asarray(returns(jax.random.split(jax.random.key(seed), episodes), delay))
 
 
 def main(argv=None):
@@ -73,8 +54,7 @@ def main(argv=None):
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
       t = time.perf_counter()
-      r = episode_returns(task, n, h, args.episodes, args.seed, args.population,
-                          task.episode_length)
+      r = episode_returns(task, n, h, args.episodes, args.seed, args.population)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
                  below_zero=int((r < 0).sum()), episodes=int(r.size),

@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dats_jax import DelayedEnv, envs
+from dats_jax import envs
 from dats_jax.models import DynamicsModel, EnsembleConfig
 from dats_jax.planning import (CEMConfig, PlannerConfig, cem_optimize, make_model_planner,
                                make_model_propagator,
                                make_planner, rollout_candidates, rollout_prefix, select_elites,
-                               true_propagator)
+                               make_true_model_episodes, true_propagator)
 
 
 def test_cem_converges_on_a_quadratic():
@@ -36,30 +36,9 @@ def test_planted_non_finite_return_never_among_elites():
 
 
 def _pendulum_episode_fn(aware: bool, max_delay: int = 4, horizon: int = 30, pop: int = 200):
-  task = envs.make("pendulum")
-  env = DelayedEnv(task, 0, max_delay=max_delay)
   cfg = PlannerConfig(horizon=horizon, population=pop, elites=pop // 10, iterations=5,
                       particles=1, propagation="expectation", delay_aware=aware)
-  planner = make_planner(cfg, true_propagator(task.true_dynamics), task.reward_fn,
-                         task.termination_fn, task.action_size)
-
-  def episode(key, delay, random_actions=False):
-    key_env, key_plan = jax.random.split(key)
-    s = env.reset(key_env, delay=delay)
-
-    def body(carry, k):
-      s, ps = carry
-      obs, pending, n = env.plan_inputs(s)
-      a, ps, _ = planner.act(k, None, ps, obs, pending, n)
-      if random_actions:
-        a = jax.random.uniform(k, (1,), minval=-1, maxval=1)
-      s = env.step(s, a)
-      return (s, ps), s.reward
-
-    _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, 200))
-    return r.sum()
-
-  return jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
+  return make_true_model_episodes(envs.make("pendulum"), cfg, max_delay)
 
 
 def test_true_model_planner_swings_up_and_dats_handles_delay():
