@@ -19,9 +19,12 @@ EXPECTED = {  # name: (observation size, action size)
 
 
 @pytest.mark.parametrize("name", list(EXPECTED))
-def test_mjx_task_resets_and_steps(name):
+def test_mjx_task_resets_and_steps(name, compile_count):
   task = envs.make(name)
+  jax.random.key(0)  # its own tiny compile, the first time only
+  before = compile_count()
   assert (task.observation_size, task.action_size) == EXPECTED[name]
+  assert compile_count() == before  # the sizes come from shapes, not from running a reset
 
   @jax.jit
   def run(key, actions):

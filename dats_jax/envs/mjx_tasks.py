@@ -19,6 +19,8 @@ Actions in [-1, 1] are mapped affinely onto each actuator's control range.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import dats_jax._quiet_imports  # noqa: F401  (before brax: silences mujoco.mjx)
@@ -61,6 +63,15 @@ class MJXTask(TaskMixin, PipelineEnv):
     super().__init__(sys=sys, backend="mjx", n_frames=n_frames or self.n_frames_default)
     rng = jnp.asarray(sys.mj_model.actuator_ctrlrange, jnp.float32)
     self._ctrl_lo, self._ctrl_hi = rng[:, 0], rng[:, 1]
+
+  @functools.cached_property
+  def observation_size(self) -> int:
+    """S, from the reset's abstract shape.
+
+    brax's own property runs a reset op by op: about 30 s for walker2d on a 2-core CPU, paid
+    on every read.
+    """
+    return int(jax.eval_shape(self.reset, jax.random.key(0)).obs.shape[-1])
 
   def to_ctrl(self, action: jax.Array) -> jax.Array:
     """Maps actions in [-1, 1]^A onto the actuators' control ranges."""
