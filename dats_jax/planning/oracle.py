@@ -31,10 +31,10 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
 
     def body(carry, k):
       s, ps = carry
-      obs, pending, n = env.plan_inputs(s)
-      a, ps, _ = planner.act(k, None, ps, obs, pending, n)
-      if random_actions:
+      if random_actions:  # static: the baseline compiles no planner
         a = jax.random.uniform(k, (task.action_size,), minval=-1, maxval=1)
+      else:
+        a, ps, _ = planner.act(k, None, ps, *env.plan_inputs(s))
       s = env.step(s, a)
       return (s, ps), s.reward
 
