@@ -47,6 +47,8 @@ def main(argv=None):
   ap.add_argument("--case", action="append", type=json.loads, default=[],
                   help='time only these cases, e.g. \'{"propagation": "ts1", "kernel": "fused"}\''
                        ' (repeatable; no profile part)')
+  ap.add_argument("--profile-case", action="append", type=json.loads, default=[],
+                  help="trace only these cases with jax.profiler (repeatable; after --case)")
   args = ap.parse_args(argv)
   size = (dict(population=50, elites=5, iterations=2, hidden=(32, 32), horizon=10)
           if args.small else {})
@@ -70,10 +72,12 @@ def main(argv=None):
                                f"  kernels {row.get('kernels_per_call', '-')}")
     print(f"{part:7s} {case}: {msg}", file=sys.stderr, flush=True)
 
-  if args.case:
+  if args.case or args.profile_case:
     for case in args.case:
       emit("sweep", case, lambda **c: benchmarking.planner_throughput(
           repeats=3 if args.small else 20, **c))
+    for case in args.profile_case:
+      emit("profile", case, benchmarking.profile_planner)
     return
   if not args.skip_sweep:
     for case in sweep_cases(args.small):
