@@ -316,6 +316,80 @@ def test_wgmma_kernel_lowers_for_a_gpu():
     assert "mosaic_gpu" in exported.mlir_module()
 
 
+def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
+  """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
+  ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
+  log-variance bounds bending, a normaliser, an absolute target dimension, ragged rows,
+  vmapped seeds; H = 5 with an odd number of weight chunks per
+  step (the ring slots alternate between steps). Biases ride on the ones columns: swish of
+  the unit pre-activation is 1.0 in bf16."""
+  from dats_jax.models import wgmma_rollout as wr
+  from dats_jax.models.dynamics import Normalizer
+  assert jnp.asarray(wr.UNIT / (1.0 + np.exp(-wr.UNIT)), jnp.bfloat16) == 1.0
+  model = DynamicsModel(EnsembleConfig(2, (40, 80), weight_decays=(0, 0, 0),
+                                       absolute_target_dims=(0,)), 3, 2)
+  state = model.init(jax.random.key(0))
+  params = dict(model.elite_params(state))
+  out = params["output"]                    # raw log-variances about -5 / -2 / 5 per dim
+  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -1.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -3.0)
+  norm = Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]), jnp.array([2.0, 0.5, 1.5, 3.0, 1.0]))
+  k, h, r = 2, 5, 70
+  x0 = jax.random.normal(jax.random.key(1), (k, r, 3))
+  acts = jax.random.uniform(jax.random.key(2), (k, h, r, 2), minval=-1, maxval=1)
+  eps = jax.random.normal(jax.random.key(3), (k, h, r, 3))
+  packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
+  assert packed.ring.shape == (2, 1 + 2 + 2, 64, 128) and packed.ring.shape[1] % 2 == 1
+
+  def reference(params, x0, eps):
+    s, ref, spread = x0, [], []
+    for t in range(h):
+      mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))
+      spread.append(logvar)
+      s = model.from_targets(s, mean + jnp.exp(0.5 * logvar) * eps[:, t])
+      ref.append(s)
+    return jnp.stack(ref, axis=1), jnp.stack(spread)
+  ref, spread = reference(params, x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
+  assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
+  # One compute warp group: with two, the interpreter's three threads can outnumber the two
+  # host threads that run its callbacks on this 2-core machine and stall (128 rows is checked
+  # by lowering, below, and on the GPU by benchmarks/gpu_wgmma.sh).
+  got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64)
+  assert got.shape == (k, h, r, 3)
+  np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
+  seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
+      jnp.stack([x0, -x0]))                  # the seeds axis folds into the member axis
+  np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
+  ref_neg, _ = reference(params, -x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
+  np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
+  with pytest.raises(ValueError, match="64 or 128"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
+  wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
+  with pytest.raises(ValueError, match="at most 254"):
+    s = wide.init(jax.random.key(0))
+    wr.pack_rollout(wide.elite_params(s), s.normalizer, 3, wide.absolute_targets)
+
+
+def test_wgmma_rollout_kernel_lowers_for_a_gpu():
+  """At the paper's walker2d sizes the whole-horizon kernel lowers through Mosaic GPU for CUDA
+  from this CPU with one and two compute warp groups (220 KiB of shared memory at 128 rows,
+  under the 227 KiB limit), vmapped over seeds as the planner calls it."""
+  from dats_jax.models import wgmma_rollout as wr
+  model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
+  state = model.init(jax.random.key(0))
+  packed = wr.pack_rollout(model.elite_params(state), state.normalizer, 17,
+                           model.absolute_targets)
+  assert packed.ring.shape == (5, 1 + 3 * 4 + 2, 64, 256)
+  assert wr._shared_bytes(256, 2) <= wr._SHARED_MEMORY_BYTES
+  for rows in (64, 128):
+    call = jax.vmap(lambda x, a, e: wr.rollout_sampled(packed, x, a, e, block_rows=rows,
+                                                       interpret=False))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
+        jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
+    assert "mosaic_gpu" in exported.mlir_module()
+
+
 def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
   """fused_rollout.rollout_expectation (interpreted) against E steps of the flax ensemble in a loop,
   with a normaliser, an absolute target dimension and rows that do not fill a block."""

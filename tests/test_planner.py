@@ -320,6 +320,48 @@ def test_tsinf_rollout_kernel_keeps_each_particle_on_its_member():
   assert np.all(np.isfinite(np.asarray(a))) and np.isfinite(float(m["plan/predicted_return"]))
 
 
+def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
+  """kernel="wgmma-rollout" (TSinf's whole horizon in one Mosaic GPU kernel, interpreted here)
+  against XLA's bf16 step scan, the members' noise made negligible so both are deterministic:
+  the same scores to bf16 rounding, and the planner (the DATS prefix on XLA) plans the same.
+  Other propagations and float32 are refused."""
+  from dats_jax.planning.planner import rollout_candidates
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  params = dict(state.params)
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -30.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -31.0)
+  state = state._replace(params=params)
+  reward = lambda o, a, nxt: -jnp.sum(nxt ** 2, -1) - 0.1 * jnp.sum(a ** 2, -1)
+  stop = lambda nxt: jnp.zeros(nxt.shape[:-1])
+  seqs = jax.random.uniform(jax.random.key(3), (8, 4, 1), minval=-1, maxval=1)
+  x = jax.random.normal(jax.random.key(5), (10, 3))
+  scores = {}
+  for kernel in ("xla", "wgmma-rollout"):
+    prop = make_model_propagator(model, "tsinf", "bfloat16", kernel=kernel, block_rows=64)
+    scores[kernel] = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
+                                                   prop.prepare(state), x, jnp.ones(10), seqs,
+                                                   jnp.ones(4)))
+  np.testing.assert_allclose(scores["wgmma-rollout"], scores["xla"], rtol=0.02, atol=0.02)
+  base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="tsinf",
+              particles=5, compute_dtype="bfloat16", block_rows=64)
+  plans = {}
+  for kernel in ("xla", "wgmma-rollout"):
+    planner = make_model_planner(PlannerConfig(**base, kernel=kernel), model, reward, stop, 1)
+    # Op by op for the kernel: inside a jitted plan the interpreter's callbacks wait on one
+    # another for this 2-core machine's two host threads and stall (no GPU has that limit).
+    with jax.disable_jit(kernel != "xla"):
+      _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                             jnp.full((2, 1), 0.5), 2)
+    plans[kernel] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
+  np.testing.assert_allclose(plans["wgmma-rollout"][1], plans["xla"][1], rtol=0.02)
+  np.testing.assert_allclose(plans["wgmma-rollout"][0], plans["xla"][0], atol=0.05)
+  with pytest.raises(ValueError, match="tsinf"):
+    PlannerConfig(**{**base, "propagation": "ts1"}, kernel="wgmma-rollout")
+  with pytest.raises(ValueError, match="bfloat16"):
+    PlannerConfig(**{**base, "compute_dtype": "float32"}, kernel="wgmma-rollout")
+
+
 def test_planner_vmaps_over_seeds():
   task = envs.make("pendulum")
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)

@@ -37,10 +37,11 @@ OVERRIDES = [
     ("planner-dtype", "planner.compute_dtype", str,
      "float32 or bfloat16: operand type of the model's matmuls while planning"),
     ("planner-kernel", "planner.kernel", str,
-     "xla, fused, fused-split, wgmma or rollout: the ensemble's layers as XLA matmuls or one "
-     "Pallas kernel (GPU; fused-split pads hidden sizes to multiples of 16, not powers of two; "
-     "wgmma: Hopper's warp-group MMA via Mosaic GPU, needs --planner-dtype bfloat16); "
-     "rollout: the whole horizon in one kernel (E, single and TSinf propagation)"),
+     "xla, fused, fused-split, wgmma, rollout or wgmma-rollout: the ensemble's layers as XLA "
+     "matmuls or one Pallas kernel (GPU; fused-split pads hidden sizes to multiples of 16, not "
+     "powers of two; wgmma: Hopper's warp-group MMA via Mosaic GPU, needs --planner-dtype "
+     "bfloat16); rollout: the whole horizon in one kernel (E, single and TSinf propagation); "
+     "wgmma-rollout: the same on Hopper's warp-group MMA (TSinf, bfloat16)"),
     ("planner-unroll", "planner.unroll", int, "horizon steps per device-loop iteration"),
     ("planner-block-rows", "planner.block_rows", int,
      "Pallas kernels: rows per kernel instance (a power of two >= 16)"),

@@ -50,7 +50,8 @@ class PlannerConfig:
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
   kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "wgmma":
                            # the same on Hopper's warp-group MMA (bf16); "rollout": the whole
-                           # horizon in one (E, single, TSinf)
+                           # horizon in one (E, single, TSinf); "wgmma-rollout": the same on
+                           # Hopper's warp-group MMA (TSinf, bf16)
   block_rows: int = 128    # fused kernels: rows per kernel instance (power of two >= 16;
                            # wgmma: 64 or 128, one or two compute warp groups)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
@@ -67,10 +68,16 @@ class PlannerConfig:
       raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
-    if self.kernel == "wgmma" and self.compute_dtype != "bfloat16":
-      raise ValueError("kernel 'wgmma' computes in bfloat16: pass compute_dtype='bfloat16'")
-    if self.kernel == "wgmma" and self.block_rows not in (64, 128):
-      raise ValueError(f"kernel 'wgmma' takes block_rows 64 or 128, got {self.block_rows}")
+    wgmma = self.kernel in ("wgmma", "wgmma-rollout")
+    if wgmma and self.compute_dtype != "bfloat16":
+      raise ValueError(f"kernel {self.kernel!r} computes in bfloat16: pass "
+                       f"compute_dtype='bfloat16'")
+    if wgmma and self.block_rows not in (64, 128):
+      raise ValueError(f"kernel {self.kernel!r} takes block_rows 64 or 128, got "
+                       f"{self.block_rows}")
+    if self.kernel == "wgmma-rollout" and self.propagation != "tsinf":
+      raise ValueError(f"kernel 'wgmma-rollout' needs propagation tsinf; got "
+                       f"{self.propagation!r}")
     if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
       raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                        f"got {self.propagation!r}")

@@ -27,7 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dats_jax.models import fused, fused_rollout, fused_wgmma
+from dats_jax.models import fused, fused_rollout, fused_wgmma, wgmma_rollout
 from dats_jax.models.dynamics import ModelState
 
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
@@ -44,7 +44,7 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
-KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout")
+KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
 
@@ -83,20 +83,25 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       Hopper's warp-group MMA, :mod:`dats_jax.models.fused_wgmma`; bf16 only), or "rollout" (E, single and TSinf: the planner rolls
       the whole horizon in one Pallas kernel per CEM iteration through ``propagate.rollout``;
       single steps, e.g. the DATS prefix, stay on XLA; TSinf's noise is drawn once per
-      roll-out, so its samples differ from the step-by-step propagator's).
+      roll-out, so its samples differ from the step-by-step propagator's), or
+      "wgmma-rollout" (TSinf, bf16: the whole horizon in one Mosaic GPU kernel per CEM
+      iteration, :mod:`dats_jax.models.wgmma_rollout`; single steps on XLA as for "rollout").
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-  if kernel == "wgmma" and compute_dtype != "bfloat16":
-    raise ValueError(f"kernel 'wgmma' computes in bfloat16; got compute_dtype {compute_dtype!r}")
+  if kernel in ("wgmma", "wgmma-rollout") and compute_dtype != "bfloat16":
+    raise ValueError(f"kernel {kernel!r} computes in bfloat16; got compute_dtype "
+                     f"{compute_dtype!r}")
+  if kernel == "wgmma-rollout" and mode != "tsinf":
+    raise ValueError(f"kernel 'wgmma-rollout' needs propagation tsinf; got {mode!r}")
   if kernel == "rollout" and mode not in ROLLOUT_PROPAGATIONS:
     raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                      f"got {mode!r}")
-  if kernel == "rollout" and model.obs_preproc is not None:
-    raise ValueError("kernel 'rollout' needs raw [obs, action] inputs (no obs_preproc)")
+  if kernel in ("rollout", "wgmma-rollout") and model.obs_preproc is not None:
+    raise ValueError(f"kernel {kernel!r} needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
 
   def check_particles(p):
@@ -115,6 +120,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
           params, state.normalizer, model.obs_size, model.absolute_targets, compute_dtype)
     if kernel == "wgmma":
       return fused_wgmma.pack(params, state.normalizer)
+    if kernel == "wgmma-rollout":
+      return params, state.normalizer, wgmma_rollout.pack_rollout(
+          params, state.normalizer, model.obs_size, model.absolute_targets)
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
                         split_hidden=kernel == "fused-split")
@@ -172,13 +180,17 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       return traj.reshape(h, n, p, s)
     check_particles(p)
     noise = jax.random.normal(key, (k, h, n * p // k, s))
-    traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k), noise,
-                                 block_rows=block_rows, num_warps=num_warps)  # [K, H, R/K, S]
-    return _from_members(traj, n, p)
+    if kernel == "wgmma-rollout":
+      traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
+                                           noise, block_rows=block_rows)
+    else:
+      traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
+                                           noise, block_rows=block_rows, num_warps=num_warps)
+    return _from_members(traj, n, p)                                 # traj [K, H, R/K, S]
 
   propagate.prepare = prepare
   propagate.forward = forward        # (prepared, x) -> (mean, logvar) [K', B, S]
-  if kernel == "rollout":
+  if kernel in ("rollout", "wgmma-rollout"):
     propagate.rollout = rollout
   return propagate
 

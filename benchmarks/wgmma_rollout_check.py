@@ -1,0 +1,84 @@
+"""The whole-horizon Mosaic GPU kernel (``--planner-kernel wgmma-rollout``) on the card.
+
+    python benchmarks/wgmma_rollout_check.py --out check.json          # walker2d sizes (GPU)
+    python benchmarks/wgmma_rollout_check.py --small --out check.json  # CPU interpreter
+
+Rolls K members' rows through H steps of TSinf with the kernel (64 and 128 rows per instance)
+and with a float32 step loop of the flax ensemble on the same bf16-rounded noise; reports the
+largest state error per step count and the kernel's time alone (compile apart).
+"""
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+
+from dats_jax import benchmarking
+from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
+from dats_jax.models.dynamics import Normalizer
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--small", action="store_true")
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  if args.small:
+    k, s, a, hidden, h, r, rows = 2, 3, 1, (40, 40), 4, 70, (64,)
+  else:
+    k, s, a, hidden, h, r, rows = 5, 17, 6, (200, 200, 200, 200), 30, 2000, (64, 128)
+  model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
+  state = model.init(jax.random.key(0))
+  keys = jax.random.split(jax.random.key(1), 5)
+  norm = Normalizer(jax.random.normal(keys[0], (s + a,)),
+                    jnp.exp(0.3 * jax.random.normal(keys[1], (s + a,))))
+  params = model.elite_params(state)
+  x0 = jax.random.normal(keys[2], (k, r, s))
+  acts = jax.random.uniform(keys[3], (k, h, r, a), minval=-1, maxval=1)
+  eps = jax.random.normal(keys[4], (k, h, r, s)).astype(jnp.bfloat16).astype(jnp.float32)
+
+  @jax.jit
+  def reference(x0):
+    def step(x, inp):
+      act, e = inp
+      mean, logvar = model.apply(params, norm, model.inputs(x, act))
+      nxt = model.from_targets(x, mean + jnp.exp(0.5 * logvar) * e)
+      return nxt, nxt
+    _, traj = jax.lax.scan(step, x0, (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(eps, 0, 1)))
+    return jnp.swapaxes(traj, 0, 1)                                  # [K, H, R, S]
+
+  with jax.default_matmul_precision("highest"):
+    ref = reference(x0)
+  packed = wgmma_rollout.pack_rollout(params, norm, s, model.absolute_targets)
+  env = benchmarking.environment()
+  out = {"benchmark": "wgmma_rollout_check", "environment": env,
+         "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
+                  "rows_per_member": r}, "cases": []}
+  for block in rows:
+    fn = lambda p, x, block=block: wgmma_rollout.rollout_sampled(p, x, acts, eps,  # noqa: E731
+                                                                  block_rows=block)
+    try:
+      res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
+      got = res.pop("output")
+      err = jnp.abs(got - ref).max(axis=(0, 2, 3))                    # [H]
+      row = {"block_rows": block, **res, "max_abs_err_by_step": [float(e) for e in err],
+             "ref_abs_max": float(jnp.abs(ref).max()),
+             "ms_per_model_step": res["run_ms_median"] / h}
+    except Exception as e:  # noqa: BLE001 - a failing variant is a result
+      row = {"block_rows": block, "error": f"{type(e).__name__}: {str(e)[:600]}"}
+    out["cases"].append(row)
+    msg = row.get("error") or (f"{row['run_ms_median']:.3f} ms for {h} steps, compile "
+                               f"{row['compile_s']:.1f} s, max error step 1 / {h}: "
+                               f"{row['max_abs_err_by_step'][0]:.2e} / "
+                               f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
+                               f"{row['ref_abs_max']:.1f})")
+    print(f"wgmma-rollout {block} rows: {msg}", file=sys.stderr, flush=True)
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+  main()

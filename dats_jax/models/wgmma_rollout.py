@@ -1,0 +1,406 @@
+"""TSinf's whole horizon in one Hopper warp-group MMA kernel (Pallas, Mosaic GPU backend).
+
+On an H100 the per-step wgmma kernel (:mod:`dats_jax.models.fused_wgmma`) takes about 22 us a
+call, and the planner's other work per model step (input padding, the sampled next state, the
+member transposes, about 8 more launches) costs as much again (benchmarks/README.md). Under
+TSinf every particle keeps its member for the whole horizon, so one kernel instance can roll
+its rows of one member through all H steps without leaving the chip: states stay in registers
+(float32), each step streams the member's weights from L2 through the same TMA ring as the
+per-step kernel, and only the actions, the noise and the states of the trajectory cross
+global memory. A CEM iteration is then one launch.
+
+Shared memory is the constraint (227 KiB at 128 rows per instance), so biases ride in the
+weights instead of a separate product: two spare input columns of every layer hold 1.0 (the
+state's last two columns, and two spare hidden units whose pre-activation c makes swish(c) = 1),
+and the weight rows that meet them hold the bias's bf16 high and low parts. The noise and the
+starting states reach registers through a product with the identity (starting states as their
+bf16 high and low parts, exact in float32), so every operand the kernel reads from shared
+memory is a swizzled bf16 wgmma operand, as in the per-step kernel.
+
+Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
+std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
+actions to 16, hidden layers to one multiple of 64 (at most 256, with two units to spare).
+
+Letters: K members, R rows, S states, A actions, H horizon steps, H' padded hidden units,
+L hidden-to-hidden layers, C weight chunks of 64 rows per step.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+from dats_jax.models.ensemble import layer_names
+from dats_jax.models.fused import fold_normalizer
+from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDEN, _interpret_params,
+                                         _round_up, _swish, _transforms)
+
+ACTIONS = 16          # padded action columns: the K of layer 0's action product
+STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
+ONES = 2              # spare columns that carry 1.0 into the next layer (bias high, low)
+SLOTS = 2             # ring slots: what fits beside the activations at 128 rows
+_SHARED_MEMORY_BYTES = 227 * 1024
+
+
+def _unit_preactivation() -> float:
+  """c with swish(c) = c / (1 + exp(-c)) = 1 (Newton's method from 1.3)."""
+  c = 1.3
+  for _ in range(20):
+    s = 1.0 / (1.0 + math.exp(-c))
+    c -= (c * s - 1.0) / (s + c * s * (1.0 - s))
+  return c
+
+
+UNIT = _unit_preactivation()   # about 1.27846
+
+
+class RolloutPacked(NamedTuple):
+  """Weights of K members for :func:`rollout_sampled` (padded sizes primed)."""
+
+  ring: jax.Array           # [K, C, 64, H'] bf16: layer 0's state rows (bias rows 62, 63), each
+                            # hidden layer's 64-row chunks (bias rows H'-2, H'-1), then the mean
+                            # and the log-variance heads, each as its 64-row pieces side by side
+  action_kernel: jax.Array  # [K, 16, H'] bf16: layer 0's action rows
+  consts: jax.Array         # [K, 48, 64] bf16: per 16 rows, one per-column constant as its
+                            # high and low parts (rows 0, 1): max log-variance, min
+                            # log-variance (0 past S), and keep: 1 where next = state + target
+                            # (deltas and the ones columns), 0 where the target is the state
+
+
+def _hi_lo(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+  hi = x.astype(jnp.bfloat16).astype(jnp.float32)
+  return hi, (x - hi).astype(jnp.bfloat16).astype(jnp.float32)
+
+
+def _with_bias(w: jax.Array, b: jax.Array, rows: int, cols: int, bias_row: int,
+               unit: bool) -> jax.Array:
+  """[K, rows, cols] float32: w [K, I, O] at the top left, bias b [K, O] as its high and low
+  parts in rows bias_row, bias_row + 1; with ``unit`` the last two columns are made 1.0 after
+  swish (their pre-activation is UNIT, from the same two rows)."""
+  k, i, o = w.shape
+  hi, lo = _hi_lo(b)
+  m = jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
+  m = m.at[:, bias_row, :o].set(hi).at[:, bias_row + 1, :o].set(lo)
+  if unit:
+    u_hi, u_lo = _hi_lo(jnp.float32(UNIT))
+    m = m.at[:, bias_row, cols - ONES:].set(u_hi).at[:, bias_row + 1, cols - ONES:].set(u_lo)
+  return m
+
+
+def _side_by_side(m: jax.Array) -> jax.Array:
+  """[K, H', 64] -> [K, 1, 64, H']: piece j (rows 64j...) becomes columns 64j..."""
+  k, h, o = m.shape
+  return jnp.moveaxis(m.reshape(k, h // CHUNK, CHUNK, o), 1, 2).reshape(k, 1, CHUNK, h)
+
+
+def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
+  """Packs EnsembleMLP parameters (leading axis K) and the input normaliser.
+
+  ``absolute`` [S] marks the target dimensions predicted outright (the rest are deltas). The
+  network's inputs must be the raw [obs, action]. Raises ValueError when S > 62, A > 16, or a
+  hidden layer is wider than 254 units.
+  """
+  names = layer_names(sum(1 for n in params if n.startswith("layer_")))
+  kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
+  biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
+  kernels[0], b0 = fold_normalizer(kernels[0], params[names[0]]["bias"], normalizer)
+  biases[0] = b0[:, 0, :]
+  k, n_in, _ = kernels[0].shape
+  s, a = obs_size, n_in - obs_size
+  if s > STATES - ONES:
+    raise ValueError(f"kernel 'wgmma-rollout' takes at most {STATES - ONES} state dimensions, "
+                     f"got {s}")
+  if a > ACTIONS:
+    raise ValueError(f"kernel 'wgmma-rollout' takes at most {ACTIONS} action dimensions, got {a}")
+  widest = max(w.shape[2] for w in kernels[:-1])
+  h = _round_up(widest + ONES, CHUNK)
+  if h > MAX_HIDDEN:
+    raise ValueError(f"kernel 'wgmma-rollout' takes hidden layers of at most "
+                     f"{MAX_HIDDEN - ONES} units, got {widest}; use 'fused-split'")
+  w0 = kernels[0]
+  chunks = [_with_bias(w0[:, :s], biases[0], STATES, h, STATES - ONES, True)[:, None]]
+  for w, b in zip(kernels[1:-1], biases[1:-1]):
+    chunks.append(_with_bias(w, b, h, h, h - ONES, True).reshape(k, h // CHUNK, CHUNK, h))
+  w_out, b_out = kernels[-1], biases[-1]
+  for cols in (slice(0, s), slice(s, 2 * s)):
+    chunks.append(_side_by_side(_with_bias(w_out[:, :, cols], b_out[:, cols], h, CHUNK,
+                                           h - ONES, False)))
+  action = jnp.zeros((k, ACTIONS, h), jnp.float32).at[:, :a, :w0.shape[2]].set(w0[:, s:])
+  keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
+  consts = []
+  for x, fill in ((params["max_logvar"][:, 0], 0.0), (params["min_logvar"][:, 0], 0.0),
+                  (keep, 1.0)):
+    hi, lo = _hi_lo(jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x))
+    consts.append(jnp.zeros((k, BIAS_ROWS, STATES), jnp.float32).at[:, 0].set(hi)
+                  .at[:, 1].set(lo))
+  return RolloutPacked(jnp.concatenate(chunks, axis=1).astype(jnp.bfloat16),
+                       action.astype(jnp.bfloat16),
+                       jnp.concatenate(consts, axis=1).astype(jnp.bfloat16))
+
+
+def _layers(packed: RolloutPacked) -> int:
+  _, c, _, h = packed.ring.shape
+  return (c - 3) // (h // CHUNK)
+
+
+def _shared_bytes(h: int, groups: int) -> int:
+  """Shared memory of one instance: states, actions, noise, activations, ring, action kernel,
+  identity, constants, ones, trajectory staging."""
+  rows = groups * BLOCK_ROWS
+  return (2 * (rows * (STATES + ACTIONS + STATES + h) + SLOTS * CHUNK * h + ACTIONS * h
+               + STATES * STATES + 3 * BIAS_ROWS * STATES + BLOCK_ROWS * BIAS_ROWS)
+          + 4 * rows * STATES)
+
+
+def _softplus(x):
+  return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
+
+
+def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
+                 groups: int, interpret: bool):
+  """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+
+  Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
+  and carry their states in registers; one more issues the TMA copies: per step the actions,
+  the C weight chunks through the ring (two slots) and the noise.
+  """
+  k, c, _, h = ring.shape
+  layers = (c - 3) // (h // CHUNK)
+  _, horizon, r, _ = noise.shape
+  block = groups * BLOCK_ROWS
+  owner = [0] + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [-1, -2]
+  bf, f32 = jnp.bfloat16, jnp.float32
+  ident = jnp.eye(STATES, dtype=bf)
+  ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), bf).at[:, :2].set(1)
+  cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
+
+  def body(ring_g, ak_g, id_g, ones_g, consts_g, xhi_g, xlo_g, act_g, noise_g, out_g):
+    member, row_block = lax.axis_index("k"), lax.axis_index("r")
+    wg = lax.axis_index("wg")
+    rows = pl.ds(row_block * block, block)
+
+    def scoped(x_s, a_s, n_s, h_s, ring_s, ak_s, id_s, ones_s, consts_s, out_s,
+               loaded, ready, consumed, a_ready, a_free, n_ready, n_free):
+      def slot(t_parity, j):        # ring slot of chunk j of a step: static, given the parity
+        return (t_parity * c + j) % SLOTS
+
+      @pl.when(wg == groups)
+      def _memory():
+        if groups > 1:
+          plgpu.set_max_registers(40, action="decrease")
+        for src, dst in ((xhi_g.at[member, rows], x_s), (xlo_g.at[member, rows], n_s),
+                         (ak_g.at[member], ak_s), (id_g, id_s), (ones_g, ones_s),
+                         (consts_g.at[member], consts_s)):
+          plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+
+        def step(t, parity, carry):
+          @pl.when(t > 0)           # the last actions went into layer 0 of step t - 1
+          def _():
+            plgpu.barrier_wait(a_free.at[0])
+          plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
+          for j in range(c):
+            s = slot(parity, j)
+            if j < SLOTS:
+              @pl.when(t > 0)       # step t - 1's last chunks are done with the slot
+              def _():
+                plgpu.barrier_wait(consumed.at[s])
+            else:
+              plgpu.barrier_wait(consumed.at[s])
+            plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
+            if j == 1:              # step t - 1's noise (or the states' low parts) is used
+              plgpu.barrier_wait(n_free.at[0])
+              plgpu.copy_gmem_to_smem(noise_g.at[member, t, rows], n_s, n_ready.at[0])
+          return carry
+
+        _steps(step, horizon, c)
+        for f in range(horizon * c, horizon * c + SLOTS):   # every phase observed
+          plgpu.barrier_wait(consumed.at[f % SLOTS])
+        plgpu.barrier_wait(n_free.at[0])
+        plgpu.barrier_wait(a_free.at[0])
+
+      @pl.when(wg < groups)
+      def _compute():
+        if groups > 1:
+          plgpu.set_max_registers(232, action="increase")
+        mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
+        plgpu.barrier_wait(loaded.at[0])
+
+        def through_identity(*srcs):
+          def run(acc):
+            for src in srcs:
+              plgpu.wgmma(acc, src, id_s)
+            plgpu.wgmma_wait(0)
+            return acc[...]
+          return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
+
+        def chunk(parity, j, pieces, acc):
+          s = slot(parity, j)
+          plgpu.barrier_wait(ready.at[s])
+          for x, w in pieces(ring_s.at[s]):
+            plgpu.wgmma(acc, x, w)
+          plgpu.wgmma_wait(0)
+          plgpu.barrier_arrive(consumed.at[s])
+
+        def column(n):
+          """Constant n (0 max, 1 min log-variance, 2 keep) on every row: ones @ (high, low)."""
+          def run(acc):
+            plgpu.wgmma(acc, ones_s, consts_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)])
+            plgpu.wgmma_wait(0)
+            return acc[...]
+          return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
+
+        state = through_identity(x_s.at[mine], n_s.at[mine])   # high + low parts, exact
+        plgpu.barrier_arrive(n_free.at[0])
+
+        def step(t, parity, state):
+          plgpu.barrier_wait(a_ready.at[0])
+
+          def first(acc):
+            plgpu.wgmma(acc, a_s.at[mine], ak_s)
+            chunk(parity, 0, lambda w: [(x_s.at[mine], w)], acc)
+            plgpu.barrier_arrive(a_free.at[0])
+            return acc[...]
+          out = pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32))
+          h_s.at[mine][...] = _swish(out).astype(bf)
+          plgpu.commit_smem()
+          for n in range(1, layers + 1):
+            def hidden(acc, n=n):
+              for i, j in enumerate(j for j in range(c) if owner[j] == n):
+                chunk(parity, j, lambda w, i=i: [(h_s.at[mine].at[:, cols(i)], w)], acc)
+              return acc[...]
+            out = pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32))
+            h_s.at[mine][...] = _swish(out).astype(bf)
+            plgpu.commit_smem()
+
+          def head(j):
+            def run(acc):
+              chunk(parity, j, lambda w: [(h_s.at[mine].at[:, cols(m)], w.at[:, cols(m)])
+                                          for m in range(h // CHUNK)], acc)
+              return acc[...]
+            return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
+          mean, raw = head(c - 2), head(c - 1)
+          hi = column(0)
+          logvar = hi - _softplus(hi - raw)
+          lo = column(1)
+          logvar = lo + _softplus(logvar - lo)
+          plgpu.barrier_wait(n_ready.at[0])
+          eps = through_identity(n_s.at[mine])
+          plgpu.barrier_arrive(n_free.at[0])
+          nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
+          plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
+          out_s.at[mine][...] = nxt
+          x_s.at[mine][...] = nxt.astype(bf)
+          plgpu.commit_smem()
+          plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
+              member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
+          return nxt
+
+        _steps(step, horizon, c, state)
+        plgpu.wait_smem_to_gmem(0)
+
+    pl.run_scoped(
+        scoped,
+        plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
+        plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
+        plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
+        plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((SLOTS, CHUNK, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
+        plgpu.SMEM((STATES, STATES), bf, transforms=_transforms(STATES)),
+        plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((3 * BIAS_ROWS, STATES), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((block, STATES), f32),
+        plgpu.Barrier(num_arrivals=6, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=SLOTS),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=SLOTS),
+        plgpu.Barrier(num_arrivals=1, num_barriers=1),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=1),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        collective_axes="wg",
+    )
+
+  return plgpu.kernel(
+      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
+      grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
+      compiler_params=plgpu.CompilerParams(approx_math=True),
+      interpret=_interpret_params() if interpret else None,
+  )(ring, action_kernel, ident, ones, consts, x_hi, x_lo, actions, noise)
+
+
+def _steps(step, horizon: int, c: int, carry=None):
+  """Runs ``carry = step(t, parity, carry)`` for t < horizon in a device loop. With an odd
+  number C of chunks per step the ring slots alternate between steps, so the loop body holds
+  two steps (parities 0 and 1) and every slot index stays static."""
+  if c % SLOTS == 0:
+    return lax.fori_loop(0, horizon, lambda t, cr: step(t, 0, cr), carry)
+  carry = lax.fori_loop(0, horizon // 2,
+                        lambda i, cr: step(2 * i + 1, 1, step(2 * i, 0, cr)), carry)
+  return step(horizon - 1, 0, carry) if horizon % 2 else carry
+
+
+@functools.lru_cache(maxsize=None)
+def _batchable(groups: int, interpret: bool):
+  """The kernel with a batching rule that folds vmapped axes (seeds) into the member axis."""
+
+  @jax.custom_batching.custom_vmap
+  def call(*args):
+    return _kernel_call(*args, groups=groups, interpret=interpret)
+
+  @call.def_vmap
+  def _batched(axis_size, in_batched, *args):
+    def merge(a, batched):
+      a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+      return a.reshape((axis_size * a.shape[1],) + a.shape[2:])
+    out = call(*(merge(a, b) for a, b in zip(args, in_batched)))
+    return out.reshape((axis_size, -1) + out.shape[1:]), True
+
+  return call
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "interpret"))
+def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
+                    block_rows: int = 128, interpret: bool | None = None) -> jax.Array:
+  """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
+
+  Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
+  by step, with the noise rounded to bf16; one kernel launch for the horizon.
+
+  Args:
+    packed: from :func:`pack_rollout`.
+    x0: [K, R, S] start states of each member's rows.
+    actions: [K, H, R, A].
+    noise: [K, H, R, S] standard normal draws.
+    block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
+    interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
+  """
+  if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
+    raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
+  h = packed.ring.shape[-1]
+  groups = block_rows // BLOCK_ROWS
+  if _shared_bytes(h, groups) > _SHARED_MEMORY_BYTES:
+    raise ValueError(f"kernel 'wgmma-rollout' needs {_shared_bytes(h, groups) // 1024} KiB of "
+                     f"shared memory at {block_rows} rows (at most "
+                     f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
+  k, horizon, r, a = actions.shape
+  s = x0.shape[-1]
+  rp = _round_up(r, block_rows)
+  x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
+  x_hi = x.astype(jnp.bfloat16)
+  x_lo = (x - x_hi.astype(jnp.float32)).astype(jnp.bfloat16)
+  acts = jnp.zeros((k, horizon, rp, ACTIONS), jnp.bfloat16).at[:, :, :r, :a].set(
+      actions.astype(jnp.bfloat16))
+  eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
+      noise.astype(jnp.bfloat16))
+  out = _batchable(groups, interpret)(packed.ring, packed.action_kernel, packed.consts, x_hi,
+                                      x_lo, acts, eps)
+  return out[:, :, :r, :s]
