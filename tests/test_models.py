@@ -316,6 +316,25 @@ def test_wgmma_kernel_lowers_for_a_gpu():
     assert "mosaic_gpu" in exported.mlir_module()
 
 
+def _sampled_rollout_case(members, hidden, rows, horizon=5):
+  """A TSinf roll-out problem whose log-variances bend both bounds (raw about -5 / -2 / 5
+  per dimension against bounds -3 and -1), with a normaliser and an absolute target (dim 0):
+  (model, params, normaliser, x0 [K, R, 3], actions [K, H, R, 2], noise [K, H, R, 3])."""
+  from dats_jax.models.dynamics import Normalizer
+  model = DynamicsModel(EnsembleConfig(members, hidden, weight_decays=(0,) * (len(hidden) + 1),
+                                       absolute_target_dims=(0,)), 3, 2)
+  params = dict(model.elite_params(model.init(jax.random.key(0))))
+  out = params["output"]
+  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
+  params["max_logvar"] = jnp.full_like(params["max_logvar"], -1.0)
+  params["min_logvar"] = jnp.full_like(params["min_logvar"], -3.0)
+  norm = Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]), jnp.array([2.0, 0.5, 1.5, 3.0, 1.0]))
+  x0 = jax.random.normal(jax.random.key(1), (members, rows, 3))
+  acts = jax.random.uniform(jax.random.key(2), (members, horizon, rows, 2), minval=-1, maxval=1)
+  eps = jax.random.normal(jax.random.key(3), (members, horizon, rows, 3))
+  return model, params, norm, x0, acts, eps
+
+
 def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
   ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
@@ -324,21 +343,9 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   step (the ring slots alternate between steps). Biases ride on the ones columns: swish of
   the unit pre-activation is 1.0 in bf16."""
   from dats_jax.models import wgmma_rollout as wr
-  from dats_jax.models.dynamics import Normalizer
   assert jnp.asarray(wr.UNIT / (1.0 + np.exp(-wr.UNIT)), jnp.bfloat16) == 1.0
-  model = DynamicsModel(EnsembleConfig(2, (40, 80), weight_decays=(0, 0, 0),
-                                       absolute_target_dims=(0,)), 3, 2)
-  state = model.init(jax.random.key(0))
-  params = dict(model.elite_params(state))
-  out = params["output"]                    # raw log-variances about -5 / -2 / 5 per dim
-  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
-  params["max_logvar"] = jnp.full_like(params["max_logvar"], -1.0)
-  params["min_logvar"] = jnp.full_like(params["min_logvar"], -3.0)
-  norm = Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]), jnp.array([2.0, 0.5, 1.5, 3.0, 1.0]))
+  model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (40, 80), 70)
   k, h, r = 2, 5, 70
-  x0 = jax.random.normal(jax.random.key(1), (k, r, 3))
-  acts = jax.random.uniform(jax.random.key(2), (k, h, r, 2), minval=-1, maxval=1)
-  eps = jax.random.normal(jax.random.key(3), (k, h, r, 3))
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
   assert packed.ring.shape == (2, 1 + 2 + 2, 64, 128) and packed.ring.shape[1] % 2 == 1
 
@@ -352,14 +359,17 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     return jnp.stack(ref, axis=1), jnp.stack(spread)
   ref, spread = reference(params, x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
   assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
-  # One compute warp group: with two, the interpreter's three threads can outnumber the two
-  # host threads that run its callbacks on this 2-core machine and stall (128 rows is checked
-  # by lowering, below, and on the GPU by benchmarks/gpu_wgmma.sh).
-  got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64)
+  # Op by op and with one compute warp group: the interpreter runs each warp group as an XLA
+  # computation whose barrier waits block a host thread, and this 2-core machine has two; an
+  # enclosing jitted computation (or a third warp group) can leave a waiting group's partner
+  # without one, and the run stalls. 128 rows is checked by lowering (below) and on the GPU
+  # (benchmarks/gpu_rollout.sh).
+  with jax.disable_jit():
+    got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64)
+    seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
+        jnp.stack([x0, -x0]))                # the seeds axis folds into the member axis
   assert got.shape == (k, h, r, 3)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
-  seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
-      jnp.stack([x0, -x0]))                  # the seeds axis folds into the member axis
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
   ref_neg, _ = reference(params, -x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
@@ -425,20 +435,8 @@ def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
   member k's rows sample its own Gaussian with the given noise (log-variance bounds included,
   both bounds active), a normaliser, an absolute target dimension, ragged rows, H = 5."""
   from dats_jax.models import fused_rollout
-  from dats_jax.models.dynamics import Normalizer
-  model = DynamicsModel(EnsembleConfig(4, (20, 24, 40), weight_decays=(0, 0, 0, 0),
-                                       absolute_target_dims=(0,)), 3, 2)
-  state = model.init(jax.random.key(0))
-  params = dict(model.elite_params(state))
-  out = params["output"]                    # raw log-variances about -5 / -2 / 5 per dim
-  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
-  params["max_logvar"] = jnp.full_like(params["max_logvar"], -1.0)
-  params["min_logvar"] = jnp.full_like(params["min_logvar"], -3.0)
-  norm = Normalizer(jnp.array([0.5, -1.0, 2.0, 0.3, 0.1]), jnp.array([2.0, 0.5, 1.5, 3.0, 1.0]))
+  model, params, norm, x0, acts, eps = _sampled_rollout_case(4, (20, 24, 40), 21)
   k, h, r = 4, 5, 21
-  x0 = jax.random.normal(jax.random.key(1), (k, r, 3))
-  acts = jax.random.uniform(jax.random.key(2), (k, h, r, 2), minval=-1, maxval=1)
-  eps = jax.random.normal(jax.random.key(3), (k, h, r, 3))
   packed = fused_rollout.pack_rollout(params, norm, 3, model.absolute_targets, "float32")
   got = fused_rollout.rollout_sampled(packed, x0, acts, eps, block_rows=16)
   s, ref, spread = x0, [], []

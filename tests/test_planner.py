@@ -339,17 +339,19 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
   scores = {}
   for kernel in ("xla", "wgmma-rollout"):
     prop = make_model_propagator(model, "tsinf", "bfloat16", kernel=kernel, block_rows=64)
-    scores[kernel] = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
-                                                   prop.prepare(state), x, jnp.ones(10), seqs,
-                                                   jnp.ones(4)))
+    # Op by op for the kernel: inside a jitted computation the interpreter's warp groups can
+    # wait on one another for this 2-core machine's two host threads and stall (no GPU has
+    # that limit; see test_models.py::test_wgmma_rollout_kernel_matches_...).
+    with jax.disable_jit(kernel != "xla"):
+      scores[kernel] = np.asarray(rollout_candidates(jax.random.key(4), prop, reward, stop,
+                                                     prop.prepare(state), x, jnp.ones(10),
+                                                     seqs, jnp.ones(4)))
   np.testing.assert_allclose(scores["wgmma-rollout"], scores["xla"], rtol=0.02, atol=0.02)
   base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="tsinf",
               particles=5, compute_dtype="bfloat16", block_rows=64)
   plans = {}
   for kernel in ("xla", "wgmma-rollout"):
     planner = make_model_planner(PlannerConfig(**base, kernel=kernel), model, reward, stop, 1)
-    # Op by op for the kernel: inside a jitted plan the interpreter's callbacks wait on one
-    # another for this 2-core machine's two host threads and stall (no GPU has that limit).
     with jax.disable_jit(kernel != "xla"):
       _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                              jnp.full((2, 1), 0.5), 2)

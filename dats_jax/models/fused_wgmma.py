@@ -246,11 +246,18 @@ def _batchable(group: int, groups: int, interpret: bool):
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
   makes one kernel launch, and nested vmaps fold in turn."""
 
-  @jax.custom_batching.custom_vmap
   def call(ring, bias, out_bias, x):
     ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
     return _kernel_call(ring, bias, out_bias, ones, x, x_group=group, groups=groups,
                         interpret=interpret)
+  return fold_vmap_into_members(call)
+
+
+def fold_vmap_into_members(fn):
+  """``fn`` (arrays with a leading member axis -> one array with it) with a batching rule that
+  folds a vmapped axis into the member axis: [B, K, ...] -> [B * K, ...], then back. A vmapped
+  planner so still makes one kernel launch per call, and nested vmaps fold in turn."""
+  call = jax.custom_batching.custom_vmap(fn)
 
   @call.def_vmap
   def _batched(axis_size, in_batched, *args):

@@ -39,8 +39,9 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
-from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDEN, _interpret_params,
-                                         _round_up, _swish, _transforms)
+from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDEN,
+                                         _interpret_params, _round_up, _swish, _transforms,
+                                         fold_vmap_into_members)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
@@ -348,21 +349,9 @@ def _steps(step, horizon: int, c: int, carry=None):
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, interpret: bool):
-  """The kernel with a batching rule that folds vmapped axes (seeds) into the member axis."""
-
-  @jax.custom_batching.custom_vmap
-  def call(*args):
-    return _kernel_call(*args, groups=groups, interpret=interpret)
-
-  @call.def_vmap
-  def _batched(axis_size, in_batched, *args):
-    def merge(a, batched):
-      a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-      return a.reshape((axis_size * a.shape[1],) + a.shape[2:])
-    out = call(*(merge(a, b) for a, b in zip(args, in_batched)))
-    return out.reshape((axis_size, -1) + out.shape[1:]), True
-
-  return call
+  """The kernel with vmapped axes (seeds) folded into the member axis."""
+  return fold_vmap_into_members(
+      lambda *args: _kernel_call(*args, groups=groups, interpret=interpret))
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "interpret"))
