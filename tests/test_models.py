@@ -335,6 +335,18 @@ def _sampled_rollout_case(members, hidden, rows, horizon=5):
   return model, params, norm, x0, acts, eps
 
 
+def _sampled_rollout_reference(model, params, norm, x0, acts, eps):
+  """TSinf steps of the flax ensemble in a Python loop: states [K, H, R, S] and the bounded
+  log-variances [H, K, R, S] met on the way."""
+  s, ref, spread = x0, [], []
+  for t in range(acts.shape[1]):
+    mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))
+    spread.append(logvar)
+    s = model.from_targets(s, mean + jnp.exp(0.5 * logvar) * eps[:, t])
+    ref.append(s)
+  return jnp.stack(ref, axis=1), jnp.stack(spread)
+
+
 def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
   ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
@@ -349,15 +361,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
   assert packed.ring.shape == (2, 1 + 2 + 2, 64, 128) and packed.ring.shape[1] % 2 == 1
 
-  def reference(params, x0, eps):
-    s, ref, spread = x0, [], []
-    for t in range(h):
-      mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))
-      spread.append(logvar)
-      s = model.from_targets(s, mean + jnp.exp(0.5 * logvar) * eps[:, t])
-      ref.append(s)
-    return jnp.stack(ref, axis=1), jnp.stack(spread)
-  ref, spread = reference(params, x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
+  bf16_eps = eps.astype(jnp.bfloat16).astype(jnp.float32)
+  ref, spread = _sampled_rollout_reference(model, params, norm, x0, acts, bf16_eps)
   assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
   # Op by op and with one compute warp group: the interpreter runs each warp group as an XLA
   # computation whose barrier waits block a host thread, and this 2-core machine has two; an
@@ -371,7 +376,7 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   assert got.shape == (k, h, r, 3)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
-  ref_neg, _ = reference(params, -x0, eps.astype(jnp.bfloat16).astype(jnp.float32))
+  ref_neg, _ = _sampled_rollout_reference(model, params, norm, -x0, acts, bf16_eps)
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
   with pytest.raises(ValueError, match="64 or 128"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
@@ -439,13 +444,7 @@ def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
   k, h, r = 4, 5, 21
   packed = fused_rollout.pack_rollout(params, norm, 3, model.absolute_targets, "float32")
   got = fused_rollout.rollout_sampled(packed, x0, acts, eps, block_rows=16)
-  s, ref, spread = x0, [], []
-  for t in range(h):
-    mean, logvar = model.apply(params, norm, model.inputs(s, acts[:, t]))
-    spread.append(logvar)
-    s = model.from_targets(s, mean + jnp.exp(0.5 * logvar) * eps[:, t])
-    ref.append(s)
-  spread = jnp.stack(spread)
+  ref, spread = _sampled_rollout_reference(model, params, norm, x0, acts, eps)
   assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
   assert got.shape == (k, h, r, 3)
-  np.testing.assert_allclose(got, jnp.stack(ref, axis=1), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
