@@ -39,6 +39,7 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
+from dats_jax.models.fused_rollout import _softplus
 from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDEN,
                                          _interpret_params, _round_up, _swish, _transforms,
                                          fold_vmap_into_members)
@@ -146,11 +147,6 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
                        jnp.concatenate(consts, axis=1).astype(jnp.bfloat16))
 
 
-def _layers(packed: RolloutPacked) -> int:
-  _, c, _, h = packed.ring.shape
-  return (c - 3) // (h // CHUNK)
-
-
 def _shared_bytes(h: int, groups: int) -> int:
   """Shared memory of one instance: states, actions, noise, activations, ring, action kernel,
   identity, constants, ones, trajectory staging."""
@@ -158,10 +154,6 @@ def _shared_bytes(h: int, groups: int) -> int:
   return (2 * (rows * (STATES + ACTIONS + STATES + h) + SLOTS * CHUNK * h + ACTIONS * h
                + STATES * STATES + 3 * BIAS_ROWS * STATES + BLOCK_ROWS * BIAS_ROWS)
           + 4 * rows * STATES)
-
-
-def _softplus(x):
-  return jnp.maximum(x, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(x)))
 
 
 def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
