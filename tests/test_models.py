@@ -351,8 +351,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
   ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
   log-variance bounds bending, a normaliser, an absolute target dimension, ragged rows,
-  vmapped seeds; H = 5 with an odd number of weight chunks per
-  step (the ring slots alternate between steps). Biases ride on the ones columns: swish of
+  vmapped seeds (these with the default 4 ring slots); H = 5 with C = 5 weight chunks per
+  step, so with 2, 3 or 4 slots the slot of a chunk changes from step to step. Biases ride on the ones columns: swish of
   the unit pre-activation is 1.0 in bf16."""
   from dats_jax.models import wgmma_rollout as wr
   assert jnp.asarray(wr.UNIT / (1.0 + np.exp(-wr.UNIT)), jnp.bfloat16) == 1.0
@@ -369,17 +369,23 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   # enclosing jitted computation (or a third warp group) can leave a waiting group's partner
   # without one, and the run stalls. 128 rows is checked by lowering (below) and on the GPU
   # (benchmarks/gpu_rollout.sh).
+  assert wr._slots(128, 1, 5) == 4 and wr._slots(256, 2, 15) == 2
   with jax.disable_jit():
-    got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64)
+    got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2)
     seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
         jnp.stack([x0, -x0]))                # the seeds axis folds into the member axis
+    # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
+    three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3)
   assert got.shape == (k, h, r, 3)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
+  np.testing.assert_allclose(three, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
   ref_neg, _ = _sampled_rollout_reference(model, params, norm, -x0, acts, bf16_eps)
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
   with pytest.raises(ValueError, match="64 or 128"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
+  with pytest.raises(ValueError, match="2 to 4 ring slots"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=5)
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
   with pytest.raises(ValueError, match="at most 254"):
     s = wide.init(jax.random.key(0))

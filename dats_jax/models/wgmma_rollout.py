@@ -47,7 +47,7 @@ from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDE
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
 ONES = 2              # spare columns that carry 1.0 into the next layer (bias high, low)
-SLOTS = 2             # ring slots: what fits beside the activations at 128 rows
+MAX_SLOTS = 4         # ring slots at most; 2 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
 
 
@@ -147,22 +147,30 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
                        jnp.concatenate(consts, axis=1).astype(jnp.bfloat16))
 
 
-def _shared_bytes(h: int, groups: int) -> int:
+def _shared_bytes(h: int, groups: int, slots: int = 2) -> int:
   """Shared memory of one instance: states, actions, noise, activations, ring, action kernel,
   identity, constants, ones, trajectory staging."""
   rows = groups * BLOCK_ROWS
-  return (2 * (rows * (STATES + ACTIONS + STATES + h) + SLOTS * CHUNK * h + ACTIONS * h
+  return (2 * (rows * (STATES + ACTIONS + STATES + h) + slots * CHUNK * h + ACTIONS * h
                + STATES * STATES + 3 * BIAS_ROWS * STATES + BLOCK_ROWS * BIAS_ROWS)
           + 4 * rows * STATES)
 
 
+def _slots(h: int, groups: int, c: int) -> int:
+  """The most ring slots (at most MAX_SLOTS and C) that fit shared memory, at least 2."""
+  for slots in range(min(MAX_SLOTS, c), 2, -1):
+    if _shared_bytes(h, groups, slots) <= _SHARED_MEMORY_BYTES:
+      return slots
+  return 2
+
+
 def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
-                 groups: int, interpret: bool):
+                 groups: int, slots: int, interpret: bool):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
   and carry their states in registers; one more issues the TMA copies: per step the actions,
-  the C weight chunks through the ring (two slots) and the noise.
+  the C weight chunks through the ring (``slots`` of them, 2 <= slots <= C) and the noise.
   """
   k, c, _, h = ring.shape
   layers = (c - 3) // (h // CHUNK)
@@ -181,8 +189,8 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
 
     def scoped(x_s, a_s, n_s, h_s, ring_s, ak_s, id_s, ones_s, consts_s, out_s,
                loaded, ready, consumed, a_ready, a_free, n_ready, n_free):
-      def slot(t_parity, j):        # ring slot of chunk j of a step: static, given the parity
-        return (t_parity * c + j) % SLOTS
+      def slot(phase, j):           # ring slot of chunk j of a step: static, given the phase
+        return (phase * c + j) % slots
 
       @pl.when(wg == groups)
       def _memory():
@@ -193,14 +201,14 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
                          (consts_g.at[member], consts_s)):
           plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
 
-        def step(t, parity, carry):
+        def step(t, phase, carry):
           @pl.when(t > 0)           # the last actions went into layer 0 of step t - 1
           def _():
             plgpu.barrier_wait(a_free.at[0])
           plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
           for j in range(c):
-            s = slot(parity, j)
-            if j < SLOTS:
+            s = slot(phase, j)
+            if j < slots:
               @pl.when(t > 0)       # step t - 1's last chunks are done with the slot
               def _():
                 plgpu.barrier_wait(consumed.at[s])
@@ -212,9 +220,9 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
               plgpu.copy_gmem_to_smem(noise_g.at[member, t, rows], n_s, n_ready.at[0])
           return carry
 
-        _steps(step, horizon, c)
-        for f in range(horizon * c, horizon * c + SLOTS):   # every phase observed
-          plgpu.barrier_wait(consumed.at[f % SLOTS])
+        _steps(step, horizon, c, slots)
+        for f in range(horizon * c, horizon * c + slots):   # every phase observed
+          plgpu.barrier_wait(consumed.at[f % slots])
         plgpu.barrier_wait(n_free.at[0])
         plgpu.barrier_wait(a_free.at[0])
 
@@ -233,8 +241,8 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
             return acc[...]
           return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
 
-        def chunk(parity, j, pieces, acc):
-          s = slot(parity, j)
+        def chunk(phase, j, pieces, acc):
+          s = slot(phase, j)
           plgpu.barrier_wait(ready.at[s])
           for x, w in pieces(ring_s.at[s]):
             plgpu.wgmma(acc, x, w)
@@ -252,12 +260,12 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
         state = through_identity(x_s.at[mine], n_s.at[mine])   # high + low parts, exact
         plgpu.barrier_arrive(n_free.at[0])
 
-        def step(t, parity, state):
+        def step(t, phase, state):
           plgpu.barrier_wait(a_ready.at[0])
 
           def first(acc):
             plgpu.wgmma(acc, a_s.at[mine], ak_s)
-            chunk(parity, 0, lambda w: [(x_s.at[mine], w)], acc)
+            chunk(phase, 0, lambda w: [(x_s.at[mine], w)], acc)
             plgpu.barrier_arrive(a_free.at[0])
             return acc[...]
           out = pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32))
@@ -266,7 +274,7 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
           for n in range(1, layers + 1):
             def hidden(acc, n=n):
               for i, j in enumerate(j for j in range(c) if owner[j] == n):
-                chunk(parity, j, lambda w, i=i: [(h_s.at[mine].at[:, cols(i)], w)], acc)
+                chunk(phase, j, lambda w, i=i: [(h_s.at[mine].at[:, cols(i)], w)], acc)
               return acc[...]
             out = pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32))
             h_s.at[mine][...] = _swish(out).astype(bf)
@@ -274,7 +282,7 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
 
           def head(j):
             def run(acc):
-              chunk(parity, j, lambda w: [(h_s.at[mine].at[:, cols(m)], w.at[:, cols(m)])
+              chunk(phase, j, lambda w: [(h_s.at[mine].at[:, cols(m)], w.at[:, cols(m)])
                                           for m in range(h // CHUNK)], acc)
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
@@ -295,7 +303,7 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
           return nxt
 
-        _steps(step, horizon, c, state)
+        _steps(step, horizon, c, slots, state)
         plgpu.wait_smem_to_gmem(0)
 
     pl.run_scoped(
@@ -304,15 +312,15 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
         plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
-        plgpu.SMEM((SLOTS, CHUNK, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((STATES, STATES), bf, transforms=_transforms(STATES)),
         plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
         plgpu.SMEM((3 * BIAS_ROWS, STATES), bf, transforms=_transforms(BIAS_ROWS)),
         plgpu.SMEM((block, STATES), f32),
         plgpu.Barrier(num_arrivals=6, num_barriers=1),
-        plgpu.Barrier(num_arrivals=1, num_barriers=SLOTS),
-        plgpu.Barrier(num_arrivals=groups, num_barriers=SLOTS),
+        plgpu.Barrier(num_arrivals=1, num_barriers=slots),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
@@ -328,27 +336,29 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
   )(ring, action_kernel, ident, ones, consts, x_hi, x_lo, actions, noise)
 
 
-def _steps(step, horizon: int, c: int, carry=None):
-  """Runs ``carry = step(t, parity, carry)`` for t < horizon in a device loop. With an odd
-  number C of chunks per step the ring slots alternate between steps, so the loop body holds
-  two steps (parities 0 and 1) and every slot index stays static."""
-  if c % SLOTS == 0:
-    return lax.fori_loop(0, horizon, lambda t, cr: step(t, 0, cr), carry)
-  carry = lax.fori_loop(0, horizon // 2,
-                        lambda i, cr: step(2 * i + 1, 1, step(2 * i, 0, cr)), carry)
-  return step(horizon - 1, 0, carry) if horizon % 2 else carry
+def _steps(step, horizon: int, c: int, slots: int, carry=None):
+  """Runs ``carry = step(t, phase, carry)`` for t < horizon in a device loop. Chunk j of step t
+  sits in ring slot (t C + j) mod slots; the loop body holds as many steps (phases 0, 1, ...) as
+  it takes for that to repeat, slots / gcd(C, slots), so every slot index stays static."""
+  period = slots // math.gcd(c, slots)
+  carry = lax.fori_loop(0, horizon // period, lambda i, cr: functools.reduce(
+      lambda cr, p: step(period * i + p, p, cr), range(period), cr), carry)
+  for p in range(horizon % period):     # the rest start at a multiple of the period
+    carry = step(horizon - horizon % period + p, p, carry)
+  return carry
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(groups: int, interpret: bool):
+def _batchable(groups: int, slots: int, interpret: bool):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
-      lambda *args: _kernel_call(*args, groups=groups, interpret=interpret))
+      lambda *args: _kernel_call(*args, groups=groups, slots=slots, interpret=interpret))
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "interpret"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
-                    block_rows: int = 128, interpret: bool | None = None) -> jax.Array:
+                    block_rows: int = 128, slots: int | None = None,
+                    interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -360,18 +370,24 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     actions: [K, H, R, A].
     noise: [K, H, R, S] standard normal draws.
     block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
+    slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory (2 at
+      128 rows and hidden 256, 4 at 64 rows).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
-  h = packed.ring.shape[-1]
+  c, h = packed.ring.shape[1], packed.ring.shape[-1]
   groups = block_rows // BLOCK_ROWS
-  if _shared_bytes(h, groups) > _SHARED_MEMORY_BYTES:
-    raise ValueError(f"kernel 'wgmma-rollout' needs {_shared_bytes(h, groups) // 1024} KiB of "
-                     f"shared memory at {block_rows} rows (at most "
-                     f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
+  slots = _slots(h, groups, c) if slots is None else slots
+  if not 2 <= slots <= min(MAX_SLOTS, c):
+    raise ValueError(f"kernel 'wgmma-rollout' takes 2 to {min(MAX_SLOTS, c)} ring slots here, "
+                     f"got {slots}")
+  if _shared_bytes(h, groups, slots) > _SHARED_MEMORY_BYTES:
+    raise ValueError(f"kernel 'wgmma-rollout' needs {_shared_bytes(h, groups, slots) // 1024} "
+                     f"KiB of shared memory at {block_rows} rows and {slots} ring slots (at "
+                     f"most {_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
   k, horizon, r, a = actions.shape
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
@@ -382,6 +398,6 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       actions.astype(jnp.bfloat16))
   eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
       noise.astype(jnp.bfloat16))
-  out = _batchable(groups, interpret)(packed.ring, packed.action_kernel, packed.consts, x_hi,
+  out = _batchable(groups, slots, interpret)(packed.ring, packed.action_kernel, packed.consts, x_hi,
                                       x_lo, acts, eps)
   return out[:, :, :r, :s]
