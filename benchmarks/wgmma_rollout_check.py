@@ -4,9 +4,9 @@
     python benchmarks/wgmma_rollout_check.py --small --out check.json  # CPU interpreter
     python benchmarks/wgmma_rollout_check.py --case 64,4,1000 --case 128,2,2000  # block,slots,rows
 
-Rolls K members' rows through H steps of TSinf with the kernel (by default 64 and 128 rows
-per instance, the most ring slots that fit, 2,000 rows per member) and with a float32 step loop
-of the flax ensemble on the same bf16-rounded noise; reports the largest state error per step
+Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
+instance with the default ring and with 2 slots at 2,000 rows per member, and 64 rows at 1,000)
+and with a float32 step loop of the flax ensemble on the same bf16-rounded noise; reports the largest state error per step
 count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS`` picks rows per
 instance, ring slots (0: the default) and rows per member; ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
@@ -36,7 +36,7 @@ def main(argv=None):
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, [(64, 0, 70)]
   else:
     k, s, a, hidden, h, r, cases = 5, 17, 6, (200, 200, 200, 200), 30, 2000, [
-        (64, 0, 2000), (128, 0, 2000)]
+        (128, 0, 2000), (128, 2, 2000), (64, 0, 1000)]
   if args.case:
     cases = [tuple(int(v) for v in c.split(",")) for c in args.case]
   r = max(c[2] for c in cases)

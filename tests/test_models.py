@@ -351,7 +351,7 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
   ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
   log-variance bounds bending, a normaliser, an absolute target dimension, ragged rows,
-  vmapped seeds (these with the default 4 ring slots); H = 5 with C = 5 weight chunks per
+  vmapped seeds (these with 5 ring slots, the most that fit); H = 5 with C = 5 weight chunks per
   step, so with 2, 3 or 4 slots the slot of a chunk changes from step to step. Biases ride on the ones columns: swish of
   the unit pre-activation is 1.0 in bf16."""
   from dats_jax.models import wgmma_rollout as wr
@@ -369,7 +369,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   # enclosing jitted computation (or a third warp group) can leave a waiting group's partner
   # without one, and the run stalls. 128 rows is checked by lowering (below) and on the GPU
   # (benchmarks/gpu_rollout.sh).
-  assert wr._slots(128, 1, 5) == 4 and wr._slots(256, 2, 15) == 2
+  assert wr._slots(128, 1, 5) == 5 and wr._slots(128, 1, 4) == 4 and wr._slots(128, 1, 6) == 3
+  assert wr._slots(256, 1, 15) == 3 and wr._slots(256, 2, 15) == 3 and wr._slots(256, 1, 16) == 4
   with jax.disable_jit():
     got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2)
     seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
@@ -384,8 +385,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
   with pytest.raises(ValueError, match="64 or 128"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
-  with pytest.raises(ValueError, match="2 to 4 ring slots"):
-    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=5)
+  with pytest.raises(ValueError, match="2 to 5 ring slots"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=6)
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
   with pytest.raises(ValueError, match="at most 254"):
     s = wide.init(jax.random.key(0))
@@ -394,15 +395,15 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
 
 def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   """At the paper's walker2d sizes the whole-horizon kernel lowers through Mosaic GPU for CUDA
-  from this CPU with one and two compute warp groups (220 KiB of shared memory at 128 rows,
-  under the 227 KiB limit), vmapped over seeds as the planner calls it."""
+  from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
+  3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it."""
   from dats_jax.models import wgmma_rollout as wr
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
   packed = wr.pack_rollout(model.elite_params(state), state.normalizer, 17,
                            model.absolute_targets)
   assert packed.ring.shape == (5, 1 + 3 * 4 + 2, 64, 256)
-  assert wr._shared_bytes(256, 2) <= wr._SHARED_MEMORY_BYTES
+  assert wr._shared_bytes(256, 2, 3) <= wr._SHARED_MEMORY_BYTES < wr._shared_bytes(256, 2, 4)
   for rows in (64, 128):
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(packed, x, a, e, block_rows=rows,
                                                        interpret=False))

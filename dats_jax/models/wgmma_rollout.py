@@ -9,13 +9,15 @@ its rows of one member through all H steps without leaving the chip: states stay
 per-step kernel, and only the actions, the noise and the states of the trajectory cross
 global memory. A CEM iteration is then one launch.
 
-Shared memory is the constraint (227 KiB at 128 rows per instance), so biases ride in the
-weights instead of a separate product: two spare input columns of every layer hold 1.0 (the
-state's last two columns, and two spare hidden units whose pre-activation c makes swish(c) = 1),
-and the weight rows that meet them hold the bias's bf16 high and low parts. The noise and the
-starting states reach registers through a product with the identity (starting states as their
-bf16 high and low parts, exact in float32), so every operand the kernel reads from shared
-memory is a swizzled bf16 wgmma operand, as in the per-step kernel.
+Shared memory is the constraint (227 KiB at 128 rows per instance): the more of it the weight
+ring gets, the more chunks are in flight, and on an H100 the ring is latency-bound (a 32 KiB
+chunk took 2.1 us with 2 slots and 1.35 us with 3, at 64 rows). So biases ride in the weights
+instead of a separate product: two spare input columns of every layer hold 1.0 (the state's
+last two columns, and two spare hidden units whose pre-activation c makes swish(c) = 1), and
+the weight rows that meet them hold the bias's bf16 high and low parts. The starting states
+(float32), the noise and the per-column constants are loaded from shared memory straight into
+registers, and layer 0 multiplies the state from registers, so no state copy sits in shared
+memory.
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
@@ -40,15 +42,16 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
-from dats_jax.models.fused_wgmma import (BIAS_ROWS, BLOCK_ROWS, CHUNK, MAX_HIDDEN,
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN,
                                          _interpret_params, _round_up, _swish, _transforms,
                                          fold_vmap_into_members)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
 ONES = 2              # spare columns that carry 1.0 into the next layer (bias high, low)
-MAX_SLOTS = 4         # ring slots at most; 2 fit beside the activations at 128 rows, 4 at 64
+MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
+_BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
 
 
 def _unit_preactivation() -> float:
@@ -70,8 +73,7 @@ class RolloutPacked(NamedTuple):
                             # hidden layer's 64-row chunks (bias rows H'-2, H'-1), then the mean
                             # and the log-variance heads, each as its 64-row pieces side by side
   action_kernel: jax.Array  # [K, 16, H'] bf16: layer 0's action rows
-  consts: jax.Array         # [K, 48, 64] bf16: per 16 rows, one per-column constant as its
-                            # high and low parts (rows 0, 1): max log-variance, min
+  consts: jax.Array         # [K, 3, 64] float32 per-column constants: max log-variance, min
                             # log-variance (0 past S), and keep: 1 where next = state + target
                             # (deltas and the ones columns), 0 where the target is the state
 
@@ -136,35 +138,36 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
                                            h - ONES, False)))
   action = jnp.zeros((k, ACTIONS, h), jnp.float32).at[:, :a, :w0.shape[2]].set(w0[:, s:])
   keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
-  consts = []
-  for x, fill in ((params["max_logvar"][:, 0], 0.0), (params["min_logvar"][:, 0], 0.0),
-                  (keep, 1.0)):
-    hi, lo = _hi_lo(jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x))
-    consts.append(jnp.zeros((k, BIAS_ROWS, STATES), jnp.float32).at[:, 0].set(hi)
-                  .at[:, 1].set(lo))
+  consts = jnp.stack([jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x)
+                      for x, fill in ((params["max_logvar"][:, 0], 0.0),
+                                      (params["min_logvar"][:, 0], 0.0), (keep, 1.0))], axis=1)
   return RolloutPacked(jnp.concatenate(chunks, axis=1).astype(jnp.bfloat16),
-                       action.astype(jnp.bfloat16),
-                       jnp.concatenate(consts, axis=1).astype(jnp.bfloat16))
+                       action.astype(jnp.bfloat16), consts)
 
 
-def _shared_bytes(h: int, groups: int, slots: int = 2) -> int:
-  """Shared memory of one instance: states, actions, noise, activations, ring, action kernel,
-  identity, constants, ones, trajectory staging."""
+def _shared_bytes(h: int, groups: int, slots: int = 3) -> int:
+  """Shared memory of one instance: actions, noise, activations, ring, action kernel (bf16);
+  constants and the states (float32: the starting states in, each step's out); the barriers."""
   rows = groups * BLOCK_ROWS
-  return (2 * (rows * (STATES + ACTIONS + STATES + h) + slots * CHUNK * h + ACTIONS * h
-               + STATES * STATES + 3 * BIAS_ROWS * STATES + BLOCK_ROWS * BIAS_ROWS)
-          + 4 * rows * STATES)
+  return (2 * (rows * (ACTIONS + STATES + h) + slots * CHUNK * h + ACTIONS * h)
+          + 4 * (3 * STATES + rows * STATES) + _BARRIER_BYTES)
 
 
 def _slots(h: int, groups: int, c: int) -> int:
-  """The most ring slots (at most MAX_SLOTS and C) that fit shared memory, at least 2."""
-  for slots in range(min(MAX_SLOTS, c), 2, -1):
-    if _shared_bytes(h, groups, slots) <= _SHARED_MEMORY_BYTES:
-      return slots
-  return 2
+  """Ring slots by default: the most (at most MAX_SLOTS and C) that fit shared memory and
+  divide C, else the most that fit, at least 2.
+
+  A count that divides C keeps each chunk's slot the same from step to step, so the kernel's
+  loop body holds one step; otherwise it holds slots / gcd(C, slots) steps. On an H100 at
+  walker2d sizes (C = 15, 64 rows, 80 instances) 3 slots took 1.35 us a chunk, 2 slots 2.09
+  and 4 slots (four steps a loop body) 2.36 (benchmarks/README.md).
+  """
+  fits = [n for n in range(2, min(MAX_SLOTS, c) + 1)
+          if _shared_bytes(h, groups, n) <= _SHARED_MEMORY_BYTES] or [2]
+  return max(fits, key=lambda n: (c % n == 0, n))
 
 
-def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
+def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, interpret: bool):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
@@ -178,17 +181,22 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
   block = groups * BLOCK_ROWS
   owner = [0] + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [-1, -2]
   bf, f32 = jnp.bfloat16, jnp.float32
-  ident = jnp.eye(STATES, dtype=bf)
-  ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), bf).at[:, :2].set(1)
   cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
+  wgmma_layout = plgpu.Layout.WGMMA
 
-  def body(ring_g, ak_g, id_g, ones_g, consts_g, xhi_g, xlo_g, act_g, noise_g, out_g):
+  def load(ref, idx, layout):
+    """ref[idx] into registers with ``layout``; the interpreter knows only plain reads."""
+    if interpret:
+      return ref.at[idx][...]
+    return plgpu.load(ref, (idx,), layout=layout, optimized=False)
+
+  def body(ring_g, ak_g, consts_g, x0_g, act_g, noise_g, out_g):
     member, row_block = lax.axis_index("k"), lax.axis_index("r")
     wg = lax.axis_index("wg")
     rows = pl.ds(row_block * block, block)
 
-    def scoped(x_s, a_s, n_s, h_s, ring_s, ak_s, id_s, ones_s, consts_s, out_s,
-               loaded, ready, consumed, a_ready, a_free, n_ready, n_free):
+    def scoped(a_s, n_s, h_s, ring_s, ak_s, consts_s, out_s,
+               loaded, ready, consumed, a_ready, a_free, n_ready, n_free, *x_s):
       def slot(phase, j):           # ring slot of chunk j of a step: static, given the phase
         return (phase * c + j) % slots
 
@@ -196,8 +204,7 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
       def _memory():
         if groups > 1:
           plgpu.set_max_registers(40, action="decrease")
-        for src, dst in ((xhi_g.at[member, rows], x_s), (xlo_g.at[member, rows], n_s),
-                         (ak_g.at[member], ak_s), (id_g, id_s), (ones_g, ones_s),
+        for src, dst in ((x0_g.at[member, rows], out_s), (ak_g.at[member], ak_s),
                          (consts_g.at[member], consts_s)):
           plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
 
@@ -215,8 +222,10 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
             else:
               plgpu.barrier_wait(consumed.at[s])
             plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
-            if j == 1:              # step t - 1's noise (or the states' low parts) is used
-              plgpu.barrier_wait(n_free.at[0])
+            if j == 1:              # step t - 1's noise is used
+              @pl.when(t > 0)
+              def _():
+                plgpu.barrier_wait(n_free.at[0])
               plgpu.copy_gmem_to_smem(noise_g.at[member, t, rows], n_s, n_ready.at[0])
           return carry
 
@@ -233,14 +242,6 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
 
-        def through_identity(*srcs):
-          def run(acc):
-            for src in srcs:
-              plgpu.wgmma(acc, src, id_s)
-            plgpu.wgmma_wait(0)
-            return acc[...]
-          return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
-
         def chunk(phase, j, pieces, acc):
           s = slot(phase, j)
           plgpu.barrier_wait(ready.at[s])
@@ -250,22 +251,23 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
           plgpu.barrier_arrive(consumed.at[s])
 
         def column(n):
-          """Constant n (0 max, 1 min log-variance, 2 keep) on every row: ones @ (high, low)."""
-          def run(acc):
-            plgpu.wgmma(acc, ones_s, consts_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)])
-            plgpu.wgmma_wait(0)
-            return acc[...]
-          return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
+          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, 64]."""
+          v = load(consts_s, n, wgmma_layout.reduce(0))
+          return lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
 
-        state = through_identity(x_s.at[mine], n_s.at[mine])   # high + low parts, exact
-        plgpu.barrier_arrive(n_free.at[0])
+        state = load(out_s, mine, wgmma_layout)      # float32 start states
 
         def step(t, phase, state):
           plgpu.barrier_wait(a_ready.at[0])
+          x = state.astype(bf)      # layer 0's state operand, from registers
+          if x_s:                   # the interpreter multiplies shared-memory operands only
+            x_s[0].at[mine][...] = x
+            plgpu.commit_smem()
+            x = x_s[0].at[mine]
 
           def first(acc):
             plgpu.wgmma(acc, a_s.at[mine], ak_s)
-            chunk(phase, 0, lambda w: [(x_s.at[mine], w)], acc)
+            chunk(phase, 0, lambda w: [(x, w)], acc)
             plgpu.barrier_arrive(a_free.at[0])
             return acc[...]
           out = pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32))
@@ -292,12 +294,11 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
           lo = column(1)
           logvar = lo + _softplus(logvar - lo)
           plgpu.barrier_wait(n_ready.at[0])
-          eps = through_identity(n_s.at[mine])
+          eps = load(n_s, mine, wgmma_layout).astype(f32)
           plgpu.barrier_arrive(n_free.at[0])
           nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
           plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
           out_s.at[mine][...] = nxt
-          x_s.at[mine][...] = nxt.astype(bf)
           plgpu.commit_smem()
           plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
@@ -308,23 +309,21 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
 
     pl.run_scoped(
         scoped,
-        plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
         plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
-        plgpu.SMEM((STATES, STATES), bf, transforms=_transforms(STATES)),
-        plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
-        plgpu.SMEM((3 * BIAS_ROWS, STATES), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((3, STATES), f32),
         plgpu.SMEM((block, STATES), f32),
-        plgpu.Barrier(num_arrivals=6, num_barriers=1),
+        plgpu.Barrier(num_arrivals=3, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        *([plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))] if interpret else []),
         collective_axes="wg",
     )
 
@@ -333,7 +332,7 @@ def _kernel_call(ring, action_kernel, consts, x_hi, x_lo, actions, noise, *,
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
       compiler_params=plgpu.CompilerParams(approx_math=True),
       interpret=_interpret_params() if interpret else None,
-  )(ring, action_kernel, ident, ones, consts, x_hi, x_lo, actions, noise)
+  )(ring, action_kernel, consts, x0, actions, noise)
 
 
 def _steps(step, horizon: int, c: int, slots: int, carry=None):
@@ -370,8 +369,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     actions: [K, H, R, A].
     noise: [K, H, R, S] standard normal draws.
     block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
-    slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory (2 at
-      128 rows and hidden 256, 4 at 64 rows).
+    slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory and
+      divide C, else the most that fit (walker2d sizes: 3 at 64 rows, 2 at 128).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -392,12 +391,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
   x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
-  x_hi = x.astype(jnp.bfloat16)
-  x_lo = (x - x_hi.astype(jnp.float32)).astype(jnp.bfloat16)
   acts = jnp.zeros((k, horizon, rp, ACTIONS), jnp.bfloat16).at[:, :, :r, :a].set(
       actions.astype(jnp.bfloat16))
   eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
       noise.astype(jnp.bfloat16))
-  out = _batchable(groups, slots, interpret)(packed.ring, packed.action_kernel, packed.consts, x_hi,
-                                      x_lo, acts, eps)
+  out = _batchable(groups, slots, interpret)(packed.ring, packed.action_kernel, packed.consts,
+                                             x, acts, eps)
   return out[:, :, :r, :s]
