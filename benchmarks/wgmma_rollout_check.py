@@ -7,8 +7,9 @@
 Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
 instance with the default ring and with 2 slots at 2,000 rows per member, and 64 rows at 1,000)
 and with a float32 step loop of the flax ensemble on the same bf16-rounded noise; reports the largest state error per step
-count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS`` picks rows per
-instance, ring slots (0: the default) and rows per member; ROWS sets how many instances run
+count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS[,ACTIVATIONS]``
+picks rows per instance, ring slots (0: the default), rows per member and where the
+activations stay between layers (smem, the default, or registers); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -30,15 +31,17 @@ def main(argv=None):
   ap.add_argument("--small", action="store_true")
   ap.add_argument("--out")
   ap.add_argument("--case", action="append", default=[],
-                  help="BLOCK,SLOTS,ROWS (repeatable; SLOTS 0 = the most that fit)")
+                  help="BLOCK,SLOTS,ROWS[,smem|registers] (repeatable; SLOTS 0 = the most "
+                  "that fit)")
   args = ap.parse_args(argv)
   if args.small:
-    k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, [(64, 0, 70)]
+    k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, [(64, 0, 70, "smem")]
   else:
     k, s, a, hidden, h, r, cases = 5, 17, 6, (200, 200, 200, 200), 30, 2000, [
-        (128, 0, 2000), (128, 2, 2000), (64, 0, 1000)]
+        (128, 0, 2000, "smem"), (128, 2, 2000, "smem"), (64, 0, 1000, "smem")]
   if args.case:
-    cases = [tuple(int(v) for v in c.split(",")) for c in args.case]
+    cases = [(*(int(v) for v in c.split(",")[:3]), (c.split(",") + ["smem"])[3])
+             for c in args.case]
   r = max(c[2] for c in cases)
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
@@ -68,23 +71,23 @@ def main(argv=None):
          "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
-  for block, slots, rows in cases:
-    fn = lambda p, x, block=block, slots=slots or None, rows=rows: (  # noqa: E731
+  for block, slots, rows, where in cases:
+    fn = lambda p, x, block=block, slots=slots or None, rows=rows, where=where: (  # noqa: E731
         wgmma_rollout.rollout_sampled(p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows],
-                                      block_rows=block, slots=slots))
+                                      block_rows=block, slots=slots, activations=where))
     instances = k * -(-rows // block)
     try:
       res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
       got = res.pop("output")
       err = jnp.abs(got - ref[:, :, :rows]).max(axis=(0, 2, 3))      # [H]
       row = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
-             "instances": instances, **res, "max_abs_err_by_step": [float(e) for e in err],
+             "activations": where, "instances": instances, **res, "max_abs_err_by_step": [float(e) for e in err],
              "ref_abs_max": float(jnp.abs(ref).max()),
              "ms_per_model_step": res["run_ms_median"] / h,
              "us_per_chunk": 1e3 * res["run_ms_median"] / (h * chunks)}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result
       row = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
-             "error": f"{type(e).__name__}: {str(e)[:600]}"}
+             "activations": where, "error": f"{type(e).__name__}: {str(e)[:600]}"}
     out["cases"].append(row)
     msg = row.get("error") or (f"{row['run_ms_median']:.3f} ms for {h} steps "
                                f"({row['us_per_chunk']:.2f} us a weight chunk), compile "
@@ -92,7 +95,8 @@ def main(argv=None):
                                f"{row['max_abs_err_by_step'][0]:.2e} / "
                                f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
                                f"{row['ref_abs_max']:.1f})")
-    print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, {rows} rows per member "
+    print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, activations in {where}, "
+          f"{rows} rows per member "
           f"({instances} instances): {msg}", file=sys.stderr, flush=True)
   if args.out:
     with open(args.out, "w") as f:

@@ -385,6 +385,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
   with pytest.raises(ValueError, match="64 or 128"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
+  with pytest.raises(ValueError, match="'smem' or 'registers'"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, activations="tmem")
   with pytest.raises(ValueError, match="2 to 5 ring slots"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=6)
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
@@ -396,7 +398,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
 def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   """At the paper's walker2d sizes the whole-horizon kernel lowers through Mosaic GPU for CUDA
   from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
-  3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it."""
+  3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it; also
+  with the activations kept in registers (the interpreter cannot run register operands)."""
   from dats_jax.models import wgmma_rollout as wr
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
@@ -404,8 +407,11 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
                            model.absolute_targets)
   assert packed.ring.shape == (5, 1 + 3 * 4 + 2, 64, 256)
   assert wr._shared_bytes(256, 2, 3) <= wr._SHARED_MEMORY_BYTES < wr._shared_bytes(256, 2, 4)
-  for rows in (64, 128):
+  # Activations kept in registers (the next layer's A operand) free 64 KiB at 128 rows: 5 slots.
+  assert wr._slots(256, 2, 15, "registers") == 5
+  for rows, activations in ((64, "smem"), (128, "smem"), (128, "registers")):
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(packed, x, a, e, block_rows=rows,
+                                                       activations=activations,
                                                        interpret=False))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))

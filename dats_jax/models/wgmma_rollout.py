@@ -145,15 +145,17 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
                        action.astype(jnp.bfloat16), consts)
 
 
-def _shared_bytes(h: int, groups: int, slots: int = 3) -> int:
-  """Shared memory of one instance: actions, noise, activations, ring, action kernel (bf16);
-  constants and the states (float32: the starting states in, each step's out); the barriers."""
+def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem") -> int:
+  """Shared memory of one instance: actions, noise, activations (unless they stay in
+  registers), ring, action kernel (bf16); constants and the states (float32: the starting
+  states in, each step's out); the barriers."""
   rows = groups * BLOCK_ROWS
-  return (2 * (rows * (ACTIONS + STATES + h) + slots * CHUNK * h + ACTIONS * h)
+  hidden = h if activations == "smem" else 0
+  return (2 * (rows * (ACTIONS + STATES + hidden) + slots * CHUNK * h + ACTIONS * h)
           + 4 * (3 * STATES + rows * STATES) + _BARRIER_BYTES)
 
 
-def _slots(h: int, groups: int, c: int) -> int:
+def _slots(h: int, groups: int, c: int, activations: str = "smem") -> int:
   """Ring slots by default: the most (at most MAX_SLOTS and C) that fit shared memory and
   divide C, else the most that fit, at least 2.
 
@@ -163,17 +165,20 @@ def _slots(h: int, groups: int, c: int) -> int:
   and 4 slots (four steps a loop body) 2.36 (benchmarks/README.md).
   """
   fits = [n for n in range(2, min(MAX_SLOTS, c) + 1)
-          if _shared_bytes(h, groups, n) <= _SHARED_MEMORY_BYTES] or [2]
+          if _shared_bytes(h, groups, n, activations) <= _SHARED_MEMORY_BYTES] or [2]
   return max(fits, key=lambda n: (c % n == 0, n))
 
 
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
-                 groups: int, slots: int, interpret: bool):
+                 groups: int, slots: int, activations: str, interpret: bool):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
   and carry their states in registers; one more issues the TMA copies: per step the actions,
   the C weight chunks through the ring (``slots`` of them, 2 <= slots <= C) and the noise.
+  With ``activations="registers"`` each layer's bf16 output stays in registers as the next
+  layer's wgmma A operand instead of a shared-memory buffer (the interpreter, which multiplies
+  shared-memory operands only, still gets the buffer).
   """
   k, c, _, h = ring.shape
   layers = (c - 3) // (h // CHUNK)
@@ -183,6 +188,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   bf, f32 = jnp.bfloat16, jnp.float32
   cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
   wgmma_layout = plgpu.Layout.WGMMA
+  keep_h = activations == "smem" or interpret
 
   def load(ref, idx, layout):
     """ref[idx] into registers with ``layout``; the interpreter knows only plain reads."""
@@ -195,8 +201,10 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
     wg = lax.axis_index("wg")
     rows = pl.ds(row_block * block, block)
 
-    def scoped(a_s, n_s, h_s, ring_s, ak_s, consts_s, out_s,
-               loaded, ready, consumed, a_ready, a_free, n_ready, n_free, *x_s):
+    def scoped(a_s, n_s, ring_s, ak_s, consts_s, out_s,
+               loaded, ready, consumed, a_ready, a_free, n_ready, n_free, *scratch):
+      h_s = scratch[0] if keep_h else None
+      x_s = scratch[1:] if interpret else ()
       def slot(phase, j):           # ring slot of chunk j of a step: static, given the phase
         return (phase * c + j) % slots
 
@@ -270,21 +278,26 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             chunk(phase, 0, lambda w: [(x, w)], acc)
             plgpu.barrier_arrive(a_free.at[0])
             return acc[...]
-          out = pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32))
-          h_s.at[mine][...] = _swish(out).astype(bf)
-          plgpu.commit_smem()
-          for n in range(1, layers + 1):
-            def hidden(acc, n=n):
-              for i, j in enumerate(j for j in range(c) if owner[j] == n):
-                chunk(phase, j, lambda w, i=i: [(h_s.at[mine].at[:, cols(i)], w)], acc)
-              return acc[...]
-            out = pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32))
-            h_s.at[mine][...] = _swish(out).astype(bf)
+          def activate(out):
+            """swish(out) in bf16 -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
+            act = _swish(out).astype(bf)
+            if h_s is None:
+              return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
+            h_s.at[mine][...] = act
             plgpu.commit_smem()
+            return lambda i: h_s.at[mine].at[:, cols(i)]
+
+          piece = activate(pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32)))
+          for n in range(1, layers + 1):
+            def hidden(acc, n=n, piece=piece):
+              for i, j in enumerate(j for j in range(c) if owner[j] == n):
+                chunk(phase, j, lambda w, i=i: [(piece(i), w)], acc)
+              return acc[...]
+            piece = activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)))
 
           def head(j):
             def run(acc):
-              chunk(phase, j, lambda w: [(h_s.at[mine].at[:, cols(m)], w.at[:, cols(m)])
+              chunk(phase, j, lambda w: [(piece(m), w.at[:, cols(m)])
                                           for m in range(h // CHUNK)], acc)
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
@@ -311,7 +324,6 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         scoped,
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
-        plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((3, STATES), f32),
@@ -323,6 +335,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        *([plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK))] if keep_h else []),
         *([plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))] if interpret else []),
         collective_axes="wg",
     )
@@ -348,16 +361,17 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(groups: int, slots: int, interpret: bool):
+def _batchable(groups: int, slots: int, activations: str, interpret: bool):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
-      lambda *args: _kernel_call(*args, groups=groups, slots=slots, interpret=interpret))
+      lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
+                                 interpret=interpret))
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "interpret"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
-                    interpret: bool | None = None) -> jax.Array:
+                    activations: str = "smem", interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -370,7 +384,11 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     noise: [K, H, R, S] standard normal draws.
     block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
     slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory and
-      divide C, else the most that fit (walker2d sizes: 3 at 64 rows, 2 at 128).
+      divide C, else the most that fit (walker2d sizes: 3 at 64 and at 128 rows; with
+      activations in registers 5 at both).
+    activations: "smem" (a shared-memory buffer between layers) or "registers" (each layer's
+      output is the next one's wgmma A operand in registers: more room for the ring, more
+      register pressure; experimental).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -379,12 +397,16 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     interpret = jax.default_backend() != "gpu"
   c, h = packed.ring.shape[1], packed.ring.shape[-1]
   groups = block_rows // BLOCK_ROWS
-  slots = _slots(h, groups, c) if slots is None else slots
+  if activations not in ("smem", "registers"):
+    raise ValueError(f"kernel 'wgmma-rollout' keeps activations in 'smem' or 'registers', "
+                     f"got {activations!r}")
+  slots = _slots(h, groups, c, activations) if slots is None else slots
   if not 2 <= slots <= min(MAX_SLOTS, c):
     raise ValueError(f"kernel 'wgmma-rollout' takes 2 to {min(MAX_SLOTS, c)} ring slots here, "
                      f"got {slots}")
-  if _shared_bytes(h, groups, slots) > _SHARED_MEMORY_BYTES:
-    raise ValueError(f"kernel 'wgmma-rollout' needs {_shared_bytes(h, groups, slots) // 1024} "
+  if _shared_bytes(h, groups, slots, activations) > _SHARED_MEMORY_BYTES:
+    raise ValueError(f"kernel 'wgmma-rollout' needs "
+                     f"{_shared_bytes(h, groups, slots, activations) // 1024} "
                      f"KiB of shared memory at {block_rows} rows and {slots} ring slots (at "
                      f"most {_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
   k, horizon, r, a = actions.shape
@@ -395,6 +417,6 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       actions.astype(jnp.bfloat16))
   eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
       noise.astype(jnp.bfloat16))
-  out = _batchable(groups, slots, interpret)(packed.ring, packed.action_kernel, packed.consts,
+  out = _batchable(groups, slots, activations, interpret)(packed.ring, packed.action_kernel, packed.consts,
                                              x, acts, eps)
   return out[:, :, :r, :s]
