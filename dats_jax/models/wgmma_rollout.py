@@ -17,7 +17,9 @@ last two columns, and two spare hidden units whose pre-activation c makes swish(
 the weight rows that meet them hold the bias's bf16 high and low parts. The starting states
 (float32), the noise and the per-column constants are loaded from shared memory straight into
 registers, and layer 0 multiplies the state from registers, so no state copy sits in shared
-memory.
+memory. With ``activations="registers"`` (experimental, not yet timed on a card) the hidden
+layers' outputs stay in registers too, as the next product's A operand, which leaves room for
+5 slots at 128 rows instead of 3.
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
