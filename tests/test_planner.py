@@ -362,6 +362,35 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
     PlannerConfig(**{**base, "propagation": "ts1"}, kernel="wgmma-rollout")
   with pytest.raises(ValueError, match="bfloat16"):
     PlannerConfig(**{**base, "compute_dtype": "float32"}, kernel="wgmma-rollout")
+  with pytest.raises(ValueError, match="smem or registers"):
+    PlannerConfig(**base, kernel="wgmma-rollout", activations="tmem")
+  with pytest.raises(ValueError, match="option of kernel 'wgmma-rollout'"):
+    PlannerConfig(**base, kernel="wgmma", activations="registers")
+
+
+def test_planner_passes_the_activations_option_to_the_wgmma_rollout_kernel(monkeypatch):
+  """PlannerConfig.activations (--planner-activations) reaches wgmma_rollout.rollout_sampled;
+  the interpreter runs both settings alike, so the call itself is what is checked."""
+  from dats_jax.planning import propagation
+  seen = []
+
+  def fake(packed, x0, actions, noise, **kw):
+    seen.append(kw)
+    return jnp.zeros(actions.shape[:-1] + x0.shape[-1:])
+
+  monkeypatch.setattr(propagation.wgmma_rollout, "rollout_sampled", fake)
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  for where in ("smem", "registers"):
+    cfg = PlannerConfig(horizon=3, population=8, elites=2, iterations=1, propagation="tsinf",
+                        particles=5, compute_dtype="bfloat16", kernel="wgmma-rollout",
+                        block_rows=64, activations=where)
+    planner = make_model_planner(cfg, model, lambda o, a, nxt: -jnp.sum(nxt ** 2, -1),
+                                 lambda nxt: jnp.zeros(nxt.shape[:-1]), 1)
+    _, ps, _ = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                           jnp.full((2, 1), 0.5), 2)
+    assert ps.mean.shape == (3, 1)
+  assert [kw["activations"] for kw in seen] == ["smem", "registers"]
 
 
 def test_planner_vmaps_over_seeds():

@@ -46,6 +46,9 @@ OVERRIDES = [
     ("planner-block-rows", "planner.block_rows", int,
      "Pallas kernels: rows per kernel instance (a power of two >= 16)"),
     ("planner-warps", "planner.num_warps", int, "Pallas kernels: Triton warps per instance"),
+    ("planner-activations", "planner.activations", str,
+     "wgmma-rollout: hidden activations between layers in smem (default) or registers (more "
+     "room for the weight ring; experimental)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

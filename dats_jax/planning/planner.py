@@ -55,6 +55,8 @@ class PlannerConfig:
   block_rows: int = 128    # fused kernels: rows per kernel instance (power of two >= 16;
                            # wgmma: 64 or 128, one or two compute warp groups)
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
+  activations: str = "smem"  # wgmma-rollout: hidden activations between layers in shared
+                           # memory, or in "registers" (room for 5 ring slots; experimental)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -78,6 +80,11 @@ class PlannerConfig:
     if self.kernel == "wgmma-rollout" and self.propagation != "tsinf":
       raise ValueError(f"kernel 'wgmma-rollout' needs propagation tsinf; got "
                        f"{self.propagation!r}")
+    if self.activations not in ("smem", "registers"):
+      raise ValueError(f"activations must be smem or registers, got {self.activations!r}")
+    if self.activations != "smem" and self.kernel != "wgmma-rollout":
+      raise ValueError(f"activations={self.activations!r} is an option of kernel "
+                       f"'wgmma-rollout', not {self.kernel!r}")
     if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
       raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                        f"got {self.propagation!r}")
@@ -239,7 +246,9 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
 def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
-  (propagation, compute_dtype, kernel, block_rows, num_warps); ``act`` takes a ModelState."""
+  (propagation, compute_dtype, kernel, block_rows, num_warps, activations); ``act`` takes a
+  ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
-                                    config.kernel, config.block_rows, config.num_warps)
+                                    config.kernel, config.block_rows, config.num_warps,
+                                    config.activations)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -63,7 +63,8 @@ def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
 
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
-                          kernel: str = "xla", block_rows: int = 128, num_warps: int = 8):
+                          kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
+                          activations: str = "smem"):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -85,7 +86,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       single steps, e.g. the DATS prefix, stay on XLA; TSinf's noise is drawn once per
       roll-out, so its samples differ from the step-by-step propagator's), or
       "wgmma-rollout" (TSinf, bf16: the whole horizon in one Mosaic GPU kernel per CEM
-      iteration, :mod:`dats_jax.models.wgmma_rollout`; single steps on XLA as for "rollout").
+      iteration, :mod:`dats_jax.models.wgmma_rollout`; single steps on XLA as for "rollout";
+      ``activations`` "smem" or "registers" says where its hidden activations stay).
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
@@ -182,7 +184,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     noise = jax.random.normal(key, (k, h, n * p // k, s))
     if kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
-                                           noise, block_rows=block_rows)
+                                           noise, block_rows=block_rows,
+                                           activations=activations)
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
