@@ -20,6 +20,7 @@ W='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "tsinf"'
 timeout ${ROLLOUT_PLANNER_LIMIT:-90} python3 benchmarks/profile_planner.py \
   --out "$OUT/rollout_planner.jsonl" \
   --case "{$W, \"kernel\": \"wgmma-rollout\", \"block_rows\": 128}" \
+  --case "{$W, \"kernel\": \"wgmma-rollout\", \"block_rows\": 128, \"activations\": \"registers\"}" \
   --case "{$W, \"kernel\": \"wgmma\", \"block_rows\": 128}" 2>&1 | grep sweep | cut -c1-400
 if [ "${ROLLOUT_PEER:-1}" = 1 ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
