@@ -207,6 +207,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                loaded, ready, consumed, a_ready, a_free, n_ready, n_free, *scratch):
       h_s = scratch[0] if keep_h else None
       x_s = scratch[1:] if interpret else ()
+
       def slot(phase, j):           # ring slot of chunk j of a step: static, given the phase
         return (phase * c + j) % slots
 
@@ -280,6 +281,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             chunk(phase, 0, lambda w: [(x, w)], acc)
             plgpu.barrier_arrive(a_free.at[0])
             return acc[...]
+
           def activate(out):
             """swish(out) in bf16 -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
             act = _swish(out).astype(bf)
