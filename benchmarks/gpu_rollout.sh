@@ -26,7 +26,8 @@ if [ "${ROLLOUT_PEER:-1}" = 1 ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
     --target /tmp/site .whl-peer/*.whl
   timeout ${ROLLOUT_PEER_LIMIT:-100} python3 benchmarks/peer_mbrl_lib.py --propagations tsinf \
-    --ours wgmma-rollout,bfloat16,1,128,8 wgmma,bfloat16,1,128,8 \
+    --ours wgmma-rollout,bfloat16,1,128,8 wgmma-rollout,bfloat16,1,128,8,registers \
+    wgmma,bfloat16,1,128,8 \
     --out "$OUT/peer_rollout.json" 2>&1 | grep -v -i warn | tail -n 6 | cut -c1-400
 fi
 exit 0

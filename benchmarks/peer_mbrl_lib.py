@@ -103,7 +103,8 @@ def main(argv=None):
   ap.add_argument("--small", action="store_true", help="CPU-sized problem")
   ap.add_argument("--ours", nargs="*", default=["xla,float32,1"],
                   help="our planner settings to time, each kernel,compute_dtype,unroll"
-                       "[,block_rows,num_warps]")
+                       "[,block_rows,num_warps[,activations]] (activations: wgmma-rollout's "
+                       "smem or registers)")
   ap.add_argument("--propagations", nargs="*", default=["ts1", "tsinf", "expectation"])
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -121,7 +122,8 @@ def main(argv=None):
           f"{peer.get('error', '')}", file=sys.stderr, flush=True)
     for spec in args.ours:
       kernel, dtype, unroll, *tile = spec.split(",")
-      tile = dict(zip(("block_rows", "num_warps"), map(int, tile)))
+      tile = {name: cast(v) for (name, cast), v in zip(
+          (("block_rows", int), ("num_warps", int), ("activations", str)), tile)}
       ours = benchmarking.planner_throughput(
           problem="walker2d", propagation=prop, particles=p, population=size["population"],
           elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
