@@ -124,17 +124,21 @@ def main(argv=None):
       kernel, dtype, unroll, *tile = spec.split(",")
       tile = {name: cast(v) for (name, cast), v in zip(
           (("block_rows", int), ("num_warps", int), ("activations", str)), tile)}
-      ours = benchmarking.planner_throughput(
-          problem="walker2d", propagation=prop, particles=p, population=size["population"],
-          elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
-          hidden=(size["hidden"],) * size["layers"], delay=4, compute_dtype=dtype,
-          kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20, **tile)
+      try:
+        ours = benchmarking.planner_throughput(
+            problem="walker2d", propagation=prop, particles=p, population=size["population"],
+            elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
+            hidden=(size["hidden"],) * size["layers"], delay=4, compute_dtype=dtype,
+            kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20, **tile)
+      except Exception as e:  # noqa: BLE001 - a failing variant is a result; time the rest
+        ours = {"spec": spec, "error": f"{type(e).__name__}: {str(e)[:600]}"}
+      both = "ms_per_action" in peer and "ms_per_action" in ours
       row = {"propagation": prop, "particles": p, "mbrl_lib": peer, "dats_jax": ours,
-             "speedup": (peer["ms_per_action"] / ours["ms_per_action"]
-                         if "ms_per_action" in peer else None)}
+             "speedup": peer["ms_per_action"] / ours["ms_per_action"] if both else None}
       rows.append(row)
-      print(f"{'':11s} dats-jax {ours['ms_per_action']:9.3f} ms ({spec})  "
-            f"x{row['speedup'] or float('nan'):.0f}", file=sys.stderr, flush=True)
+      print(f"{'':11s} dats-jax {ours.get('ms_per_action', float('nan')):9.3f} ms ({spec})  "
+            f"x{row['speedup'] or float('nan'):.0f} {ours.get('error', '')}",
+            file=sys.stderr, flush=True)
   print(benchmarking.write_record("peer_mbrl_lib", args.out, size=size, results=rows))
 
 
