@@ -33,7 +33,7 @@ PLANNER_PROBLEMS = {
 
 
 def environment() -> dict:
-  """Device, library versions, commit and date for a benchmark record."""
+  """Device, library versions, commit, XLA_FLAGS and date for a benchmark record."""
   def version(pkg):
     try:
       return metadata.version(pkg)
@@ -51,6 +51,7 @@ def environment() -> dict:
           "device_count": jax.device_count(), "python": platform.python_version(),
           "jax": jax.__version__, "jaxlib": version("jaxlib"), "flax": version("flax"),
           "optax": version("optax"), "dats_jax": dats_jax.__version__, "commit": commit,
+          "xla_flags": os.environ.get("XLA_FLAGS") or None,
           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 

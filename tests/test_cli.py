@@ -265,7 +265,7 @@ def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   assert _run(["bench", which, "--small", "--out", str(out)], capsys)[0] == 0
   record = json.loads(out.read_text())
   assert record["benchmark"] == which
-  assert {"device", "jax", "commit", "date"} <= set(record["environment"])
+  assert {"device", "jax", "commit", "xla_flags", "date"} <= set(record["environment"])
   assert record["environment"]["dats_jax"] == dats_jax.__version__  # installed or not
   assert all(r[key] > 0 for r in record["results"]) and record["results"]
   if which == "env":  # every case stepped its tasks and kept the state finite
