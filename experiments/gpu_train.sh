@@ -12,7 +12,7 @@
 #   GPU_TRAIN_CMD=transfer bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper \
 #     --trials 9 --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 --baselines rtac
 set -uo pipefail
-name=${1:?usage: experiments/gpu_train.sh NAME [dats-jax train options]}; shift
+name=${1:?usage: experiments/gpu_train.sh NAME [dats-jax train (or GPU_TRAIN_CMD) options]}; shift
 . benchmarks/gpu_setup.sh
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
