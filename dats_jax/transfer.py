@@ -37,20 +37,23 @@ def transfer_table(exp: Experiment, state, test_delays,
                    progress_fn: Callable[[str, dict], None] | None = None) -> dict:
   """Plans at every test delay n with the trained sweep's models (no retraining, no data).
 
-  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i],
-  "transitions_per_model"}: rows n, columns i, mean/std over seeds.
+  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i], "returns" [n][i][k],
+  "transitions_per_model"}: rows n, columns i, mean/std over the k seeds, and each seed's
+  return (one episode each; a failed seed shows there, not only as a wide std).
   """
   train_delays, test_delays = list(exp.config.delays), list(test_delays)
   k = exp.config.seeds
   mean = np.zeros((len(test_delays), len(train_delays)))
   std = np.zeros_like(mean)
+  per_seed = []
   for r, n in enumerate(test_delays):
     returns = exp.evaluate(state, n).reshape(len(train_delays), k)  # run j trains at [j // k]
     mean[r], std[r] = returns.mean(1), returns.std(1)
+    per_seed.append(returns.tolist())
     if progress_fn:
       progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
   return {"train_delays": train_delays, "test_delays": test_delays,
-          "mean": mean.tolist(), "std": std.tolist(),
+          "mean": mean.tolist(), "std": std.tolist(), "returns": per_seed,
           "transitions_per_model": (exp.config.trials + 1) * exp.T, "baselines": {}}
 
 
@@ -65,17 +68,19 @@ def baseline_config(config: TrainConfig, name: str, delay: int) -> TrainConfig |
 
 def baseline_rows(config: TrainConfig, names, test_delays,
                   final_metrics: Callable[[str, int, TrainConfig], dict]) -> dict:
-  """{name: {"mean": [n], "std": [n]}} of model-free baselines retrained at every test delay;
+  """{name: {"mean": [n], "std": [n], "returns": [n][k]}} of model-free baselines retrained at
+  every test delay (their last trial; "returns" per seed);
   ``final_metrics(name, n, config)`` trains one and returns its last trial's metrics. None
   where a baseline is undefined (e.g. RTAC at n = 0)."""
   out = {}
   for name in names:
-    rows = out[name] = {"mean": [], "std": []}
+    rows = out[name] = {"mean": [], "std": [], "returns": []}
     for n in test_delays:
       cfg_b = baseline_config(config, name, n)
       final = None if cfg_b is None else final_metrics(name, n, cfg_b)
-      rows["mean"].append(None if final is None else final["eval/return_mean"])
-      rows["std"].append(None if final is None else final["eval/return_std"])
+      for field, metric in (("mean", "eval/return_mean"), ("std", "eval/return_std"),
+                            ("returns", "eval/returns")):
+        rows[field].append(None if final is None else final[metric])
   return out
 
 
@@ -88,7 +93,7 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
   (:func:`transfer_config`, a delay sweep), so the whole grid trains at once and can be sharded
   over devices; testing at delay n reuses the trained models (:func:`transfer_table`).
   ``baselines`` are retrained at every test delay. Returns the table with "baselines":
-  {name: {"mean": [n], "std": [n]}} (None where undefined).
+  {name: {"mean": [n], "std": [n], "returns": [n][k]}} (None where undefined).
   """
   exp = Experiment(transfer_config(config, train_delays, test_delays), devices=devices)
   train_progress = (lambda _, m: progress_fn("train", m)) if progress_fn else None

@@ -203,6 +203,11 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert code == 0, err
   result = json.loads((tmp_path / "a" / "transfer.json").read_text())
   assert np.shape(result["mean"]) == (2, 2) and len(result["baselines"]["rtac"]["mean"]) == 2
+  seeds = result["seeds"]
+  assert np.shape(result["returns"]) == (2, 2, seeds)
+  rtac = result["baselines"]["rtac"]
+  assert np.shape(rtac["returns"]) == (2, seeds)
+  np.testing.assert_allclose(np.mean(rtac["returns"], 1), rtac["mean"], rtol=1e-5)
   assert (tmp_path / "a" / "transfer.png").exists() and (tmp_path / "a" / "transfer.csv").exists()
   train = json.loads((tmp_path / "a" / "train" / "config.json").read_text())
   assert train["delays"] == [1, 2] and train["max_delay"] == 3

@@ -86,6 +86,10 @@ def test_transfer_matrix_plans_at_other_delays_without_retraining():
   result = transfer_matrix(cfg, [1, 2], [0, 1, 3])
   assert np.array(result["mean"]).shape == (3, 2)
   assert np.all(np.isfinite(result["mean"]))
+  returns = np.array(result["returns"])   # [n][i][k]: each seed's episode
+  assert returns.shape == (3, 2, cfg.seeds)
+  np.testing.assert_allclose(returns.mean(2), result["mean"], rtol=1e-5)
+  np.testing.assert_allclose(returns.std(2), result["std"], rtol=1e-5)
   assert result["transitions_per_model"] == 40
 
 
