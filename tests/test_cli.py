@@ -228,6 +228,11 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert sweep_trials == [1]   # trial 0 came from the checkpoint
   again = json.loads((tmp_path / "b" / "transfer.json").read_text())
   assert again["mean"] == result["mean"] and again["baselines"] == result["baselines"]
+  sweep_trials.clear()   # a finished table: --resume trains nothing and evaluates it again
+  code, err = _run(["transfer", "--resume", str(tmp_path / "b")], capsys)
+  assert code == 0, err
+  assert sweep_trials == []
+  assert json.loads((tmp_path / "b" / "transfer.json").read_text())["returns"] == again["returns"]
   code, err = _run(["transfer", "--resume", str(tmp_path / "b"), "--test-delays", "4"], capsys)
   assert code == 2 and "--test-delays cannot change on --resume" in err
   code, err = _run(["transfer", "--resume", str(tmp_path)], capsys)
