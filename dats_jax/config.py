@@ -79,6 +79,8 @@ class TrainConfig:
     if self.initial_actions is not None:
       object.__setattr__(self, "initial_actions",
                          tuple(tuple(float(v) for v in row) for row in self.initial_actions))
+    if not model_free and variant(self.algo).delay_aware:
+      check_horizon_covers(self.planner, top + self.obs_delay)
 
   def _check_delays(self):
     d = self.delays
@@ -134,3 +136,13 @@ def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:
   returns = np.asarray(metrics["eval/returns"])[pick]
   return {**metrics, "eval/returns": returns.tolist(), "eval/return_mean": float(returns.mean()),
           "eval/return_std": float(returns.std()), "train/delay": delay}
+
+
+def check_horizon_covers(planner, lag: int) -> None:
+  """Raises ValueError where a horizon that counts the pending steps (the paper's
+  ``horizon_includes_delay``) leaves no optimised action to score at a lag of ``lag`` steps
+  (the action delay plus any observation delay)."""
+  if planner.horizon_includes_delay and lag >= planner.horizon:
+    raise ValueError(f"the planning horizon ({planner.horizon}) counts the {lag} pending steps, "
+                     f"so it leaves no optimised action to score: use a horizon above {lag}")
+

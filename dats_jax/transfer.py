@@ -16,12 +16,16 @@ from typing import Callable
 
 import numpy as np
 
+from dats_jax.config import check_horizon_covers
 from dats_jax.trainer import Experiment, TrainConfig, make_experiment, run
 
 
-def transfer_config(config: TrainConfig, train_delays, test_delays) -> TrainConfig:
+def transfer_config(config: TrainConfig, train_delays, test_delays,
+                    test_horizon: int | None = None) -> TrainConfig:
   """The run that trains Table 1's models: a delay sweep, ``config.seeds`` runs at each train
-  delay, with a pending buffer sized for the largest train or test delay."""
+  delay, with a pending buffer sized for the largest train or test delay. ``test_horizon``: the
+  planning horizon at the test delays (default: the training one), checked to leave an
+  optimised action at each."""
   if config.algo != "dats":
     raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
   train_delays, test_delays = list(train_delays), list(test_delays)
@@ -29,18 +33,39 @@ def transfer_config(config: TrainConfig, train_delays, test_delays) -> TrainConf
     raise ValueError("give at least one train delay and one test delay")
   if min(train_delays + test_delays) < 0:
     raise ValueError("delays must be >= 0")
+  if test_horizon is not None and (isinstance(test_horizon, bool) or test_horizon < 1):
+    raise ValueError(f"test_horizon must be >= 1, got {test_horizon!r}")
+  check_horizon_covers(planner_at_test(config.planner, test_horizon),
+                       max(test_delays) + config.obs_delay)
   return dataclasses.replace(config, max_delay=max(train_delays + test_delays),
                              delay=train_delays[0], delays=tuple(train_delays))
 
 
+def planner_at_test(planner, test_horizon: int | None):
+  """The planner settings at the test delays: the training ones with ``test_horizon``."""
+  if test_horizon is None:
+    return planner
+  return dataclasses.replace(planner, horizon=int(test_horizon))
+
+
 def transfer_table(exp: Experiment, state, test_delays,
-                   progress_fn: Callable[[str, dict], None] | None = None) -> dict:
+                   progress_fn: Callable[[str, dict], None] | None = None,
+                   test_horizon: int | None = None,
+                   devices: int | str | None = None) -> dict:
   """Plans at every test delay n with the trained sweep's models (no retraining, no data).
 
-  Returns {"train_delays", "test_delays", "mean" [n][i], "std" [n][i], "returns" [n][i][k],
-  "transitions_per_model"}: rows n, columns i, mean/std over the k seeds, and each seed's
-  return (one episode each; a failed seed shows there, not only as a wide std).
+  ``test_horizon``: plan with this horizon instead of the training one (the models do not
+  depend on it; with a horizon that counts the pending steps, a test delay above the training
+  horizon needs a longer one); ``devices`` as the training run's.
+
+  Returns {"train_delays", "test_delays", "test_horizon", "mean" [n][i], "std" [n][i],
+  "returns" [n][i][k], "transitions_per_model"}: rows n, columns i, mean/std over the k
+  seeds, and each seed's return (one episode each; a failed seed shows there, not only as a
+  wide std).
   """
+  planner = planner_at_test(exp.config.planner, test_horizon)
+  if planner != exp.config.planner:
+    exp = Experiment(dataclasses.replace(exp.config, planner=planner), devices=devices)
   train_delays, test_delays = list(exp.config.delays), list(test_delays)
   k = exp.config.seeds
   mean = np.zeros((len(test_delays), len(train_delays)))
@@ -53,7 +78,7 @@ def transfer_table(exp: Experiment, state, test_delays,
     if progress_fn:
       progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
   return {"train_delays": train_delays, "test_delays": test_delays,
-          "mean": mean.tolist(), "std": std.tolist(), "returns": per_seed,
+          "test_horizon": planner.horizon, "mean": mean.tolist(), "std": std.tolist(), "returns": per_seed,
           "transitions_per_model": (exp.config.trials + 1) * exp.T, "baselines": {}}
 
 
@@ -86,19 +111,22 @@ def baseline_rows(config: TrainConfig, names, test_delays,
 
 def transfer_matrix(config: TrainConfig, train_delays, test_delays,
                     progress_fn: Callable[[str, dict], None] | None = None,
-                    devices: int | str | None = None, baselines: tuple[str, ...] = ()) -> dict:
+                    devices: int | str | None = None, baselines: tuple[str, ...] = (),
+                    test_horizon: int | None = None) -> dict:
   """The paper's Table 1: models trained by DATS at delay i, planning at delay n.
 
   Every (train delay, seed) pair is one run of a single batched computation
   (:func:`transfer_config`, a delay sweep), so the whole grid trains at once and can be sharded
   over devices; testing at delay n reuses the trained models (:func:`transfer_table`).
-  ``baselines`` are retrained at every test delay. Returns the table with "baselines":
+  ``baselines`` are retrained at every test delay; ``test_horizon`` as in
+  :func:`transfer_table` (the baselines do not plan). Returns the table with "baselines":
   {name: {"mean": [n], "std": [n], "returns": [n][k]}} (None where undefined).
   """
-  exp = Experiment(transfer_config(config, train_delays, test_delays), devices=devices)
+  exp = Experiment(transfer_config(config, train_delays, test_delays, test_horizon),
+                   devices=devices)
   train_progress = (lambda _, m: progress_fn("train", m)) if progress_fn else None
   state = run(exp, progress_fn=train_progress)
-  result = transfer_table(exp, state, test_delays, progress_fn)
+  result = transfer_table(exp, state, test_delays, progress_fn, test_horizon, devices)
 
   def final_metrics(name, n, cfg_b):
     final = run(make_experiment(cfg_b, devices=devices)).history[-1]

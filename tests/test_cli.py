@@ -135,6 +135,8 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--planner-warps", "3"], "num_warps must be a power of two"),
     (["--obs-delay", "-2"], "obs_delay must be a non-negative integer"),
     (["--algo", "pets", "--delay", "0", "--obs-delay", "1"], "not by pets, the undelayed"),
+    (["--delay", "4", "--horizon", "4"], "counts the 4 pending steps"),
+    (["--delay", "2", "--obs-delay", "2", "--horizon", "4"], "counts the 4 pending steps"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
   code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)
@@ -198,7 +200,7 @@ def test_plot_and_version(tmp_path, capsys):
 def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path, capsys,
                                                                         monkeypatch):
   args = ["transfer", "--train-delays", "1", "2", "--test-delays", "1", "3", "--trials", "1",
-          "--baselines", "rtac"] + TINY
+          "--baselines", "rtac", "--test-horizon", "6"] + TINY
   code, err = _run(args + ["--out", str(tmp_path / "a")], capsys)
   assert code == 0, err
   result = json.loads((tmp_path / "a" / "transfer.json").read_text())
@@ -211,6 +213,7 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert (tmp_path / "a" / "transfer.png").exists() and (tmp_path / "a" / "transfer.csv").exists()
   train = json.loads((tmp_path / "a" / "train" / "config.json").read_text())
   assert train["delays"] == [1, 2] and train["max_delay"] == 3
+  assert train["planner"]["horizon"] == 5 and result["test_horizon"] == 6
   assert (tmp_path / "a" / "baselines" / "rtac-d3" / "summary.csv").exists()
   # Interrupted during the DATS sweep's second trial: --resume finishes the same table.
   real = _interrupt_second_trial(monkeypatch)
@@ -235,6 +238,8 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert json.loads((tmp_path / "b" / "transfer.json").read_text())["returns"] == again["returns"]
   code, err = _run(["transfer", "--resume", str(tmp_path / "b"), "--test-delays", "4"], capsys)
   assert code == 2 and "--test-delays cannot change on --resume" in err
+  code, err = _run(["transfer", "--resume", str(tmp_path / "b"), "--test-horizon", "9"], capsys)
+  assert code == 2 and "--test-horizon cannot change on --resume" in err
   code, err = _run(["transfer", "--resume", str(tmp_path)], capsys)
   assert code == 2 and "not a transfer folder" in err
 
@@ -305,3 +310,15 @@ def test_plot_planner_draws_the_rows_that_ran(tmp_path):
   res = subprocess.run([sys.executable, script, str(bad), "--out", str(tmp_path / "q.png")],
                        capture_output=True, text=True)
   assert res.returncode != 0 and "no successful rows" in res.stderr
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--test-delays", "1", "5"], "horizon (5) counts the 5 pending steps"),
+    (["--test-delays", "1", "5", "--test-horizon", "0"], "test_horizon must be >= 1"),
+    (["--train-delays", "1", "6", "--test-delays", "1", "--test-horizon", "9"], "counts the 6 pending steps"),
+])
+def test_transfer_rejects_a_horizon_that_leaves_nothing_to_plan(tmp_path, capsys, extra, match):
+  code, err = _run(["transfer", "--out", str(tmp_path / "x")] + TINY + extra, capsys)
+  assert code == 2 and match in err and "Traceback" not in err
+  assert not (tmp_path / "x").exists()
+

@@ -12,7 +12,7 @@ from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
 from dats_jax.planning.planner import Planner
 from dats_jax.trainer import Experiment, TrainConfig, metrics_at_delay, run
-from dats_jax.transfer import transfer_matrix
+from dats_jax.transfer import transfer_config, transfer_matrix, transfer_table
 
 TINY = dict(episode_length=20, seeds=2,
             ensemble=EnsembleConfig(hidden_sizes=(16,), weight_decays=(0.0, 0.0), epochs=2),
@@ -91,6 +91,29 @@ def test_transfer_matrix_plans_at_other_delays_without_retraining():
   np.testing.assert_allclose(returns.mean(2), result["mean"], rtol=1e-5)
   np.testing.assert_allclose(returns.std(2), result["std"], rtol=1e-5)
   assert result["transitions_per_model"] == 40
+
+
+def test_a_test_horizon_plans_the_same_models_as_an_experiment_at_that_horizon():
+  """Table 1 past the training horizon: with a horizon that counts the pending steps, n = 5
+  leaves nothing to plan at H = 5 (refused); --test-horizon 8 plans the trained models exactly
+  as an experiment built at H = 8 does, and not as the training horizon does."""
+  planner = dataclasses.replace(TINY["planner"], horizon_includes_delay=True)
+  cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=0, **{**TINY, "planner": planner})
+  with pytest.raises(ValueError, match="leaves no optimised action"):
+    transfer_config(cfg, [1, 2], [1, 5])
+  with pytest.raises(ValueError, match="counts the 5 pending steps"):
+    dataclasses.replace(cfg, delay=5)
+  exp = Experiment(transfer_config(cfg, [1, 2], [1, 5], test_horizon=8))
+  state = run(exp)
+  table = transfer_table(exp, state, [1, 5], test_horizon=8)
+  assert table["test_horizon"] == 8 and exp.config.planner.horizon == 5
+  longer = Experiment(dataclasses.replace(
+      exp.config, planner=dataclasses.replace(planner, horizon=8)))
+  for r, n in enumerate([1, 5]):
+    ref = np.asarray(longer.evaluate(state, n)).reshape(2, cfg.seeds)
+    np.testing.assert_allclose(table["returns"][r], ref, rtol=1e-6)
+  own = np.asarray(exp.evaluate(state, 1)).reshape(2, cfg.seeds)
+  assert not np.allclose(table["returns"][0], own)
 
 
 def test_a_delay_sweep_is_the_batched_run_at_each_runs_delay():

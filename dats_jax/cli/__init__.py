@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="delays the models are trained at (default 1 2 4 8)")
   p.add_argument("--test-delays", type=int, nargs="+", default=None, metavar="N",
                  help="delays they plan at (default 1 2 4 8 16)")
+  p.add_argument("--test-horizon", type=int, default=None, metavar="H",
+                 help="planning horizon at the test delays (default: the training one; a "
+                 "horizon that counts the pending steps must exceed the largest test delay)")
   p.add_argument("--baselines", nargs="*", default=None, choices=["rtac", "sac-aug"],
                  help="model-free baselines, retrained at every test delay")
   p.add_argument("--out", help="output folder (must be new or empty)")

@@ -29,6 +29,7 @@ def cmd_transfer(args) -> int:
     given = [f"--{f}" for f, _, _, _ in OVERRIDES if getattr(args, f.replace("-", "_"))
              is not None] + [f for f, v in (("--train-delays", args.train_delays),
                                             ("--test-delays", args.test_delays),
+                                            ("--test-horizon", args.test_horizon),
                                             ("--baselines", args.baselines)) if v is not None]
     if given:
       raise UsageError(f"{', '.join(given)} cannot change on --resume")
@@ -43,10 +44,12 @@ def cmd_transfer(args) -> int:
   else:
     spec = {"train_delays": args.train_delays or [1, 2, 4, 8],
             "test_delays": args.test_delays or [1, 2, 4, 8, 16],
-            "baselines": args.baselines or [], "preset": args.preset}
+            "baselines": args.baselines or [], "preset": args.preset,
+            "test_horizon": args.test_horizon}
     base = resolve_config(args, "dats", spec["train_delays"][0])
     try:
-      config = transfer_config(base, spec["train_delays"], spec["test_delays"])
+      config = transfer_config(base, spec["train_delays"], spec["test_delays"],
+                               spec["test_horizon"])
     except ValueError as err:
       raise UsageError(str(err)) from None
     out = Path(args.out or f"runs/{config.env}-transfer-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -57,7 +60,8 @@ def cmd_transfer(args) -> int:
   devices = _devices(args)
   exp, state = _train_folder(out / "train", config, devices,
                              resume=(out / "train" / CHECKPOINT).exists())
-  result = transfer_table(exp, state, spec["test_delays"])
+  result = transfer_table(exp, state, spec["test_delays"],
+                          test_horizon=spec.get("test_horizon"), devices=devices)
 
   def final_metrics(name, n, cfg_b):   # each baseline in its own resumable run folder
     folder = out / "baselines" / f"{name}-d{n}"
