@@ -145,4 +145,3 @@ def check_horizon_covers(planner, lag: int) -> None:
   if planner.horizon_includes_delay and lag >= planner.horizon:
     raise ValueError(f"the planning horizon ({planner.horizon}) counts the {lag} pending steps, "
                      f"so it leaves no optimised action to score: use a horizon above {lag}")
-
