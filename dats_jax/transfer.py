@@ -78,7 +78,8 @@ def transfer_table(exp: Experiment, state, test_delays,
     if progress_fn:
       progress_fn("test", {"test_delay": n, "return_mean": mean[r].tolist()})
   return {"train_delays": train_delays, "test_delays": test_delays,
-          "test_horizon": planner.horizon, "mean": mean.tolist(), "std": std.tolist(), "returns": per_seed,
+          "test_horizon": planner.horizon, "mean": mean.tolist(), "std": std.tolist(),
+          "returns": per_seed,
           "transitions_per_model": (exp.config.trials + 1) * exp.T, "baselines": {}}
 
 

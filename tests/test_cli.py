@@ -315,7 +315,8 @@ def test_plot_planner_draws_the_rows_that_ran(tmp_path):
 @pytest.mark.parametrize("extra, match", [
     (["--test-delays", "1", "5"], "horizon (5) counts the 5 pending steps"),
     (["--test-delays", "1", "5", "--test-horizon", "0"], "test_horizon must be >= 1"),
-    (["--train-delays", "1", "6", "--test-delays", "1", "--test-horizon", "9"], "counts the 6 pending steps"),
+    (["--train-delays", "1", "6", "--test-delays", "1", "--test-horizon", "9"],
+     "counts the 6 pending steps"),
 ])
 def test_transfer_rejects_a_horizon_that_leaves_nothing_to_plan(tmp_path, capsys, extra, match):
   code, err = _run(["transfer", "--out", str(tmp_path / "x")] + TINY + extra, capsys)
