@@ -323,3 +323,43 @@ def test_transfer_rejects_a_horizon_that_leaves_nothing_to_plan(tmp_path, capsys
   assert code == 2 and match in err and "Traceback" not in err
   assert not (tmp_path / "x").exists()
 
+
+
+def _fake_run(folder, seed, returns, **config):
+  """A run folder written by hand: config.json and metrics.jsonl, returns[trial][seed]."""
+  folder.mkdir(parents=True)
+  cfg = {"algo": "dats", "env": "pendulum", "delay": 1, "obs_delay": 0, "delays": None,
+         "seed": seed, "seeds": len(returns[0]), "planner": {"horizon": 5}, **config}
+  (folder / "config.json").write_text(json.dumps(cfg))
+  (folder / "metrics.jsonl").write_text("".join(
+      json.dumps({"trial": t, "train/env_steps": 10 * (t + 1), "eval/returns": r,
+                  "eval/return_mean": float(np.mean(r)), "eval/return_std": float(np.std(r)),
+                  "eval/random": t == 0}) + "\n" for t, r in enumerate(returns)))
+  return str(folder)
+
+
+def test_plot_pools_the_seeds_of_runs_that_differ_only_in_seed(tmp_path, capsys, monkeypatch):
+  from dats_jax.cli import plots
+  drawn = []
+  monkeypatch.setattr(plots, "learning_curves", lambda runs, *a, **k: drawn.extend(runs))
+  a = _fake_run(tmp_path / "a", 0, [[1.0, 2.0], [3.0, 5.0], [7.0, 9.0]])
+  b = _fake_run(tmp_path / "b", 2, [[4.0, 6.0], [0.0, -4.0]])          # one trial fewer
+  blind = _fake_run(tmp_path / "blind", 0, [[1.0], [2.0]], algo="pets-blind")
+  assert _run(["plot", a, blind, b, "--pool-seeds", "--out", str(tmp_path / "c.png")],
+              capsys)[0] == 0
+  assert [label for label, _ in drawn] == ["dats (n=1), 4 seeds", "pets-blind (n=1)"]
+  rows = drawn[0][1]
+  assert [r["eval/returns"] for r in rows] == [[1, 2, 4, 6], [3, 5, 0, -4]]
+  assert [r["train/env_steps"] for r in rows] == [10, 20]
+  assert rows[1]["eval/return_mean"] == 1.0 and rows[1]["eval/return_std"] == pytest.approx(
+      np.std([3, 5, 0, -4]))
+  assert rows[0]["eval/random"] and not rows[1]["eval/random"]
+  drawn.clear()
+  assert _run(["plot", a, b, "--out", str(tmp_path / "c.png")], capsys)[0] == 0
+  assert [label for label, _ in drawn] == ["dats (n=1)", "dats (n=1)"]   # not pooled unasked
+  same = _fake_run(tmp_path / "same", 0, [[1.0], [2.0]])
+  code, err = _run(["plot", a, same, "--pool-seeds"], capsys)
+  assert code == 2 and "share --seed 0" in err
+  other = _fake_run(tmp_path / "other", 4, [[1.0], [2.0]], planner={"horizon": 9})
+  code, err = _run(["plot", a, other, "--pool-seeds"], capsys)
+  assert code == 2 and "differ in planner" in err

@@ -3,7 +3,7 @@
     dats-jax train --algo dats --env pendulum --delay 4 [--seeds K] [--trials T] [--out DIR]
     dats-jax train --resume DIR [--trials T]
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
-    dats-jax plot DIR [DIR ...] [--out FILE]
+    dats-jax plot DIR [DIR ...] [--pool-seeds] [--out FILE]
     dats-jax bench planner|model|profile|env [--small] [--out FILE]
     dats-jax envs
 """
@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("runs", nargs="+", metavar="DIR")
   p.add_argument("--out", help="PNG path (default DIR/comparison.png of the first run)")
   p.add_argument("--title")
+  p.add_argument("--pool-seeds", action="store_true",
+                 help="merge the runs of one label (same algorithm, delay and options, other "
+                 "--seed) into one curve over all their seeds")
   p.set_defaults(func=train.cmd_plot)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)
