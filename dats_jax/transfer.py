@@ -138,3 +138,52 @@ def transfer_matrix(config: TrainConfig, train_delays, test_delays,
 
   result["baselines"] = baseline_rows(config, baselines, test_delays, final_metrics)
   return result
+
+
+TABLE_KEYS = ("train_delays", "test_delays", "test_horizon", "transitions_per_model", "env",
+              "preset")   # what the tables pooled by :func:`pool_tables` must share
+
+
+def pool_tables(tables: list[dict]) -> dict:
+  """Tables of :func:`transfer_matrix` (or ``dats-jax transfer``'s transfer.json) run with
+  other seeds, as one table over all their seeds: each cell's per-seed returns side by side,
+  its mean and std recomputed; the baselines' the same way (None where undefined).
+
+  Raises ValueError when the tables differ in :data:`TABLE_KEYS` or in their baselines, or
+  lack per-seed returns. Which seeds the tables ran is the caller's to check (the tables do
+  not record it)."""
+  if not tables:
+    raise ValueError("give at least one table")
+  first = tables[0]
+  for t in tables:
+    differ = [k for k in TABLE_KEYS if t.get(k) != first.get(k)]
+    if differ:
+      raise ValueError(f"the tables differ in {', '.join(differ)}")
+    if sorted(t.get("baselines") or {}) != sorted(first.get("baselines") or {}):
+      raise ValueError("the tables differ in their baselines")
+    if "returns" not in t:
+      raise ValueError("a table without per-seed returns cannot be pooled")
+
+  def cell(runs):   # one cell's per-seed returns in each table (None: undefined there)
+    if all(r is None for r in runs):
+      return None, None, None
+    if any(r is None for r in runs):
+      raise ValueError("a cell is defined in some tables and not in others")
+    returns = np.concatenate([np.asarray(r, float) for r in runs])
+    return float(returns.mean()), float(returns.std()), returns.tolist()
+
+  def rows(get):   # get(table, r) -> that table's row r: per cell, per-seed returns
+    out = {"mean": [], "std": [], "returns": []}
+    for r in range(len(first["test_delays"])):
+      cells = [cell(list(col)) for col in zip(*(get(t, r) for t in tables))]
+      for field, values in zip(("mean", "std", "returns"), zip(*cells)):
+        out[field].append(list(values))
+    return out
+
+  pooled = {**{k: first.get(k) for k in TABLE_KEYS},
+            **rows(lambda t, r: t["returns"][r]), "baselines": {}}
+  pooled["seeds"] = len(pooled["returns"][0][0])
+  for name in first.get("baselines") or {}:
+    one = rows(lambda t, r: [t["baselines"][name]["returns"][r]])
+    pooled["baselines"][name] = {f: [v[0] for v in one[f]] for f in one}
+  return pooled

@@ -242,6 +242,14 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert code == 2 and "--test-horizon cannot change on --resume" in err
   code, err = _run(["transfer", "--resume", str(tmp_path)], capsys)
   assert code == 2 and "not a transfer folder" in err
+  # `table` of one folder writes the same table; of two with the same --seed, refuses.
+  code, err = _run(["table", str(tmp_path / "a"), "--out", str(tmp_path / "t")], capsys)
+  assert code == 0, err
+  assert ((tmp_path / "t" / "transfer.csv").read_text()
+          == (tmp_path / "a" / "transfer.csv").read_text())
+  code, err = _run(["table", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
+                    str(tmp_path / "u")], capsys)
+  assert code == 2 and "share --seed 0" in err
 
 
 @pytest.mark.slow
@@ -363,3 +371,51 @@ def test_plot_pools_the_seeds_of_runs_that_differ_only_in_seed(tmp_path, capsys,
   other = _fake_run(tmp_path / "other", 4, [[1.0], [2.0]], planner={"horizon": 9})
   code, err = _run(["plot", a, other, "--pool-seeds"], capsys)
   assert code == 2 and "differ in planner" in err
+
+
+def _fake_table(folder, seed, returns, rtac, **config):
+  """A transfer folder written by hand: returns[n][i][seed] at test delays 0 and 2, train delays
+  1 and 2; rtac[n] the baseline's per-seed returns (None at n = 0, where it is undefined)."""
+  (folder / "train").mkdir(parents=True)
+  cfg = {"algo": "dats", "env": "pendulum", "delays": [1, 2], "seed": seed,
+         "seeds": len(returns[0][0]), "planner": {"horizon": 5}, **config}
+  (folder / "train" / "config.json").write_text(json.dumps(cfg))
+  (folder / "transfer_args.json").write_text(json.dumps(
+      {"train_delays": [1, 2], "test_delays": [0, 2], "baselines": ["rtac"], "preset": None,
+       "test_horizon": None}))
+  stats = lambda f: [[f(c) for c in row] for row in returns]   # noqa: E731
+  (folder / "transfer.json").write_text(json.dumps(
+      {"train_delays": [1, 2], "test_delays": [0, 2], "test_horizon": 5,
+       "mean": stats(np.mean), "std": stats(np.std), "returns": returns,
+       "transitions_per_model": 40, "env": "pendulum", "preset": None, "seeds": cfg["seeds"],
+       "baselines": {"rtac": {"mean": [None if r is None else np.mean(r) for r in rtac],
+                              "std": [None if r is None else np.std(r) for r in rtac],
+                              "returns": rtac}}}))
+  return str(folder)
+
+
+def test_table_pools_transfer_folders_that_differ_only_in_seed(tmp_path, capsys):
+  a = _fake_table(tmp_path / "a", 0, [[[1.0, 2.0], [3.0, 4.0]], [[5.0, 6.0], [7.0, 8.0]]],
+                  [None, [10.0, 20.0]])
+  b = _fake_table(tmp_path / "b", 2, [[[0.0], [-4.0]], [[9.0], [1.0]]], [None, [-30.0]])
+  code, err = _run(["table", a, b, "--out", str(tmp_path / "ab")], capsys)
+  assert code == 0, err
+  assert "3 seeds" in err
+  t = json.loads((tmp_path / "ab" / "transfer.json").read_text())
+  assert t["returns"] == [[[1, 2, 0], [3, 4, -4]], [[5, 6, 9], [7, 8, 1]]] and t["seeds"] == 3
+  np.testing.assert_allclose(t["mean"], [[1, 1], [20 / 3, 16 / 3]])
+  np.testing.assert_allclose(t["std"][0], [np.std([1, 2, 0]), np.std([3, 4, -4])])
+  assert t["baselines"]["rtac"]["mean"] == [None, 0.0]
+  assert t["baselines"]["rtac"]["returns"] == [None, [10, 20, -30]]
+  assert [p["seed"] for p in t["pooled_from"]] == [0, 2]
+  csv_rows = (tmp_path / "ab" / "transfer.csv").read_text().splitlines()
+  assert csv_rows[1] == "0,1.00 ± 0.82,1.00 ± 3.56,n/a"
+  assert (tmp_path / "ab" / "transfer.png").exists()
+  code, err = _run(["table", a, b, "--out", str(tmp_path / "ab")], capsys)
+  assert code == 2 and "not empty" in err and "--resume" not in err
+  other = _fake_table(tmp_path / "c", 4, [[[0.0], [0.0]], [[0.0], [0.0]]], [None, [0.0]],
+                      planner={"horizon": 9})
+  code, err = _run(["table", a, other, "--out", str(tmp_path / "ac")], capsys)
+  assert code == 2 and "differ in planner" in err
+  code, err = _run(["table", a, str(tmp_path), "--out", str(tmp_path / "ad")], capsys)
+  assert code == 2 and "not a finished transfer folder" in err

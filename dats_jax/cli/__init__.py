@@ -3,6 +3,7 @@
     dats-jax train --algo dats --env pendulum --delay 4 [--seeds K] [--trials T] [--out DIR]
     dats-jax train --resume DIR [--trials T]
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
+    dats-jax table DIR [DIR ...] --out DIR      # transfer folders of other seeds, pooled
     dats-jax plot DIR [DIR ...] [--pool-seeds] [--out FILE]
     dats-jax bench planner|model|profile|env [--small] [--out FILE]
     dats-jax envs
@@ -124,6 +125,14 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", help="output folder (must be new or empty)")
   p.add_argument("--resume", metavar="DIR", help="continue the interrupted table in DIR")
   p.set_defaults(func=transfer.cmd_transfer)
+  p = sub.add_parser("table", help="Table 1 of transfer folders that differ only in --seed, "
+                     "pooled over all their seeds",
+                     description="Reads transfer.json of each folder (written by `dats-jax "
+                     "transfer` with the same options but another --seed) and writes the "
+                     "pooled transfer.json, transfer.csv and transfer.png into --out.")
+  p.add_argument("tables", nargs="+", metavar="DIR")
+  p.add_argument("--out", required=True, help="output folder (must be new or empty)")
+  p.set_defaults(func=transfer.cmd_table)
   p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")
   p.add_argument("runs", nargs="+", metavar="DIR")
   p.add_argument("--out", help="PNG path (default DIR/comparison.png of the first run)")

@@ -137,10 +137,10 @@ def resolve_config(args, algo: str, delay: int):
     raise UsageError(str(err)) from None
 
 
-def _prepare_out(out: Path):
+def _prepare_out(out: Path, hint: str | None = None):
   if out.exists() and (not out.is_dir() or any(out.iterdir())):
-    raise UsageError(f"--out {out} exists and is not empty; pass --resume {out} to continue "
-                     "that run, or choose another --out")
+    raise UsageError(f"--out {out} exists and is not empty; " + (
+        hint or f"pass --resume {out} to continue that run, or choose another --out"))
   try:
     out.mkdir(parents=True, exist_ok=True)
     probe = out / ".write-test"
@@ -367,7 +367,13 @@ def _devices(args):
         from None
 
 
-POOLABLE = ("seed", "seeds")   # config fields in which runs pooled by `plot --pool-seeds` may differ
+POOLABLE = ("seed", "seeds")   # config fields in which pooled runs (`plot --pool-seeds`,
+                               # `table`) may differ
+
+
+def config_differences(a: dict, b: dict) -> list[str]:
+  """The fields of two run configs that differ, leaving out :data:`POOLABLE`, sorted."""
+  return sorted(k for k in set(a) | set(b) if k not in POOLABLE and a.get(k) != b.get(k))
 
 
 def pool_seeds(curves: list[tuple[str, dict, list[dict]]]) -> list[tuple[str, dict, list[dict]]]:
@@ -383,8 +389,7 @@ def pool_seeds(curves: list[tuple[str, dict, list[dict]]]) -> list[tuple[str, di
   for label, members in groups.items():
     first, _ = members[0]
     for cfg, _ in members[1:]:
-      differ = sorted(k for k in set(first) | set(cfg)
-                      if k not in POOLABLE and first.get(k) != cfg.get(k))
+      differ = config_differences(first, cfg)
       if differ:
         raise UsageError(f"cannot pool the seeds of {label}: the runs differ in "
                          f"{', '.join(differ)}")

@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 
 from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, UsageError, _devices,
-                                _prepare_out, _train_folder, resolve_config)
+                                _prepare_out, _train_folder, config_differences,
+                                resolve_config)
 
 TRANSFER_SPEC = "transfer_args.json"
 
@@ -18,7 +19,6 @@ def cmd_transfer(args) -> int:
   """Table 1 as run folders: OUT/train (the DATS sweep at the train delays), OUT/baselines/
   ALGO-dN (model-free baselines retrained at each test delay), each checkpointed after every
   trial, so ``--resume OUT`` continues an interrupted table; then the evaluation."""
-  from dats_jax.cli.plots import transfer_heatmap
   from dats_jax.trainer import TrainConfig
   from dats_jax.transfer import baseline_rows, transfer_config, transfer_table
 
@@ -72,6 +72,16 @@ def cmd_transfer(args) -> int:
   result["baselines"] = baseline_rows(config, spec["baselines"], spec["test_delays"],
                                       final_metrics)
   result.update(env=config.env, seeds=config.seeds, preset=spec.get("preset"))
+  write_table(out, result, title=f"{config.env}: DATS, {result['transitions_per_model']} "
+              "transitions")
+  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)
+  return 0
+
+
+def write_table(out: Path, result: dict, title: str) -> None:
+  """transfer.json, transfer.csv (rows: test delay; columns: train delay, then the baselines;
+  cells: mean ± std over seeds) and transfer.png (the heat map) into ``out``."""
+  from dats_jax.cli.plots import transfer_heatmap
   (out / "transfer.json").write_text(json.dumps(result, indent=2) + "\n")
   with open(out / "transfer.csv", "w", newline="") as f:
     w = csv.writer(f)
@@ -84,7 +94,46 @@ def cmd_transfer(args) -> int:
         m, s_ = result["baselines"][b]["mean"][r], result["baselines"][b]["std"][r]
         extra.append("n/a" if m is None else f"{m:.2f} ± {s_:.2f}")
       w.writerow([n] + [f"{m:.2f} ± {s:.2f}" for m, s in zip(row, srow)] + extra)
-  transfer_heatmap(result, out / "transfer.png",
-                   title=f"{config.env}: DATS, {result['transitions_per_model']} transitions")
-  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)
+  transfer_heatmap(result, out / "transfer.png", title=title)
+
+
+def cmd_table(args) -> int:
+  """Table 1 of transfer folders that differ only in their seeds, pooled into one (``--out``)."""
+  from dats_jax.transfer import pool_tables
+  tables, configs, specs = [], [], []
+  for d in map(Path, args.tables):
+    try:
+      tables.append(json.loads((d / "transfer.json").read_text()))
+      configs.append(json.loads((d / "train" / CONFIG).read_text()))
+      spec = json.loads((d / TRANSFER_SPEC).read_text())
+    except FileNotFoundError as err:
+      raise UsageError(f"{d} is not a finished transfer folder (no "
+                       f"{Path(err.filename).relative_to(d)})") from None
+    except ValueError as err:
+      raise UsageError(f"{d}: unreadable transfer files ({err})") from None
+    specs.append(spec)
+    differ = sorted(k for k in set(spec) | set(specs[0]) if spec.get(k) != specs[0].get(k))
+    if differ:
+      raise UsageError(f"cannot pool {d} with {args.tables[0]}: their transfer options differ "
+                       f"({', '.join(differ)})")
+    differ = config_differences(configs[0], configs[-1])
+    if differ:
+      raise UsageError(f"cannot pool {d} with {args.tables[0]}: their runs differ in "
+                       f"{', '.join(differ)}")
+  seeds = [c["seed"] for c in configs]
+  if len(set(seeds)) < len(seeds):
+    raise UsageError(f"two tables share --seed {max(seeds, key=seeds.count)}, so their seeds "
+                     "would count twice")
+  try:
+    result = pool_tables(tables)
+  except ValueError as err:
+    raise UsageError(f"cannot pool these tables: {err}") from None
+  result["pooled_from"] = [{"folder": d, "seed": c["seed"], "seeds": c["seeds"]}
+                           for d, c in zip(args.tables, configs)]
+  out = Path(args.out)
+  _prepare_out(out, hint="choose another --out")
+  write_table(out, result, title=f"{result['env']}: DATS, {result['transitions_per_model']} "
+              f"transitions, {result['seeds']} seeds")
+  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png ({result['seeds']} seeds)",
+        file=sys.stderr)
   return 0
