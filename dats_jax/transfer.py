@@ -149,14 +149,15 @@ def pool_tables(tables: list[dict]) -> dict:
   other seeds, as one table over all their seeds: each cell's per-seed returns side by side,
   its mean and std recomputed; the baselines' the same way (None where undefined).
 
-  Raises ValueError when the tables differ in :data:`TABLE_KEYS` or in their baselines, or
-  lack per-seed returns. Which seeds the tables ran is the caller's to check (the tables do
+  Raises ValueError when the tables differ in :data:`TABLE_KEYS` (a key that a table lacks,
+  written before it was recorded, is not compared) or in their baselines, or lack per-seed
+  returns. Which seeds the tables ran is the caller's to check (the tables do
   not record it)."""
   if not tables:
     raise ValueError("give at least one table")
   first = tables[0]
   for t in tables:
-    differ = [k for k in TABLE_KEYS if t.get(k) != first.get(k)]
+    differ = [k for k in TABLE_KEYS if k in t and k in first and t[k] != first[k]]
     if differ:
       raise ValueError(f"the tables differ in {', '.join(differ)}")
     if sorted(t.get("baselines") or {}) != sorted(first.get("baselines") or {}):
@@ -180,7 +181,7 @@ def pool_tables(tables: list[dict]) -> dict:
         out[field].append(list(values))
     return out
 
-  pooled = {**{k: first.get(k) for k in TABLE_KEYS},
+  pooled = {**{k: next((t[k] for t in tables if k in t), None) for k in TABLE_KEYS},
             **rows(lambda t, r: t["returns"][r]), "baselines": {}}
   pooled["seeds"] = len(pooled["returns"][0][0])
   for name in first.get("baselines") or {}:

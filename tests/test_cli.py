@@ -398,11 +398,15 @@ def test_table_pools_transfer_folders_that_differ_only_in_seed(tmp_path, capsys)
   a = _fake_table(tmp_path / "a", 0, [[[1.0, 2.0], [3.0, 4.0]], [[5.0, 6.0], [7.0, 8.0]]],
                   [None, [10.0, 20.0]])
   b = _fake_table(tmp_path / "b", 2, [[[0.0], [-4.0]], [[9.0], [1.0]]], [None, [-30.0]])
+  old = json.loads((tmp_path / "b" / "transfer.json").read_text())
+  del old["test_horizon"]   # a table written before it was recorded: not compared
+  (tmp_path / "b" / "transfer.json").write_text(json.dumps(old))
   code, err = _run(["table", a, b, "--out", str(tmp_path / "ab")], capsys)
   assert code == 0, err
   assert "3 seeds" in err
   t = json.loads((tmp_path / "ab" / "transfer.json").read_text())
   assert t["returns"] == [[[1, 2, 0], [3, 4, -4]], [[5, 6, 9], [7, 8, 1]]] and t["seeds"] == 3
+  assert t["test_horizon"] == 5
   np.testing.assert_allclose(t["mean"], [[1, 1], [20 / 3, 16 / 3]])
   np.testing.assert_allclose(t["std"][0], [np.std([1, 2, 0]), np.std([3, 4, -4])])
   assert t["baselines"]["rtac"]["mean"] == [None, 0.0]
@@ -417,5 +421,9 @@ def test_table_pools_transfer_folders_that_differ_only_in_seed(tmp_path, capsys)
                       planner={"horizon": 9})
   code, err = _run(["table", a, other, "--out", str(tmp_path / "ac")], capsys)
   assert code == 2 and "differ in planner" in err
+  old["test_horizon"] = 9
+  (tmp_path / "b" / "transfer.json").write_text(json.dumps(old))
+  code, err = _run(["table", a, b, "--out", str(tmp_path / "ae")], capsys)
+  assert code == 2 and "differ in test_horizon" in err
   code, err = _run(["table", a, str(tmp_path), "--out", str(tmp_path / "ad")], capsys)
   assert code == 2 and "not a finished transfer folder" in err
