@@ -69,6 +69,27 @@ def test_resume_gives_the_same_results_as_an_uninterrupted_run(tmp_path):
   np.testing.assert_array_equal(straight.buffer.obs, resumed.buffer.obs)
 
 
+def test_first_trials_do_not_depend_on_the_trial_count_and_extending_equals_straight(tmp_path):
+  """The buffer's capacity is (trials + 1) x T; the model's bootstrap and minibatch draws must
+  not depend on it, so a 1-trial run is the first trials of a 2-trial run, and a 1-trial run
+  extended to 2 (`--resume --trials 2`) is the 2-trial run, bit for bit on the CPU."""
+  cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=2, **TINY)
+  straight = run(Experiment(cfg))
+  short_exp = Experiment(dataclasses.replace(cfg, trials=1))
+  short = run(short_exp)
+  assert [m["eval/returns"] for m in short.history] == [
+      m["eval/returns"] for m in straight.history[:2]]
+  assert short.history[1]["model/train_nll"] == straight.history[1]["model/train_nll"]
+  short_exp.save_checkpoint(tmp_path / "ckpt", short)
+  exp = Experiment(cfg)
+  extended = run(exp, exp.load_checkpoint(tmp_path / "ckpt"))
+  assert [m["eval/returns"] for m in extended.history] == [
+      m["eval/returns"] for m in straight.history]
+  for a, b in zip(jax.tree_util.tree_leaves(straight.model),
+                  jax.tree_util.tree_leaves(extended.model)):
+    np.testing.assert_array_equal(a, b)
+
+
 def test_checkpoint_of_another_config_is_rejected(tmp_path):
   cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=1, **TINY)
   exp = Experiment(cfg)

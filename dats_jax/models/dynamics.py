@@ -98,6 +98,13 @@ def fit_normalizer(x: jax.Array, mask: jax.Array) -> Normalizer:
   return Normalizer(mean, jnp.where(std < 1e-6, 1.0, std))
 
 
+def _rows_first(sample, key, rows, members, *args):
+  """``sample(key, (rows, members), *args)`` transposed to [members, rows]: with the
+  partitionable threefry (JAX's default since 0.5; with it off, row j's values change with
+  ``rows``) row j's values are the same for any ``rows`` > j."""
+  return sample(key, (rows, members), *args).T
+
+
 def _bootstrap_slots(key, valid, holdout_fraction):
   """Random order of the valid slots; (train slots [C], n_train, val mask [C])."""
   cap = valid.shape[0]
@@ -223,7 +230,11 @@ class DynamicsModel:
     norm = fit_normalizer(x, train_mask)
     # Each member's bootstrap resample of the training rows; [E, C + B] so every minibatch
     # slice is in bounds (the tail repeats resampled rows, harmless in a partial last batch).
-    boot = slots[jax.random.randint(key_boot, (e, cap + bsz), 0, jnp.maximum(n_train, 1))]
+    # Drawn row-major ([C + B, E], then transposed) so that, with JAX's partitionable threefry,
+    # row j's draws do not depend on the capacity C: a run's first trials train the same
+    # models whatever --trials sizes its buffer.
+    boot = slots[_rows_first(jax.random.randint, key_boot, cap + bsz, e, 0,
+                             jnp.maximum(n_train, 1))]
     steps = jnp.maximum((n_train + bsz - 1) // bsz, 1)
     grad_fn = jax.value_and_grad(self.loss, has_aux=True)
 
@@ -235,7 +246,7 @@ class DynamicsModel:
       return optax.apply_updates(params, updates), opt_state, order, tot + nll
 
     def epoch(key, params, opt_state):
-      u = jax.random.uniform(key, (e, cap + bsz))
+      u = _rows_first(jax.random.uniform, key, cap + bsz, e)
       u = jnp.where(jnp.arange(cap + bsz) < n_train, u, 2.0)
       order = jnp.take_along_axis(boot, jnp.argsort(u, axis=1), axis=1)
       params, opt_state, _, tot = jax.lax.fori_loop(
