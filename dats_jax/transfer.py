@@ -151,8 +151,7 @@ def pool_tables(tables: list[dict]) -> dict:
 
   Raises ValueError when the tables differ in :data:`TABLE_KEYS` (a key that a table lacks,
   written before it was recorded, is not compared) or in their baselines, or lack per-seed
-  returns. Which seeds the tables ran is the caller's to check (the tables do
-  not record it)."""
+  returns. Which seeds the tables ran is the caller's to check (the tables do not say)."""
   if not tables:
     raise ValueError("give at least one table")
   first = tables[0]

@@ -99,9 +99,9 @@ def fit_normalizer(x: jax.Array, mask: jax.Array) -> Normalizer:
 
 
 def _rows_first(sample, key, rows, members, *args):
-  """``sample(key, (rows, members), *args)`` transposed to [members, rows]: with the
-  partitionable threefry (JAX's default since 0.5; with it off, row j's values change with
-  ``rows``) row j's values are the same for any ``rows`` > j."""
+  """``sample(key, (rows, members), *args)`` transposed to [members, rows]. Under JAX's
+  partitionable threefry (the default since 0.5) row j's values then do not depend on
+  ``rows``; with ``jax_threefry_partitionable`` off they do."""
   return sample(key, (rows, members), *args).T
 
 
