@@ -8,9 +8,9 @@ import sys
 import time
 from pathlib import Path
 
+from dats_jax.cli.pooling import config_differences
 from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, UsageError, _devices,
-                                _prepare_out, _train_folder, config_differences,
-                                resolve_config)
+                                _prepare_out, _train_folder, resolve_config)
 
 TRANSFER_SPEC = "transfer_args.json"
 
