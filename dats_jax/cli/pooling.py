@@ -15,6 +15,12 @@ def config_differences(a: dict, b: dict) -> list[str]:
   return sorted(k for k in set(a) | set(b) if k not in POOLABLE and a.get(k) != b.get(k))
 
 
+def shared_seed(configs: list[dict]) -> int | None:
+  """A base ``seed`` that two of the configs share (their seeds would count twice), or None."""
+  seeds = [c["seed"] for c in configs]
+  return next((x for x in seeds if seeds.count(x) > 1), None)
+
+
 def pool_seeds(curves: list[tuple[str, dict, list[dict]]]) -> list[tuple[str, dict, list[dict]]]:
   """Curves with the same label merged into one: their seeds' returns side by side, trial by
   trial, over the trials every one of them has run (mean and std recomputed over the pooled
@@ -31,10 +37,10 @@ def pool_seeds(curves: list[tuple[str, dict, list[dict]]]) -> list[tuple[str, di
       if differ:
         raise UsageError(f"cannot pool the seeds of {label}: the runs differ in "
                          f"{', '.join(differ)}")
-    seeds = [cfg["seed"] for cfg, _ in members]
-    if len(set(seeds)) < len(seeds):
-      raise UsageError(f"cannot pool the seeds of {label}: two runs share --seed "
-                       f"{max(seeds, key=seeds.count)}, so their seeds would count twice")
+    shared = shared_seed([cfg for cfg, _ in members])
+    if shared is not None:
+      raise UsageError(f"cannot pool the seeds of {label}: two runs share --seed {shared}, "
+                       "so their seeds would count twice")
     rows = []
     for trial in zip(*(r for _, r in members)):
       steps = {t["train/env_steps"] for t in trial}

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from dats_jax.cli.pooling import config_differences
+from dats_jax.cli.pooling import config_differences, shared_seed
 from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, UsageError, _devices,
                                 _prepare_out, _train_folder, resolve_config)
 
@@ -120,10 +120,9 @@ def cmd_table(args) -> int:
     if differ:
       raise UsageError(f"cannot pool {d} with {args.tables[0]}: their runs differ in "
                        f"{', '.join(differ)}")
-  seeds = [c["seed"] for c in configs]
-  if len(set(seeds)) < len(seeds):
-    raise UsageError(f"two tables share --seed {max(seeds, key=seeds.count)}, so their seeds "
-                     "would count twice")
+  shared = shared_seed(configs)
+  if shared is not None:
+    raise UsageError(f"two tables share --seed {shared}, so their seeds would count twice")
   try:
     result = pool_tables(tables)
   except ValueError as err:
