@@ -25,7 +25,28 @@ from brax.envs.base import Env, State
 from dats_jax.envs.base import TaskMixin, clip_action
 
 
-class _PendulumBase(TaskMixin, Env):
+class _JaxTask(TaskMixin, Env):
+  """A pure-JAX task with one action; subclasses set ``obs_size`` (S)."""
+
+  obs_size: int
+
+  def __init__(self):
+    pass
+
+  @property
+  def observation_size(self) -> int:
+    return self.obs_size
+
+  @property
+  def action_size(self) -> int:
+    return 1
+
+  @property
+  def backend(self) -> str:
+    return "jax"
+
+
+class _PendulumBase(_JaxTask):
   """Shared physics of the two pendulum tasks; pipeline_state is [th, thdot]."""
 
   episode_length = 200
@@ -35,21 +56,7 @@ class _PendulumBase(TaskMixin, Env):
   g = 10.0
   m = 1.0
   length = 1.0
-
-  def __init__(self):
-    pass
-
-  @property
-  def observation_size(self) -> int:
-    return 3
-
-  @property
-  def action_size(self) -> int:
-    return 1
-
-  @property
-  def backend(self) -> str:
-    return "jax"
+  obs_size = 3
 
   def _obs(self, q: jax.Array) -> jax.Array:
     th, thdot = q[..., 0], q[..., 1]
@@ -101,7 +108,7 @@ class PendulumMBBL(_PendulumBase):
     return -(obs[..., 0] + 0.1 * jnp.abs(obs[..., 1]) + 0.1 * obs[..., 2] ** 2 + 0.001 * u**2)
 
 
-class CartPole(TaskMixin, Env):
+class CartPole(_JaxTask):
   """Continuous cart-pole with gymnasium CartPole-v1 physics; obs [x, x_dot, theta, theta_dot]."""
 
   episode_length = 200
@@ -113,21 +120,7 @@ class CartPole(TaskMixin, Env):
   tau = 0.02
   theta_threshold = 12 * 2 * math.pi / 360
   x_threshold = 2.4
-
-  def __init__(self):
-    pass
-
-  @property
-  def observation_size(self) -> int:
-    return 4
-
-  @property
-  def action_size(self) -> int:
-    return 1
-
-  @property
-  def backend(self) -> str:
-    return "jax"
+  obs_size = 4
 
   def reset(self, rng: jax.Array) -> State:
     q = jax.random.uniform(rng, (4,), minval=-0.05, maxval=0.05)

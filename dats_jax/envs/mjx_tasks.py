@@ -120,17 +120,24 @@ def _finite(x):
   return jnp.all(jnp.isfinite(x), axis=-1)
 
 
-class Walker2d(MJXTask):
-  """gymnasium Walker2d-v4: forward + 1 (healthy) - 1e-3 |a|^2; ends when unhealthy."""
+class _Hopping(MJXTask):
+  """A gymnasium v4 hopper-family task: forward velocity (``vel_index`` of the observation) + 1
+  while healthy - 1e-3 |a|^2, 1000-step episodes."""
 
-  xml_name = "walker2d.xml"
   episode_length = 1000
   height_offset = 1.25
   qvel_clip = 10.0
-  vel_index = 8
+  vel_index: int
 
   def reward_fn(self, obs, action, next_obs):
     return next_obs[..., self.vel_index] + 1.0 - 1e-3 * _sq(action)
+
+
+class Walker2d(_Hopping):
+  """gymnasium Walker2d-v4: forward + 1 (healthy) - 1e-3 |a|^2; ends when unhealthy."""
+
+  xml_name = "walker2d.xml"
+  vel_index = 8
 
   def termination_fn(self, next_obs):
     z, angle = next_obs[..., 0], next_obs[..., 1]
@@ -138,17 +145,11 @@ class Walker2d(MJXTask):
     return (~healthy).astype(next_obs.dtype)
 
 
-class Hopper(MJXTask):
+class Hopper(_Hopping):
   """gymnasium Hopper-v4: forward + 1 - 1e-3 |a|^2; ends when unhealthy."""
 
   xml_name = "hopper.xml"
-  episode_length = 1000
-  height_offset = 1.25
-  qvel_clip = 10.0
   vel_index = 5
-
-  def reward_fn(self, obs, action, next_obs):
-    return next_obs[..., self.vel_index] + 1.0 - 1e-3 * _sq(action)
 
   def termination_fn(self, next_obs):
     z, angle = next_obs[..., 0], next_obs[..., 1]
