@@ -223,10 +223,12 @@ def test_wgmma_kernel_plans_like_xla_in_bf16():
   the vmapped planner (two seeds, one kernel launch per step) plans the same to bf16 rounding.
   float32 is refused: the kernel computes in bf16."""
   task = envs.make("pendulum")
-  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
+  # Two members: the interpreter's time grows with members x seeds (the member loop itself is
+  # checked in test_models); 32 s here for the planner against 87 s with five.
+  model = DynamicsModel(EnsembleConfig(2, hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
   state = model.init(jax.random.key(0))
-  obs = jax.random.normal(jax.random.key(5), (5, 10, 3))
-  act = jax.random.uniform(jax.random.key(6), (5, 10, 1), minval=-1, maxval=1)
+  obs = jax.random.normal(jax.random.key(5), (2, 10, 3))
+  act = jax.random.uniform(jax.random.key(6), (2, 10, 1), minval=-1, maxval=1)
   preds = [make_model_propagator(model, "tsinf", "bfloat16", kernel=k, block_rows=64)(
       jax.random.key(7), state, obs, act) for k in ("xla", "wgmma")]
   np.testing.assert_allclose(preds[1], preds[0], rtol=0.02, atol=0.02)
@@ -324,9 +326,10 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
   """kernel="wgmma-rollout" (TSinf's whole horizon in one Mosaic GPU kernel, interpreted here)
   against XLA's bf16 step scan, the members' noise made negligible so both are deterministic:
   the same scores to bf16 rounding, and the planner (the DATS prefix on XLA) plans the same.
-  Other propagations and float32 are refused."""
+  Other propagations and float32 are refused. Two members, two particles: the interpreter's
+  time grows with them (each member's loop is checked in test_models)."""
   from dats_jax.planning.planner import rollout_candidates
-  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
+  model = DynamicsModel(EnsembleConfig(2, hidden_sizes=(16, 48), weight_decays=(0, 0, 0)), 3, 1)
   state = model.init(jax.random.key(0))
   params = dict(state.params)
   params["max_logvar"] = jnp.full_like(params["max_logvar"], -30.0)
@@ -348,7 +351,7 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
                                                      seqs, jnp.ones(4)))
   np.testing.assert_allclose(scores["wgmma-rollout"], scores["xla"], rtol=0.02, atol=0.02)
   base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="tsinf",
-              particles=5, compute_dtype="bfloat16", block_rows=64)
+              particles=2, compute_dtype="bfloat16", block_rows=64)
   plans = {}
   for kernel in ("xla", "wgmma-rollout"):
     planner = make_model_planner(PlannerConfig(**base, kernel=kernel), model, reward, stop, 1)
