@@ -1,7 +1,10 @@
 """Each MJX task resets and steps under jit; reward/termination functions agree with step.
 
-Each task is one compiled function (a reset and a 3-step scan), the slowest part of the suite.
+Each task is one compiled function (a reset and a 3-step scan; 300 steps for the ant, to tip it
+over), the slowest part of the suite.
 """
+
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -34,12 +37,47 @@ def test_mjx_task_resets_and_steps(name, compile_count):
       return n, (s.obs, n.obs, n.reward, n.done)
     return jax.lax.scan(body, s0, actions)[1]
 
-  actions = jax.random.uniform(jax.random.key(1), (3, task.action_size), minval=-1, maxval=1)
+  # The ant runs long enough to tip over: with brax's contact set its torso then sinks through
+  # the floor (to z = -0.4 within 300 random steps); gymnasium's keeps it above.
+  steps = 300 if name.startswith("ant") else 3
+  actions = jax.random.uniform(jax.random.key(1), (steps, task.action_size), minval=-1, maxval=1)
   obs, nxt, rew, done = run(jax.random.key(0), actions)
-  assert obs.shape == (3, EXPECTED[name][0])
+  assert obs.shape == (steps, EXPECTED[name][0])
   assert np.all(np.isfinite(nxt)) and np.all(np.isfinite(rew))
-  assert not np.any(done)  # a fresh task is healthy for its first steps
+  assert not np.any(done[:3])  # a fresh task is healthy for its first steps
+  if name.startswith("ant"):
+    assert float(nxt[:, 0].min()) > 0.2  # the torso (a sphere of radius 0.25) stays on the floor
   np.testing.assert_allclose(task.reward_fn(obs, actions, nxt), rew, rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(task.termination_fn(nxt), done)
   if name in ("walker2d", "hopper", "walker2d-mbbl"):
     assert 1.1 < float(obs[0, 0]) < 1.4  # the torso height, as in gymnasium
+
+
+GYM_ASSETS = {"walker2d": "walker2d", "walker2d-mbbl": "walker2d", "hopper": "hopper",
+              "halfcheetah": "half_cheetah", "ant": "ant", "ant-mbbl": "ant"}
+
+
+@pytest.mark.parametrize("name", list(GYM_ASSETS))
+def test_floor_contacts_are_gymnasiums(name):
+  """Every geom gymnasium's model has gets its contype, conaffinity and margin (the robot's
+  parts all touch the floor); geoms only brax's model has touch nothing; contacts="brax" keeps
+  brax's filters, under which some of the robot passes through the floor."""
+  gymnasium = pytest.importorskip("gymnasium")
+  import mujoco
+  ref = mujoco.MjModel.from_xml_path(
+      str(Path(gymnasium.__file__).parent / "envs/mujoco/assets" / f"{GYM_ASSETS[name]}.xml"))
+  ours = envs.make(name).sys.mj_model
+  ref_names = [ref.geom(i).name for i in range(ref.ngeom)]
+  for i in range(ours.ngeom):
+    geom = ours.geom(i).name
+    got = (int(ours.geom_contype[i]), int(ours.geom_conaffinity[i]), float(ours.geom_margin[i]))
+    if geom in ref_names:
+      j = ref_names.index(geom)
+      want = (int(ref.geom_contype[j]), int(ref.geom_conaffinity[j]), float(ref.geom_margin[j]))
+      assert got == pytest.approx(want), geom
+    else:
+      assert got[:2] == (0, 0), geom
+  brax = envs.make(name, contacts="brax").sys.mj_model
+  assert int(brax.geom_contype.sum()) < int(ours.geom_contype.sum())
+  with pytest.raises(ValueError, match="contacts"):
+    envs.make(name, contacts="none")

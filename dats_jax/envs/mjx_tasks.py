@@ -9,7 +9,12 @@ gymnasium needs hidden state, we read it off the observation instead, and say so
 * forward velocity: gymnasium differences the hidden x position over ``dt``; we use the x
   velocity ``qvel[0]`` of the next observation (the MBBL variants do the same);
 * walker2d and hopper clip velocities to +-10 in the observation, as gymnasium does, so their
-  forward term and hopper's state-range check see the clipped values.
+  forward term and hopper's state-range check see the clipped values;
+* contacts: brax's models let only a few geoms touch the floor (the ant's torso and legs, and
+  the walker's thighs and shins, pass through it); with ``contacts="gymnasium"`` (the default)
+  every geom of the robot touches the floor with gymnasium's contact type and margin, as in
+  gymnasium's models (and the paper's gym 0.9.4 ones); ``contacts="brax"`` keeps brax's set;
+* the physics is brax's: semi-implicit Euler (gymnasium: RK4) with brax's solver settings.
 
 ``walker2d-mbbl`` and ``ant-mbbl`` are the variants of the paper's code (facts.md): reward on s_t,
 ``obs[v] - 3 (obs[0] - h)^2 - 0.1 |a|^2 + 1``, no termination, 1000 steps.
@@ -32,9 +37,32 @@ from etils import epath
 from dats_jax.envs.base import TaskMixin, clip_action
 
 
-def _load_system(xml_name: str, overrides: dict | None):
+CONTACTS = ("gymnasium", "brax")
+
+
+def _gymnasium_contacts(mj: mujoco.MjModel, robot: tuple[int, int, float],
+                        brax_only: tuple[str, ...]) -> None:
+  """Gives ``mj``'s geoms gymnasium's contacts in place: ``robot`` = (contype, conaffinity,
+  margin) for the robot's geoms, contype = conaffinity = 1 and the same margin for the
+  world's (the floor); the geoms only brax's model has, ``brax_only``, touch nothing."""
+  contype, conaffinity, margin = robot
+  for i in range(mj.ngeom):
+    if mj.geom(i).name in brax_only:
+      mj.geom_contype[i] = mj.geom_conaffinity[i] = 0
+      continue
+    world = mj.geom_bodyid[i] == 0
+    mj.geom_contype[i] = 1 if world else contype
+    mj.geom_conaffinity[i] = 1 if world else conaffinity
+    mj.geom_margin[i] = margin
+
+
+def _load_system(xml_name: str, overrides: dict | None, contacts=None,
+                 brax_only: tuple[str, ...] = ()):
   path = epath.resource_path("brax") / "envs/assets" / xml_name
-  sys = mjcf.load(path)
+  mj = mjcf.load_mjmodel(path)
+  if contacts is not None:
+    _gymnasium_contacts(mj, contacts, brax_only)
+  sys = mjcf.load_model(mj)
   if overrides:
     sys = sys.tree_replace(overrides)
   return sys
@@ -54,12 +82,21 @@ class MJXTask(TaskMixin, PipelineEnv):
   vel_noise: float = 5e-3
   vel_noise_normal: bool = False  # gymnasium's ant/halfcheetah draw velocities from a normal
   sys_overrides: dict | None = None
+  # gymnasium's (contype, conaffinity, margin) for every geom of the robot, for
+  # contacts="gymnasium"; None where brax's model already has gymnasium's contacts
+  gym_contacts: tuple[int, int, float] | None = None
+  brax_only_geoms: tuple[str, ...] = ()   # geoms gymnasium's model lacks (touch nothing)
   # brax's walker2d/hopper models put the torso at z = 1.25 with rootz = 0; gymnasium's (and
   # the MBBL rewards') observation holds the torso height itself, so we add the offset back.
   height_offset: float = 0.0
 
-  def __init__(self, n_frames: int | None = None):
-    sys = _load_system(self.xml_name, self.sys_overrides)
+  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium"):
+    if contacts not in CONTACTS:
+      raise ValueError(f"contacts must be one of {', '.join(CONTACTS)}, got {contacts!r}")
+    self.contacts = contacts
+    sys = _load_system(self.xml_name, self.sys_overrides,
+                       self.gym_contacts if contacts == "gymnasium" else None,
+                       self.brax_only_geoms)
     super().__init__(sys=sys, backend="mjx", n_frames=n_frames or self.n_frames_default)
     rng = jnp.asarray(sys.mj_model.actuator_ctrlrange, jnp.float32)
     self._ctrl_lo, self._ctrl_hi = rng[:, 0], rng[:, 1]
@@ -127,6 +164,7 @@ class _Hopping(MJXTask):
   episode_length = 1000
   height_offset = 1.25
   qvel_clip = 10.0
+  gym_contacts = (1, 0, 0.0)
   vel_index: int
 
   def reward_fn(self, obs, action, next_obs):
@@ -150,6 +188,7 @@ class Hopper(_Hopping):
 
   xml_name = "hopper.xml"
   vel_index = 5
+  gym_contacts = (1, 1, 1e-3)   # its parts touch each other too
 
   def termination_fn(self, next_obs):
     z, angle = next_obs[..., 0], next_obs[..., 1]
@@ -164,6 +203,7 @@ class HalfCheetah(MJXTask):
 
   xml_name = "half_cheetah.xml"
   n_frames_default = 5
+  gym_contacts = (1, 0, 0.0)
   episode_length = 1000
   pos_noise = 0.1
   vel_noise = 0.1
@@ -178,6 +218,8 @@ class Ant(MJXTask):
 
   xml_name = "ant.xml"
   n_frames_default = 5
+  gym_contacts = (1, 0, 0.01)
+  brax_only_geoms = tuple(f"{leg}_foot_geom" for leg in ("left", "right", "third", "fourth"))
   exclude_qpos = 2
   episode_length = 1000
   pos_noise = 0.1
@@ -228,8 +270,8 @@ class Reacher(MJXTask):
   n_frames_default = 2
   episode_length = 50
 
-  def __init__(self, n_frames: int | None = None):
-    super().__init__(n_frames)
+  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium"):
+    super().__init__(n_frames, contacts)
     m = self.sys.mj_model
     self._tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fingertip")
     self._target = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "target")
@@ -260,6 +302,7 @@ class Walker2dMBBL(MJXTask):
   xml_name = "walker2d.xml"
   episode_length = 1000
   height_offset = 1.25
+  gym_contacts = (1, 0, 0.0)
 
   def reward_fn(self, obs, action, next_obs):
     return obs[..., 8] - 3.0 * (obs[..., 0] - 1.3) ** 2 - 0.1 * _sq(action) + 1.0
