@@ -224,15 +224,15 @@ def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 
 
 
 def env_stepping(env: str = "pendulum-mbbl", num_envs: int = 1, steps: int = 200,
-                 repeats: int = 3) -> dict:
+                 repeats: int = 3, **options) -> dict:
   """Milliseconds per environment step of ``num_envs`` vmapped copies of task ``env``.
 
   One jitted call runs ``steps`` steps of uniform random actions in a ``lax.scan`` (the shape
   of a trial's rollout, without the planner), so ``ms_per_step`` is what the plant alone adds
-  to every planned action.
+  to every planned action. ``options`` go to ``envs.make`` (e.g. ``contacts="brax"``).
   """
   from dats_jax import envs
-  task = envs.make(env)
+  task = envs.make(env, **options)
   a = task.action_size
 
   def rollout(key):
@@ -246,7 +246,8 @@ def env_stepping(env: str = "pendulum-mbbl", num_envs: int = 1, steps: int = 200
 
   res = time_jitted(rollout, jax.random.key(0), repeats=repeats)
   total, obs = res.pop("output")
-  return {"env": env, "num_envs": num_envs, "steps": steps, "obs_size": int(obs.shape[-1]),
+  return {"env": env, "options": options, "num_envs": num_envs, "steps": steps,
+          "obs_size": int(obs.shape[-1]),
           "action_size": a, "finite": bool(jnp.isfinite(total)), "reward_sum": float(total),
           **res,
           "ms_per_step": res["run_ms_median"] / steps,
