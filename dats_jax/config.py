@@ -11,6 +11,7 @@ import numbers
 
 import numpy as np
 
+from dats_jax import envs
 from dats_jax.agents import MODEL_FREE_ALGOS, SACConfig, check_model_free_config, variant
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
@@ -28,6 +29,7 @@ class TrainConfig:
 
   algo: str = "dats"
   env: str = "pendulum"
+  env_options: dict | None = None     # the task's options (envs.options; None: its defaults)
   delay: int = 1
   max_delay: int | None = None        # D_max (default: the largest delay)
   obs_delay: int = 0                  # k: observations arrive k steps late (beyond the paper)
@@ -42,6 +44,10 @@ class TrainConfig:
   sac: SACConfig = SACConfig()        # the model-free baselines' settings
 
   def __post_init__(self):
+    if self.env_options is not None and not isinstance(self.env_options, dict):
+      raise ValueError(f"env_options must be a dict of task options, got {self.env_options!r}")
+    # every option recorded, defaults included, so that config.json says what the task was
+    object.__setattr__(self, "env_options", envs.options(self.env, self.env_options))
     model_free = self.algo in MODEL_FREE_ALGOS
     if not model_free:
       variant(self.algo)  # validates the name
@@ -115,7 +121,14 @@ class TrainConfig:
 
   @classmethod
   def from_dict(cls, d: dict) -> "TrainConfig":
+    """The config of :meth:`to_dict`. A dict from before task options were recorded (no
+    ``env_options``) is refused for the MJX tasks, whose contacts changed then."""
     d = dict(d)
+    if "env_options" not in d and d.get("env") in envs.MJX_TASKS:
+      raise ValueError(
+          "this config predates recorded task options (env_options): runs started before "
+          "commit 7f455d7 (2026-12-17) used brax's floor contacts, later ones gymnasium's; add "
+          '"env_options": {"contacts": "brax"} (or "gymnasium") to it to go on')
     d["ensemble"] = EnsembleConfig(**d.get("ensemble", {}))
     d["planner"] = PlannerConfig(**d.get("planner", {}))
     d["sac"] = SACConfig(**d.get("sac", {}))

@@ -248,7 +248,7 @@ class ModelFreeExperiment(Experiment):
   def __init__(self, config: TrainConfig, devices: int | str | None = None):
     self.config = config
     self.mesh = make_seed_mesh(devices, config.runs)
-    self.task = envs.make(config.env)
+    self.task = envs.make(config.env, **config.env_options)
     self.T = config.episode_length or self.task.episode_length
     self.max_delay = config.delay
     observe = "state" if config.algo == "sac" else "augmented"

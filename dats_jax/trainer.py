@@ -104,7 +104,7 @@ class Experiment:
     self.config = config
     self.mesh = make_seed_mesh(devices, config.runs)
     self.variant = variant(config.algo)
-    self.task = envs.make(config.env)
+    self.task = envs.make(config.env, **config.env_options)
     self.T = config.episode_length or self.task.episode_length
     self.max_delay = (max(config.run_delays) if config.max_delay is None
                       else config.max_delay)

@@ -137,6 +137,9 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--algo", "pets", "--delay", "0", "--obs-delay", "1"], "not by pets, the undelayed"),
     (["--delay", "4", "--horizon", "4"], "counts the 4 pending steps"),
     (["--delay", "2", "--obs-delay", "2", "--horizon", "4"], "counts the 4 pending steps"),
+    (["--contacts", "brax"], "task 'pendulum' takes no option(s) contacts"),
+    (["--env", "ant-mbbl", "--contacts", "none"], "contacts must be one of gymnasium, brax"),
+    (["--env", "ant-mbbl", "--n-frames", "0"], "n_frames must be a positive integer"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, match):
   code, err = _run(["train", "--out", str(tmp_path / "x")] + extra, capsys)
@@ -184,6 +187,27 @@ def test_resume_refuses_changed_options(tmp_path, capsys):
   assert code == 2 and "cannot change on --resume" in err
   code, err = _run(["train", "--resume", str(tmp_path), "--obs-delay", "1"], capsys)
   assert code == 2 and "--obs-delay cannot change on --resume" in err
+  code, err = _run(["train", "--resume", str(tmp_path), "--contacts", "brax"], capsys)
+  assert code == 2 and "--contacts cannot change on --resume" in err
+
+
+def test_task_options_reach_the_config_and_old_mjx_configs_are_refused(tmp_path, capsys):
+  """--contacts / --n-frames end up in the run's env_options; resuming an MJX run whose
+  config.json predates recorded task options stops with what to add, touching nothing."""
+  from dats_jax.cli import build_parser
+  from dats_jax.cli.train import resolve_config
+  args = build_parser().parse_args(["train", "--env", "walker2d-mbbl", "--contacts", "brax",
+                                    "--n-frames", "2"])
+  config = resolve_config(args, "dats", 1)
+  assert config.env_options == {"contacts": "brax", "n_frames": 2}
+  args = build_parser().parse_args(["train", "--env", "walker2d-mbbl"])
+  assert resolve_config(args, "dats", 1).env_options["contacts"] == "gymnasium"
+  legacy = config.to_dict()
+  del legacy["env_options"]
+  (tmp_path / "config.json").write_text(json.dumps(legacy))
+  code, err = _run(["train", "--resume", str(tmp_path)], capsys)
+  assert code == 2 and "predates recorded task options" in err and '"contacts"' in err
+  assert sorted(os.listdir(tmp_path)) == ["config.json"]
 
 
 def test_plot_and_version(tmp_path, capsys):

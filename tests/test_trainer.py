@@ -241,7 +241,35 @@ def test_observation_delay_feeds_the_planner_what_the_agent_has(algo, n):
     (dict(algo="wpets", delays=(1, 2)), "delay sweep is supported by dats and pets-blind"),
     (dict(delay=3, delays=(1, 2)), "one of delays"),
     (dict(delays=(1, 4), max_delay=2), "largest of delays"),
+    (dict(env_options={"contacts": "brax"}), "takes no option.s. contacts"),
+    (dict(env_options=[("n_frames", 2)]), "must be a dict"),
+    (dict(env="ant-mbbl", env_options={"contacts": "none"}), "contacts must be one of"),
+    (dict(env="ant-mbbl", env_options={"n_frames": 0}), "n_frames must be a positive"),
 ])
 def test_train_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
     TrainConfig(**kwargs)
+
+
+@pytest.mark.mjx
+def test_task_options_are_recorded_and_build_the_task():
+  """A config records every task option (defaults too), round-trips them, and the experiment's
+  task is built with them; a config from before they were recorded is refused for MJX tasks
+  (their contacts changed then) but read for the classic ones."""
+  from dats_jax import envs
+  default = TrainConfig(env="walker2d-mbbl")
+  assert default.env_options == {"n_frames": None, "contacts": "gymnasium"}
+  brax = TrainConfig(env="walker2d-mbbl", env_options={"contacts": "brax"})
+  assert brax.env_options == {"n_frames": None, "contacts": "brax"}
+  assert TrainConfig.from_dict(brax.to_dict()) == brax != default
+  task = Experiment(brax).task
+  want = envs.make("walker2d-mbbl", contacts="brax").sys.mj_model.geom_contype
+  np.testing.assert_array_equal(task.sys.mj_model.geom_contype, want)
+  assert not np.array_equal(Experiment(default).task.sys.mj_model.geom_contype, want)
+  legacy = default.to_dict()
+  del legacy["env_options"]
+  with pytest.raises(ValueError, match="predates recorded task options"):
+    TrainConfig.from_dict(legacy)
+  old_pendulum = TrainConfig(env="pendulum").to_dict()
+  del old_pendulum["env_options"]
+  assert TrainConfig.from_dict(old_pendulum) == TrainConfig(env="pendulum")

@@ -63,6 +63,21 @@ OVERRIDES = [
 ]
 
 
+# Task options (envs.options): (flag, option, type, help); recorded in the config's env_options.
+TASK_OPTIONS = [
+    ("contacts", "contacts", str, "MJX tasks: which geoms touch the floor: gymnasium (every part "
+     "of the robot, as gymnasium's and the paper's models; default) or brax (brax's trimmed "
+     "set, the only one before 2026-12-17)"),
+    ("n-frames", "n_frames", int, "MJX tasks: physics steps per action (default: gymnasium's "
+     "frame skip)"),
+]
+
+
+def given_flags(args, flags) -> list[str]:
+  """The ``--flag`` of each of ``flags`` that the command line set."""
+  return [f"--{f}" for f in flags if getattr(args, f.replace("-", "_"), None) is not None]
+
+
 class UsageError(ValueError):
   """Bad input from the command line: one line on stderr, exit code 2."""
 
@@ -80,7 +95,7 @@ def add_run_options(p, with_delay=True):
                    "wpets, sac-aug, rtac; default 0; beyond the paper)")
   p.add_argument("--preset", default="quick", choices=presets.PRESETS,
                  help="hyperparameters: quick (CPU minutes) or paper (the paper's code)")
-  for flag, _, typ, text in OVERRIDES:
+  for flag, _, typ, text in OVERRIDES + TASK_OPTIONS:
     p.add_argument(f"--{flag}", type=typ, default=None, help=text)
   p.add_argument("--initial-action", type=float, default=None,
                  help="fill the initial pending actions c_0..c_{n-1} with this value")
@@ -113,6 +128,8 @@ def resolve_config(args, algo: str, delay: int):
     d["delays"] = list(args.delays)
   if getattr(args, "obs_delay", None) is not None:
     d["obs_delay"] = args.obs_delay
+  options = {key: getattr(args, flag.replace("-", "_")) for flag, key, _, _ in TASK_OPTIONS}
+  d["env_options"] = {k: v for k, v in options.items() if v is not None} or None
   for flag, path, _, _ in OVERRIDES:
     value = getattr(args, flag.replace("-", "_"))
     if value is None:
@@ -128,7 +145,10 @@ def resolve_config(args, algo: str, delay: int):
     _set(d, path, value)
   if args.initial_action is not None:
     from dats_jax import envs
-    a = envs.make(args.env).action_size
+    try:
+      a = envs.make(args.env, **(d["env_options"] or {})).action_size
+    except ValueError as err:
+      raise UsageError(str(err)) from None
     rows = max(args.delays) if getattr(args, "delays", None) else delay
     d["initial_actions"] = [[args.initial_action] * a] * rows
   try:
@@ -168,10 +188,12 @@ def _write_summary(out: Path, rows):
 
 def run_label(cfg: dict) -> str:
   """'dats (n=1)', or 'dats (n=1, k=2)' with an observation delay k, for legends; a sweep:
-  'dats (n=1,2,4)'."""
+  'dats (n=1,2,4)'; a task with brax's contacts: 'dats (n=1, brax contacts)'."""
   lag = f", k={cfg['obs_delay']}" if cfg.get("obs_delay") else ""
   n = ",".join(map(str, cfg["delays"])) if cfg.get("delays") else cfg["delay"]
-  return f"{cfg['algo']} (n={n}{lag})"
+  contacts = (cfg.get("env_options") or {}).get("contacts", "gymnasium")
+  extra = "" if contacts == "gymnasium" else f", {contacts} contacts"
+  return f"{cfg['algo']} (n={n}{lag}{extra})"
 
 
 def _by_delay(config, rows):
@@ -318,8 +340,7 @@ def cmd_train(args) -> int:
     out = Path(args.resume)
     if args.out and Path(args.out) != out:
       raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
-    given = [f"--{f}" for f, _, _, _ in OVERRIDES
-             if f != "trials" and getattr(args, f.replace("-", "_")) is not None]
+    given = given_flags(args, [f for f, _, _, _ in OVERRIDES + TASK_OPTIONS if f != "trials"])
     given += [f for f, v in (("--delay", args.delay), ("--delays", args.delays),
                              ("--obs-delay", args.obs_delay)) if v is not None]
     if given:

@@ -9,8 +9,9 @@ import time
 from pathlib import Path
 
 from dats_jax.cli.pooling import config_differences, shared_seed
-from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, UsageError, _devices,
-                                _prepare_out, _train_folder, resolve_config)
+from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, TASK_OPTIONS, UsageError,
+                                _devices, _prepare_out, _train_folder, given_flags,
+                                resolve_config)
 
 TRANSFER_SPEC = "transfer_args.json"
 
@@ -26,11 +27,11 @@ def cmd_transfer(args) -> int:
     out = Path(args.resume)
     if args.out and Path(args.out) != out:
       raise UsageError("--resume DIR continues DIR; leave out --out (or give the same DIR)")
-    given = [f"--{f}" for f, _, _, _ in OVERRIDES if getattr(args, f.replace("-", "_"))
-             is not None] + [f for f, v in (("--train-delays", args.train_delays),
-                                            ("--test-delays", args.test_delays),
-                                            ("--test-horizon", args.test_horizon),
-                                            ("--baselines", args.baselines)) if v is not None]
+    given = given_flags(args, [f for f, _, _, _ in OVERRIDES + TASK_OPTIONS])
+    given += [f for f, v in (("--train-delays", args.train_delays),
+                             ("--test-delays", args.test_delays),
+                             ("--test-horizon", args.test_horizon),
+                             ("--baselines", args.baselines)) if v is not None]
     if given:
       raise UsageError(f"{', '.join(given)} cannot change on --resume")
     try:

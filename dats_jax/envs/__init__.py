@@ -1,4 +1,4 @@
-"""Task registry: ``make(name, **options)`` and ``names()``.
+"""Task registry: ``make(name, **options)``, ``options(name, given)`` and ``names()``.
 
 Every task is a brax ``Env`` with actions in [-1, 1] plus pure ``reward_fn`` and
 ``termination_fn`` over observations (see :mod:`dats_jax.envs.base`). MJX tasks are imported
@@ -32,23 +32,42 @@ def names() -> list[str]:
   return list(_REGISTRY)
 
 
-def make(name: str, **options):
-  """Builds a task by name; unknown names or options raise ValueError naming the valid ones."""
+def _task_class(name: str):
   if name not in _REGISTRY:
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(_REGISTRY)}")
   module, cls_name = _REGISTRY[name]
-  cls = getattr(importlib.import_module(module), cls_name)
-  valid = [p.name for p in inspect.signature(cls.__init__).parameters.values()
-           if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-  bad = sorted(set(options) - set(valid))
+  return getattr(importlib.import_module(module), cls_name)
+
+
+def options(name: str, given: dict | None = None) -> dict:
+  """The options task ``name`` is built with: ``given`` checked, then every other option the
+  task takes at its default (``{}`` for a task with none), without building the task.
+
+  Unknown names, options or values raise ValueError naming the valid ones. A run's config
+  records this dict, so a default changed later cannot change a resumed run's task.
+  """
+  cls = _task_class(name)
+  params = {p.name: p.default for p in inspect.signature(cls.__init__).parameters.values()
+            if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+  given = dict(given or {})
+  bad = sorted(set(given) - set(params))
   if bad:
     raise ValueError(f"task {name!r} takes no option(s) {', '.join(bad)}; "
-                     f"valid options: {', '.join(valid) or 'none'}")
-  if "n_frames" in options:
-    n = options["n_frames"]
+                     f"valid options: {', '.join(params) or 'none'}")
+  if given.get("n_frames") is not None:
+    n = given["n_frames"]
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
       raise ValueError(f"n_frames must be a positive integer, got {n!r}")
-  return cls(**options)
+  for option, choices in getattr(cls, "option_choices", {}).items():
+    if option in given and given[option] not in choices:
+      raise ValueError(f"{option} must be one of {', '.join(choices)}, got {given[option]!r}")
+  return {**params, **given}
 
 
-__all__ = ["make", "names", "MJX_TASKS"]
+def make(name: str, **options_):
+  """Builds a task by name; unknown names or options raise ValueError naming the valid ones
+  (see :func:`options`)."""
+  return _task_class(name)(**options(name, options_))
+
+
+__all__ = ["make", "names", "options", "MJX_TASKS"]

@@ -89,6 +89,7 @@ class MJXTask(TaskMixin, PipelineEnv):
   # brax's walker2d/hopper models put the torso at z = 1.25 with rootz = 0; gymnasium's (and
   # the MBBL rewards') observation holds the torso height itself, so we add the offset back.
   height_offset: float = 0.0
+  option_choices = {"contacts": CONTACTS}   # checked by envs.options before a task is built
 
   def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium"):
     if contacts not in CONTACTS:
