@@ -451,3 +451,12 @@ def test_table_pools_transfer_folders_that_differ_only_in_seed(tmp_path, capsys)
   assert code == 2 and "differ in test_horizon" in err
   code, err = _run(["table", a, str(tmp_path), "--out", str(tmp_path / "ad")], capsys)
   assert code == 2 and "not a finished transfer folder" in err
+
+
+def test_envs_lists_each_tasks_options(capsys):
+  assert main(["envs"]) == 0
+  lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+  assert lines["pendulum"].split() == ["pendulum", "jax"]
+  assert "--contacts {gymnasium,brax} (default gymnasium)" in lines["ant-mbbl"]
+  assert "--n-frames N (default 5)" in lines["ant-mbbl"]
+  assert "--n-frames N (default 2)" in lines["reacher"]

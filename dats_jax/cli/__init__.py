@@ -37,7 +37,10 @@ def _cmd_envs(args) -> int:
   from dats_jax import envs
   for name in envs.names():
     kind = "mjx" if name in envs.MJX_TASKS else "jax"
-    print(f"{name:18s} {kind}")
+    shown = [f"--{option.replace('_', '-')} " + ("{" + ",".join(choices) + "}" if choices
+                                                 else "N") + f" (default {default})"
+             for option, (default, choices) in envs.option_info(name).items()]
+    print(f"{name:18s} {kind}  {'  '.join(shown)}".rstrip())
   return 0
 
 

@@ -64,10 +64,22 @@ def options(name: str, given: dict | None = None) -> dict:
   return {**params, **given}
 
 
+def option_info(name: str) -> dict:
+  """{option: (default, choices or None)} of task ``name``, the default as built (a frame
+  skip of None is the task's own), for listings."""
+  cls = _task_class(name)
+  info = {}
+  for option, default in options(name).items():
+    if option == "n_frames" and default is None:
+      default = cls.n_frames_default
+    info[option] = (default, getattr(cls, "option_choices", {}).get(option))
+  return info
+
+
 def make(name: str, **options_):
   """Builds a task by name; unknown names or options raise ValueError naming the valid ones
   (see :func:`options`)."""
   return _task_class(name)(**options(name, options_))
 
 
-__all__ = ["make", "names", "options", "MJX_TASKS"]
+__all__ = ["make", "names", "options", "option_info", "MJX_TASKS"]
