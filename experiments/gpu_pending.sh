@@ -3,12 +3,14 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "rollout table1 wpets") picks and orders the pieces:
+# $OUT/pending.txt. GPU_PENDING (default "rollout table1 wpets plant") picks and orders the pieces:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the per-step wgmma kernel), ~130 s
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU),
 #            estimated 250-300 s (not yet measured)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, ~190 s
+#   plant    #8: the walker2d-mbbl plant step with gymnasium's and brax's floor contacts (one
+#            copy, 1000 steps; on the CPU gymnasium's doubles it), ~90 s
 set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
@@ -18,7 +20,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-rollout table1 wpets}; do
+for p in ${GPU_PENDING:-rollout table1 wpets plant}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -28,7 +30,15 @@ for p in ${GPU_PENDING:-rollout table1 wpets}; do
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;
     wpets) piece wpets 200 && GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh \
       wpets-d1 --algo wpets --env pendulum --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" ;;
-    *) echo "unknown piece $p (rollout, table1, wpets)" >&2; exit 2 ;;
+    plant) piece plant 90 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 -c "
+import json, jax, sys; from dats_jax import benchmarking
+rows = [benchmarking.env_stepping('walker2d-mbbl', 1, 1000, contacts=c)
+        for c in ('gymnasium', 'brax')]
+json.dump({'device': str(jax.devices()[0]), 'jax': jax.__version__, 'commit': '$DATS_COMMIT',
+           'rows': rows}, open('$OUT/plant.json', 'w'), indent=1)
+for r in rows: print(r['options'], round(r['ms_per_step'], 4), 'ms/step, compile',
+                     round(r['compile_s'], 1), 's')" 2>&1 | tee "$OUT/plant_log.txt" ;;
+    *) echo "unknown piece $p (rollout, table1, wpets, plant)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -71,14 +71,17 @@ def _cmd_bench(args) -> int:
             f"{r['kernels_per_call']:.0f} kernels, busy {r['kernel_busy_ms_per_call']:.3f} ms",
             file=sys.stderr, flush=True)
   elif args.which == "env":
-    cases = ([("pendulum-mbbl", 1, 50), ("pendulum-mbbl", 10, 50)] if args.small else
-             [("pendulum-mbbl", 10, 200), ("cartpole", 10, 200), ("walker2d-mbbl", 1, 1000),
-              ("walker2d-mbbl", 10, 1000)])
-    for env, num_envs, steps in cases:
-      r = benchmarking.env_stepping(env, num_envs, steps)
+    gym, brax = {"contacts": "gymnasium"}, {"contacts": "brax"}
+    cases = ([("pendulum-mbbl", 1, 50, {}), ("pendulum-mbbl", 10, 50, {})] if args.small else
+             [("pendulum-mbbl", 10, 200, {}), ("cartpole", 10, 200, {}),
+              ("walker2d-mbbl", 1, 1000, gym), ("walker2d-mbbl", 1, 1000, brax),
+              ("walker2d-mbbl", 10, 1000, gym), ("walker2d-mbbl", 10, 1000, brax)])
+    for env, num_envs, steps, options in cases:
+      r = benchmarking.env_stepping(env, num_envs, steps, **options)
       results.append(r)
+      contacts = f" {options['contacts']} contacts" if options else ""
       print(f"{env:14s} x{num_envs:<3d} {r['ms_per_step']:9.4f} ms/step "
-            f"(compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
+            f"(compile {r['compile_s']:.1f} s){contacts}", file=sys.stderr, flush=True)
   else:
     kw = dict(hidden=(32, 32), data_size=1000, epochs=1, repeats=2) if args.small else {}
     for batch in (32, 256):
