@@ -120,11 +120,12 @@ class TrainConfig:
     return dataclasses.asdict(self)
 
   @classmethod
-  def from_dict(cls, d: dict) -> "TrainConfig":
+  def from_dict(cls, d: dict, strict: bool = True) -> "TrainConfig":
     """The config of :meth:`to_dict`. A dict from before task options were recorded (no
-    ``env_options``) is refused for the MJX tasks, whose contacts changed then."""
+    ``env_options``) is refused for the MJX tasks, whose contacts changed then, unless
+    ``strict`` is False (reading old results: the task's current defaults are filled in)."""
     d = dict(d)
-    if "env_options" not in d and d.get("env") in envs.MJX_TASKS:
+    if strict and "env_options" not in d and d.get("env") in envs.MJX_TASKS:
       raise ValueError(
           "this config predates recorded task options (env_options): runs started before "
           "commit 7f455d7 (2026-12-17) used brax's floor contacts, later ones gymnasium's; add "

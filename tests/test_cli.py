@@ -460,3 +460,16 @@ def test_envs_lists_each_tasks_options(capsys):
   assert "--contacts {gymnasium,brax} (default gymnasium)" in lines["ant-mbbl"]
   assert "--n-frames N (default 5)" in lines["ant-mbbl"]
   assert "--n-frames N (default 2)" in lines["reacher"]
+
+
+def test_plot_reads_an_mjx_sweep_from_before_task_options(tmp_path, capsys):
+  """Old results stay readable: a Walker2d sweep's config.json without env_options plots."""
+  from pathlib import Path
+  old = Path(__file__).parent.parent / "experiments/results/fig5_walker2d-mbbl_dats_quick_cpu"
+  run = tmp_path / "sweep"
+  run.mkdir()
+  for name in ("config.json", "metrics.jsonl"):
+    (run / name).write_text((old / "dats-sweep" / name).read_text())
+  assert "env_options" not in json.loads((run / "config.json").read_text())
+  code, err = _run(["plot", str(run), "--out", str(tmp_path / "p.png")], capsys)
+  assert code == 0 and (tmp_path / "p.png").stat().st_size > 0, err

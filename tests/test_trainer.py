@@ -255,7 +255,7 @@ def test_train_config_validation(kwargs, match):
 def test_task_options_are_recorded_and_build_the_task():
   """A config records every task option (defaults too), round-trips them, and the experiment's
   task is built with them; a config from before they were recorded is refused for MJX tasks
-  (their contacts changed then) but read for the classic ones."""
+  (their contacts changed then) unless only read, and read for the classic ones."""
   from dats_jax import envs
   default = TrainConfig(env="walker2d-mbbl")
   assert default.env_options == {"n_frames": None, "contacts": "gymnasium"}
@@ -270,6 +270,7 @@ def test_task_options_are_recorded_and_build_the_task():
   del legacy["env_options"]
   with pytest.raises(ValueError, match="predates recorded task options"):
     TrainConfig.from_dict(legacy)
+  assert TrainConfig.from_dict(legacy, strict=False) == default   # reading old results
   old_pendulum = TrainConfig(env="pendulum").to_dict()
   del old_pendulum["env_options"]
   assert TrainConfig.from_dict(old_pendulum) == TrainConfig(env="pendulum")

@@ -403,7 +403,7 @@ def cmd_plot(args) -> int:
       raise UsageError(f"{d}: unreadable run files ({err})") from None
     if cfg.get("delays"):  # a sweep: one curve per delay
       from dats_jax.trainer import TrainConfig
-      config = TrainConfig.from_dict(cfg)
+      config = TrainConfig.from_dict(cfg, strict=False)   # only read, never run
       curves += [(run_label(one), one, part) for _, one, part in _by_delay(config, rows)]
     else:
       curves.append((run_label(cfg), cfg, rows))
