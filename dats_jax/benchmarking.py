@@ -1,58 +1,31 @@
 """Timing of the planner and the model trainer, compile time apart from run time.
 
 Functions here return plain dicts (no printing); ``benchmarks/*.py`` and ``dats-jax bench``
-write them as JSON together with :func:`environment` (device, versions, commit, date).
+write them as JSON together with :func:`~dats_jax.provenance.environment` (device, versions,
+commit, date).
 """
 
 from __future__ import annotations
 
-import datetime
 import json
 import math
-import os
-import platform
 import statistics
-import subprocess
 import time
-from importlib import metadata
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import dats_jax
 from dats_jax.models import DynamicsModel, EnsembleConfig, replay_add, replay_init
 from dats_jax.planning import (PlannerConfig, make_model_planner, make_model_propagator,
                                make_planner)
+from dats_jax.provenance import environment
 
 # The paper's planning problems (facts.md): planning horizon, state and action sizes.
 PLANNER_PROBLEMS = {
     "pendulum": dict(obs_size=3, action_size=1, horizon=50),
     "walker2d": dict(obs_size=17, action_size=6, horizon=30),
 }
-
-
-def environment() -> dict:
-  """Device, library versions, commit, XLA_FLAGS and date for a benchmark record."""
-  def version(pkg):
-    try:
-      return metadata.version(pkg)
-    except metadata.PackageNotFoundError:
-      return None
-  commit = os.environ.get("DATS_COMMIT")  # set by scripts run where there is no .git
-  try:
-    commit = commit or subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
-        timeout=10, cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or None
-  except (OSError, subprocess.SubprocessError):
-    commit = None
-  dev = jax.devices()[0]
-  return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-          "device_count": jax.device_count(), "python": platform.python_version(),
-          "jax": jax.__version__, "jaxlib": version("jaxlib"), "flax": version("flax"),
-          "optax": version("optax"), "dats_jax": dats_jax.__version__, "commit": commit,
-          "xla_flags": os.environ.get("XLA_FLAGS") or None,
-          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
 def write_record(name: str, out: str | None = None, **parts) -> str:

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -36,6 +37,9 @@ def test_train_writes_every_output(tmp_path, capsys, algo, delay, obs_delay):
   cfg = json.loads((out / "config.json").read_text())
   assert cfg["algo"] == algo and cfg["delay"] == delay and cfg["seeds"] == 2
   assert cfg["obs_delay"] == obs_delay
+  (start,) = json.loads((out / "environment.json").read_text())
+  assert start["from_trial"] == 0 and start["jax"] == jax.__version__
+  assert start["mujoco_mjx"] and start["brax"] and start["device"].startswith("cpu")
   rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   assert [r["trial"] for r in rows] == [0, 1]
   assert all(len(r["eval/returns"]) == 2 for r in rows)
@@ -121,6 +125,8 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
   read = lambda d: [json.loads(x)["eval/returns"]
                     for x in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
   assert read("a") == read("b")
+  starts = json.loads((tmp_path / "b" / "environment.json").read_text())
+  assert [s["from_trial"] for s in starts] == [0, 1]   # the resume added its own record
 
 
 @pytest.mark.parametrize("extra, match", [

@@ -15,6 +15,7 @@ from dats_jax import presets
 from dats_jax.writer import BackgroundWriter
 
 CONFIG, METRICS, SUMMARY = "config.json", "metrics.jsonl", "summary.csv"
+ENVIRONMENT = "environment.json"   # one provenance record per start (first run, each resume)
 CHECKPOINT, MODEL, CURVE = "checkpoint.msgpack", "model.msgpack", "learning_curve.png"
 LOCK = ".lock"
 SUMMARY_FIELDS = ["trial", "env_steps", "return_mean", "return_std", "model_train_nll",
@@ -268,6 +269,23 @@ def _folder_lock(out: Path):
     f.close()   # closing releases the lock
 
 
+def _record_start(out: Path, trial: int):
+  """Appends this start's provenance (versions, device, commit, date) to ENVIRONMENT: a run
+  resumed elsewhere or after an upgrade says which trials ran under what."""
+  from dats_jax.provenance import environment
+
+  path = out / ENVIRONMENT
+  try:
+    starts = json.loads(path.read_text())
+  except (OSError, ValueError):
+    starts = []
+  starts = starts if isinstance(starts, list) else []
+  starts.append({"from_trial": trial, **environment()})
+  tmp = path.with_suffix(".tmp")
+  tmp.write_text(json.dumps(starts, indent=2) + "\n")
+  os.replace(tmp, path)
+
+
 def _train_folder(out: Path, config, devices, resume: bool):
   """Runs ``config`` in the run folder ``out`` to its last trial (``resume``: from the folder's
   checkpoint), checkpointing and rewriting the metrics, summary and plot after every trial,
@@ -298,6 +316,7 @@ def _train_locked_folder(out: Path, config, devices, resume: bool):
     state = exp.init()
     rows = []
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+  _record_start(out, state.trial)
   lag = f", observation delay {config.obs_delay}" if config.obs_delay else ""
   ns = (f"delays {' '.join(map(str, config.delays))}" if config.delays
         else f"delay {config.delay}")

@@ -1,0 +1,53 @@
+"""Where a result came from: device, library versions, commit and date.
+
+Benchmark records and run folders (``environment.json``) carry :func:`environment`, so a
+figure can be traced to the code and the physics that produced it: a MuJoCo or MJX release
+changes the simulated trajectories slightly, and the tasks are chaotic enough that the runs
+then part ways after a few trials.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import subprocess
+from importlib import metadata
+
+import jax
+
+import dats_jax
+
+# The distributions whose versions a record names (None where one is not installed).
+PACKAGES = ("jaxlib", "flax", "optax", "chex", "numpy", "mujoco", "mujoco-mjx", "brax")
+
+
+def _version(pkg: str) -> str | None:
+  try:
+    return metadata.version(pkg)
+  except metadata.PackageNotFoundError:
+    return None
+
+
+def commit() -> str | None:
+  """$DATS_COMMIT (set by scripts run where there is no .git), else the checkout's short HEAD."""
+  found = os.environ.get("DATS_COMMIT")
+  if found:
+    return found
+  try:
+    return subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False,
+        timeout=10, cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or None
+  except (OSError, subprocess.SubprocessError):
+    return None
+
+
+def environment() -> dict:
+  """Device, library versions, commit, XLA_FLAGS and date (UTC) as a flat JSON-ready dict."""
+  dev = jax.devices()[0]
+  versions = {pkg.replace("-", "_"): _version(pkg) for pkg in PACKAGES}
+  return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+          "device_count": jax.device_count(), "python": platform.python_version(),
+          "jax": jax.__version__, **versions, "dats_jax": dats_jax.__version__,
+          "commit": commit(), "xla_flags": os.environ.get("XLA_FLAGS") or None,
+          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
