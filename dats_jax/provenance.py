@@ -1,9 +1,9 @@
 """Where a result came from: device, library versions, commit and date.
 
 Benchmark records and run folders (``environment.json``) carry :func:`environment`, so a
-figure can be traced to the code and the physics that produced it: a MuJoCo or MJX release
-changes the simulated trajectories slightly, and the tasks are chaotic enough that the runs
-then part ways after a few trials.
+figure can be traced to the code and the physics that produced it: the MJX tasks are chaotic,
+so anything that moves a trajectory by a rounding error (another MuJoCo or MJX release, say)
+makes two runs of one seed part ways after a few trials.
 """
 
 from __future__ import annotations

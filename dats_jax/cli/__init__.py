@@ -106,8 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
   p = sub.add_parser("train", help="run one algorithm on one task (writes a run folder)",
                      description="Trains and evaluates a model-based agent on a delayed task. "
                      "Writes config.json, metrics.jsonl, summary.csv, learning_curve.png, "
-                     "checkpoint.msgpack, model.msgpack and environment.json (versions, device, commit; "
-                     "one record per start) into --out.")
+                     "checkpoint.msgpack, model.msgpack and environment.json (versions, device, "
+                     "commit; one record per start) into --out.")
   p.add_argument("--algo", default="dats", choices=ALGOS + MODEL_FREE_ALGOS,
                  help="model-based variant or model-free baseline (default dats)")
   train.add_run_options(p)
