@@ -289,14 +289,24 @@ class Experiment:
       raise ValueError(f"{path} is damaged ({err})") from None
     # The checkpoint holds the filled rows only (and a longer run has a larger capacity):
     # copy them into this run's capacity.
-    if buffer.obs.shape[1] > template.buffer.obs.shape[1]:
+    rows, cap = buffer.obs.shape[1], template.buffer.capacity
+    if rows > cap:
       raise ValueError(f"{path} is damaged (more buffer rows than the run's capacity)")
-    if buffer.obs.shape[1] != template.buffer.obs.shape[1]:
-      pad = lambda new, old: new.at[:, : old.shape[1]].set(old)
+    size, cursor = np.asarray(buffer.size), np.asarray(buffer.cursor)
+    # The capacity, (trials + 1) x T, is never exceeded within a run, so rows [0, size) are
+    # in the order written and the cursor is at size, or at 0 once the last trial filled the
+    # buffer exactly. Continuing at 0 in a larger buffer (--resume --trials more) would
+    # overwrite the oldest trials and leave never-written zero rows inside [0, size).
+    if np.any((cursor != size) & (cursor != 0)) or np.any((cursor == 0) & (size != 0)
+                                                          & (size != rows)):
+      raise ValueError(f"{path} is damaged (buffer cursor {cursor.tolist()} does not follow "
+                       f"its sizes {size.tolist()})")
+    if rows != cap:
+      pad = lambda new, old: new.at[:, :rows].set(old)
       buffer = template.buffer._replace(obs=pad(template.buffer.obs, buffer.obs),
                                         action=pad(template.buffer.action, buffer.action),
                                         next_obs=pad(template.buffer.next_obs, buffer.next_obs),
-                                        size=buffer.size, cursor=buffer.cursor)
+                                        size=buffer.size, cursor=buffer.size % cap)
     for a, b in zip(jax.tree_util.tree_leaves(template.model), jax.tree_util.tree_leaves(model)):
       if np.shape(a) != np.shape(b):
         raise ValueError(f"{path} is damaged (a model array has shape {np.shape(b)})")

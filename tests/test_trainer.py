@@ -71,9 +71,11 @@ def test_resume_gives_the_same_results_as_an_uninterrupted_run(tmp_path):
 
 def test_first_trials_do_not_depend_on_the_trial_count_and_extending_equals_straight(tmp_path):
   """The buffer's capacity is (trials + 1) x T; the model's bootstrap and minibatch draws must
-  not depend on it, so a 1-trial run is the first trials of a 2-trial run, and a 1-trial run
-  extended to 2 (`--resume --trials 2`) is the 2-trial run, bit for bit on the CPU."""
-  cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=2, **TINY)
+  not depend on it, so a 1-trial run is the first trials of a 3-trial run, and a 1-trial run
+  extended to 3 (`--resume --trials 3`) is the 3-trial run, bit for bit on the CPU: its full
+  buffer's cursor (back at 0) must not make trial 2 overwrite trial 0 in the larger buffer, so
+  that the model trained for trial 3 sees the same data."""
+  cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=3, **TINY)
   straight = run(Experiment(cfg))
   short_exp = Experiment(dataclasses.replace(cfg, trials=1))
   short = run(short_exp)
@@ -88,6 +90,18 @@ def test_first_trials_do_not_depend_on_the_trial_count_and_extending_equals_stra
   for a, b in zip(jax.tree_util.tree_leaves(straight.model),
                   jax.tree_util.tree_leaves(extended.model)):
     np.testing.assert_array_equal(a, b)
+  for a, b in zip(straight.buffer, extended.buffer):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_a_checkpoint_whose_cursor_does_not_follow_its_sizes_is_refused(tmp_path):
+  cfg = TrainConfig(algo="dats", env="pendulum", delay=1, trials=1, **TINY)
+  exp = Experiment(cfg)
+  state, _ = exp.run_trial(exp.init())
+  bad = state.buffer._replace(cursor=state.buffer.cursor - 3)
+  exp.save_checkpoint(tmp_path / "ckpt", state._replace(buffer=bad))
+  with pytest.raises(ValueError, match="cursor .* does not follow its sizes"):
+    exp.load_checkpoint(tmp_path / "ckpt")
 
 
 def test_checkpoint_of_another_config_is_rejected(tmp_path):
