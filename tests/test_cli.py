@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -470,7 +471,6 @@ def test_envs_lists_each_tasks_options(capsys):
 
 def test_plot_reads_an_mjx_sweep_from_before_task_options(tmp_path, capsys):
   """Old results stay readable: a Walker2d sweep's config.json without env_options plots."""
-  from pathlib import Path
   old = Path(__file__).parent.parent / "experiments/results/fig5_walker2d-mbbl_dats_quick_cpu"
   run = tmp_path / "sweep"
   run.mkdir()
@@ -479,3 +479,27 @@ def test_plot_reads_an_mjx_sweep_from_before_task_options(tmp_path, capsys):
   assert "env_options" not in json.loads((run / "config.json").read_text())
   code, err = _run(["plot", str(run), "--out", str(tmp_path / "p.png")], capsys)
   assert code == 0 and (tmp_path / "p.png").stat().st_size > 0, err
+
+
+def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
+  """experiments/prefix_returns.py: the whole-episode sums of the rewards it recomputes from the
+  buffer are the returns the run logged, per run of a delay sweep; the prefix is their start."""
+  import importlib.util
+  path = Path(__file__).parent.parent / "experiments" / "prefix_returns.py"
+  spec = importlib.util.spec_from_file_location("prefix_returns", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  out = tmp_path / "run"
+  assert _run(["train", "--delays", "1", "2", "--trials", "1", "--out", str(out)] + TINY,
+              capsys)[0] == 0
+  assert mod.main([str(out), "--steps", "7"]) == 0
+  rows = list(csv.DictReader(open(out / "prefix_returns.csv")))
+  logged = [json.loads(x)["eval/returns"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+  assert len(rows) == 2 * 2 and [int(r["delay"]) for r in rows] == [1, 1, 2, 2]
+  r, _ = mod.prefix_returns(out, 7)
+  for row in rows:
+    run, t = int(row["run"]), int(row["trial"])
+    assert float(row["return"]) == pytest.approx(logged[t][run], abs=0.02)
+    assert float(row["first_7"]) == pytest.approx(float(r[run, t, :7].sum()), abs=0.02)
+  with pytest.raises(SystemExit, match="--steps must be in"):
+    mod.main([str(out), "--steps", "21"])
