@@ -6,10 +6,12 @@ episodes. The rewards are recomputed from the replay buffer's transitions with t
 reward function (the one the planner scores with), so only tasks whose episodes never end
 early (every trial adds T rows) are accepted.
 
-  python experiments/prefix_returns.py RUN_DIR [--steps 200]
+  python experiments/prefix_returns.py RUN_DIR [--steps 200] [--segments]
 
-Writes RUN_DIR/prefix_returns.csv (trial, run, delay, return, first_K) and prints per-delay means
-over blocks of trials.
+Writes RUN_DIR/prefix_returns.csv (trial, run, delay, return, first_K; with --segments also the
+return of every K-step segment, seg_0 .. seg_{T/K-1}) and prints per-delay means over blocks of
+trials (and, with --segments, each segment's mean over the last block); RUN_DIR/prefix_returns.png
+plots both returns per delay.
 """
 
 from __future__ import annotations
@@ -49,16 +51,26 @@ def main(argv=None) -> int:
   ap.add_argument("run_dir", type=pathlib.Path)
   ap.add_argument("--steps", type=int, default=200, help="K: the prefix length (default 200)")
   ap.add_argument("--block", type=int, default=5, help="trials per printed mean (default 5)")
+  ap.add_argument("--segments", action="store_true",
+                  help="also every K-step segment's return (K must divide the episode length)")
   args = ap.parse_args(argv)
   r, delays = prefix_returns(args.run_dir, args.steps)
   full, first = r.sum(-1), r[:, :, : args.steps].sum(-1)
+  n_seg = r.shape[2] // args.steps if args.segments else 0
+  if args.segments and r.shape[2] % args.steps:
+    raise SystemExit(f"--segments: --steps {args.steps} does not divide the episode length "
+                     f"{r.shape[2]}")
+  seg = r.reshape(*r.shape[:2], n_seg, args.steps).sum(-1) if n_seg else None
   out = args.run_dir / "prefix_returns.csv"
   with open(out, "w", newline="") as f:
     w = csv.writer(f)
-    w.writerow(["trial", "run", "delay", "return", f"first_{args.steps}"])
+    w.writerow(["trial", "run", "delay", "return", f"first_{args.steps}"]
+               + [f"seg_{i}" for i in range(n_seg)])
     for run in range(r.shape[0]):
       for t in range(r.shape[1]):
-        w.writerow([t, run, int(delays[run]), f"{full[run, t]:.2f}", f"{first[run, t]:.2f}"])
+        segs = [f"{x:.2f}" for x in seg[run, t]] if n_seg else []
+        w.writerow([t, run, int(delays[run]), f"{full[run, t]:.2f}", f"{first[run, t]:.2f}"]
+                   + segs)
   print(f"{out}: {r.shape[1]} trials x {r.shape[0]} runs; means over trials (first "
         f"{args.steps} steps | whole episode)")
   for n in sorted(set(delays.tolist())):
@@ -67,7 +79,35 @@ def main(argv=None) -> int:
       hi = min(lo + args.block, r.shape[1])
       print(f"  n = {n:2d}, trials {lo:2d}-{hi - 1:2d}: {first[sel, lo:hi].mean():8.1f} | "
             f"{full[sel, lo:hi].mean():8.1f}")
+    if n_seg:
+      lo = max(r.shape[1] - args.block, 1)
+      means = " ".join(f"{x:.1f}" for x in seg[sel, lo:].mean((0, 1)))
+      print(f"  n = {n:2d}, trials {lo}-{r.shape[1] - 1}, each {args.steps}-step segment: {means}")
+  _plot(args.run_dir / "prefix_returns.png", first, full, delays, args.steps)
   return 0
+
+
+def _plot(path, first, full, delays, steps):
+  """Per delay: the first K steps' return and the whole episode's, mean +- std over seeds."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharex=True)
+  x = np.arange(first.shape[1])
+  for ax, y, title in ((axes[0], first, f"return over the first {steps} steps"),
+                       (axes[1], full, "return over the whole episode")):
+    for n in sorted(set(delays.tolist())):
+      m, sd = y[delays == n].mean(0), y[delays == n].std(0)
+      ax.plot(x, m, marker=".", label=f"n={n}, {int((delays == n).sum())} seeds")
+      ax.fill_between(x, m - sd, m + sd, alpha=0.2)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("trial (0: random actions)")
+    ax.grid(alpha=0.3)
+  axes[0].set_ylabel("return (mean +- std over seeds)")
+  axes[0].legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
 
 
 if __name__ == "__main__":

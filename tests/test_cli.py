@@ -493,6 +493,7 @@ def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
   assert _run(["train", "--delays", "1", "2", "--trials", "1", "--out", str(out)] + TINY,
               capsys)[0] == 0
   assert mod.main([str(out), "--steps", "7"]) == 0
+  assert (out / "prefix_returns.png").stat().st_size > 0
   rows = list(csv.DictReader(open(out / "prefix_returns.csv")))
   logged = [json.loads(x)["eval/returns"] for x in (out / "metrics.jsonl").read_text().splitlines()]
   assert len(rows) == 2 * 2 and [int(r["delay"]) for r in rows] == [1, 1, 2, 2]
@@ -503,3 +504,11 @@ def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
     assert float(row["first_7"]) == pytest.approx(float(r[run, t, :7].sum()), abs=0.02)
   with pytest.raises(SystemExit, match="--steps must be in"):
     mod.main([str(out), "--steps", "21"])
+  with pytest.raises(SystemExit, match="does not divide"):
+    mod.main([str(out), "--steps", "7", "--segments"])
+  assert mod.main([str(out), "--steps", "5", "--segments"]) == 0
+  rows = list(csv.DictReader(open(out / "prefix_returns.csv")))
+  for row in rows:
+    segs = [float(row[f"seg_{i}"]) for i in range(4)]
+    assert segs[0] == float(row["first_5"])
+    assert sum(segs) == pytest.approx(float(row["return"]), abs=0.05)
