@@ -512,3 +512,33 @@ def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
     segs = [float(row[f"seg_{i}"]) for i in range(4)]
     assert segs[0] == float(row["first_5"])
     assert sum(segs) == pytest.approx(float(row["return"]), abs=0.05)
+
+
+def test_replan_horizon_repeats_the_last_trial_and_finds_the_fall(tmp_path, capsys):
+  """experiments/replan_horizon.py: with the run's own horizon and the last trial's keys it
+  plans that trial again (the checkpoint's models are the ones it planned with); the fall step
+  is the first window whose mean is below the level, as a Python loop finds it."""
+  import importlib.util
+  path = Path(__file__).parent.parent / "experiments" / "replan_horizon.py"
+  spec = importlib.util.spec_from_file_location("replan_horizon", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  out = tmp_path / "run"
+  assert _run(["train", "--delay", "1", "--trials", "1", "--seeds", "2", "--out", str(out)]
+              + TINY, capsys)[0] == 0
+  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
+  exp = trainer.make_experiment(cfg)
+  state = exp.load_checkpoint(out / "checkpoint.msgpack")
+  keys = exp._trial_keys(state, state.trial - 1)[1]
+  _, _, res = mod.replan(out, [5, 3], keys=keys)   # 5: the TINY horizon
+  logged = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])["eval/returns"]
+  np.testing.assert_allclose(res[5][0], logged, atol=1e-3)
+  assert not np.allclose(res[3][0], logged, atol=1e-3)
+  rng = np.random.default_rng(0)
+  for _ in range(20):
+    r = rng.normal(size=30)
+    loop = next((s for s in range(26) if r[s:s + 5].mean() < -0.5), None)
+    assert mod.first_below(r, 5, -0.5) == loop
+  assert mod.main([str(out), "--horizons", "4", "--out", str(tmp_path / "r.json")]) == 0
+  rows = json.loads((tmp_path / "r.json").read_text())["rows"]
+  assert rows[0]["horizon"] == 4 and len(rows[0]["returns"]) == 2
