@@ -297,8 +297,7 @@ class Experiment:
     # in the order written and the cursor is at size, or at 0 once the last trial filled the
     # buffer exactly. Continuing at 0 in a larger buffer (--resume --trials more) would
     # overwrite the oldest trials and leave never-written zero rows inside [0, size).
-    if np.any((cursor != size) & (cursor != 0)) or np.any((cursor == 0) & (size != 0)
-                                                          & (size != rows)):
+    if not np.all((cursor == size) | ((cursor == 0) & (size == rows))):
       raise ValueError(f"{path} is damaged (buffer cursor {cursor.tolist()} does not follow "
                        f"its sizes {size.tolist()})")
     if rows != cap:

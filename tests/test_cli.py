@@ -481,14 +481,20 @@ def test_plot_reads_an_mjx_sweep_from_before_task_options(tmp_path, capsys):
   assert code == 0 and (tmp_path / "p.png").stat().st_size > 0, err
 
 
+def _experiment_script(name: str):
+  """experiments/NAME.py as a module (the scripts are not part of the package)."""
+  import importlib.util
+  spec = importlib.util.spec_from_file_location(
+      name, Path(__file__).parent.parent / "experiments" / f"{name}.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
 def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
   """experiments/prefix_returns.py: the whole-episode sums of the rewards it recomputes from the
   buffer are the returns the run logged, per run of a delay sweep; the prefix is their start."""
-  import importlib.util
-  path = Path(__file__).parent.parent / "experiments" / "prefix_returns.py"
-  spec = importlib.util.spec_from_file_location("prefix_returns", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+  mod = _experiment_script("prefix_returns")
   out = tmp_path / "run"
   assert _run(["train", "--delays", "1", "2", "--trials", "1", "--out", str(out)] + TINY,
               capsys)[0] == 0
@@ -518,11 +524,7 @@ def test_replan_horizon_repeats_the_last_trial_and_finds_the_fall(tmp_path, caps
   """experiments/replan_horizon.py: with the run's own horizon and the last trial's keys it
   plans that trial again (the checkpoint's models are the ones it planned with); the fall step
   is the first window whose mean is below the level, as a Python loop finds it."""
-  import importlib.util
-  path = Path(__file__).parent.parent / "experiments" / "replan_horizon.py"
-  spec = importlib.util.spec_from_file_location("replan_horizon", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+  mod = _experiment_script("replan_horizon")
   out = tmp_path / "run"
   assert _run(["train", "--delay", "1", "--trials", "1", "--seeds", "2", "--out", str(out)]
               + TINY, capsys)[0] == 0
