@@ -123,17 +123,27 @@ class TrainConfig:
   def from_dict(cls, d: dict, strict: bool = True) -> "TrainConfig":
     """The config of :meth:`to_dict`. A dict from before task options were recorded (no
     ``env_options``) is refused for the MJX tasks, whose contacts changed then, unless
-    ``strict`` is False (reading old results: the task's current defaults are filled in)."""
-    d = dict(d)
+    ``strict`` is False (reading old results: the task's current defaults are filled in). An
+    MJX task's options without a ``solver`` are from before the option existed, when every
+    run used brax's solver: ``solver="brax"`` is filled in."""
     if strict and "env_options" not in d and d.get("env") in envs.MJX_TASKS:
       raise ValueError(
           "this config predates recorded task options (env_options): runs started before "
           "commit 7f455d7 (2026-12-17) used brax's floor contacts, later ones gymnasium's; add "
           '"env_options": {"contacts": "brax"} (or "gymnasium") to it to go on')
+    d = with_implicit_options(dict(d))
     d["ensemble"] = EnsembleConfig(**d.get("ensemble", {}))
     d["planner"] = PlannerConfig(**d.get("planner", {}))
     d["sac"] = SACConfig(**d.get("sac", {}))
     return cls(**d)
+
+
+def with_implicit_options(d: dict) -> dict:
+  """A config dict with the task options that older configs left implicit written out: an MJX
+  task's config without a ``solver`` option predates it, and every such run used brax's."""
+  if d.get("env") in envs.MJX_TASKS and "solver" not in (d.get("env_options") or {}):
+    d = {**d, "env_options": {**(d.get("env_options") or {}), "solver": "brax"}}
+  return d
 
 
 def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:

@@ -206,7 +206,7 @@ def test_task_options_reach_the_config_and_old_mjx_configs_are_refused(tmp_path,
   args = build_parser().parse_args(["train", "--env", "walker2d-mbbl", "--contacts", "brax",
                                     "--n-frames", "2"])
   config = resolve_config(args, "dats", 1)
-  assert config.env_options == {"contacts": "brax", "n_frames": 2}
+  assert config.env_options == {"contacts": "brax", "n_frames": 2, "solver": "converged"}
   args = build_parser().parse_args(["train", "--env", "walker2d-mbbl"])
   assert resolve_config(args, "dats", 1).env_options["contacts"] == "gymnasium"
   legacy = config.to_dict()
@@ -465,6 +465,7 @@ def test_envs_lists_each_tasks_options(capsys):
   lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
   assert lines["pendulum"].split() == ["pendulum", "jax"]
   assert "--contacts {gymnasium,brax} (default gymnasium)" in lines["ant-mbbl"]
+  assert "--solver {converged,brax} (default converged)" in lines["ant-mbbl"]
   assert "--n-frames N (default 5)" in lines["ant-mbbl"]
   assert "--n-frames N (default 2)" in lines["reacher"]
 

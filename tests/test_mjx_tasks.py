@@ -7,6 +7,7 @@ over), the slowest part of the suite.
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -51,6 +52,32 @@ def test_mjx_task_resets_and_steps(name, compile_count):
   np.testing.assert_array_equal(task.termination_fn(nxt), done)
   if name in ("walker2d", "hopper", "walker2d-mbbl"):
     assert 1.1 < float(obs[0, 0]) < 1.4  # the torso height, as in gymnasium
+
+
+@pytest.mark.parametrize("name,solver", [("walker2d-mbbl", "converged"),
+                                         ("ant-mbbl", "converged"), ("ant-mbbl", "brax")])
+def test_the_next_observation_follows_from_the_observation_with_the_converged_solver(name, solver):
+  """With the converged solver, ``true_dynamics`` (the state rebuilt from the observation)
+  predicts ``step``'s next observation through falls and landings; with brax's 1-iteration
+  ant solver it cannot, since the step then depends on the solver's warm start."""
+  task = envs.make(name, solver=solver)
+  assert int(task.sys.opt.iterations) == (100 if solver == "converged" else 1)
+
+  @jax.jit
+  def errors(keys, actions):  # [B] keys, [T, B, A] -> [T, B]
+    def body(s, a):
+      n = jax.vmap(task.step)(s, a)
+      return n, jnp.abs(n.obs - task.true_dynamics(s.obs, a)).max(-1)
+    return jax.lax.scan(body, jax.vmap(task.reset)(keys), actions)[1]
+
+  actions = jax.random.uniform(jax.random.key(1), (60, 4, task.action_size), minval=-1, maxval=1)
+  err = np.asarray(errors(jax.random.split(jax.random.key(0), 4), actions))
+  if solver == "converged":   # measured: at most 9e-4 over 300 steps of 8 copies, either task
+    assert err.max() < 1e-2, err.max()
+  else:                       # measured: 0.13 by the third step, up to 17 in 300 steps
+    assert err.max() > 0.05, err.max()
+  with pytest.raises(ValueError, match="solver must be one of converged, brax"):
+    envs.make(name, solver="exact")
 
 
 GYM_ASSETS = {"walker2d": "walker2d", "walker2d-mbbl": "walker2d", "hopper": "hopper",

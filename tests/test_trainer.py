@@ -272,9 +272,9 @@ def test_task_options_are_recorded_and_build_the_task():
   (their contacts changed then) unless only read, and read for the classic ones."""
   from dats_jax import envs
   default = TrainConfig(env="walker2d-mbbl")
-  assert default.env_options == {"n_frames": None, "contacts": "gymnasium"}
+  assert default.env_options == {"n_frames": None, "contacts": "gymnasium", "solver": "converged"}
   brax = TrainConfig(env="walker2d-mbbl", env_options={"contacts": "brax"})
-  assert brax.env_options == {"n_frames": None, "contacts": "brax"}
+  assert brax.env_options == {"n_frames": None, "contacts": "brax", "solver": "converged"}
   assert TrainConfig.from_dict(brax.to_dict()) == brax != default
   task = Experiment(brax).task
   want = envs.make("walker2d-mbbl", contacts="brax").sys.mj_model.geom_contype
@@ -284,7 +284,12 @@ def test_task_options_are_recorded_and_build_the_task():
   del legacy["env_options"]
   with pytest.raises(ValueError, match="predates recorded task options"):
     TrainConfig.from_dict(legacy)
-  assert TrainConfig.from_dict(legacy, strict=False) == default   # reading old results
+  # reading old results; every run before the solver option used brax's solver
+  assert TrainConfig.from_dict(legacy, strict=False) == TrainConfig(
+      env="walker2d-mbbl", env_options={"solver": "brax"})
+  before_solver = brax.to_dict()
+  del before_solver["env_options"]["solver"]
+  assert TrainConfig.from_dict(before_solver).env_options["solver"] == "brax"
   old_pendulum = TrainConfig(env="pendulum").to_dict()
   del old_pendulum["env_options"]
   assert TrainConfig.from_dict(old_pendulum) == TrainConfig(env="pendulum")

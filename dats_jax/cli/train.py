@@ -69,6 +69,10 @@ TASK_OPTIONS = [
     ("contacts", "contacts", str, "MJX tasks: which geoms touch the floor: gymnasium (every part "
      "of the robot, as gymnasium's and the paper's models; default) or brax (brax's trimmed "
      "set, the only one before 2026-12-17)"),
+    ("solver", "solver", str, "MJX tasks: the constraint solver's budget: converged (MuJoCo's "
+     "defaults, as gymnasium's and the paper's models; the next observation follows from the "
+     "observation and action; default) or brax (brax's 1-4 iterations, the only one before "
+     "2026-12-18)"),
     ("n-frames", "n_frames", int, "MJX tasks: physics steps per action (default: gymnasium's "
      "frame skip)"),
 ]
@@ -119,6 +123,7 @@ def _set(d: dict, path: str, value):
 
 def resolve_config(args, algo: str, delay: int):
   """The TrainConfig from preset + overrides (raises UsageError on bad values)."""
+  from dats_jax import envs
   from dats_jax.envs import names
   from dats_jax.trainer import TrainConfig
   if args.env not in names():
@@ -145,7 +150,6 @@ def resolve_config(args, algo: str, delay: int):
              (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
     _set(d, path, value)
   if args.initial_action is not None:
-    from dats_jax import envs
     try:
       a = envs.make(args.env, **(d["env_options"] or {})).action_size
     except ValueError as err:
@@ -153,6 +157,8 @@ def resolve_config(args, algo: str, delay: int):
     rows = max(args.delays) if getattr(args, "delays", None) else delay
     d["initial_actions"] = [[args.initial_action] * a] * rows
   try:
+    # every option written out, as in a stored config (from_dict reads a missing one as old)
+    d["env_options"] = envs.options(args.env, d["env_options"])
     return TrainConfig.from_dict(d)
   except (ValueError, TypeError) as err:
     raise UsageError(str(err)) from None
@@ -189,11 +195,14 @@ def _write_summary(out: Path, rows):
 
 def run_label(cfg: dict) -> str:
   """'dats (n=1)', or 'dats (n=1, k=2)' with an observation delay k, for legends; a sweep:
-  'dats (n=1,2,4)'; a task with brax's contacts: 'dats (n=1, brax contacts)'."""
+  'dats (n=1,2,4)'; a task with brax's contacts or solver: 'dats (n=1, brax contacts, brax
+  solver)'."""
   lag = f", k={cfg['obs_delay']}" if cfg.get("obs_delay") else ""
   n = ",".join(map(str, cfg["delays"])) if cfg.get("delays") else cfg["delay"]
-  contacts = (cfg.get("env_options") or {}).get("contacts", "gymnasium")
-  extra = "" if contacts == "gymnasium" else f", {contacts} contacts"
+  options = cfg.get("env_options") or {}
+  extra = "".join(f", {options[k]} {k}" for k, default in
+                  (("contacts", "gymnasium"), ("solver", "converged"))
+                  if options.get(k, default) != default)
   return f"{cfg['algo']} (n={n}{lag}{extra})"
 
 
@@ -410,12 +419,13 @@ def _devices(args):
 def cmd_plot(args) -> int:
   from dats_jax.cli.plots import learning_curves
   from dats_jax.cli.pooling import pool_seeds
+  from dats_jax.config import with_implicit_options
   curves = []
   for d in args.runs:
     path = Path(d) / METRICS
     try:
       rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-      cfg = json.loads((Path(d) / CONFIG).read_text())
+      cfg = with_implicit_options(json.loads((Path(d) / CONFIG).read_text()))
     except FileNotFoundError as err:
       raise UsageError(f"{d} is not a run folder (missing {Path(err.filename).name})") from None
     except ValueError as err:

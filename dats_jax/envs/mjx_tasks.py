@@ -14,6 +14,13 @@ gymnasium needs hidden state, we read it off the observation instead, and say so
   the walker's thighs and shins, pass through it); with ``contacts="gymnasium"`` (the default)
   every geom of the robot touches the floor with gymnasium's contact type and margin, as in
   gymnasium's models (and the paper's gym 0.9.4 ones); ``contacts="brax"`` keeps brax's set;
+* solver: brax's models stop the constraint solver after 4 Newton iterations (the ant's after
+  1), so at contact changes a step depends on the solver's warm start (the last step's
+  accelerations), which the observation lacks: the next observation is then not a function of
+  the observation and the action. With ``solver="converged"`` (the default) the solver runs to
+  MuJoCo's defaults (100 iterations, 50 line-search steps, tolerance 1e-8), as gymnasium's and
+  the paper's models do, and ``true_dynamics`` matches ``step``; ``solver="brax"`` keeps brax's
+  (the only one before 2026-12-18);
 * the physics is brax's: semi-implicit Euler (gymnasium: RK4) with brax's solver settings.
 
 ``walker2d-mbbl`` and ``ant-mbbl`` are the variants of the paper's code (facts.md): reward on s_t,
@@ -38,6 +45,9 @@ from dats_jax.envs.base import TaskMixin, clip_action
 
 
 CONTACTS = ("gymnasium", "brax")
+SOLVERS = ("converged", "brax")
+# MuJoCo's default solver budget (and gymnasium's); the tolerance (1e-8) is already MuJoCo's.
+CONVERGED = {"opt.iterations": 100, "opt.ls_iterations": 50}
 
 
 def _gymnasium_contacts(mj: mujoco.MjModel, robot: tuple[int, int, float],
@@ -89,13 +99,18 @@ class MJXTask(TaskMixin, PipelineEnv):
   # brax's walker2d/hopper models put the torso at z = 1.25 with rootz = 0; gymnasium's (and
   # the MBBL rewards') observation holds the torso height itself, so we add the offset back.
   height_offset: float = 0.0
-  option_choices = {"contacts": CONTACTS}   # checked by envs.options before a task is built
+  # checked by envs.options before a task is built
+  option_choices = {"contacts": CONTACTS, "solver": SOLVERS}
 
-  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium"):
+  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium",
+               solver: str = "converged"):
     if contacts not in CONTACTS:
       raise ValueError(f"contacts must be one of {', '.join(CONTACTS)}, got {contacts!r}")
-    self.contacts = contacts
-    sys = _load_system(self.xml_name, self.sys_overrides,
+    if solver not in SOLVERS:
+      raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    self.contacts, self.solver = contacts, solver
+    overrides = {**(self.sys_overrides or {}), **(CONVERGED if solver == "converged" else {})}
+    sys = _load_system(self.xml_name, overrides,
                        self.gym_contacts if contacts == "gymnasium" else None,
                        self.brax_only_geoms)
     super().__init__(sys=sys, backend="mjx", n_frames=n_frames or self.n_frames_default)
@@ -124,6 +139,30 @@ class MJXTask(TaskMixin, PipelineEnv):
     if self.height_offset:
       qpos = qpos.at[0].add(self.height_offset)
     return jnp.concatenate([qpos, qvel])
+
+  def true_dynamics(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """The plant's next observation from an observation: [..., S], [..., A] -> [..., S].
+
+    The observation holds the state but for the excluded positions (global x, and y for the
+    ant), on which nothing depends on a flat floor, so the state is rebuilt with them at 0 and
+    stepped as ``step`` does. With ``solver="converged"`` it matches ``step`` to float rounding;
+    with brax's solver the step also depends on the solver's warm start, which the observation
+    lacks, so at contact changes the two differ. Tasks whose observation clips the velocities
+    (walker2d, hopper) or does not hold the state (reacher) raise instead.
+    """
+    if self.qvel_clip is not None or type(self)._obs is not MJXTask._obs:
+      raise NotImplementedError(f"{type(self).__name__}'s observation does not hold its state")
+    nq = self.sys.q_size()
+    lead = obs.shape[:-1]
+    obs2, act2 = obs.reshape(-1, obs.shape[-1]), action.reshape(-1, action.shape[-1])
+
+    def one(o, a):
+      q = jnp.concatenate([jnp.zeros((self.exclude_qpos,), o.dtype), o[:nq - self.exclude_qpos]])
+      q = q.at[self.exclude_qpos].add(-self.height_offset)
+      data = self.pipeline_init(q, o[nq - self.exclude_qpos:])
+      return self._obs(self.pipeline_step(data, self.to_ctrl(a)))
+
+    return jax.vmap(one)(obs2, act2).reshape(*lead, -1)
 
   def _reset_qpos_qvel(self, rng):
     k1, k2 = jax.random.split(rng)
@@ -271,8 +310,9 @@ class Reacher(MJXTask):
   n_frames_default = 2
   episode_length = 50
 
-  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium"):
-    super().__init__(n_frames, contacts)
+  def __init__(self, n_frames: int | None = None, contacts: str = "gymnasium",
+               solver: str = "converged"):
+    super().__init__(n_frames, contacts, solver)
     m = self.sys.mj_model
     self._tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fingertip")
     self._target = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "target")
