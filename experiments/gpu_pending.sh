@@ -9,8 +9,9 @@
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU),
 #            estimated 250-300 s (not yet measured)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, ~190 s
-#   plant    #8: the walker2d-mbbl plant step with gymnasium's and brax's floor contacts (one
-#            copy, 1000 steps; on the CPU gymnasium's doubles it), ~90 s
+#   plant    #8: the walker2d-mbbl and ant-mbbl plant steps (one copy, 1000 steps): gymnasium's
+#            contacts with the converged and with brax's solver, and brax's contacts and solver
+#            (on the CPU the converged solver costs the ant 5x, the walker nothing), ~150 s
 set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
@@ -30,13 +31,14 @@ for p in ${GPU_PENDING:-rollout table1 wpets plant}; do
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;
     wpets) piece wpets 200 && GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh \
       wpets-d1 --algo wpets --env pendulum --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" ;;
-    plant) piece plant 90 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 -c "
+    plant) piece plant 150 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 -c "
 import json, jax, sys; from dats_jax import benchmarking
-rows = [benchmarking.env_stepping('walker2d-mbbl', 1, 1000, contacts=c)
-        for c in ('gymnasium', 'brax')]
+rows = [benchmarking.env_stepping(e, 1, 1000, contacts=c, solver=s)
+        for e in ('walker2d-mbbl', 'ant-mbbl')
+        for c, s in (('gymnasium', 'converged'), ('gymnasium', 'brax'), ('brax', 'brax'))]
 json.dump({'device': str(jax.devices()[0]), 'jax': jax.__version__, 'commit': '$DATS_COMMIT',
            'rows': rows}, open('$OUT/plant.json', 'w'), indent=1)
-for r in rows: print(r['options'], round(r['ms_per_step'], 4), 'ms/step, compile',
+for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/step, compile',
                      round(r['compile_s'], 1), 's')" 2>&1 | tee "$OUT/plant_log.txt" ;;
     *) echo "unknown piece $p (rollout, table1, wpets, plant)" >&2; exit 2 ;;
   esac
