@@ -4,6 +4,12 @@
         --horizons 50 --out experiments/results/oracle_pendulum-mbbl/paper_horizon.json
     python experiments/oracle_horizon.py --env pendulum-mbbl --delays 16 \
         --horizons 25 40 50 60 66 --out experiments/results/oracle_pendulum-mbbl/n16_horizons.json
+    python experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 --horizons 15 \
+        --population 100 --iterations 3 --episodes 2 --steps 300
+
+The MJX tasks whose observation holds the state (``walker2d-mbbl``, ``ant-mbbl``, halfcheetah;
+with their default converged solver) plan with the plant itself, rebuilt from each predicted
+observation (``MJXTask.true_dynamics``).
 
 No model is learned: the planner (CEM as in the paper's preset: 500/50/5, alpha 0.1, E) rolls
 the true dynamics through the pending actions, so a shortfall here is the planner's or the
@@ -26,11 +32,11 @@ from dats_jax.planning import PlannerConfig, make_true_model_episodes
 
 
 def episode_returns(task, delay: int, horizon: int, episodes: int, seed: int,
-                    population: int) -> np.ndarray:
+                    population: int, iterations: int = 5, steps: int | None = None) -> np.ndarray:
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
-                      iterations=5, particles=1, propagation="expectation",
+                      iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
-  returns = make_true_model_episodes(task, cfg, max_delay=max(delay, 1))
+  returns = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps)
   return np.asarray(returns(jax.random.split(jax.random.key(seed), episodes), delay))
 
 
@@ -42,19 +48,26 @@ def main(argv=None):
                   help="planning horizons, pending steps included")
   ap.add_argument("--episodes", type=int, default=32)
   ap.add_argument("--population", type=int, default=500)
+  ap.add_argument("--iterations", type=int, default=5, help="CEM iterations")
+  ap.add_argument("--steps", type=int, default=None,
+                  help="steps per episode (default: the task's episode length)")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--out", help="JSON file (rows and the settings)")
   args = ap.parse_args(argv)
   task = envs.make(args.env)
-  if not hasattr(task, "true_dynamics"):
-    sys.exit(f"{args.env} has no true_dynamics to plan with")
+  try:
+    jax.eval_shape(task.true_dynamics, np.zeros((1, task.observation_size), np.float32),
+                   np.zeros((1, task.action_size), np.float32))
+  except (AttributeError, NotImplementedError) as err:
+    sys.exit(f"{args.env} has no true dynamics to plan with ({err})")
   rows = []
   for n in args.delays:
     for h in args.horizons:
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
       t = time.perf_counter()
-      r = episode_returns(task, n, h, args.episodes, args.seed, args.population)
+      r = episode_returns(task, n, h, args.episodes, args.seed, args.population,
+                          args.iterations, args.steps)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
                  below_zero=int((r < 0).sum()), episodes=int(r.size),
@@ -66,8 +79,9 @@ def main(argv=None):
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-      json.dump(dict(env=args.env, population=args.population, episodes=args.episodes,
-                     seed=args.seed, propagation="expectation (true dynamics)",
+      json.dump(dict(env=args.env, population=args.population, iterations=args.iterations,
+                     steps=args.steps or task.episode_length, episodes=args.episodes,
+                     seed=args.seed, env_options=envs.options(args.env), propagation="expectation (true dynamics)",
                      rows=rows), f, indent=2)
 
 
