@@ -6,12 +6,14 @@ episodes. The rewards are recomputed from the replay buffer's transitions with t
 reward function (the one the planner scores with), so only tasks whose episodes never end
 early (every trial adds T rows) are accepted.
 
-  python experiments/prefix_returns.py RUN_DIR [--steps 200] [--segments]
+  python experiments/prefix_returns.py RUN_DIR [--steps 200] [--segments] [--falls]
 
 Writes RUN_DIR/prefix_returns.csv (trial, run, delay, return, first_K; with --segments also the
-return of every K-step segment, seg_0 .. seg_{T/K-1}) and prints per-delay means over blocks of
-trials (and, with --segments, each segment's mean over the last block); RUN_DIR/prefix_returns.png
-plots both returns per delay.
+return of every K-step segment, seg_0 .. seg_{T/K-1}; with --falls the step each episode falls,
+fall: the first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none) and
+prints per-delay means over blocks of trials (and, with --segments, each segment's mean over the
+last block; with --falls, the sorted fall steps of the last block's episodes);
+RUN_DIR/prefix_returns.png plots both returns per delay.
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ import numpy as np
 
 from dats_jax.config import TrainConfig
 from dats_jax.trainer import make_experiment
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from replan_horizon import first_below  # noqa: E402  (a sibling script)
 
 
 def prefix_returns(run_dir: pathlib.Path, steps: int):
@@ -53,6 +58,11 @@ def main(argv=None) -> int:
   ap.add_argument("--block", type=int, default=5, help="trials per printed mean (default 5)")
   ap.add_argument("--segments", action="store_true",
                   help="also every K-step segment's return (K must divide the episode length)")
+  ap.add_argument("--falls", action="store_true",
+                  help="also the step each episode falls (see --window, --fallen)")
+  ap.add_argument("--window", type=int, default=50, help="--falls: steps averaged (default 50)")
+  ap.add_argument("--fallen", type=float, default=-2.0,
+                  help="--falls: the mean reward below which the walker lies (default -2)")
   args = ap.parse_args(argv)
   r, delays = prefix_returns(args.run_dir, args.steps)
   full, first = r.sum(-1), r[:, :, : args.steps].sum(-1)
@@ -61,16 +71,20 @@ def main(argv=None) -> int:
     raise SystemExit(f"--segments: --steps {args.steps} does not divide the episode length "
                      f"{r.shape[2]}")
   seg = r.reshape(*r.shape[:2], n_seg, args.steps).sum(-1) if n_seg else None
+  falls = None
+  if args.falls:
+    falls = np.array([[-1 if (f := first_below(ep, args.window, args.fallen)) is None else f
+                       for ep in run] for run in r])
   out = args.run_dir / "prefix_returns.csv"
   with open(out, "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(["trial", "run", "delay", "return", f"first_{args.steps}"]
-               + [f"seg_{i}" for i in range(n_seg)])
+               + [f"seg_{i}" for i in range(n_seg)] + (["fall"] if args.falls else []))
     for run in range(r.shape[0]):
       for t in range(r.shape[1]):
         segs = [f"{x:.2f}" for x in seg[run, t]] if n_seg else []
         w.writerow([t, run, int(delays[run]), f"{full[run, t]:.2f}", f"{first[run, t]:.2f}"]
-                   + segs)
+                   + segs + ([int(falls[run, t])] if args.falls else []))
   print(f"{out}: {r.shape[1]} trials x {r.shape[0]} runs; means over trials (first "
         f"{args.steps} steps | whole episode)")
   for n in sorted(set(delays.tolist())):
@@ -83,6 +97,10 @@ def main(argv=None) -> int:
       lo = max(r.shape[1] - args.block, 1)
       means = " ".join(f"{x:.1f}" for x in seg[sel, lo:].mean((0, 1)))
       print(f"  n = {n:2d}, trials {lo}-{r.shape[1] - 1}, each {args.steps}-step segment: {means}")
+    if args.falls:
+      lo = max(r.shape[1] - args.block, 1)
+      print(f"  n = {n:2d}, trials {lo}-{r.shape[1] - 1}, fall steps (-1: none): "
+            f"{sorted(falls[sel, lo:].ravel().tolist())}")
   _plot(args.run_dir / "prefix_returns.png", first, full, delays, args.steps)
   return 0
 

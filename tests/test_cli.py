@@ -513,12 +513,15 @@ def test_prefix_returns_recomputes_the_logged_returns(tmp_path, capsys):
     mod.main([str(out), "--steps", "21"])
   with pytest.raises(SystemExit, match="does not divide"):
     mod.main([str(out), "--steps", "7", "--segments"])
-  assert mod.main([str(out), "--steps", "5", "--segments"]) == 0
+  assert mod.main([str(out), "--steps", "5", "--segments", "--falls", "--window", "3",
+                   "--fallen", "-0.5"]) == 0
   rows = list(csv.DictReader(open(out / "prefix_returns.csv")))
   for row in rows:
     segs = [float(row[f"seg_{i}"]) for i in range(4)]
     assert segs[0] == float(row["first_5"])
     assert sum(segs) == pytest.approx(float(row["return"]), abs=0.05)
+    fall = mod.first_below(r[int(row["run"]), int(row["trial"])], 3, -0.5)
+    assert int(row["fall"]) == (-1 if fall is None else fall)
 
 
 def test_replan_horizon_repeats_the_last_trial_and_finds_the_fall(tmp_path, capsys):
