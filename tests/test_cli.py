@@ -548,3 +548,36 @@ def test_replan_horizon_repeats_the_last_trial_and_finds_the_fall(tmp_path, caps
   assert mod.main([str(out), "--horizons", "4", "--out", str(tmp_path / "r.json")]) == 0
   rows = json.loads((tmp_path / "r.json").read_text())["rows"]
   assert rows[0]["horizon"] == 4 and len(rows[0]["returns"]) == 2
+
+
+def test_model_error_rolls_the_last_models_open_loop(tmp_path, capsys):
+  """experiments/model_error.py: the k-step error from each start is the ensemble expectation
+  rolled k steps through the executed actions (as a Python loop over starts does), compared
+  with where the plant went; the phases split at the fall."""
+  mod = _experiment_script("model_error")
+  out = tmp_path / "run"
+  assert _run(["train", "--delay", "1", "--trials", "1", "--out", str(out)] + TINY,
+              capsys)[0] == 0
+  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
+  exp = trainer.make_experiment(cfg)
+  state = exp.load_checkpoint(out / "checkpoint.msgpack")
+  ms = jax.tree_util.tree_map(lambda x: x[0], state.model)
+  b, T = state.buffer, exp.T
+  obs, act, nxt = (np.asarray(a[0, T:2 * T]) for a in (b.obs, b.action, b.next_obs))
+  scale = np.asarray(np.std(np.asarray(b.next_obs[0, :2 * T]), axis=0)) + 1e-6
+  runs = mod.last_trial_errors(out, [1, 3], window=3, fallen=-0.5)
+  for k in (1, 3):
+    loop = []
+    for s in range(T - k + 1):
+      o = obs[s:s + 1]
+      for j in range(k):
+        o = exp.model.predict(None, ms, o, act[s + j:s + j + 1], mode="expectation")
+      loop.append(np.mean(np.abs(np.asarray(o)[0] - nxt[s + k - 1]) / scale))
+    np.testing.assert_allclose(runs[0]["errors"][k], loop, rtol=1e-4, atol=1e-6)
+  assert not np.allclose(runs[0]["errors"][1][:T - 2], runs[0]["errors"][3])
+  p = mod.phase_means(np.arange(300.0), 200, 1)
+  assert p == {"walking": np.arange(20, 149).mean(), "before_fall": np.arange(149, 199).mean(),
+               "after_fall": np.arange(200, 300).mean()}
+  assert mod.main([str(out), "--k", "2", "--out", str(tmp_path / "e.json")]) == 0
+  assert json.loads((tmp_path / "e.json").read_text())["rows"][0]["delay"] == 1
+  assert (out / "model_error.png").stat().st_size > 0

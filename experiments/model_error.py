@@ -1,0 +1,129 @@
+"""How well a run's last models predicted its last trial, step by step: is a fall the model's?
+
+The checkpoint's models are the ones that planned the last trial (each trial fits, then acts),
+and that trial's transitions were not in their fit. From every step s of each run's last
+episode, the ensemble's expectation is rolled open loop through the executed actions for k
+steps and compared with the observation the plant reached; the error per dimension is divided
+by that dimension's spread over the run's buffer and averaged over dimensions. Printed for each
+run: the fall step (see ``prefix_returns.py --falls``) and the mean error over the walking steps
+well before it, the 50 steps before it, and the 100 from it.
+
+  python experiments/model_error.py RUN_DIR [--k 1 15] [--out FILE.json]
+
+Writes RUN_DIR/model_error.png (error per start step, each run, the fall marked) unless --no-plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dats_jax.config import TrainConfig
+from dats_jax.trainer import make_experiment
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from replan_horizon import first_below  # noqa: E402  (a sibling script)
+
+
+def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale):
+  """[T - k + 1] mean over dimensions of |prediction - plant| / scale, where the prediction
+  rolls the ensemble's expectation k steps from obs[s] through action[s : s + k] ([T, S],
+  [T, A], [T, S], scale [S])."""
+  starts = obs.shape[0] - k + 1
+  o = obs[:starts]
+  for j in range(k):
+    o = model.predict(None, model_state, o, action[j:j + starts], mode="expectation")
+  return jnp.mean(jnp.abs(o - next_obs[k - 1:k - 1 + starts]) / scale, axis=-1)
+
+
+def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0):
+  """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial."""
+  cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+  exp = make_experiment(cfg)
+  state = exp.load_checkpoint(run_dir / "checkpoint.msgpack")
+  T, done = exp.T, state.trial
+  size = np.asarray(state.buffer.size)
+  if done < 2 or not np.all(size == done * T):
+    raise SystemExit(f"{run_dir}: needs a finished model-based trial and episodes of {T} steps "
+                     f"(buffer sizes {size.tolist()}, {done} trials)")
+  b, lo = state.buffer, (done - 1) * T
+  out = []
+  for run in range(size.shape[0]):
+    ms = jax.tree_util.tree_map(lambda x: x[run], state.model)
+    obs, act, nxt = (jnp.asarray(a[run, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
+    scale = jnp.std(b.next_obs[run, :done * T], axis=0) + 1e-6
+    rewards = np.asarray(exp.task.reward_fn(obs, act, nxt))
+    errs = {k: np.asarray(open_loop_errors(exp.model, ms, obs, act, nxt, k, scale)) for k in ks}
+    out.append({"delay": int(cfg.run_delays[run]), "fall": first_below(rewards, window, fallen),
+                "errors": errs})
+  return out
+
+
+def phase_means(err: np.ndarray, fall: int | None, k: int) -> dict:
+  """Mean error over starts in [20, fall - 50 - k), [fall - 50 - k, fall - k) (the predicted
+  step lands in the 50 steps before the fall) and [fall, fall + 100); all starts if no fall."""
+  if fall is None:
+    return {"all": float(err.mean())}
+  def mean(a, b):
+    a, b = max(a, 0), min(b, err.size)
+    return float(err[a:b].mean()) if b > a else None
+  return {"walking": mean(20, fall - 50 - k), "before_fall": mean(fall - 50 - k, fall - k),
+          "after_fall": mean(fall, fall + 100)}
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("run_dir", type=pathlib.Path)
+  ap.add_argument("--k", type=int, nargs="+", default=[1, 15], help="open-loop steps")
+  ap.add_argument("--window", type=int, default=50)
+  ap.add_argument("--fallen", type=float, default=-2.0)
+  ap.add_argument("--out", type=pathlib.Path, help="JSON file (per run: fall, phase means)")
+  ap.add_argument("--no-plot", action="store_true")
+  args = ap.parse_args(argv)
+  if min(args.k) < 1:
+    raise SystemExit(f"--k must be positive, got {args.k}")
+  runs = last_trial_errors(args.run_dir, args.k, args.window, args.fallen)
+  rows = []
+  for i, r in enumerate(runs):
+    phases = {k: phase_means(r["errors"][k], r["fall"], k) for k in args.k}
+    rows.append({"run": i, "delay": r["delay"], "fall": r["fall"], "phases": phases})
+    text = "; ".join(f"k={k}: " + ", ".join(f"{name} {v:.3f}" if v is not None else f"{name} -"
+                                            for name, v in p.items()) for k, p in phases.items())
+    print(f"run {i} (n = {r['delay']}), fall at {r['fall']}: {text}")
+  if args.out:
+    args.out.write_text(json.dumps({"run_dir": str(args.run_dir), "window": args.window,
+                                    "fallen": args.fallen, "rows": rows}, indent=1))
+  if not args.no_plot:
+    _plot(args.run_dir / "model_error.png", runs, args.k)
+  return 0
+
+
+def _plot(path, runs, ks):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, axes = plt.subplots(1, len(ks), figsize=(5 * len(ks), 3.6), squeeze=False)
+  for ax, k in zip(axes[0], ks):
+    for i, r in enumerate(runs):
+      line, = ax.plot(r["errors"][k], lw=0.8, label=f"run {i} (n={r['delay']})")
+      if r["fall"] is not None:
+        ax.axvline(r["fall"], color=line.get_color(), ls="--", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_title(f"{k}-step open-loop error (dashed: the fall)", fontsize=10)
+    ax.set_xlabel("start step of the last trial")
+    ax.grid(alpha=0.3)
+  axes[0][0].set_ylabel("mean |error| / buffer std")
+  axes[0][0].legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
