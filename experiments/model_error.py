@@ -24,11 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dats_jax.config import TrainConfig
-from dats_jax.trainer import make_experiment
-
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from replan_horizon import first_below  # noqa: E402  (a sibling script)
+from prefix_returns import load_full_trials  # noqa: E402  (sibling scripts)
+from replan_horizon import first_below  # noqa: E402
 
 
 def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale):
@@ -44,17 +42,13 @@ def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale):
 
 def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0):
   """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial."""
-  cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-  exp = make_experiment(cfg)
-  state = exp.load_checkpoint(run_dir / "checkpoint.msgpack")
+  cfg, exp, state = load_full_trials(run_dir)
   T, done = exp.T, state.trial
-  size = np.asarray(state.buffer.size)
-  if done < 2 or not np.all(size == done * T):
-    raise SystemExit(f"{run_dir}: needs a finished model-based trial and episodes of {T} steps "
-                     f"(buffer sizes {size.tolist()}, {done} trials)")
+  if done < 2:
+    raise SystemExit(f"{run_dir}: needs a finished model-based trial (after the random one)")
   b, lo = state.buffer, (done - 1) * T
   out = []
-  for run in range(size.shape[0]):
+  for run in range(len(cfg.run_delays)):
     ms = jax.tree_util.tree_map(lambda x: x[run], state.model)
     obs, act, nxt = (jnp.asarray(a[run, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
     scale = jnp.std(b.next_obs[run, :done * T], axis=0) + 1e-6

@@ -33,16 +33,23 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from replan_horizon import first_below  # noqa: E402  (a sibling script)
 
 
-def prefix_returns(run_dir: pathlib.Path, steps: int):
-  """([runs, trials, T] rewards, [runs] delays) from the checkpoint in ``run_dir``."""
+def load_full_trials(run_dir: pathlib.Path):
+  """(config, experiment, state) of the run in ``run_dir``, whose buffer holds each finished
+  trial's T rows in order (SystemExit otherwise)."""
   cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
   exp = make_experiment(cfg)
   state = exp.load_checkpoint(run_dir / "checkpoint.msgpack")
-  T, done = exp.T, state.trial
   size = np.asarray(state.buffer.size)
-  if not np.all(size == done * T):
-    raise SystemExit(f"{run_dir}: buffer sizes {size.tolist()} are not {done} trials x {T} "
-                     "steps (episodes that end early cannot be cut into trials here)")
+  if not np.all(size == state.trial * exp.T):
+    raise SystemExit(f"{run_dir}: buffer sizes {size.tolist()} are not {state.trial} trials x "
+                     f"{exp.T} steps (episodes that end early cannot be cut into trials here)")
+  return cfg, exp, state
+
+
+def prefix_returns(run_dir: pathlib.Path, steps: int):
+  """([runs, trials, T] rewards, [runs] delays) from the checkpoint in ``run_dir``."""
+  cfg, exp, state = load_full_trials(run_dir)
+  T, done = exp.T, state.trial
   if not 0 < steps <= T:
     raise SystemExit(f"--steps must be in [1, {T}], got {steps}")
   rows = done * T
