@@ -581,3 +581,34 @@ def test_model_error_rolls_the_last_models_open_loop(tmp_path, capsys):
   assert mod.main([str(out), "--k", "2", "--out", str(tmp_path / "e.json")]) == 0
   assert json.loads((tmp_path / "e.json").read_text())["rows"][0]["delay"] == 1
   assert (out / "model_error.png").stat().st_size > 0
+
+
+def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys):
+  """experiments/model_capacity.py: replaying the run's own fit (same keys, buffer cut after
+  each trial) gives the checkpoint's models exactly, so its errors are model_error.py's; another
+  ensemble is fitted on the same data and predicts differently."""
+  mod = _experiment_script("model_capacity")
+  model_error = _experiment_script("model_error")
+  out = tmp_path / "run"
+  assert _run(["train", "--delay", "1", "--trials", "2", "--out", str(out)] + TINY,
+              capsys)[0] == 0
+  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
+  exp = trainer.make_experiment(cfg)
+  state = exp.load_checkpoint(out / "checkpoint.msgpack")
+  _, ms = mod.replay_fit(exp, state, cfg.ensemble, state.trial)
+  for a, b in zip(jax.tree_util.tree_leaves(ms), jax.tree_util.tree_leaves(state.model)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  _, one = mod.replay_fit(exp, state, cfg.ensemble, state.trial - 1)   # one fit fewer
+  assert not np.allclose(one.params["layer_0"]["kernel"], state.model.params["layer_0"]["kernel"])
+  res = mod.capacity_errors(out, ["run", "quick"], [1, 2], window=3, fallen=-0.5)
+  ref = model_error.last_trial_errors(out, [1, 2], window=3, fallen=-0.5)
+  for k in (1, 2):
+    np.testing.assert_allclose(res["ensembles"]["run"]["errors"][0][k], ref[0]["errors"][k],
+                               rtol=1e-5)
+    assert not np.allclose(res["ensembles"]["quick"]["errors"][0][k], ref[0]["errors"][k])
+  assert res["ensembles"]["quick"]["hidden"] == [64, 64, 64]
+  assert mod.main([str(out), "--ensembles", "run", "--k", "2", "--window", "3",
+                   "--out", str(tmp_path / "c.json")]) == 0
+  assert "difference from the checkpoint's 0.00e+00" in capsys.readouterr().out
+  assert json.loads((tmp_path / "c.json").read_text())["rows"][0]["ensemble"] == "run"
+  assert (out / "model_capacity.png").stat().st_size > 0

@@ -1,0 +1,163 @@
+"""Would a bigger ensemble have predicted the fall? Refit other model sizes on a run's own data.
+
+``model_error.py`` showed that the models which planned a run's last trial predict badly in the
+steps before its fall. This script replays the run's model training with another ensemble (a
+preset's sizes): from the same initial key, trained after each trial t = 1 .. last - 1 on the
+first t trials of the run's buffer with that trial's training key (as ``dats-jax train`` did),
+then rolled open loop through the last trial's executed actions like ``model_error.py``. The
+data stay the ones the run's planner collected; only the model changes. ``run`` (the run's own
+ensemble, the first by default) replays the fit that produced the checkpoint's models: its
+errors are model_error.py's, and the largest parameter difference from the checkpoint is printed.
+
+  python experiments/model_capacity.py RUN_DIR [--ensembles run paper] [--k 1 15] [--out F.json]
+
+Prints, per ensemble and run, the phase means (walking, the 50 steps before the fall, after it),
+the fit's time, and writes RUN_DIR/model_capacity.png unless --no-plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from model_error import open_loop_errors, phase_means  # noqa: E402  (sibling scripts)
+from prefix_returns import load_full_trials  # noqa: E402
+from replan_horizon import first_below  # noqa: E402
+
+from dats_jax.models import DynamicsModel, EnsembleConfig  # noqa: E402
+from dats_jax.presets import PRESETS, preset  # noqa: E402
+
+
+def replay_fit(exp, state, ensemble: EnsembleConfig, trials: int, progress=None):
+  """[runs] model states of ``ensemble`` fitted as the run fitted its own after each of trials
+  1 .. trials - 1 (buffer cut to t * T rows, trial t's training key). Returns (model, states)."""
+  model = DynamicsModel(ensemble, exp.model.obs_size, exp.model.action_size,
+                        exp.model.obs_preproc)
+  train = jax.jit(jax.vmap(model._train))
+  keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(state.seed_keys)
+  ms = jax.vmap(model.init)(keys)
+  for t in range(1, trials):
+    key_train, _ = exp._trial_keys(state, t)
+    size = jnp.full_like(state.buffer.size, t * exp.T)
+    ms, _ = train(key_train, ms, state.buffer._replace(size=size))
+    if progress is not None:
+      progress(t, jax.block_until_ready(ms))
+  return model, jax.block_until_ready(ms)
+
+
+def capacity_errors(run_dir: pathlib.Path, ensembles, ks, window=50, fallen=-2.0,
+                    progress=None):
+  """{'falls': [runs], 'delays', 'ensembles': {name: {'hidden', 'fit_s', 'state', 'errors': [runs]
+  of {k: [T - k + 1]}}}, 'checkpoint': the run's model states} for the run's last trial;
+  ``ensembles`` names "run" (the run's own) or presets."""
+  cfg, exp, state = load_full_trials(run_dir)
+  T, done = exp.T, state.trial
+  if done < 2:
+    raise SystemExit(f"{run_dir}: needs a finished model-based trial (after the random one)")
+  b, lo = state.buffer, (done - 1) * T
+  runs = len(cfg.run_delays)
+  data = [tuple(jnp.asarray(a[r, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
+          for r in range(runs)]
+  scales = [jnp.std(b.next_obs[r, :done * T], axis=0) + 1e-6 for r in range(runs)]
+  falls = [first_below(np.asarray(exp.task.reward_fn(*d)), window, fallen) for d in data]
+  out = {"falls": falls, "delays": [int(d) for d in cfg.run_delays], "ensembles": {},
+         "checkpoint": state.model}
+  for name in ensembles:
+    ens = cfg.ensemble if name == "run" else dataclasses.replace(
+        cfg.ensemble, **preset(name, cfg.env, cfg.algo)["ensemble"])
+    t0 = time.perf_counter()
+    model, ms = replay_fit(exp, state, ens, done,
+                           None if progress is None else lambda t, _, n=name: progress(n, t, done))
+    fit_s = time.perf_counter() - t0
+    errs = []
+    for r in range(runs):
+      m = jax.tree_util.tree_map(lambda x: x[r], ms)
+      errs.append({k: np.asarray(open_loop_errors(model, m, *data[r], k, scales[r]))
+                   for k in ks})
+    out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "fit_s": fit_s, "errors": errs,
+                            "state": ms}
+  return out
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("run_dir", type=pathlib.Path)
+  ap.add_argument("--ensembles", nargs="+", default=["run", "paper"], choices=("run",) + PRESETS,
+                  help="run: the run's own ensemble (replays its fit); or a preset's")
+  ap.add_argument("--k", type=int, nargs="+", default=[1, 15], help="open-loop steps")
+  ap.add_argument("--window", type=int, default=50)
+  ap.add_argument("--fallen", type=float, default=-2.0)
+  ap.add_argument("--out", type=pathlib.Path, help="JSON file (per ensemble and run: phases)")
+  ap.add_argument("--no-plot", action="store_true")
+  args = ap.parse_args(argv)
+  if min(args.k) < 1:
+    raise SystemExit(f"--k must be positive, got {args.k}")
+  from tqdm import tqdm
+  bars = {}
+
+  def progress(name, t, done):
+    if name not in bars:
+      bars[name] = tqdm(total=done - 1, desc=f"refit {name}", unit="trial", file=sys.stderr)
+    bars[name].update(1)
+    if t == done - 1:
+      bars[name].close()
+
+  res = capacity_errors(args.run_dir, args.ensembles, args.k, args.window, args.fallen, progress)
+  if "run" in res["ensembles"]:
+    diff = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
+                                  res["ensembles"]["run"]["state"].params, res["checkpoint"].params)
+    print(f"run's ensemble replayed: largest parameter difference from the checkpoint's "
+          f"{max(jax.tree_util.tree_leaves(diff)):.2e}")
+  rows = []
+  for name, p in res["ensembles"].items():
+    for r, errs in enumerate(p["errors"]):
+      fall = res["falls"][r]
+      phases = {k: phase_means(errs[k], fall, k) for k in args.k}
+      rows.append({"ensemble": name, "hidden": p["hidden"], "fit_s": p["fit_s"], "run": r,
+                   "delay": res["delays"][r], "fall": fall, "phases": phases})
+      text = "; ".join(f"k={k}: " + ", ".join(f"{n} {v:.3f}" if v is not None else f"{n} -"
+                                              for n, v in ph.items()) for k, ph in phases.items())
+      print(f"{name} {p['hidden']} (fit {p['fit_s']:.0f} s) run {r} (n = {res['delays'][r]}),"
+            f" fall at {fall}: {text}")
+  if args.out:
+    args.out.write_text(json.dumps({"run_dir": str(args.run_dir), "window": args.window,
+                                    "fallen": args.fallen, "rows": rows}, indent=1))
+  if not args.no_plot:
+    _plot(args.run_dir / "model_capacity.png", res, max(args.k))
+  return 0
+
+
+def _plot(path, res, k):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  runs = len(res["falls"])
+  fig, axes = plt.subplots(1, runs, figsize=(5 * runs, 3.6), squeeze=False)
+  for r, ax in enumerate(axes[0]):
+    for name, p in res["ensembles"].items():
+      ax.plot(p["errors"][r][k], lw=0.8, label=f"{name} {'x'.join(map(str, p['hidden']))}")
+    if res["falls"][r] is not None:
+      ax.axvline(res["falls"][r], color="k", ls="--", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_title(f"run {r} (n={res['delays'][r]}): {k}-step error (dashed: the fall)",
+                 fontsize=10)
+    ax.set_xlabel("start step of the last trial")
+    ax.grid(alpha=0.3)
+  axes[0][0].set_ylabel("mean |error| / buffer std")
+  axes[0][0].legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
