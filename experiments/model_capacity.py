@@ -12,7 +12,9 @@ errors are model_error.py's, and the largest parameter difference from the check
   python experiments/model_capacity.py RUN_DIR [--ensembles run paper] [--k 1 15] [--out F.json]
 
 Prints, per ensemble and run, the phase means (walking, the 50 steps before the fall, after it),
-the fit's time, and writes RUN_DIR/model_capacity.png unless --no-plot.
+the fit's time, and writes RUN_DIR/model_capacity.png unless --no-plot. ``--replan`` also plans
+one fresh episode per run with each ensemble's models (the run's planner and delays, the same
+keys for every ensemble; no training) and prints its return and fall step.
 """
 
 from __future__ import annotations
@@ -33,8 +35,10 @@ from model_error import open_loop_errors, phase_means  # noqa: E402  (sibling sc
 from prefix_returns import load_full_trials  # noqa: E402
 from replan_horizon import first_below  # noqa: E402
 
+from dats_jax.config import TrainConfig  # noqa: E402
 from dats_jax.models import DynamicsModel, EnsembleConfig  # noqa: E402
 from dats_jax.presets import PRESETS, preset  # noqa: E402
+from dats_jax.trainer import make_experiment  # noqa: E402
 
 
 def replay_fit(exp, state, ensemble: EnsembleConfig, trials: int, progress=None):
@@ -84,8 +88,20 @@ def capacity_errors(run_dir: pathlib.Path, ensembles, ks, window=50, fallen=-2.0
       errs.append({k: np.asarray(open_loop_errors(model, m, *data[r], k, scales[r]))
                    for k in ks})
     out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "fit_s": fit_s, "errors": errs,
-                            "state": ms}
+                              "state": ms, "config": ens}
   return out
+
+
+def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: int):
+  """(returns [runs], rewards [runs, T], seconds) of one fresh episode per run planned with
+  ``model_state`` (an ``ensemble``'s [runs] states) by the run's own planner and delays."""
+  cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+  exp = make_experiment(dataclasses.replace(cfg, ensemble=ensemble))
+  keys = jax.random.split(jax.random.key(seed), cfg.runs)
+  t0 = time.perf_counter()
+  traj, _ = exp._rollout(keys, model_state, exp._delays(None), False)
+  rewards = np.asarray(traj.reward)
+  return rewards.sum(-1), rewards, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -97,6 +113,9 @@ def main(argv=None) -> int:
   ap.add_argument("--window", type=int, default=50)
   ap.add_argument("--fallen", type=float, default=-2.0)
   ap.add_argument("--out", type=pathlib.Path, help="JSON file (per ensemble and run: phases)")
+  ap.add_argument("--replan", action="store_true",
+                  help="also plan one fresh episode per run with each ensemble's models")
+  ap.add_argument("--seed", type=int, default=12345, help="keys of the --replan episodes")
   ap.add_argument("--no-plot", action="store_true")
   args = ap.parse_args(argv)
   if min(args.k) < 1:
@@ -128,9 +147,18 @@ def main(argv=None) -> int:
                                               for n, v in ph.items()) for k, ph in phases.items())
       print(f"{name} {p['hidden']} (fit {p['fit_s']:.0f} s) run {r} (n = {res['delays'][r]}),"
             f" fall at {fall}: {text}")
+  replans = []
+  for name, p in res["ensembles"].items() if args.replan else ():
+    returns, rewards, secs = replan(args.run_dir, p["config"], p["state"], args.seed)
+    falls = [first_below(r, args.window, args.fallen) for r in rewards]
+    replans.append({"ensemble": name, "returns": returns.tolist(), "fall": falls,
+                    "seconds_with_compile": round(secs, 1)})
+    print(f"{name} replanned (seed {args.seed}, {secs:.0f} s with the compile): returns "
+          f"{np.round(returns, 1).tolist()}, fall at {falls}")
   if args.out:
     args.out.write_text(json.dumps({"run_dir": str(args.run_dir), "window": args.window,
-                                    "fallen": args.fallen, "rows": rows}, indent=1))
+                                    "fallen": args.fallen, "rows": rows, "replan": replans,
+                                    "seed": args.seed}, indent=1))
   if not args.no_plot:
     _plot(args.run_dir / "model_capacity.png", res, max(args.k))
   return 0

@@ -607,8 +607,14 @@ def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys)
                                rtol=1e-5)
     assert not np.allclose(res["ensembles"]["quick"]["errors"][0][k], ref[0]["errors"][k])
   assert res["ensembles"]["quick"]["hidden"] == [64, 64, 64]
-  assert mod.main([str(out), "--ensembles", "run", "--k", "2", "--window", "3",
-                   "--out", str(tmp_path / "c.json")]) == 0
+  # --replan with the run's ensemble is replan_horizon.py's episode at the run's own horizon
+  returns, _, _ = mod.replan(out, cfg.ensemble, state.model, seed=3)
+  _, _, ref_replan = _experiment_script("replan_horizon").replan(out, [cfg.planner.horizon], 3)
+  np.testing.assert_allclose(returns, ref_replan[cfg.planner.horizon][0], rtol=1e-5)
+  assert mod.main([str(out), "--ensembles", "run", "--k", "2", "--window", "3", "--replan",
+                   "--seed", "3", "--out", str(tmp_path / "c.json")]) == 0
   assert "difference from the checkpoint's 0.00e+00" in capsys.readouterr().out
-  assert json.loads((tmp_path / "c.json").read_text())["rows"][0]["ensemble"] == "run"
+  written = json.loads((tmp_path / "c.json").read_text())
+  assert written["rows"][0]["ensemble"] == "run"
+  np.testing.assert_allclose(written["replan"][0]["returns"], returns, rtol=1e-5)
   assert (out / "model_capacity.png").stat().st_size > 0
