@@ -13,8 +13,9 @@ errors are model_error.py's, and the largest parameter difference from the check
 
 Prints, per ensemble and run, the phase means (walking, the 50 steps before the fall, after it),
 the fit's time, and writes RUN_DIR/model_capacity.png unless --no-plot. ``--replan`` also plans
-one fresh episode per run with each ensemble's models (the run's planner and delays, the same
-keys for every ensemble; no training) and prints its return and fall step.
+one fresh episode per run with each ensemble's models (the run's planner, at ``--horizon`` if
+given, and delays; the same keys for every ensemble; no training) and prints its return and
+fall step.
 """
 
 from __future__ import annotations
@@ -92,11 +93,14 @@ def capacity_errors(run_dir: pathlib.Path, ensembles, ks, window=50, fallen=-2.0
   return out
 
 
-def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: int):
+def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: int,
+           horizon: int | None = None):
   """(returns [runs], rewards [runs, T], seconds) of one fresh episode per run planned with
-  ``model_state`` (an ``ensemble``'s [runs] states) by the run's own planner and delays."""
+  ``model_state`` (an ``ensemble``'s [runs] states) by the run's own planner (at ``horizon``
+  if given) and delays."""
   cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-  exp = make_experiment(dataclasses.replace(cfg, ensemble=ensemble))
+  planner = cfg.planner if horizon is None else dataclasses.replace(cfg.planner, horizon=horizon)
+  exp = make_experiment(dataclasses.replace(cfg, ensemble=ensemble, planner=planner))
   keys = jax.random.split(jax.random.key(seed), cfg.runs)
   t0 = time.perf_counter()
   traj, _ = exp._rollout(keys, model_state, exp._delays(None), False)
@@ -116,6 +120,7 @@ def main(argv=None) -> int:
   ap.add_argument("--replan", action="store_true",
                   help="also plan one fresh episode per run with each ensemble's models")
   ap.add_argument("--seed", type=int, default=12345, help="keys of the --replan episodes")
+  ap.add_argument("--horizon", type=int, help="the --replan planner's horizon (default: the run's)")
   ap.add_argument("--no-plot", action="store_true")
   args = ap.parse_args(argv)
   if min(args.k) < 1:
@@ -149,9 +154,11 @@ def main(argv=None) -> int:
             f" fall at {fall}: {text}")
   replans = []
   for name, p in res["ensembles"].items() if args.replan else ():
-    returns, rewards, secs = replan(args.run_dir, p["config"], p["state"], args.seed)
+    returns, rewards, secs = replan(args.run_dir, p["config"], p["state"], args.seed,
+                                    args.horizon)
     falls = [first_below(r, args.window, args.fallen) for r in rewards]
-    replans.append({"ensemble": name, "returns": returns.tolist(), "fall": falls,
+    replans.append({"ensemble": name, "horizon": args.horizon, "returns": returns.tolist(),
+                    "fall": falls,
                     "seconds_with_compile": round(secs, 1)})
     print(f"{name} replanned (seed {args.seed}, {secs:.0f} s with the compile): returns "
           f"{np.round(returns, 1).tolist()}, fall at {falls}")

@@ -611,6 +611,10 @@ def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys)
   returns, _, _ = mod.replan(out, cfg.ensemble, state.model, seed=3)
   _, _, ref_replan = _experiment_script("replan_horizon").replan(out, [cfg.planner.horizon], 3)
   np.testing.assert_allclose(returns, ref_replan[cfg.planner.horizon][0], rtol=1e-5)
+  other, _, _ = mod.replan(out, cfg.ensemble, state.model, seed=3, horizon=3)
+  _, _, ref_other = _experiment_script("replan_horizon").replan(out, [3], 3)
+  np.testing.assert_allclose(other, ref_other[3][0], rtol=1e-5)
+  assert not np.allclose(other, returns)
   assert mod.main([str(out), "--ensembles", "run", "--k", "2", "--window", "3", "--replan",
                    "--seed", "3", "--out", str(tmp_path / "c.json")]) == 0
   assert "difference from the checkpoint's 0.00e+00" in capsys.readouterr().out
