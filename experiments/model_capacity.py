@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from model_error import open_loop_errors, phase_means  # noqa: E402  (sibling scripts)
+from model_error import open_loop_errors, phase_means, save_error_axes  # noqa: E402
 from prefix_returns import load_full_trials  # noqa: E402
 from replan_horizon import first_below  # noqa: E402
 
@@ -182,16 +182,9 @@ def _plot(path, res, k):
       ax.plot(p["errors"][r][k], lw=0.8, label=f"{name} {'x'.join(map(str, p['hidden']))}")
     if res["falls"][r] is not None:
       ax.axvline(res["falls"][r], color="k", ls="--", lw=0.8)
-    ax.set_yscale("log")
     ax.set_title(f"run {r} (n={res['delays'][r]}): {k}-step error (dashed: the fall)",
                  fontsize=10)
-    ax.set_xlabel("start step of the last trial")
-    ax.grid(alpha=0.3)
-  axes[0][0].set_ylabel("mean |error| / buffer std")
-  axes[0][0].legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_error_axes(fig, axes[0], path)
 
 
 if __name__ == "__main__":

@@ -108,12 +108,19 @@ def _plot(path, runs, ks):
       line, = ax.plot(r["errors"][k], lw=0.8, label=f"run {i} (n={r['delay']})")
       if r["fall"] is not None:
         ax.axvline(r["fall"], color=line.get_color(), ls="--", lw=0.8)
-    ax.set_yscale("log")
     ax.set_title(f"{k}-step open-loop error (dashed: the fall)", fontsize=10)
+  save_error_axes(fig, axes[0], path)
+
+
+def save_error_axes(fig, axes, path):
+  """Log scale, labels and grid on a row of error-per-start-step axes; saves and closes."""
+  import matplotlib.pyplot as plt
+  for ax in axes:
+    ax.set_yscale("log")
     ax.set_xlabel("start step of the last trial")
     ax.grid(alpha=0.3)
-  axes[0][0].set_ylabel("mean |error| / buffer std")
-  axes[0][0].legend(fontsize=8)
+  axes[0].set_ylabel("mean |error| / buffer std")
+  axes[0].legend(fontsize=8)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)

@@ -550,17 +550,22 @@ def test_replan_horizon_repeats_the_last_trial_and_finds_the_fall(tmp_path, caps
   assert rows[0]["horizon"] == 4 and len(rows[0]["returns"]) == 2
 
 
+def _tiny_trained_run(tmp_path, capsys, trials: int):
+  """(folder, config, experiment, state) of a TINY DATS run at n = 1 after ``trials`` trials."""
+  out = tmp_path / "run"
+  assert _run(["train", "--delay", "1", "--trials", str(trials), "--out", str(out)] + TINY,
+              capsys)[0] == 0
+  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
+  exp = trainer.make_experiment(cfg)
+  return out, cfg, exp, exp.load_checkpoint(out / "checkpoint.msgpack")
+
+
 def test_model_error_rolls_the_last_models_open_loop(tmp_path, capsys):
   """experiments/model_error.py: the k-step error from each start is the ensemble expectation
   rolled k steps through the executed actions (as a Python loop over starts does), compared
   with where the plant went; the phases split at the fall."""
   mod = _experiment_script("model_error")
-  out = tmp_path / "run"
-  assert _run(["train", "--delay", "1", "--trials", "1", "--out", str(out)] + TINY,
-              capsys)[0] == 0
-  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
-  exp = trainer.make_experiment(cfg)
-  state = exp.load_checkpoint(out / "checkpoint.msgpack")
+  out, cfg, exp, state = _tiny_trained_run(tmp_path, capsys, trials=1)
   ms = jax.tree_util.tree_map(lambda x: x[0], state.model)
   b, T = state.buffer, exp.T
   obs, act, nxt = (np.asarray(a[0, T:2 * T]) for a in (b.obs, b.action, b.next_obs))
@@ -589,12 +594,7 @@ def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys)
   ensemble is fitted on the same data and predicts differently."""
   mod = _experiment_script("model_capacity")
   model_error = _experiment_script("model_error")
-  out = tmp_path / "run"
-  assert _run(["train", "--delay", "1", "--trials", "2", "--out", str(out)] + TINY,
-              capsys)[0] == 0
-  cfg = trainer.TrainConfig.from_dict(json.loads((out / "config.json").read_text()))
-  exp = trainer.make_experiment(cfg)
-  state = exp.load_checkpoint(out / "checkpoint.msgpack")
+  out, cfg, exp, state = _tiny_trained_run(tmp_path, capsys, trials=2)
   _, ms = mod.replay_fit(exp, state, cfg.ensemble, state.trial)
   for a, b in zip(jax.tree_util.tree_leaves(ms), jax.tree_util.tree_leaves(state.model)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
