@@ -32,14 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from model_error import open_loop_errors, phase_means, save_error_axes  # noqa: E402
-from prefix_returns import load_full_trials  # noqa: E402
-from replan_horizon import first_below  # noqa: E402
+from model_error import last_trial, phase_means, run_errors, save_error_axes  # noqa: E402
+from replan_horizon import first_below, plan_episodes  # noqa: E402
 
 from dats_jax.config import TrainConfig  # noqa: E402
 from dats_jax.models import DynamicsModel, EnsembleConfig  # noqa: E402
 from dats_jax.presets import PRESETS, preset  # noqa: E402
-from dats_jax.trainer import make_experiment  # noqa: E402
 
 
 def replay_fit(exp, state, ensemble: EnsembleConfig, trials: int, progress=None):
@@ -55,7 +53,8 @@ def replay_fit(exp, state, ensemble: EnsembleConfig, trials: int, progress=None)
     size = jnp.full_like(state.buffer.size, t * exp.T)
     ms, _ = train(key_train, ms, state.buffer._replace(size=size))
     if progress is not None:
-      progress(t, jax.block_until_ready(ms))
+      jax.block_until_ready(ms)
+      progress(t)
   return model, jax.block_until_ready(ms)
 
 
@@ -64,32 +63,19 @@ def capacity_errors(run_dir: pathlib.Path, ensembles, ks, window=50, fallen=-2.0
   """{'falls': [runs], 'delays', 'ensembles': {name: {'hidden', 'fit_s', 'state', 'errors': [runs]
   of {k: [T - k + 1]}}}, 'checkpoint': the run's model states} for the run's last trial;
   ``ensembles`` names "run" (the run's own) or presets."""
-  cfg, exp, state = load_full_trials(run_dir)
-  T, done = exp.T, state.trial
-  if done < 2:
-    raise SystemExit(f"{run_dir}: needs a finished model-based trial (after the random one)")
-  b, lo = state.buffer, (done - 1) * T
-  runs = len(cfg.run_delays)
-  data = [tuple(jnp.asarray(a[r, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
-          for r in range(runs)]
-  scales = [jnp.std(b.next_obs[r, :done * T], axis=0) + 1e-6 for r in range(runs)]
-  falls = [first_below(np.asarray(exp.task.reward_fn(*d)), window, fallen) for d in data]
-  out = {"falls": falls, "delays": [int(d) for d in cfg.run_delays], "ensembles": {},
-         "checkpoint": state.model}
+  cfg, exp, state, runs = last_trial(run_dir, window, fallen)
+  done = state.trial
+  out = {"falls": [r["fall"] for r in runs], "delays": [r["delay"] for r in runs],
+         "ensembles": {}, "checkpoint": state.model}
   for name in ensembles:
     ens = cfg.ensemble if name == "run" else dataclasses.replace(
         cfg.ensemble, **preset(name, cfg.env, cfg.algo)["ensemble"])
     t0 = time.perf_counter()
     model, ms = replay_fit(exp, state, ens, done,
-                           None if progress is None else lambda t, _, n=name: progress(n, t, done))
+                           None if progress is None else lambda t, n=name: progress(n, t, done))
     fit_s = time.perf_counter() - t0
-    errs = []
-    for r in range(runs):
-      m = jax.tree_util.tree_map(lambda x: x[r], ms)
-      errs.append({k: np.asarray(open_loop_errors(model, m, *data[r], k, scales[r]))
-                   for k in ks})
-    out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "fit_s": fit_s, "errors": errs,
-                              "state": ms, "config": ens}
+    out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "fit_s": fit_s, "state": ms,
+                              "errors": run_errors(model, ms, runs, ks), "config": ens}
   return out
 
 
@@ -99,13 +85,8 @@ def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: i
   ``model_state`` (an ``ensemble``'s [runs] states) by the run's own planner (at ``horizon``
   if given) and delays."""
   cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-  planner = cfg.planner if horizon is None else dataclasses.replace(cfg.planner, horizon=horizon)
-  exp = make_experiment(dataclasses.replace(cfg, ensemble=ensemble, planner=planner))
-  keys = jax.random.split(jax.random.key(seed), cfg.runs)
-  t0 = time.perf_counter()
-  traj, _ = exp._rollout(keys, model_state, exp._delays(None), False)
-  rewards = np.asarray(traj.reward)
-  return rewards.sum(-1), rewards, time.perf_counter() - t0
+  return plan_episodes(dataclasses.replace(cfg, ensemble=ensemble), model_state,
+                       jax.random.split(jax.random.key(seed), cfg.runs), horizon)
 
 
 def main(argv=None) -> int:

@@ -40,23 +40,36 @@ def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale):
   return jnp.mean(jnp.abs(o - next_obs[k - 1:k - 1 + starts]) / scale, axis=-1)
 
 
-def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0):
-  """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial."""
+def last_trial(run_dir: pathlib.Path, window: int = 50, fallen: float = -2.0):
+  """(config, experiment, state, runs) of the run in ``run_dir``; per run {'delay', 'fall',
+  'data': (obs [T, S], action [T, A], next_obs [T, S]) of the last trial, 'scale': [S] std of
+  next_obs over the buffer}."""
   cfg, exp, state = load_full_trials(run_dir)
   T, done = exp.T, state.trial
   if done < 2:
     raise SystemExit(f"{run_dir}: needs a finished model-based trial (after the random one)")
   b, lo = state.buffer, (done - 1) * T
-  out = []
+  runs = []
   for run in range(len(cfg.run_delays)):
-    ms = jax.tree_util.tree_map(lambda x: x[run], state.model)
-    obs, act, nxt = (jnp.asarray(a[run, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
-    scale = jnp.std(b.next_obs[run, :done * T], axis=0) + 1e-6
-    rewards = np.asarray(exp.task.reward_fn(obs, act, nxt))
-    errs = {k: np.asarray(open_loop_errors(exp.model, ms, obs, act, nxt, k, scale)) for k in ks}
-    out.append({"delay": int(cfg.run_delays[run]), "fall": first_below(rewards, window, fallen),
-                "errors": errs})
-  return out
+    data = tuple(jnp.asarray(a[run, lo:lo + T]) for a in (b.obs, b.action, b.next_obs))
+    rewards = np.asarray(exp.task.reward_fn(*data))
+    runs.append({"delay": int(cfg.run_delays[run]), "fall": first_below(rewards, window, fallen),
+                 "data": data, "scale": jnp.std(b.next_obs[run, :done * T], axis=0) + 1e-6})
+  return cfg, exp, state, runs
+
+
+def run_errors(model, model_states, runs, ks):
+  """Per run: {k: [T - k + 1]} open-loop errors of run r's model (``model_states``' row r)."""
+  return [{k: np.asarray(open_loop_errors(
+              model, jax.tree_util.tree_map(lambda x: x[r], model_states), *run["data"], k,
+              run["scale"])) for k in ks} for r, run in enumerate(runs)]
+
+
+def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0):
+  """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial."""
+  _, exp, state, runs = last_trial(run_dir, window, fallen)
+  errs = run_errors(exp.model, state.model, runs, ks)
+  return [{"delay": r["delay"], "fall": r["fall"], "errors": e} for r, e in zip(runs, errs)]
 
 
 def phase_means(err: np.ndarray, fall: int | None, k: int) -> dict:

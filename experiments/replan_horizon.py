@@ -39,15 +39,20 @@ def replan(run_dir: pathlib.Path, horizons, seed: int = 0, keys=None):
   cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
   state = make_experiment(cfg).load_checkpoint(run_dir / "checkpoint.msgpack")
   keys = jax.random.split(jax.random.key(seed), cfg.runs) if keys is None else keys
-  out = {}
-  for h in horizons:
-    exp = make_experiment(dataclasses.replace(
-        cfg, planner=dataclasses.replace(cfg.planner, horizon=h)))
-    t0 = time.perf_counter()
-    traj, _ = exp._rollout(keys, state.model, exp._delays(None), False)
-    rewards = np.asarray(traj.reward)
-    out[h] = (rewards.sum(-1), rewards, time.perf_counter() - t0)
-  return cfg, state.trial, out
+  return cfg, state.trial, {h: plan_episodes(cfg, state.model, keys, h) for h in horizons}
+
+
+def plan_episodes(cfg: TrainConfig, model_state, keys, horizon: int | None = None):
+  """(returns [runs], rewards [runs, T], seconds with the compile) of one episode per run
+  planned by ``cfg``'s planner (at ``horizon`` if given) and delays with ``model_state``
+  ([runs] states of ``cfg.ensemble``), driven by ``keys`` [runs]; no training."""
+  if horizon is not None:
+    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, horizon=horizon))
+  exp = make_experiment(cfg)
+  t0 = time.perf_counter()
+  traj, _ = exp._rollout(keys, model_state, exp._delays(None), False)
+  rewards = np.asarray(traj.reward)
+  return rewards.sum(-1), rewards, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
