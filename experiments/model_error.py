@@ -6,9 +6,10 @@ episode, the ensemble's expectation is rolled open loop through the executed act
 steps and compared with the observation the plant reached; the error per dimension is divided
 by that dimension's spread over the run's buffer and averaged over dimensions. Printed for each
 run: the fall step (see ``prefix_returns.py --falls``) and the mean error over the walking steps
-well before it, the 50 steps before it, and the 100 from it.
+well before it, the 50 steps before it, and the 100 from it (the whole trial if it never falls);
+with ``--per-dim`` also each observation dimension's mean error over the trial.
 
-  python experiments/model_error.py RUN_DIR [--k 1 15] [--out FILE.json]
+  python experiments/model_error.py RUN_DIR [--k 1 15] [--per-dim] [--out FILE.json]
 
 Writes RUN_DIR/model_error.png (error per start step, each run, the fall marked) unless --no-plot.
 """
@@ -29,15 +30,17 @@ from prefix_returns import load_full_trials  # noqa: E402  (sibling scripts)
 from replan_horizon import first_below  # noqa: E402
 
 
-def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale):
-  """[T - k + 1] mean over dimensions of |prediction - plant| / scale, where the prediction
-  rolls the ensemble's expectation k steps from obs[s] through action[s : s + k] ([T, S],
-  [T, A], [T, S], scale [S])."""
+def open_loop_errors(model, model_state, obs, action, next_obs, k: int, scale,
+                     per_dim: bool = False):
+  """[T - k + 1] mean over dimensions of |prediction - plant| / scale ([T - k + 1, S] without
+  the mean if ``per_dim``), where the prediction rolls the ensemble's expectation k steps from
+  obs[s] through action[s : s + k] ([T, S], [T, A], [T, S], scale [S])."""
   starts = obs.shape[0] - k + 1
   o = obs[:starts]
   for j in range(k):
     o = model.predict(None, model_state, o, action[j:j + starts], mode="expectation")
-  return jnp.mean(jnp.abs(o - next_obs[k - 1:k - 1 + starts]) / scale, axis=-1)
+  err = jnp.abs(o - next_obs[k - 1:k - 1 + starts]) / scale
+  return err if per_dim else jnp.mean(err, axis=-1)
 
 
 def last_trial(run_dir: pathlib.Path, window: int = 50, fallen: float = -2.0):
@@ -65,11 +68,25 @@ def run_errors(model, model_states, runs, ks):
               run["scale"])) for k in ks} for r, run in enumerate(runs)]
 
 
-def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0):
-  """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial."""
+def per_dim_errors(model, model_states, runs, ks):
+  """Per run: {k: [S]} open-loop error of each observation dimension, averaged over the starts
+  of the last trial (which dimensions the models miss)."""
+  return [{k: np.asarray(open_loop_errors(
+              model, jax.tree_util.tree_map(lambda x: x[r], model_states), *run["data"], k,
+              run["scale"], per_dim=True).mean(axis=0)) for k in ks} for r, run in enumerate(runs)]
+
+
+def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0,
+                      per_dim: bool = False):
+  """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial,
+  and 'per_dim': {k: [S]} if ``per_dim``."""
   _, exp, state, runs = last_trial(run_dir, window, fallen)
   errs = run_errors(exp.model, state.model, runs, ks)
-  return [{"delay": r["delay"], "fall": r["fall"], "errors": e} for r, e in zip(runs, errs)]
+  out = [{"delay": r["delay"], "fall": r["fall"], "errors": e} for r, e in zip(runs, errs)]
+  if per_dim:
+    for row, d in zip(out, per_dim_errors(exp.model, state.model, runs, ks)):
+      row["per_dim"] = d
+  return out
 
 
 def phase_means(err: np.ndarray, fall: int | None, k: int) -> dict:
@@ -91,11 +108,13 @@ def main(argv=None) -> int:
   ap.add_argument("--window", type=int, default=50)
   ap.add_argument("--fallen", type=float, default=-2.0)
   ap.add_argument("--out", type=pathlib.Path, help="JSON file (per run: fall, phase means)")
+  ap.add_argument("--per-dim", action="store_true",
+                  help="also each observation dimension's error over the whole trial")
   ap.add_argument("--no-plot", action="store_true")
   args = ap.parse_args(argv)
   if min(args.k) < 1:
     raise SystemExit(f"--k must be positive, got {args.k}")
-  runs = last_trial_errors(args.run_dir, args.k, args.window, args.fallen)
+  runs = last_trial_errors(args.run_dir, args.k, args.window, args.fallen, args.per_dim)
   rows = []
   for i, r in enumerate(runs):
     phases = {k: phase_means(r["errors"][k], r["fall"], k) for k in args.k}
@@ -103,6 +122,11 @@ def main(argv=None) -> int:
     text = "; ".join(f"k={k}: " + ", ".join(f"{name} {v:.3f}" if v is not None else f"{name} -"
                                             for name, v in p.items()) for k, p in phases.items())
     print(f"run {i} (n = {r['delay']}), fall at {r['fall']}: {text}")
+    if args.per_dim:
+      rows[-1]["per_dim"] = {k: [round(float(v), 4) for v in d] for k, d in r["per_dim"].items()}
+      for k, d in r["per_dim"].items():
+        print(f"  k={k} by dimension: " + " ".join(f"{v:.2f}" for v in d)
+              + f"; largest at {np.argsort(d)[::-1][:5].tolist()}")
   if args.out:
     args.out.write_text(json.dumps({"run_dir": str(args.run_dir), "window": args.window,
                                     "fallen": args.fallen, "rows": rows}, indent=1))

@@ -570,21 +570,24 @@ def test_model_error_rolls_the_last_models_open_loop(tmp_path, capsys):
   b, T = state.buffer, exp.T
   obs, act, nxt = (np.asarray(a[0, T:2 * T]) for a in (b.obs, b.action, b.next_obs))
   scale = np.asarray(np.std(np.asarray(b.next_obs[0, :2 * T]), axis=0)) + 1e-6
-  runs = mod.last_trial_errors(out, [1, 3], window=3, fallen=-0.5)
+  runs = mod.last_trial_errors(out, [1, 3], window=3, fallen=-0.5, per_dim=True)
   for k in (1, 3):
     loop = []
     for s in range(T - k + 1):
       o = obs[s:s + 1]
       for j in range(k):
         o = exp.model.predict(None, ms, o, act[s + j:s + j + 1], mode="expectation")
-      loop.append(np.mean(np.abs(np.asarray(o)[0] - nxt[s + k - 1]) / scale))
-    np.testing.assert_allclose(runs[0]["errors"][k], loop, rtol=1e-4, atol=1e-6)
+      loop.append(np.abs(np.asarray(o)[0] - nxt[s + k - 1]) / scale)
+    np.testing.assert_allclose(runs[0]["errors"][k], np.mean(loop, axis=1), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(runs[0]["per_dim"][k], np.mean(loop, axis=0), rtol=1e-4,
+                               atol=1e-6)
   assert not np.allclose(runs[0]["errors"][1][:T - 2], runs[0]["errors"][3])
   p = mod.phase_means(np.arange(300.0), 200, 1)
   assert p == {"walking": np.arange(20, 149).mean(), "before_fall": np.arange(149, 199).mean(),
                "after_fall": np.arange(200, 300).mean()}
-  assert mod.main([str(out), "--k", "2", "--out", str(tmp_path / "e.json")]) == 0
-  assert json.loads((tmp_path / "e.json").read_text())["rows"][0]["delay"] == 1
+  assert mod.main([str(out), "--k", "2", "--per-dim", "--out", str(tmp_path / "e.json")]) == 0
+  row = json.loads((tmp_path / "e.json").read_text())["rows"][0]
+  assert row["delay"] == 1 and len(row["per_dim"]["2"]) == exp.task.observation_size
   assert (out / "model_error.png").stat().st_size > 0
 
 
