@@ -9,7 +9,11 @@ data stay the ones the run's planner collected; only the model changes. ``run`` 
 ensemble, the first by default) replays the fit that produced the checkpoint's models: its
 errors are model_error.py's, and the largest parameter difference from the checkpoint is printed.
 
-  python experiments/model_capacity.py RUN_DIR [--ensembles run paper] [--k 1 15] [--out F.json]
+  python experiments/model_capacity.py RUN_DIR [--ensembles run paper paper@20] [--k 1 15] [--out F.json]
+
+An ensemble is "run" or a preset's name, optionally with "@EPOCHS" for that many training epochs
+after each trial instead of its own (``run@E`` with the run's own E replays the run exactly):
+is the model too small, or trained too little?
 
 Prints, per ensemble and run, the phase means (walking, the 50 steps before the fall, after it),
 the fit's time, and writes RUN_DIR/model_capacity.png unless --no-plot. ``--replan`` also plans
@@ -58,23 +62,35 @@ def replay_fit(exp, state, ensemble: EnsembleConfig, trials: int, progress=None)
   return model, jax.block_until_ready(ms)
 
 
+def ensemble_config(spec: str, cfg: TrainConfig) -> EnsembleConfig:
+  """The ensemble of ``spec``: "run" (the run's own) or a preset's name, each optionally with
+  "@EPOCHS" (training epochs after each trial instead of the ensemble's own)."""
+  name, at, epochs = spec.partition("@")
+  if name not in ("run",) + PRESETS or (at and not (epochs.isdigit() and int(epochs) > 0)):
+    raise SystemExit(f"--ensembles: {spec!r} is not run or one of {PRESETS}, optionally with "
+                     "@EPOCHS (a positive integer)")
+  ens = cfg.ensemble if name == "run" else dataclasses.replace(
+      cfg.ensemble, **preset(name, cfg.env, cfg.algo)["ensemble"])
+  return dataclasses.replace(ens, epochs=int(epochs)) if at else ens
+
+
 def capacity_errors(run_dir: pathlib.Path, ensembles, ks, window=50, fallen=-2.0,
                     progress=None):
   """{'falls': [runs], 'delays', 'ensembles': {name: {'hidden', 'fit_s', 'state', 'errors': [runs]
   of {k: [T - k + 1]}}}, 'checkpoint': the run's model states} for the run's last trial;
-  ``ensembles`` names "run" (the run's own) or presets."""
+  ``ensembles`` holds ``ensemble_config`` specs."""
   cfg, exp, state, runs = last_trial(run_dir, window, fallen)
   done = state.trial
   out = {"falls": [r["fall"] for r in runs], "delays": [r["delay"] for r in runs],
          "ensembles": {}, "checkpoint": state.model}
   for name in ensembles:
-    ens = cfg.ensemble if name == "run" else dataclasses.replace(
-        cfg.ensemble, **preset(name, cfg.env, cfg.algo)["ensemble"])
+    ens = ensemble_config(name, cfg)
     t0 = time.perf_counter()
     model, ms = replay_fit(exp, state, ens, done,
                            None if progress is None else lambda t, n=name: progress(n, t, done))
     fit_s = time.perf_counter() - t0
-    out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "fit_s": fit_s, "state": ms,
+    out["ensembles"][name] = {"hidden": list(ens.hidden_sizes), "epochs": ens.epochs,
+                              "fit_s": fit_s, "state": ms,
                               "errors": run_errors(model, ms, runs, ks), "config": ens}
   return out
 
@@ -92,8 +108,9 @@ def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: i
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("run_dir", type=pathlib.Path)
-  ap.add_argument("--ensembles", nargs="+", default=["run", "paper"], choices=("run",) + PRESETS,
-                  help="run: the run's own ensemble (replays its fit); or a preset's")
+  ap.add_argument("--ensembles", nargs="+", default=["run", "paper"],
+                  help="run: the run's own ensemble (replays its fit); or a preset's; "
+                       "NAME@EPOCHS trains each fit for EPOCHS epochs")
   ap.add_argument("--k", type=int, nargs="+", default=[1, 15], help="open-loop steps")
   ap.add_argument("--window", type=int, default=50)
   ap.add_argument("--fallen", type=float, default=-2.0)
@@ -116,6 +133,9 @@ def main(argv=None) -> int:
     if t == done - 1:
       bars[name].close()
 
+  cfg = TrainConfig.from_dict(json.loads((args.run_dir / "config.json").read_text()))
+  for spec in args.ensembles:
+    ensemble_config(spec, cfg)  # a bad spec fails before any fit
   res = capacity_errors(args.run_dir, args.ensembles, args.k, args.window, args.fallen, progress)
   if "run" in res["ensembles"]:
     diff = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
@@ -127,7 +147,8 @@ def main(argv=None) -> int:
     for r, errs in enumerate(p["errors"]):
       fall = res["falls"][r]
       phases = {k: phase_means(errs[k], fall, k) for k in args.k}
-      rows.append({"ensemble": name, "hidden": p["hidden"], "fit_s": p["fit_s"], "run": r,
+      rows.append({"ensemble": name, "hidden": p["hidden"], "epochs": p["epochs"],
+                   "fit_s": p["fit_s"], "run": r,
                    "delay": res["delays"][r], "fall": fall, "phases": phases})
       text = "; ".join(f"k={k}: " + ", ".join(f"{n} {v:.3f}" if v is not None else f"{n} -"
                                               for n, v in ph.items()) for k, ph in phases.items())

@@ -603,7 +603,18 @@ def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   _, one = mod.replay_fit(exp, state, cfg.ensemble, state.trial - 1)   # one fit fewer
   assert not np.allclose(one.params["layer_0"]["kernel"], state.model.params["layer_0"]["kernel"])
-  res = mod.capacity_errors(out, ["run", "quick"], [1, 2], window=3, fallen=-0.5)
+  res = mod.capacity_errors(out, ["run", "quick", "run@2", "run@3"], [1, 2], window=3,
+                            fallen=-0.5)
+  # NAME@EPOCHS: the run's own epochs (TINY's 2) replay it exactly, one more epoch does not
+  for a, b in zip(jax.tree_util.tree_leaves(res["ensembles"]["run@2"]["state"]),
+                  jax.tree_util.tree_leaves(state.model)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert res["ensembles"]["run@3"]["epochs"] == 3
+  assert not np.allclose(res["ensembles"]["run@3"]["errors"][0][1], res["ensembles"]["run"]
+                         ["errors"][0][1])
+  for bad in ("run@0", "run@x", "big", "paper@"):
+    with pytest.raises(SystemExit, match="--ensembles"):
+      mod.ensemble_config(bad, cfg)
   ref = model_error.last_trial_errors(out, [1, 2], window=3, fallen=-0.5)
   for k in (1, 2):
     np.testing.assert_allclose(res["ensembles"]["run"]["errors"][0][k], ref[0]["errors"][k],
