@@ -61,31 +61,26 @@ def last_trial(run_dir: pathlib.Path, window: int = 50, fallen: float = -2.0):
   return cfg, exp, state, runs
 
 
-def run_errors(model, model_states, runs, ks):
-  """Per run: {k: [T - k + 1]} open-loop errors of run r's model (``model_states``' row r)."""
+def run_errors(model, model_states, runs, ks, per_dim: bool = False):
+  """Per run: {k: [T - k + 1]} open-loop errors of run r's model (``model_states``' row r);
+  [T - k + 1, S] without the mean over dimensions if ``per_dim``."""
   return [{k: np.asarray(open_loop_errors(
               model, jax.tree_util.tree_map(lambda x: x[r], model_states), *run["data"], k,
-              run["scale"])) for k in ks} for r, run in enumerate(runs)]
-
-
-def per_dim_errors(model, model_states, runs, ks):
-  """Per run: {k: [S]} open-loop error of each observation dimension, averaged over the starts
-  of the last trial (which dimensions the models miss)."""
-  return [{k: np.asarray(open_loop_errors(
-              model, jax.tree_util.tree_map(lambda x: x[r], model_states), *run["data"], k,
-              run["scale"], per_dim=True).mean(axis=0)) for k in ks} for r, run in enumerate(runs)]
+              run["scale"], per_dim)) for k in ks} for r, run in enumerate(runs)]
 
 
 def last_trial_errors(run_dir: pathlib.Path, ks, window: int = 50, fallen: float = -2.0,
                       per_dim: bool = False):
   """Per run: {'delay', 'fall', 'errors': {k: [T - k + 1]}} for the checkpoint's last trial,
-  and 'per_dim': {k: [S]} if ``per_dim``."""
+  and 'per_dim': {k: [S]} (each dimension's error averaged over the starts) if ``per_dim``."""
   _, exp, state, runs = last_trial(run_dir, window, fallen)
-  errs = run_errors(exp.model, state.model, runs, ks)
-  out = [{"delay": r["delay"], "fall": r["fall"], "errors": e} for r, e in zip(runs, errs)]
-  if per_dim:
-    for row, d in zip(out, per_dim_errors(exp.model, state.model, runs, ks)):
-      row["per_dim"] = d
+  errs = run_errors(exp.model, state.model, runs, ks, per_dim)
+  out = []
+  for r, e in zip(runs, errs):
+    out.append({"delay": r["delay"], "fall": r["fall"],
+                "errors": {k: v.mean(axis=-1) for k, v in e.items()} if per_dim else e})
+    if per_dim:
+      out[-1]["per_dim"] = {k: v.mean(axis=0) for k, v in e.items()}
   return out
 
 
