@@ -5,7 +5,7 @@
     python experiments/oracle_horizon.py --env pendulum-mbbl --delays 16 \
         --horizons 25 40 50 60 66 --out experiments/results/oracle_pendulum-mbbl/n16_horizons.json
     python experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 --horizons 15 \
-        --population 100 --iterations 3 --episodes 2 --steps 300
+        --population 100 --iterations 3 --episodes 1 --steps 400 --falls
 
 The MJX tasks whose observation holds the state (``walker2d-mbbl``, ``ant-mbbl``, halfcheetah;
 with their default converged solver) plan with the plant itself, rebuilt from each predicted
@@ -15,7 +15,10 @@ No model is learned: the planner (CEM as in the paper's preset: 500/50/5, alpha 
 the true dynamics through the pending actions, so a shortfall here is the planner's or the
 control problem's, not the model's. Horizons count the pending steps (the paper's convention),
 so horizon H at delay n optimises H - n actions. One JSON row per (delay, horizon): mean, std,
-min, max and the count of episodes below 0 over ``--episodes`` random starts.
+min, max and the count of episodes below 0 over ``--episodes`` random starts, and each
+episode's return and per-step rewards; with ``--falls`` also the step each episode falls (the
+first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none; as
+``prefix_returns.py --falls``).
 """
 
 import argparse
@@ -27,17 +30,22 @@ import time
 import jax
 import numpy as np
 
-from dats_jax import envs
-from dats_jax.planning import PlannerConfig, make_true_model_episodes
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from replan_horizon import first_below  # noqa: E402  (sibling script)
+
+from dats_jax import envs  # noqa: E402
+from dats_jax.planning import PlannerConfig, make_true_model_episodes  # noqa: E402
 
 
-def episode_returns(task, delay: int, horizon: int, episodes: int, seed: int,
+def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
                     population: int, iterations: int = 5, steps: int | None = None) -> np.ndarray:
+  """Per-step rewards [episodes, T] of the true-model planner at ``delay`` and ``horizon``."""
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
-  returns = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps)
-  return np.asarray(returns(jax.random.split(jax.random.key(seed), episodes), delay))
+  rewards = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps,
+                                     per_step=True)
+  return np.asarray(rewards(jax.random.split(jax.random.key(seed), episodes), delay))
 
 
 def main(argv=None):
@@ -52,6 +60,11 @@ def main(argv=None):
   ap.add_argument("--steps", type=int, default=None,
                   help="steps per episode (default: the task's episode length)")
   ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--falls", action="store_true",
+                  help="also the step each episode falls (see --window, --fallen)")
+  ap.add_argument("--window", type=int, default=50, help="--falls: steps averaged (default 50)")
+  ap.add_argument("--fallen", type=float, default=-2.0,
+                  help="--falls: the mean reward below which the walker lies (default -2)")
   ap.add_argument("--out", help="JSON file (rows and the settings)")
   args = ap.parse_args(argv)
   task = envs.make(args.env)
@@ -66,22 +79,30 @@ def main(argv=None):
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
       t = time.perf_counter()
-      r = episode_returns(task, n, h, args.episodes, args.seed, args.population,
-                          args.iterations, args.steps)
+      rewards = episode_rewards(task, n, h, args.episodes, args.seed, args.population,
+                                args.iterations, args.steps)
+      r = rewards.sum(axis=1)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
                  below_zero=int((r < 0).sum()), episodes=int(r.size),
-                 seconds=time.perf_counter() - t)
+                 seconds=time.perf_counter() - t, returns=r.tolist(),
+                 rewards=np.round(rewards, 5).tolist())
+      line = (f"n={n:2d} H={h:3d} ({h - n:2d} optimised): {row['mean']:7.1f} ± {row['std']:5.1f}"
+              f"  min {row['min']:7.1f}  below 0: {row['below_zero']}/{row['episodes']}")
+      if args.falls:
+        row["falls"] = [-1 if (f := first_below(e, args.window, args.fallen)) is None else f
+                        for e in rewards]
+        line += f"  fall steps (-1: none): {row['falls']}"
       rows.append(row)
-      print(f"n={n:2d} H={h:3d} ({h - n:2d} optimised): {row['mean']:7.1f} ± {row['std']:5.1f}"
-            f"  min {row['min']:7.1f}  below 0: {row['below_zero']}/{row['episodes']}",
-            flush=True)
+      print(line, flush=True)
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
       json.dump(dict(env=args.env, population=args.population, iterations=args.iterations,
                      steps=args.steps or task.episode_length, episodes=args.episodes,
-                     seed=args.seed, env_options=envs.options(args.env), propagation="expectation (true dynamics)",
+                     seed=args.seed, env_options=envs.options(args.env),
+                     propagation="expectation (true dynamics)",
+                     falls=dict(window=args.window, fallen=args.fallen) if args.falls else None,
                      rows=rows), f, indent=2)
 
 

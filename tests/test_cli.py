@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import dats_jax
-from dats_jax import trainer, writer
+from dats_jax import envs, trainer, writer
 from dats_jax.cli import main
 from dats_jax.models import load_model
 
@@ -636,3 +636,29 @@ def test_model_capacity_replays_the_runs_fit_and_refits_others(tmp_path, capsys)
   assert written["rows"][0]["ensemble"] == "run"
   np.testing.assert_allclose(written["replan"][0]["returns"], returns, rtol=1e-5)
   assert (out / "model_capacity.png").stat().st_size > 0
+
+
+def test_oracle_horizon_keeps_each_steps_reward_and_finds_the_fall(tmp_path, capsys):
+  """experiments/oracle_horizon.py: the per-step rewards sum to the planner's returns (the
+  summed episode function, same keys), and --falls is the first step whose window mean is
+  below the level (a Python loop over windows)."""
+  from dats_jax.planning import PlannerConfig, make_true_model_episodes
+  mod = _experiment_script("oracle_horizon")
+  out = tmp_path / "o.json"
+  mod.main(["--env", "pendulum", "--delays", "1", "--horizons", "4", "--population", "10",
+            "--iterations", "1", "--episodes", "2", "--steps", "12", "--seed", "5", "--falls",
+            "--window", "3", "--fallen", "-4", "--out", str(out)])
+  assert "fall steps (-1: none)" in capsys.readouterr().out
+  doc = json.loads(out.read_text())
+  row = doc["rows"][0]
+  rewards = np.asarray(row["rewards"])
+  assert rewards.shape == (2, 12) and doc["falls"] == {"window": 3, "fallen": -4.0}
+  cfg = PlannerConfig(horizon=4, population=10, elites=1, iterations=1, particles=1,
+                      propagation="expectation", horizon_includes_delay=True)
+  summed = make_true_model_episodes(envs.make("pendulum"), cfg, max_delay=1, steps=12)
+  ref = np.asarray(summed(jax.random.split(jax.random.key(5), 2), 1))
+  np.testing.assert_allclose(row["returns"], ref, rtol=1e-5)
+  np.testing.assert_allclose(rewards.sum(axis=1), ref, rtol=1e-4)
+  for ep, fall in zip(rewards, row["falls"]):
+    loop = next((s for s in range(12 - 2) if sum(ep[s:s + 3]) / 3 < -4), -1)
+    assert fall == loop

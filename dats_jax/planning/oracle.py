@@ -12,12 +12,13 @@ from dats_jax.planning.planner import PlannerConfig, make_planner
 from dats_jax.planning.propagation import true_propagator
 
 
-def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps: int | None = None):
+def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps: int | None = None,
+                             per_step: bool = False):
   """A jitted ``returns(keys, delay, random_actions=False)``: the return [E] of one episode per
   key ([E] keys), the planner acting through a delay of ``delay`` (<= ``max_delay``) steps on
   ``task`` and predicting with ``task.true_dynamics``. ``random_actions`` replaces the plans
-  by uniform actions (the random baseline on the same starts). ``steps`` defaults to the
-  task's episode length.
+  by uniform actions (the random baseline on the same starts). ``steps`` (T) defaults to the
+  task's episode length; ``per_step`` returns each step's reward [E, T] instead of the sum.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
@@ -39,7 +40,7 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
       return (s, ps), s.reward
 
     _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
-    return r.sum()
+    return r if per_step else r.sum()
 
   batched = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
   return lambda keys, delay, random_actions=False: batched(keys, delay, random_actions)
