@@ -16,7 +16,8 @@ the true dynamics through the pending actions, so a shortfall here is the planne
 control problem's, not the model's. Horizons count the pending steps (the paper's convention),
 so horizon H at delay n optimises H - n actions. One JSON row per (delay, horizon): mean, std,
 min, max and the count of episodes below 0 over ``--episodes`` random starts, and each
-episode's return and per-step rewards; with ``--falls`` also the step each episode falls (the
+episode's return and per-step rewards (``--obs-out`` keeps the observations reached, [episodes,
+T, S] per row, in an .npz); with ``--falls`` also the step each episode falls (the
 first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none; as
 ``prefix_returns.py --falls``).
 """
@@ -38,14 +39,16 @@ from dats_jax.planning import PlannerConfig, make_true_model_episodes  # noqa: E
 
 
 def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
-                    population: int, iterations: int = 5, steps: int | None = None) -> np.ndarray:
-  """Per-step rewards [episodes, T] of the true-model planner at ``delay`` and ``horizon``."""
+                    population: int, iterations: int = 5, steps: int | None = None):
+  """Per-step rewards [episodes, T] and the observations reached [episodes, T, S] of the
+  true-model planner at ``delay`` and ``horizon``."""
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
   rewards = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps,
                                      per_step=True)
-  return np.asarray(rewards(jax.random.split(jax.random.key(seed), episodes), delay))
+  r, obs = rewards(jax.random.split(jax.random.key(seed), episodes), delay)
+  return np.asarray(r), np.asarray(obs)
 
 
 def main(argv=None):
@@ -66,6 +69,8 @@ def main(argv=None):
   ap.add_argument("--fallen", type=float, default=-2.0,
                   help="--falls: the mean reward below which the walker lies (default -2)")
   ap.add_argument("--out", help="JSON file (rows and the settings)")
+  ap.add_argument("--obs-out",
+                  help=".npz file: each row's observations reached, key n{delay}_h{horizon}")
   args = ap.parse_args(argv)
   task = envs.make(args.env)
   try:
@@ -73,14 +78,14 @@ def main(argv=None):
                    np.zeros((1, task.action_size), np.float32))
   except (AttributeError, NotImplementedError) as err:
     sys.exit(f"{args.env} has no true dynamics to plan with ({err})")
-  rows = []
+  rows, observations = [], {}
   for n in args.delays:
     for h in args.horizons:
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
       t = time.perf_counter()
-      rewards = episode_rewards(task, n, h, args.episodes, args.seed, args.population,
-                                args.iterations, args.steps)
+      rewards, observations[f"n{n}_h{h}"] = episode_rewards(
+          task, n, h, args.episodes, args.seed, args.population, args.iterations, args.steps)
       r = rewards.sum(axis=1)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
@@ -95,6 +100,9 @@ def main(argv=None):
         line += f"  fall steps (-1: none): {row['falls']}"
       rows.append(row)
       print(line, flush=True)
+  if args.obs_out:
+    os.makedirs(os.path.dirname(os.path.abspath(args.obs_out)), exist_ok=True)
+    np.savez_compressed(args.obs_out, **observations)
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:

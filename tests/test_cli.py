@@ -647,7 +647,8 @@ def test_oracle_horizon_keeps_each_steps_reward_and_finds_the_fall(tmp_path, cap
   out = tmp_path / "o.json"
   mod.main(["--env", "pendulum", "--delays", "1", "--horizons", "4", "--population", "10",
             "--iterations", "1", "--episodes", "2", "--steps", "12", "--seed", "5", "--falls",
-            "--window", "3", "--fallen", "-4", "--out", str(out)])
+            "--window", "3", "--fallen", "-4", "--out", str(out), "--obs-out",
+            str(tmp_path / "o.npz")])
   assert "fall steps (-1: none)" in capsys.readouterr().out
   doc = json.loads(out.read_text())
   row = doc["rows"][0]
@@ -662,3 +663,6 @@ def test_oracle_horizon_keeps_each_steps_reward_and_finds_the_fall(tmp_path, cap
   for ep, fall in zip(rewards, row["falls"]):
     loop = next((s for s in range(12 - 2) if sum(ep[s:s + 3]) / 3 < -4), -1)
     assert fall == loop
+  obs = np.load(tmp_path / "o.npz")["n1_h4"]  # the states reached: each differs from the last
+  assert obs.shape == (2, 12, envs.make("pendulum").observation_size)
+  assert np.all(np.abs(np.diff(obs, axis=1)).max(-1) > 0)

@@ -18,7 +18,8 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   key ([E] keys), the planner acting through a delay of ``delay`` (<= ``max_delay``) steps on
   ``task`` and predicting with ``task.true_dynamics``. ``random_actions`` replaces the plans
   by uniform actions (the random baseline on the same starts). ``steps`` (T) defaults to the
-  task's episode length; ``per_step`` returns each step's reward [E, T] instead of the sum.
+  task's episode length; ``per_step`` returns each step's reward [E, T] and the observation
+  it reached [E, T, S] instead of the sum.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
@@ -37,10 +38,10 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
       else:
         a, ps, _ = planner.act(k, None, ps, *env.plan_inputs(s))
       s = env.step(s, a)
-      return (s, ps), s.reward
+      return (s, ps), (s.reward, s.obs)
 
-    _, r = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
-    return r if per_step else r.sum()
+    _, (r, obs) = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
+    return (r, obs) if per_step else r.sum()
 
   batched = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
   return lambda keys, delay, random_actions=False: batched(keys, delay, random_actions)
