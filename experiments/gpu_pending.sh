@@ -14,7 +14,8 @@
 #            (on the CPU the converged solver costs the ant 5x, the walker nothing), ~150 s
 #   oracle   #8: is Walker2d's fall after ~200 steps the planner's? The quick preset's CEM
 #            (100/10/3, horizon 15) planning with the plant itself (walker2d-mbbl, converged
-#            solver), 4 episodes of 1000 steps at n = 1 and 8 (on the CPU ~15 s a step), ~200 s
+#            solver), 4 episodes of 1000 steps at n = 1 and 8, with fall steps and the states
+#            (on the CPU 12-16 s a step; one episode each fell, at steps ~85 and 120), ~200 s
 set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
@@ -45,7 +46,8 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
                      round(r['compile_s'], 1), 's')" 2>&1 | tee "$OUT/plant_log.txt" ;;
     oracle) piece oracle 200 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
       experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 8 --horizons 15 \
-      --population 100 --iterations 3 --episodes 4 --out "$OUT/oracle_walker2d.json" 2>&1 \
+      --population 100 --iterations 3 --episodes 4 --falls --out "$OUT/oracle_walker2d.json" \
+      --obs-out "$OUT/oracle_walker2d_obs.npz" 2>&1 \
       | tee "$OUT/oracle_log.txt" ;;
     *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle)" >&2; exit 2 ;;
   esac
