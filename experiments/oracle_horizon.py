@@ -45,9 +45,8 @@ def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
-  rewards = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps,
-                                     per_step=True)
-  r, obs = rewards(jax.random.split(jax.random.key(seed), episodes), delay)
+  run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True)
+  r, obs = run(jax.random.split(jax.random.key(seed), episodes), delay)
   return np.asarray(r), np.asarray(obs)
 
 

@@ -38,10 +38,10 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
       else:
         a, ps, _ = planner.act(k, None, ps, *env.plan_inputs(s))
       s = env.step(s, a)
-      return (s, ps), (s.reward, s.obs)
+      return (s, ps), (s.reward, s.obs) if per_step else s.reward  # static: obs only if kept
 
-    _, (r, obs) = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
-    return (r, obs) if per_step else r.sum()
+    _, out = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
+    return out if per_step else out.sum()
 
   batched = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
   return lambda keys, delay, random_actions=False: batched(keys, delay, random_actions)
