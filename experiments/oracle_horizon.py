@@ -19,7 +19,9 @@ min, max and the count of episodes below 0 over ``--episodes`` random starts, an
 episode's return and per-step rewards (``--obs-out`` keeps the observations reached, [episodes,
 T, S] per row, in an .npz); with ``--falls`` also the step each episode falls (the
 first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none; as
-``prefix_returns.py --falls``).
+``prefix_returns.py --falls``). Each episode runs ``--chunk`` steps per jitted call under a
+progress bar (the numbers of one call, to float rounding), and ``--out`` / ``--obs-out`` are rewritten after
+each row, so an interrupted run keeps the rows it finished.
 """
 
 import argparse
@@ -30,6 +32,7 @@ import time
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from replan_horizon import first_below  # noqa: E402  (sibling script)
@@ -38,16 +41,40 @@ from dats_jax import envs  # noqa: E402
 from dats_jax.planning import PlannerConfig, make_true_model_episodes  # noqa: E402
 
 
+def default_chunk(steps: int, most: int = 10) -> int:
+  """The largest divisor of ``steps`` up to ``most``: steps per jitted call."""
+  return max(d for d in range(1, min(most, steps) + 1) if steps % d == 0)
+
+
 def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
-                    population: int, iterations: int = 5, steps: int | None = None):
+                    population: int, iterations: int = 5, steps: int | None = None,
+                    chunk: int | None = None, progress_fn=None):
   """Per-step rewards [episodes, T] and the observations reached [episodes, T, S] of the
-  true-model planner at ``delay`` and ``horizon``."""
+  true-model planner at ``delay`` and ``horizon``, ``chunk`` steps per call (progress_fn(done)
+  after each)."""
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
-  run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True)
-  r, obs = run(jax.random.split(jax.random.key(seed), episodes), delay)
+  run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True,
+                                 chunk=chunk)
+  r, obs = run(jax.random.split(jax.random.key(seed), episodes), delay, progress_fn=progress_fn)
   return np.asarray(r), np.asarray(obs)
+
+
+def write(args, task, rows, observations):
+  """The JSON of the rows so far (``--out``) and their observations (``--obs-out``)."""
+  if args.obs_out:
+    os.makedirs(os.path.dirname(os.path.abspath(args.obs_out)), exist_ok=True)
+    np.savez_compressed(args.obs_out, **observations)
+  if args.out:
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+      json.dump(dict(env=args.env, population=args.population, iterations=args.iterations,
+                     steps=args.steps or task.episode_length, episodes=args.episodes,
+                     seed=args.seed, env_options=envs.options(args.env),
+                     propagation="expectation (true dynamics)",
+                     falls=dict(window=args.window, fallen=args.fallen) if args.falls else None,
+                     rows=rows), f, indent=2)
 
 
 def main(argv=None):
@@ -67,6 +94,9 @@ def main(argv=None):
   ap.add_argument("--window", type=int, default=50, help="--falls: steps averaged (default 50)")
   ap.add_argument("--fallen", type=float, default=-2.0,
                   help="--falls: the mean reward below which the walker lies (default -2)")
+  ap.add_argument("--chunk", type=int, default=None,
+                  help="steps per jitted call, a divisor of the steps (default: the largest "
+                       "up to 10); the progress bar moves once per chunk")
   ap.add_argument("--out", help="JSON file (rows and the settings)")
   ap.add_argument("--obs-out",
                   help=".npz file: each row's observations reached, key n{delay}_h{horizon}")
@@ -77,14 +107,20 @@ def main(argv=None):
                    np.zeros((1, task.action_size), np.float32))
   except (AttributeError, NotImplementedError) as err:
     sys.exit(f"{args.env} has no true dynamics to plan with ({err})")
+  steps = args.steps or task.episode_length
+  chunk = args.chunk or default_chunk(steps)
+  if steps % chunk:
+    sys.exit(f"--chunk {chunk} does not divide the {steps} steps")
   rows, observations = [], {}
   for n in args.delays:
     for h in args.horizons:
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
       t = time.perf_counter()
-      rewards, observations[f"n{n}_h{h}"] = episode_rewards(
-          task, n, h, args.episodes, args.seed, args.population, args.iterations, args.steps)
+      with tqdm(total=steps, desc=f"n={n} H={h}", unit="step", leave=False) as bar:
+        rewards, observations[f"n{n}_h{h}"] = episode_rewards(
+            task, n, h, args.episodes, args.seed, args.population, args.iterations, steps,
+            chunk, lambda done: bar.update(done - bar.n))
       r = rewards.sum(axis=1)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
@@ -99,18 +135,7 @@ def main(argv=None):
         line += f"  fall steps (-1: none): {row['falls']}"
       rows.append(row)
       print(line, flush=True)
-  if args.obs_out:
-    os.makedirs(os.path.dirname(os.path.abspath(args.obs_out)), exist_ok=True)
-    np.savez_compressed(args.obs_out, **observations)
-  if args.out:
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-      json.dump(dict(env=args.env, population=args.population, iterations=args.iterations,
-                     steps=args.steps or task.episode_length, episodes=args.episodes,
-                     seed=args.seed, env_options=envs.options(args.env),
-                     propagation="expectation (true dynamics)",
-                     falls=dict(window=args.window, fallen=args.fallen) if args.falls else None,
-                     rows=rows), f, indent=2)
+      write(args, task, rows, observations)
 
 
 if __name__ == "__main__":

@@ -666,3 +666,29 @@ def test_oracle_horizon_keeps_each_steps_reward_and_finds_the_fall(tmp_path, cap
   obs = np.load(tmp_path / "o.npz")["n1_h4"]  # the states reached: each differs from the last
   assert obs.shape == (2, 12, envs.make("pendulum").observation_size)
   assert np.all(np.abs(np.diff(obs, axis=1)).max(-1) > 0)
+
+
+def test_oracle_horizon_keeps_the_rows_it_finished_when_interrupted(tmp_path, monkeypatch):
+  """experiments/oracle_horizon.py rewrites --out and --obs-out after each row: interrupted in
+  its second row, both hold the first; a --chunk that does not divide the steps is refused."""
+  mod = _experiment_script("oracle_horizon")
+  real, calls = mod.episode_rewards, []
+
+  def second_interrupted(*a, **k):
+    calls.append(a[1])
+    if len(calls) == 2:
+      raise KeyboardInterrupt
+    return real(*a, **k)
+  monkeypatch.setattr(mod, "episode_rewards", second_interrupted)
+  argv = ["--env", "pendulum", "--delays", "1", "2", "--horizons", "4", "--population", "10",
+          "--iterations", "1", "--episodes", "1", "--steps", "6", "--chunk", "3",
+          "--out", str(tmp_path / "o.json"), "--obs-out", str(tmp_path / "o.npz")]
+  with pytest.raises(KeyboardInterrupt):
+    mod.main(argv)
+  assert calls == [1, 2]
+  rows = json.loads((tmp_path / "o.json").read_text())["rows"]
+  assert [r["delay"] for r in rows] == [1] and len(rows[0]["rewards"][0]) == 6
+  assert list(np.load(tmp_path / "o.npz")) == ["n1_h4"]
+  with pytest.raises(SystemExit, match="does not divide the 6 steps"):
+    mod.main(argv[:-4] + ["--chunk", "4"])
+  assert mod.default_chunk(12) == 6 and mod.default_chunk(1000) == 10 and mod.default_chunk(7) == 7

@@ -57,6 +57,26 @@ def test_true_model_planner_swings_up_and_dats_handles_delay():
   assert score(r_blind) < score(r_dats) - 0.2, (r0, r_dats, r_blind, r_random)
 
 
+def test_true_model_episodes_in_chunks_match_one_call():
+  """chunk=C runs the same steps with the same keys C at a time: rewards, states and sums
+  equal the one-call episode's (planned and random), and progress_fn sees each chunk end."""
+  cfg = PlannerConfig(horizon=4, population=10, elites=2, iterations=2, particles=1,
+                      propagation="expectation", horizon_includes_delay=True)
+  task, keys = envs.make("pendulum"), jax.random.split(jax.random.key(3), 2)
+  whole = make_true_model_episodes(task, cfg, max_delay=2, steps=12, per_step=True)
+  parts = make_true_model_episodes(task, cfg, max_delay=2, steps=12, per_step=True, chunk=4)
+  seen = []
+  (r, obs), (rc, obsc) = whole(keys, 2), parts(keys, 2, progress_fn=seen.append)
+  assert seen == [4, 8, 12] and rc.shape == (2, 12) and obsc.shape == obs.shape
+  np.testing.assert_allclose(rc, r, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(obsc, obs, rtol=1e-5, atol=1e-5)
+  summed = make_true_model_episodes(task, cfg, max_delay=2, steps=12, chunk=6)
+  np.testing.assert_allclose(summed(keys, 2), r.sum(axis=1), rtol=1e-5)
+  np.testing.assert_allclose(parts(keys, 2, True)[0], whole(keys, 2, True)[0], rtol=1e-6)
+  with pytest.raises(ValueError, match="divisor of the 12 steps"):
+    make_true_model_episodes(task, cfg, max_delay=2, steps=12, chunk=5)
+
+
 def test_act_compiles_once_for_every_delay(compile_count):
   task = envs.make("pendulum")
   cfg = PlannerConfig(horizon=5, population=16, elites=4, iterations=2, particles=2)

@@ -7,30 +7,40 @@ Used by the planner's tests (delay-aware planning keeps the undelayed score) and
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from dats_jax.planning.planner import PlannerConfig, make_planner
 from dats_jax.planning.propagation import true_propagator
 
 
 def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps: int | None = None,
-                             per_step: bool = False):
-  """A jitted ``returns(keys, delay, random_actions=False)``: the return [E] of one episode per
-  key ([E] keys), the planner acting through a delay of ``delay`` (<= ``max_delay``) steps on
-  ``task`` and predicting with ``task.true_dynamics``. ``random_actions`` replaces the plans
-  by uniform actions (the random baseline on the same starts). ``steps`` (T) defaults to the
-  task's episode length; ``per_step`` returns each step's reward [E, T] and the observation
-  it reached [E, T, S] instead of the sum.
+                             per_step: bool = False, chunk: int | None = None):
+  """``returns(keys, delay, random_actions=False, progress_fn=None)``: the return [E] of one
+  episode per key ([E] keys), the planner acting through a delay of ``delay`` (<=
+  ``max_delay``) steps on ``task`` and predicting with ``task.true_dynamics``.
+  ``random_actions`` replaces the plans by uniform actions (the random baseline on the same
+  starts). ``steps`` (T) defaults to the task's episode length; ``per_step`` returns each
+  step's reward [E, T] and the observation it reached [E, T, S] instead of the sum.
+
+  ``chunk`` (C, dividing T) runs the episodes C steps per jitted call instead of in one, and
+  calls ``progress_fn(steps_done)`` after each: the same steps and keys, so the same numbers
+  with something to show during a long episode (equal to the one call to float rounding).
+  Without it, one jitted call.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
   planner = make_planner(config, true_propagator(task.true_dynamics), task.reward_fn,
                          task.termination_fn, task.action_size)
   steps = steps or task.episode_length
+  if chunk is not None and (chunk < 1 or steps % chunk):
+    raise ValueError(f"chunk must be a positive divisor of the {steps} steps, got {chunk}")
 
-  def episode(key, delay, random_actions):
+  def start(key, delay):
+    """The first state and planner state, and the step keys [T, ...] (prefix-stable)."""
     key_env, key_plan = jax.random.split(key)
-    s = env.reset(key_env, delay=delay)
+    return (env.reset(key_env, delay=delay), planner.init()), jax.random.split(key_plan, steps)
 
+  def advance(carry, step_keys, random_actions):
     def body(carry, k):
       s, ps = carry
       if random_actions:  # static: the baseline compiles no planner
@@ -39,9 +49,27 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
         a, ps, _ = planner.act(k, None, ps, *env.plan_inputs(s))
       s = env.step(s, a)
       return (s, ps), (s.reward, s.obs) if per_step else s.reward  # static: obs only if kept
+    return jax.lax.scan(body, carry, step_keys)
 
-    _, out = jax.lax.scan(body, (s, planner.init()), jax.random.split(key_plan, steps))
+  def episode(key, delay, random_actions):
+    _, out = advance(*start(key, delay), random_actions)
     return out if per_step else out.sum()
 
-  batched = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
-  return lambda keys, delay, random_actions=False: batched(keys, delay, random_actions)
+  whole = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
+  if chunk is None:
+    return lambda keys, delay, random_actions=False, progress_fn=None: whole(keys, delay,
+                                                                             random_actions)
+  start_all = jax.jit(jax.vmap(start, in_axes=(0, None)))
+  advance_all = jax.jit(jax.vmap(advance, in_axes=(0, 0, None)), static_argnums=2)
+
+  def chunked(keys, delay, random_actions=False, progress_fn=None):
+    carry, step_keys = start_all(keys, delay)
+    parts = []
+    for t in range(0, steps, chunk):
+      carry, out = advance_all(carry, step_keys[:, t:t + chunk], random_actions)
+      parts.append(out)
+      if progress_fn is not None:
+        progress_fn(t + chunk)
+    out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
+    return out if per_step else out.sum(axis=1)
+  return chunked
