@@ -16,6 +16,10 @@
 #            (100/10/3, horizon 15) planning with the plant itself (walker2d-mbbl, converged
 #            solver), 4 episodes of 1000 steps at n = 1 and 8, with fall steps and the states
 #            (on the CPU 12-16 s a step; one episode each fell, at steps ~85 and 120), ~200 s
+#   oracle30 #8: the paper's CEM (500/50/5) at horizon 30 with the plant (walker2d-mbbl), 4
+#            episodes of 300 steps at n = 1 and 8, fall steps and states; on the CPU the quick
+#            CEM at horizon 30 recovered at n = 1 and fell at n = 8 (one 150-step episode each);
+#            ~250 s (a guess: 3.3x the sequential plant steps of oracle, not yet measured)
 set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
@@ -49,7 +53,11 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --population 100 --iterations 3 --episodes 4 --falls --out "$OUT/oracle_walker2d.json" \
       --obs-out "$OUT/oracle_walker2d_obs.npz" 2>&1 \
       | tee "$OUT/oracle_log.txt" ;;
-    *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle)" >&2; exit 2 ;;
+    oracle30) piece oracle30 250 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
+      experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 8 --horizons 30 --episodes 4 \
+      --steps 300 --falls --out "$OUT/oracle30_walker2d.json" \
+      --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
+    *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"
