@@ -55,8 +55,8 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
     _, out = advance(*start(key, delay), random_actions)
     return out if per_step else out.sum()
 
-  whole = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
   if chunk is None:
+    whole = jax.jit(jax.vmap(episode, in_axes=(0, None, None)), static_argnums=2)
     return lambda keys, delay, random_actions=False, progress_fn=None: whole(keys, delay,
                                                                              random_actions)
   start_all = jax.jit(jax.vmap(start, in_axes=(0, None)))
