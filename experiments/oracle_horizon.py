@@ -57,8 +57,8 @@ def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
                       horizon_includes_delay=True)
   run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True,
                                  chunk=chunk)
-  r, obs = run(jax.random.split(jax.random.key(seed), episodes), delay, progress_fn=progress_fn)
-  return np.asarray(r), np.asarray(obs)
+  out = run(jax.random.split(jax.random.key(seed), episodes), delay, progress_fn=progress_fn)
+  return np.asarray(out.reward), np.asarray(out.obs)
 
 
 def write(args, task, rows, observations):

@@ -66,15 +66,38 @@ def test_true_model_episodes_in_chunks_match_one_call():
   whole = make_true_model_episodes(task, cfg, max_delay=2, steps=12, per_step=True)
   parts = make_true_model_episodes(task, cfg, max_delay=2, steps=12, per_step=True, chunk=4)
   seen = []
-  (r, obs), (rc, obsc) = whole(keys, 2), parts(keys, 2, progress_fn=seen.append)
-  assert seen == [4, 8, 12] and rc.shape == (2, 12) and obsc.shape == obs.shape
-  np.testing.assert_allclose(rc, r, rtol=1e-5, atol=1e-5)
-  np.testing.assert_allclose(obsc, obs, rtol=1e-5, atol=1e-5)
+  one, chunked = whole(keys, 2), parts(keys, 2, progress_fn=seen.append)
+  r = one.reward
+  assert seen == [4, 8, 12] and chunked.reward.shape == (2, 12)
+  for a, b in zip(chunked, one):
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
   summed = make_true_model_episodes(task, cfg, max_delay=2, steps=12, chunk=6)
   np.testing.assert_allclose(summed(keys, 2), r.sum(axis=1), rtol=1e-5)
-  np.testing.assert_allclose(parts(keys, 2, True)[0], whole(keys, 2, True)[0], rtol=1e-6)
+  np.testing.assert_allclose(parts(keys, 2, True).reward, whole(keys, 2, True).reward, rtol=1e-6)
   with pytest.raises(ValueError, match="divisor of the 12 steps"):
     make_true_model_episodes(task, cfg, max_delay=2, steps=12, chunk=5)
+
+
+def test_true_model_episode_steps_are_the_plants_transitions():
+  """per_step=True records (observation, executed action, next observation) triples that the
+  task's own dynamics reproduce, chained step to step, with the delay's initial (zero) actions
+  executed first: data a dynamics model can be fitted to."""
+  cfg = PlannerConfig(horizon=4, population=10, elites=2, iterations=2, particles=1,
+                      propagation="expectation", horizon_includes_delay=True)
+  task, keys = envs.make("pendulum"), jax.random.split(jax.random.key(5), 2)
+  out = make_true_model_episodes(task, cfg, max_delay=2, steps=8, per_step=True)(keys, 2)
+  assert out.action.shape == (2, 8, task.action_size)
+  assert out.prev_obs.shape == out.obs.shape == (2, 8, task.observation_size)
+  np.testing.assert_array_equal(out.prev_obs[:, 1:], out.obs[:, :-1])
+  np.testing.assert_array_equal(out.action[:, :2], 0.0)
+  assert np.all(np.abs(out.action[:, 2:]) > 0)
+  flat = lambda x: x.reshape(-1, x.shape[-1])
+  np.testing.assert_allclose(task.true_dynamics(flat(out.prev_obs), flat(out.action)),
+                             flat(out.obs), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(task.reward_fn(flat(out.prev_obs), flat(out.action),
+                                            flat(out.obs)), out.reward.reshape(-1), rtol=1e-5,
+                             atol=1e-5)
 
 
 def test_act_compiles_once_for_every_delay(compile_count):

@@ -6,11 +6,21 @@ Used by the planner's tests (delay-aware planning keeps the undelayed score) and
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.planner import PlannerConfig, make_planner
 from dats_jax.planning.propagation import true_propagator
+
+
+class EpisodeSteps(NamedTuple):
+  """Per-step record of ``make_true_model_episodes(..., per_step=True)`` episodes."""
+  reward: jax.Array      # [E, T] the reward of each step
+  obs: jax.Array         # [E, T, S] the task observation each step reached
+  prev_obs: jax.Array    # [E, T, S] the task observation each step started from
+  action: jax.Array      # [E, T, A] the action the plant executed (the planned one, n steps late)
 
 
 def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps: int | None = None,
@@ -19,8 +29,10 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   episode per key ([E] keys), the planner acting through a delay of ``delay`` (<=
   ``max_delay``) steps on ``task`` and predicting with ``task.true_dynamics``.
   ``random_actions`` replaces the plans by uniform actions (the random baseline on the same
-  starts). ``steps`` (T) defaults to the task's episode length; ``per_step`` returns each
-  step's reward [E, T] and the observation it reached [E, T, S] instead of the sum.
+  starts). ``steps`` (T) defaults to the task's episode length; ``per_step`` returns an
+  ``EpisodeSteps`` (each step's reward, the task observations it started from and reached, and
+  the action the plant executed: transitions a dynamics model can be fitted to) instead of the
+  sum.
 
   ``chunk`` (C, dividing T) runs the episodes C steps per jitted call instead of in one, and
   calls ``progress_fn(steps_done)`` after each: the same steps and keys, so the same numbers
@@ -47,8 +59,11 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
         a = jax.random.uniform(k, (task.action_size,), minval=-1, maxval=1)
       else:
         a, ps, _ = planner.act(k, None, ps, *env.plan_inputs(s))
-      s = env.step(s, a)
-      return (s, ps), (s.reward, s.obs) if per_step else s.reward  # static: obs only if kept
+      nxt = env.step(s, a)
+      if not per_step:   # static: the states only if kept
+        return (nxt, ps), nxt.reward
+      return (nxt, ps), EpisodeSteps(nxt.reward, nxt.info["true_obs"], s.info["true_obs"],
+                                     nxt.info["executed_action"])
     return jax.lax.scan(body, carry, step_keys)
 
   def episode(key, delay, random_actions):
