@@ -692,3 +692,61 @@ def test_oracle_horizon_keeps_the_rows_it_finished_when_interrupted(tmp_path, mo
   with pytest.raises(SystemExit, match="does not divide the 6 steps"):
     mod.main(argv[:-4] + ["--chunk", "4"])
   assert mod.default_chunk(12) == 6 and mod.default_chunk(1000) == 10 and mod.default_chunk(7) == 7
+
+
+def test_plant_data_refits_with_the_plant_planners_transitions(tmp_path, capsys):
+  """experiments/plant_data.py: the plant episodes are the task's own transitions; the control
+  refit on the run's buffer alone is one more training call on that buffer, the plant rows
+  (repeated R times) follow the run's rows and change the fit; the held-out error is the
+  one-step error a direct prediction gives; interrupted after collecting, a second call reads
+  the saved episodes instead of planning them again."""
+  mod = _experiment_script("plant_data")
+  out, cfg, exp, state = _tiny_trained_run(tmp_path, capsys, trials=1)
+  data = mod.collect(exp.task, cfg.planner, 1, 2, 4, seed=0, chunk=2)
+  assert data["obs"].shape == (2, 4, exp.task.observation_size)
+  flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
+  np.testing.assert_allclose(exp.task.true_dynamics(flat(data["obs"]), flat(data["action"])),
+                             flat(data["next_obs"]), rtol=1e-5, atol=1e-5)
+  rows = {k: data[k][0] for k in ("obs", "action", "next_obs")}
+  n = int(state.buffer.size[0])
+  buf = mod.with_rows(state.buffer, *rows.values(), repeat=3)
+  assert buf.capacity == n + 12 and buf.size.tolist() == [n + 12]
+  np.testing.assert_array_equal(buf.obs[0, :n], state.buffer.obs[0, :n])
+  np.testing.assert_array_equal(buf.action[0, n:], np.tile(rows["action"], (3, 1)))
+  keys = jax.random.split(jax.random.key(9), 1)
+  empty = [np.zeros((0, v.shape[-1]), np.float32) for v in rows.values()]
+  _, control = mod.refit(exp, state.model, mod.with_rows(state.buffer, *empty), 2, keys)
+  ref, _ = jax.vmap(exp.model._train)(keys, state.model, state.buffer)   # TINY: 2 epochs
+  for a, b in zip(jax.tree_util.tree_leaves(control), jax.tree_util.tree_leaves(ref)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+  _, shorter = mod.refit(exp, state.model, mod.with_rows(state.buffer, *empty), 1, keys)
+  assert not np.allclose(shorter.params["layer_0"]["kernel"], ref.params["layer_0"]["kernel"])
+  model, plant = mod.refit(exp, state.model, buf, 2, keys)
+  assert not np.allclose(plant.params["layer_0"]["kernel"], control.params["layer_0"]["kernel"])
+  held = {k: data[k][1:] for k in ("obs", "action", "next_obs")}
+  scale = np.ones((1, exp.task.observation_size), np.float32) * 2.0
+  errs = mod.held_out_errors(model, plant, held, scale, [1], dim=0)
+  pred = model.predict(None, jax.tree_util.tree_map(lambda x: x[0], plant), held["obs"][0],
+                       held["action"][0], mode="expectation")
+  direct = np.abs(np.asarray(pred) - held["next_obs"][0]) / 2.0
+  assert errs[1]["all"] == pytest.approx(float(direct.mean()), rel=1e-5)
+  assert errs[1]["dim"] == pytest.approx(float(direct[:, 0].mean()), rel=1e-5)
+  npz, js = tmp_path / "plant.npz", tmp_path / "p.json"
+  argv = [str(out), "--data", str(npz), "--episodes", "2", "--steps", "4", "--chunk", "2",
+          "--epochs", "1", "--repeat", "1", "2", "--k", "1", "2", "--dim", "0", "--replan",
+          "--out", str(js)]
+  assert mod.main(argv) == 0
+  first = json.loads(js.read_text())
+  assert [r["models"] for r in first["rows"]] == ["checkpoint", "run", "plant x1", "plant x2"]
+  assert len(first["rows"][1]["replan_returns"]) == 1 and len(first["plant_returns"]) == 2
+  assert "wrote" in capsys.readouterr().out
+  again = argv[:argv.index("--repeat")] + ["--repeat", "1", "--k", "1", "2", "--dim", "0",
+                                            "--out", str(js)]
+  assert mod.main(again) == 0
+  assert "read " in capsys.readouterr().out
+  second = json.loads(js.read_text())["rows"]
+  assert [r["errors"] for r in second] == [r["errors"] for r in first["rows"][:3]]
+  with pytest.raises(SystemExit, match="holds"):
+    mod.main(again[:3] + ["--episodes", "3"] + again[5:])
+  with pytest.raises(SystemExit, match="held out"):
+    mod.main(again + ["--train-episodes", "2"])
