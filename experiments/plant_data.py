@@ -5,7 +5,8 @@ own data predicts the torso well enough to plan a gait, while the same planner w
 itself runs fast. This script tests the remaining reading, that the run's planner never reached
 the states a gait passes through: it plans ``--episodes`` episodes with the plant (the run's CEM
 sizes and horizon, expectation over the true dynamics, at the run's delay), keeps their
-transitions (``--data``, written as soon as they are collected and read back if it exists), and
+transitions (``--data``, rewritten after each episode; an interrupted call's episodes are read
+back and the rest collected), and
 then, from the checkpoint's models, fits once more for ``--epochs`` epochs with the same key on
 
   - ``run``: the run's buffer alone (the control: a longer fit, no new data), and
@@ -46,17 +47,36 @@ from dats_jax.planning import make_true_model_episodes  # noqa: E402
 FIELDS = ("obs", "action", "next_obs", "reward")
 
 
-def collect(task, planner_config, delay: int, episodes: int, steps: int, seed: int,
-            chunk: int | None = None, progress_fn=None) -> dict:
-  """{'obs' [E, T, S], 'action' [E, T, A], 'next_obs' [E, T, S], 'reward' [E, T]}: episodes
-  planned with the plant (``planner_config``'s CEM, expectation over ``task.true_dynamics``)
-  at ``delay``; 'action' is what the plant executed."""
+def plant_episode_fn(task, planner_config, delay: int, steps: int, chunk: int | None = None):
+  """``episode(key, progress_fn=None)``: {'obs' [1, T, S], 'action' [1, T, A], 'next_obs'
+  [1, T, S], 'reward' [1, T]} of one episode planned with the plant (``planner_config``'s CEM,
+  expectation over ``task.true_dynamics``) at ``delay``; 'action' is what the plant executed.
+  One episode a call: in a batch, the MJX solver's loop would run each step until the
+  slowest episode's contacts converged."""
   cfg = dataclasses.replace(planner_config, propagation="expectation", particles=1)
   run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps,
                                  per_step=True, chunk=chunk)
-  out = run(jax.random.split(jax.random.key(seed), episodes), delay, progress_fn=progress_fn)
-  return {"obs": np.asarray(out.prev_obs), "action": np.asarray(out.action),
-          "next_obs": np.asarray(out.obs), "reward": np.asarray(out.reward)}
+
+  def episode(key, progress_fn=None):
+    out = run(key[None], delay, progress_fn=progress_fn)
+    return {"obs": np.asarray(out.prev_obs), "action": np.asarray(out.action),
+            "next_obs": np.asarray(out.obs), "reward": np.asarray(out.reward)}
+  return episode
+
+
+def collect(episode, keys, data: dict | None = None, on_episode=None, progress_fn=None) -> dict:
+  """The episodes of ``keys`` [E] (``plant_episode_fn``'s ``episode``) appended to ``data``
+  (the first episodes already collected, or None): episode e from keys[e], the ones ``data``
+  holds skipped; ``on_episode(data so far)`` after each (to save it), ``progress_fn(e,
+  steps_done)`` during each."""
+  have = 0 if data is None else data["obs"].shape[0]
+  for e in range(have, keys.shape[0]):
+    one = episode(keys[e], None if progress_fn is None
+                  else lambda done, e=e: progress_fn(e, done))
+    data = one if data is None else {k: np.concatenate([data[k], one[k]]) for k in FIELDS}
+    if on_episode is not None:
+      on_episode(data)
+  return data
 
 
 def with_rows(buffer: ReplayBuffer, obs, action, next_obs, repeat: int = 1) -> ReplayBuffer:
@@ -135,20 +155,24 @@ def main(argv=None) -> int:
   delay = int(cfg.run_delays[0])
   from tqdm import tqdm
 
+  data = None
   if args.data.exists():
     with np.load(args.data) as f:
       data = {k: f[k] for k in FIELDS}
-    if data["obs"].shape[:2] != (args.episodes, args.steps):
-      raise SystemExit(f"{args.data} holds {data['obs'].shape[:2]} (episodes, steps), not "
-                       f"({args.episodes}, {args.steps}); remove it or pass its sizes")
-    print(f"read {args.data}")
-  else:
+    if data["obs"].shape[0] > args.episodes or data["obs"].shape[1] != args.steps:
+      raise SystemExit(f"{args.data} holds {data['obs'].shape[:2]} (episodes, steps), not up "
+                       f"to ({args.episodes}, {args.steps}); remove it or pass its sizes")
+    print(f"read {data['obs'].shape[0]} plant episodes from {args.data}")
+  if data is None or data["obs"].shape[0] < args.episodes:
     t0 = time.perf_counter()
-    with tqdm(total=args.steps, desc="plant episodes", unit="step", file=sys.stderr) as bar:
-      data = collect(exp.task, cfg.planner, delay, args.episodes, args.steps, args.seed,
-                     args.chunk, lambda done: bar.update(done - bar.n))
     args.data.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(args.data, **data)
+    episode = plant_episode_fn(exp.task, cfg.planner, delay, args.steps, args.chunk)
+    with tqdm(total=args.episodes * args.steps, desc="plant episodes", unit="step",
+              file=sys.stderr) as bar:
+      bar.update(0 if data is None else data["obs"].shape[0] * args.steps)
+      data = collect(episode, jax.random.split(jax.random.key(args.seed), args.episodes), data,
+                     on_episode=lambda d: np.savez_compressed(args.data, **d),
+                     progress_fn=lambda e, done: bar.update(e * args.steps + done - bar.n))
     print(f"plant episodes at n = {delay}: returns {np.round(data['reward'].sum(1), 1).tolist()}"
           f" in {args.steps} steps ({time.perf_counter() - t0:.0f} s); wrote {args.data}")
   train = {k: data[k][:args.train_episodes].reshape(-1, data[k].shape[-1])

@@ -1,6 +1,7 @@
 """The dats-jax command line: outputs, resume, bad input, and a learning check."""
 
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -15,6 +16,7 @@ import dats_jax
 from dats_jax import envs, trainer, writer
 from dats_jax.cli import main
 from dats_jax.models import load_model
+from dats_jax.planning import make_true_model_episodes
 
 TINY = ["--episode-length", "20", "--horizon", "5", "--population", "12", "--elites", "3",
         "--iterations", "2", "--particles", "5", "--hidden", "16", "--epochs", "2"]
@@ -702,8 +704,20 @@ def test_plant_data_refits_with_the_plant_planners_transitions(tmp_path, capsys)
   the saved episodes instead of planning them again."""
   mod = _experiment_script("plant_data")
   out, cfg, exp, state = _tiny_trained_run(tmp_path, capsys, trials=1)
-  data = mod.collect(exp.task, cfg.planner, 1, 2, 4, seed=0, chunk=2)
+  seen, saved = [], []
+  episode = mod.plant_episode_fn(exp.task, cfg.planner, 1, 4, chunk=2)
+  keys = jax.random.split(jax.random.key(0), 2)
+  data = mod.collect(episode, keys, on_episode=saved.append,
+                     progress_fn=lambda e, done: seen.append((e, done)))
   assert data["obs"].shape == (2, 4, exp.task.observation_size)
+  assert seen == [(0, 2), (0, 4), (1, 2), (1, 4)] and [d["obs"].shape[0] for d in saved] == [1, 2]
+  resumed = mod.collect(episode, keys, saved[0])     # interrupted after episode 0
+  for k in mod.FIELDS:
+    np.testing.assert_array_equal(resumed[k], data[k])
+  batched = make_true_model_episodes(      # the episodes one at a time are the batch's
+      exp.task, dataclasses.replace(cfg.planner, propagation="expectation", particles=1),
+      max_delay=1, steps=4, per_step=True)(jax.random.split(jax.random.key(0), 2), 1)
+  np.testing.assert_allclose(data["reward"], batched.reward, rtol=1e-5, atol=1e-5)
   flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
   np.testing.assert_allclose(exp.task.true_dynamics(flat(data["obs"]), flat(data["action"])),
                              flat(data["next_obs"]), rtol=1e-5, atol=1e-5)
@@ -743,10 +757,10 @@ def test_plant_data_refits_with_the_plant_planners_transitions(tmp_path, capsys)
   again = argv[:argv.index("--repeat")] + ["--repeat", "1", "--k", "1", "2", "--dim", "0",
                                             "--out", str(js)]
   assert mod.main(again) == 0
-  assert "read " in capsys.readouterr().out
+  assert "read 2 plant episodes" in capsys.readouterr().out
   second = json.loads(js.read_text())["rows"]
   assert [r["errors"] for r in second] == [r["errors"] for r in first["rows"][:3]]
-  with pytest.raises(SystemExit, match="holds"):
-    mod.main(again[:3] + ["--episodes", "3"] + again[5:])
+  with pytest.raises(SystemExit, match="holds"):       # stored with 4 steps an episode
+    mod.main([a if a != "4" else "2" for a in again])
   with pytest.raises(SystemExit, match="held out"):
     mod.main(again + ["--train-episodes", "2"])
