@@ -35,8 +35,9 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   sum.
 
   ``chunk`` (C, dividing T) runs the episodes C steps per jitted call instead of in one, and
-  calls ``progress_fn(steps_done)`` after each: the same steps and keys, so the same numbers
-  with something to show during a long episode (equal to the one call to float rounding).
+  calls ``progress_fn(steps_done)`` once each chunk has run: the same steps and keys, so the
+  same numbers with something to show during a long episode (equal to the one call to float
+  rounding).
   Without it, one jitted call.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
@@ -84,6 +85,7 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
       carry, out = advance_all(carry, step_keys[:, t:t + chunk], random_actions)
       parts.append(out)
       if progress_fn is not None:
+        jax.block_until_ready(out)     # the chunk has run, not only been dispatched
         progress_fn(t + chunk)
     out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
     return out if per_step else out.sum(axis=1)
