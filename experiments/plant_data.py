@@ -80,8 +80,9 @@ def collect(episode, keys, data: dict | None = None, on_episode=None, progress_f
 
 
 def with_rows(buffer: ReplayBuffer, obs, action, next_obs, repeat: int = 1) -> ReplayBuffer:
-  """[runs] buffers holding each run's valid rows, then ``repeat`` copies of the rows obs [M, S],
-  action [M, A], next_obs [M, S] (the same for every run); capacity = the valid rows + R M."""
+  """[runs] buffers holding each run's valid rows, then ``repeat`` (R >= 0) copies of the rows
+  obs [M, S], action [M, A], next_obs [M, S] (the same for every run); capacity = the valid
+  rows + R M."""
   size = np.asarray(buffer.size)
   if not np.all(size == size[0]):
     raise ValueError(f"the runs' buffers hold different numbers of rows: {size.tolist()}")
@@ -183,12 +184,11 @@ def main(argv=None) -> int:
   scale = jnp.std(state.buffer.next_obs[:, :rows_n], axis=1) + 1e-6      # [runs, S]
   keys = jax.random.split(jax.random.key(args.seed + 1), cfg.runs)
   fits = {"checkpoint": (exp.model, state.model, None)}
-  for name, buf in [("run", with_rows(state.buffer, *(np.zeros((0, v.shape[-1]), np.float32)
-                                                       for v in train.values())))] + [
-      (f"plant x{r}", with_rows(state.buffer, *train.values(), repeat=r)) for r in args.repeat]:
+  for r in [0] + args.repeat:          # 0: the control, the run's rows alone
     t0 = time.perf_counter()
-    model, ms = refit(exp, state.model, buf, args.epochs, keys)
-    fits[name] = (model, ms, time.perf_counter() - t0)
+    model, ms = refit(exp, state.model, with_rows(state.buffer, *train.values(), repeat=r),
+                      args.epochs, keys)
+    fits[f"plant x{r}" if r else "run"] = (model, ms, time.perf_counter() - t0)
   results = []
   for name, (model, ms, secs) in fits.items():
     row = {"models": name, "fit_s": secs, "errors": held_out_errors(model, ms, held, scale,
