@@ -20,8 +20,8 @@ episode's return and per-step rewards (``--obs-out`` keeps the observations reac
 T, S] per row, in an .npz); with ``--falls`` also the step each episode falls (the
 first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none; as
 ``prefix_returns.py --falls``). Each episode runs ``--chunk`` steps per jitted call under a
-progress bar (the numbers of one call, to float rounding), and ``--out`` / ``--obs-out`` are rewritten after
-each row, so an interrupted run keeps the rows it finished.
+progress bar (the numbers of one call, to float rounding), and ``--out`` / ``--obs-out`` are
+rewritten after each row, so an interrupted run keeps the rows it finished.
 """
 
 import argparse

@@ -6,8 +6,8 @@ itself runs fast. This script tests the remaining reading, that the run's planne
 the states a gait passes through: it plans ``--episodes`` episodes with the plant (the run's CEM
 sizes and horizon, expectation over the true dynamics, at the run's delay), keeps their
 transitions (``--data``, rewritten after each episode; an interrupted call's episodes are read
-back and the rest collected), and
-then, from the checkpoint's models, fits once more for ``--epochs`` epochs with the same key on
+back and the rest collected), and then, from the checkpoint's models, fits once more for
+``--epochs`` epochs with the same key on
 
   - ``run``: the run's buffer alone (the control: a longer fit, no new data), and
   - ``plant xR``: the run's buffer plus the first ``--train-episodes`` plant episodes' rows,
@@ -125,7 +125,8 @@ def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("run_dir", type=pathlib.Path)
   ap.add_argument("--data", type=pathlib.Path, required=True,
-                  help=".npz of the plant episodes: written after collecting, read if it exists")
+                  help=".npz of the plant episodes: rewritten after each one; if it exists, "
+                       "its episodes are read and only the missing ones collected")
   ap.add_argument("--episodes", type=int, default=2, help="plant episodes to collect")
   ap.add_argument("--steps", type=int, default=100, help="steps per plant episode")
   ap.add_argument("--train-episodes", type=int, default=1,

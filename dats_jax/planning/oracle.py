@@ -37,8 +37,7 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   ``chunk`` (C, dividing T) runs the episodes C steps per jitted call instead of in one, and
   calls ``progress_fn(steps_done)`` once each chunk has run: the same steps and keys, so the
   same numbers with something to show during a long episode (equal to the one call to float
-  rounding).
-  Without it, one jitted call.
+  rounding). Without it, one jitted call.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
