@@ -4,9 +4,10 @@
     result["mean"][r][c]   # return planning at test_delays[r] with models trained at train_delays[c]
 
 The pieces, for a caller that checkpoints the training (as ``dats-jax transfer`` does):
-``transfer_config`` (the sweep to train), ``transfer_table`` (the evaluation) and
-``baseline_config`` (a model-free baseline at one test delay) and ``baseline_rows`` (all
-baselines at all test delays, trained by a function the caller gives).
+``transfer_config`` (the sweep to train), ``check_test_settings`` (what its models can plan
+at), ``transfer_table`` (the evaluation), ``baseline_config`` (a model-free baseline at one
+test delay) and ``baseline_rows`` (all baselines at all test delays, trained by a function the
+caller gives).
 """
 
 from __future__ import annotations
@@ -29,16 +30,33 @@ def transfer_config(config: TrainConfig, train_delays, test_delays,
   if config.algo != "dats":
     raise ValueError("the transfer matrix is defined for dats (only it learns the bare plant)")
   train_delays, test_delays = list(train_delays), list(test_delays)
-  if not train_delays or not test_delays:
+  if not train_delays:
     raise ValueError("give at least one train delay and one test delay")
-  if min(train_delays + test_delays) < 0:
+  if min(train_delays) < 0:
     raise ValueError("delays must be >= 0")
+  check_test_settings(config, test_delays, test_horizon)
+  return dataclasses.replace(config, max_delay=max(train_delays + test_delays),
+                             delay=train_delays[0], delays=tuple(train_delays))
+
+
+def check_test_settings(config: TrainConfig, test_delays, test_horizon: int | None,
+                        buffer: int | None = None) -> None:
+  """Raises ValueError unless ``config``'s planner can plan at every one of ``test_delays``
+  with ``test_horizon`` (None: the training one), leaving an optimised action at each, and
+  (given ``buffer``, the pending buffer trained models were built with) within that buffer."""
+  test_delays = list(test_delays)
+  if not test_delays:
+    raise ValueError("give at least one train delay and one test delay")
+  if min(test_delays) < 0:
+    raise ValueError("delays must be >= 0")
+  if buffer is not None and max(test_delays) > buffer:
+    raise ValueError(f"the models were trained with a pending buffer of {buffer} steps, so "
+                     f"they cannot plan at delay {max(test_delays)}; train the table with "
+                     "that test delay")
   if test_horizon is not None and (isinstance(test_horizon, bool) or test_horizon < 1):
     raise ValueError(f"test_horizon must be >= 1, got {test_horizon!r}")
   check_horizon_covers(planner_at_test(config.planner, test_horizon),
                        max(test_delays) + config.obs_delay)
-  return dataclasses.replace(config, max_delay=max(train_delays + test_delays),
-                             delay=train_delays[0], delays=tuple(train_delays))
 
 
 def planner_at_test(planner, test_horizon: int | None):

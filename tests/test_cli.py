@@ -252,6 +252,9 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   real = _interrupt_second_trial(monkeypatch)
   code, err = _run(args + ["--out", str(tmp_path / "b")], capsys)
   assert code == 130 and "--resume" in err and not (tmp_path / "b" / "transfer.json").exists()
+  code, err = _run(["transfer", "--models", str(tmp_path / "b"), "--out", str(tmp_path / "m")],
+                   capsys)
+  assert code == 2 and "stopped after trial 0 of 1" in err and "--resume" in err
   sweep_trials = []
 
   def counted(self, state, delay=None):
@@ -283,6 +286,42 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   code, err = _run(["table", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
                     str(tmp_path / "u")], capsys)
   assert code == 2 and "share --seed 0" in err
+  # --models: a's trained models plan again without training; the same settings give a's table,
+  # another horizon another plan, and each delay's row is that delay's whatever comes with it.
+  sweep_trials.clear()
+  replan = ["transfer", "--models", str(tmp_path / "a"), "--out"]
+  code, err = _run(replan + [str(tmp_path / "m")], capsys)
+  assert code == 0, err
+  assert sweep_trials == []
+  same = json.loads((tmp_path / "m" / "transfer.json").read_text())
+  assert same["returns"] == result["returns"] and same["models_from"] == str(tmp_path / "a")
+  assert same["baselines"] == {} and same["test_horizon"] == 6
+  code, err = _run(replan + [str(tmp_path / "m3"), "--test-delays", "3"], capsys)
+  assert code == 0, err
+  assert json.loads((tmp_path / "m3" / "transfer.json").read_text())["returns"] == [
+      result["returns"][1]]
+  code, err = _run(replan + [str(tmp_path / "h"), "--test-delays", "3", "2", "--test-horizon",
+                             "8"], capsys)
+  assert code == 0, err
+  longer = json.loads((tmp_path / "h" / "transfer.json").read_text())
+  assert longer["test_delays"] == [3, 2] and longer["test_horizon"] == 8
+  assert np.shape(longer["returns"]) == (2, 2, seeds)
+  assert longer["returns"][0] != result["returns"][1]
+  assert json.loads((tmp_path / "h" / "transfer_args.json").read_text())["test_horizon"] == 8
+  for extra, match in ((["--test-delays", "4"], "pending buffer of 3 steps"),
+                       (["--test-delays", "3", "--test-horizon", "3"], "counts the 3 pending"),
+                       (["--trials", "5"], "--trials cannot be given with --models"),
+                       (["--baselines", "rtac"], "--baselines cannot be given with --models")):
+    code, err = _run(replan + [str(tmp_path / "x")] + extra, capsys)
+    assert code == 2 and match in err and "Traceback" not in err, err
+  code, err = _run(["transfer", "--models", str(tmp_path), "--out", str(tmp_path / "x")], capsys)
+  assert code == 2 and "not a transfer folder" in err
+  code, err = _run(["transfer", "--resume", str(tmp_path / "h")], capsys)
+  assert code == 2 and "nothing to resume" in err
+  code, err = _run(["table", str(tmp_path / "m"), "--out", str(tmp_path / "mt")], capsys)
+  assert code == 0, err   # a re-planned table pools like any other
+  pooled = json.loads((tmp_path / "mt" / "transfer.json").read_text())
+  assert pooled["returns"] == result["returns"] and pooled["pooled_from"][0]["seed"] == 0
 
 
 @pytest.mark.slow

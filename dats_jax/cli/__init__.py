@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="model-free baselines, retrained at every test delay")
   p.add_argument("--out", help="output folder (must be new or empty)")
   p.add_argument("--resume", metavar="DIR", help="continue the interrupted table in DIR")
+  p.add_argument("--models", metavar="DIR",
+                 help="no training: the finished table DIR's models plan at --test-delays "
+                 "(default DIR's) with --test-horizon (default DIR's), written into a new --out")
   p.set_defaults(func=transfer.cmd_transfer)
   p = sub.add_parser("table", help="Table 1 of transfer folders that differ only in --seed, "
                      "pooled over all their seeds",

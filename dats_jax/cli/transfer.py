@@ -10,10 +10,11 @@ from pathlib import Path
 
 from dats_jax.cli.pooling import config_differences, shared_seed
 from dats_jax.cli.train import (CHECKPOINT, CONFIG, OVERRIDES, TASK_OPTIONS, UsageError,
-                                _devices, _prepare_out, _train_folder, given_flags,
+                                _devices, _prepare_out, _progress, _train_folder, given_flags,
                                 resolve_config)
 
 TRANSFER_SPEC = "transfer_args.json"
+MODELS_CONFIG = "models_config.json"   # a re-planned table's copy of its models' run config
 
 
 def cmd_transfer(args) -> int:
@@ -23,6 +24,8 @@ def cmd_transfer(args) -> int:
   from dats_jax.trainer import TrainConfig
   from dats_jax.transfer import baseline_rows, transfer_config, transfer_table
 
+  if args.models:
+    return _replan(args)
   if args.resume:
     out = Path(args.resume)
     if args.out and Path(args.out) != out:
@@ -36,11 +39,17 @@ def cmd_transfer(args) -> int:
       raise UsageError(f"{', '.join(given)} cannot change on --resume")
     try:
       spec = json.loads((out / TRANSFER_SPEC).read_text())
+      if spec.get("models_from") is not None:
+        raise UsageError(f"--resume {out}: that table re-planned the models of "
+                         f"{spec['models_from']} and has nothing to resume; run its --models "
+                         "command again")
       config = TrainConfig.from_dict(json.loads((out / "train" / CONFIG).read_text()))
     except FileNotFoundError as err:
       raise UsageError(f"--resume {out}: not a transfer folder (no "
                        f"{Path(err.filename).name})") from None
-    except (ValueError, TypeError, KeyError) as err:
+    except UsageError:
+      raise
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
       raise UsageError(f"--resume {out}: unreadable transfer files ({err})") from None
   else:
     spec = {"train_delays": args.train_delays or [1, 2, 4, 8],
@@ -79,6 +88,71 @@ def cmd_transfer(args) -> int:
   return 0
 
 
+def _replan(args) -> int:
+  """``--models DIR``: the finished table DIR's models planning at other test delays or with
+  another test horizon, without training (``--out``: a new folder). The pending buffer DIR's
+  models were trained with bounds the test delays."""
+  from dats_jax.trainer import TrainConfig, make_experiment
+  from dats_jax.transfer import check_test_settings, transfer_table
+
+  src = Path(args.models)
+  given = given_flags(args, [f for f, _, _, _ in OVERRIDES + TASK_OPTIONS])
+  given += [f for f, v in (("--train-delays", args.train_delays), ("--resume", args.resume),
+                           ("--baselines", args.baselines)) if v is not None]
+  if given:
+    raise UsageError(f"{', '.join(given)} cannot be given with --models (the models come "
+                     f"trained from {src}; only --test-delays and --test-horizon change)")
+  try:
+    spec = json.loads((src / TRANSFER_SPEC).read_text())
+    config = TrainConfig.from_dict(json.loads((src / "train" / CONFIG).read_text()))
+  except FileNotFoundError as err:
+    raise UsageError(f"--models {src}: not a transfer folder (no "
+                     f"{Path(err.filename).name})") from None
+  except (ValueError, TypeError, KeyError) as err:
+    raise UsageError(f"--models {src}: unreadable transfer files ({err})") from None
+  if not (src / "train" / CHECKPOINT).exists():
+    raise UsageError(f"--models {src}: its training has no checkpoint yet; run "
+                     f"`dats-jax transfer --resume {src}` first")
+  test_delays = args.test_delays or spec["test_delays"]
+  test_horizon = args.test_horizon if args.test_horizon is not None else spec.get("test_horizon")
+  try:
+    check_test_settings(config, test_delays, test_horizon,
+                        buffer=config.max_delay or max(config.delays))
+  except ValueError as err:
+    raise UsageError(f"--models {src}: {err}") from None
+  out = Path(args.out or f"runs/{config.env}-replan-{time.strftime('%Y%m%d-%H%M%S')}")
+  _prepare_out(out, hint="choose another --out")
+  devices = _devices(args)
+  exp = make_experiment(config, devices=devices)
+  try:
+    state = exp.load_checkpoint(src / "train" / CHECKPOINT)
+  except ValueError as err:
+    raise UsageError(f"--models {src}: {err}") from None
+  if state.trial <= config.trials:
+    raise UsageError(f"--models {src}: its training stopped after trial {state.trial - 1} of "
+                     f"{config.trials}; finish it with `dats-jax transfer --resume {src}`")
+  print(f"dats-jax: {src}'s models ({config.env}, trained at delays "
+        f"{' '.join(map(str, config.delays))}) planning at delays "
+        f"{' '.join(map(str, test_delays))} -> {out}", file=sys.stderr)
+  with _progress(len(test_delays), 0, "test delays") as bar:
+    def progress(stage, info):
+      bar.set_postfix(n=info["test_delay"])
+      bar.update(1)
+    result = transfer_table(exp, state, test_delays, progress_fn=progress,
+                            test_horizon=test_horizon, devices=devices)
+  result.update(env=config.env, seeds=config.seeds, preset=spec.get("preset"),
+                models_from=str(src))
+  # Written once the table is whole: an interrupted re-plan leaves an empty --out to reuse.
+  (out / MODELS_CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+  (out / TRANSFER_SPEC).write_text(json.dumps(
+      {**spec, "test_delays": list(test_delays), "test_horizon": test_horizon,
+       "baselines": [], "models_from": str(src)}, indent=2) + "\n")
+  write_table(out, result, title=f"{config.env}: DATS, {result['transitions_per_model']} "
+              f"transitions, horizon {result['test_horizon']}")
+  print(f"wrote {out}/transfer.json, transfer.csv, transfer.png", file=sys.stderr)
+  return 0
+
+
 def write_table(out: Path, result: dict, title: str) -> None:
   """transfer.json, transfer.csv (rows: test delay; columns: train delay, then the baselines;
   cells: mean ± std over seeds) and transfer.png (the heat map) into ``out``."""
@@ -105,8 +179,10 @@ def cmd_table(args) -> int:
   for d in map(Path, args.tables):
     try:
       tables.append(json.loads((d / "transfer.json").read_text()))
-      configs.append(json.loads((d / "train" / CONFIG).read_text()))
       spec = json.loads((d / TRANSFER_SPEC).read_text())
+      replanned = spec.pop("models_from", None) is not None   # a --models table
+      configs.append(json.loads((d / (MODELS_CONFIG if replanned else f"train/{CONFIG}"))
+                                .read_text()))
     except FileNotFoundError as err:
       raise UsageError(f"{d} is not a finished transfer folder (no "
                        f"{Path(err.filename).relative_to(d)})") from None
