@@ -318,6 +318,9 @@ def test_transfer_command_writes_matrix_and_resumes_after_interruption(tmp_path,
   assert code == 2 and "not a transfer folder" in err
   code, err = _run(["transfer", "--resume", str(tmp_path / "h")], capsys)
   assert code == 2 and "nothing to resume" in err
+  code, err = _run(["transfer", "--models", str(tmp_path / "h"), "--out", str(tmp_path / "x")],
+                   capsys)
+  assert code == 2 and f"use --models {tmp_path / 'a'}" in err
   code, err = _run(["table", str(tmp_path / "m"), "--out", str(tmp_path / "mt")], capsys)
   assert code == 0, err   # a re-planned table pools like any other
   pooled = json.loads((tmp_path / "mt" / "transfer.json").read_text())

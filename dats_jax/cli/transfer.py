@@ -21,7 +21,6 @@ def cmd_transfer(args) -> int:
   """Table 1 as run folders: OUT/train (the DATS sweep at the train delays), OUT/baselines/
   ALGO-dN (model-free baselines retrained at each test delay), each checkpointed after every
   trial, so ``--resume OUT`` continues an interrupted table; then the evaluation."""
-  from dats_jax.trainer import TrainConfig
   from dats_jax.transfer import baseline_rows, transfer_config, transfer_table
 
   if args.models:
@@ -37,20 +36,7 @@ def cmd_transfer(args) -> int:
                              ("--baselines", args.baselines)) if v is not None]
     if given:
       raise UsageError(f"{', '.join(given)} cannot change on --resume")
-    try:
-      spec = json.loads((out / TRANSFER_SPEC).read_text())
-      if spec.get("models_from") is not None:
-        raise UsageError(f"--resume {out}: that table re-planned the models of "
-                         f"{spec['models_from']} and has nothing to resume; run its --models "
-                         "command again")
-      config = TrainConfig.from_dict(json.loads((out / "train" / CONFIG).read_text()))
-    except FileNotFoundError as err:
-      raise UsageError(f"--resume {out}: not a transfer folder (no "
-                       f"{Path(err.filename).name})") from None
-    except UsageError:
-      raise
-    except (ValueError, TypeError, KeyError, AttributeError) as err:
-      raise UsageError(f"--resume {out}: unreadable transfer files ({err})") from None
+    spec, config = _read_folder("--resume", out)
   else:
     spec = {"train_delays": args.train_delays or [1, 2, 4, 8],
             "test_delays": args.test_delays or [1, 2, 4, 8, 16],
@@ -88,11 +74,32 @@ def cmd_transfer(args) -> int:
   return 0
 
 
+def _read_folder(flag: str, folder: Path):
+  """(transfer spec, the sweep's TrainConfig) of the transfer folder ``folder``, which
+  ``flag`` named; UsageError for anything else, a re-planned table included."""
+  from dats_jax.trainer import TrainConfig
+  try:
+    spec = json.loads((folder / TRANSFER_SPEC).read_text())
+    source = spec.get("models_from")
+    if source is not None:
+      raise UsageError(f"{flag} {folder}: that table re-planned the models of {source} and " + (
+          "has nothing to resume; run its --models command again" if flag == "--resume"
+          else f"holds none itself; use --models {source}"))
+    return spec, TrainConfig.from_dict(json.loads((folder / "train" / CONFIG).read_text()))
+  except FileNotFoundError as err:
+    raise UsageError(f"{flag} {folder}: not a transfer folder (no "
+                     f"{Path(err.filename).name})") from None
+  except UsageError:
+    raise
+  except (ValueError, TypeError, KeyError, AttributeError) as err:
+    raise UsageError(f"{flag} {folder}: unreadable transfer files ({err})") from None
+
+
 def _replan(args) -> int:
   """``--models DIR``: the finished table DIR's models planning at other test delays or with
   another test horizon, without training (``--out``: a new folder). The pending buffer DIR's
   models were trained with bounds the test delays."""
-  from dats_jax.trainer import TrainConfig, make_experiment
+  from dats_jax.trainer import make_experiment
   from dats_jax.transfer import check_test_settings, transfer_table
 
   src = Path(args.models)
@@ -102,14 +109,7 @@ def _replan(args) -> int:
   if given:
     raise UsageError(f"{', '.join(given)} cannot be given with --models (the models come "
                      f"trained from {src}; only --test-delays and --test-horizon change)")
-  try:
-    spec = json.loads((src / TRANSFER_SPEC).read_text())
-    config = TrainConfig.from_dict(json.loads((src / "train" / CONFIG).read_text()))
-  except FileNotFoundError as err:
-    raise UsageError(f"--models {src}: not a transfer folder (no "
-                     f"{Path(err.filename).name})") from None
-  except (ValueError, TypeError, KeyError) as err:
-    raise UsageError(f"--models {src}: unreadable transfer files ({err})") from None
+  spec, config = _read_folder("--models", src)
   if not (src / "train" / CHECKPOINT).exists():
     raise UsageError(f"--models {src}: its training has no checkpoint yet; run "
                      f"`dats-jax transfer --resume {src}` first")
