@@ -81,18 +81,18 @@ def _read_folder(flag: str, folder: Path):
   try:
     spec = json.loads((folder / TRANSFER_SPEC).read_text())
     source = spec.get("models_from")
-    if source is not None:
-      raise UsageError(f"{flag} {folder}: that table re-planned the models of {source} and " + (
-          "has nothing to resume; run its --models command again" if flag == "--resume"
-          else f"holds none itself; use --models {source}"))
-    return spec, TrainConfig.from_dict(json.loads((folder / "train" / CONFIG).read_text()))
+    config = None if source is not None else TrainConfig.from_dict(
+        json.loads((folder / "train" / CONFIG).read_text()))
   except FileNotFoundError as err:
     raise UsageError(f"{flag} {folder}: not a transfer folder (no "
                      f"{Path(err.filename).name})") from None
-  except UsageError:
-    raise
   except (ValueError, TypeError, KeyError, AttributeError) as err:
     raise UsageError(f"{flag} {folder}: unreadable transfer files ({err})") from None
+  if source is not None:
+    raise UsageError(f"{flag} {folder}: that table re-planned the models of {source} and " + (
+        "has nothing to resume; run its --models command again" if flag == "--resume"
+        else f"holds none itself; use --models {source}"))
+  return spec, config
 
 
 def _replan(args) -> int:
