@@ -28,7 +28,9 @@ OVERRIDES = [
     ("seed", "seed", int, "base random seed"),
     ("max-delay", "max_delay", int, "static bound D_max on the delay (default: --delay)"),
     ("episode-length", "episode_length", int, "steps per trial T (default: the task's)"),
-    ("horizon", "planner.horizon", int, "planning horizon H (optimised actions)"),
+    ("horizon", "planner.horizon", int,
+     "planning horizon H; under the presets (the paper's code) it counts the n pending steps, "
+     "so H - n actions are optimised"),
     ("population", "planner.population", int, "CEM population N"),
     ("elites", "planner.elites", int, "CEM elites K"),
     ("iterations", "planner.iterations", int, "CEM iterations"),
