@@ -443,9 +443,32 @@ def test_plot_pools_the_seeds_of_runs_that_differ_only_in_seed(tmp_path, capsys,
   same = _fake_run(tmp_path / "same", 0, [[1.0], [2.0]])
   code, err = _run(["plot", a, same, "--pool-seeds"], capsys)
   assert code == 2 and "share --seed 0" in err
+  drawn.clear()   # a run with other settings is drawn apart, labelled by what differs
   other = _fake_run(tmp_path / "other", 4, [[1.0], [2.0]], planner={"horizon": 9})
-  code, err = _run(["plot", a, other, "--pool-seeds"], capsys)
-  assert code == 2 and "differ in planner" in err
+  assert _run(["plot", a, b, other, "--pool-seeds", "--out", str(tmp_path / "c.png")],
+              capsys)[0] == 0
+  assert [label for label, _ in drawn] == ["dats (n=1, horizon=5), 4 seeds",
+                                           "dats (n=1, horizon=9)"]
+  assert [r["eval/returns"] for r in drawn[1][1]] == [[1.0], [2.0]]
+
+
+def test_distinguish_labels_names_what_differs():
+  from dats_jax.cli.pooling import distinguish_labels, pool_seeds
+  cfg = {"algo": "dats", "seed": 0, "seeds": 2, "trials": 50,
+         "planner": {"horizon": 23, "kernel": "xla"}, "sac": {"kernel": "x"}}
+  curves = [("dats (n=16)", cfg, []), ("dats (n=16)", {**cfg, "seed": 2}, []),
+            ("dats (n=16)", {**cfg, "planner": {"horizon": 31, "kernel": "xla"}}, []),
+            ("pets (n=0)", {**cfg, "trials": 80}, [])]
+  labels = [label for label, _, _ in distinguish_labels(curves)]
+  assert labels == ["dats (n=16, horizon=23)"] * 2 + ["dats (n=16, horizon=31)", "pets (n=0)"]
+  with pytest.raises(Exception, match="share --seed 0"):   # still pooled only by the seeds
+    pool_seeds(distinguish_labels(curves[:3] + [("dats (n=16)", {**cfg, "seed": 0}, [])]))
+  many = [("x", cfg, []), ("x", {**cfg, "trials": 9, "seeds": 1,
+                                 "planner": {"horizon": 1, "kernel": "k"},
+                                 "sac": {"kernel": "y"}, "new": 1}, [])]
+  assert [label for label, _, _ in distinguish_labels(many)] == [
+      "x (new=None, horizon=23, planner.kernel=xla, +2 more)",
+      "x (new=1, horizon=1, planner.kernel=k, +2 more)"]
 
 
 def _fake_table(folder, seed, returns, rtac, **config):

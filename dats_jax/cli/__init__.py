@@ -143,13 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("tables", nargs="+", metavar="DIR")
   p.add_argument("--out", required=True, help="output folder (must be new or empty)")
   p.set_defaults(func=transfer.cmd_table)
-  p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis")
+  p = sub.add_parser("plot", help="learning curves of one or more run folders on one axis",
+                     description="Learning curves of run folders on one axis. Runs whose "
+                     "legend labels would clash but whose settings differ (other than the "
+                     "seeds) are labelled with the differing settings, e.g. horizon=23.")
   p.add_argument("runs", nargs="+", metavar="DIR")
   p.add_argument("--out", help="PNG path (default DIR/comparison.png of the first run)")
   p.add_argument("--title")
   p.add_argument("--pool-seeds", action="store_true",
-                 help="merge the runs of one label (same algorithm, delay and options, other "
-                 "--seed) into one curve over all their seeds")
+                 help="merge the runs that differ only in --seed into one curve over all "
+                 "their seeds")
   p.set_defaults(func=train.cmd_plot)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)

@@ -15,6 +15,48 @@ def config_differences(a: dict, b: dict) -> list[str]:
   return sorted(k for k in set(a) | set(b) if k not in POOLABLE and a.get(k) != b.get(k))
 
 
+def _flat(cfg: dict, prefix: str = "") -> dict:
+  """A config's leaves under dotted names: {"planner.horizon": 23, ...}."""
+  out = {}
+  for k, v in cfg.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[prefix + k] = v
+  return out
+
+
+def distinguish_labels(curves: list[tuple[str, dict, list[dict]]],
+                       most: int = 3) -> list[tuple[str, dict, list[dict]]]:
+  """Curves whose labels clash although their configs differ in more than the seeds get the
+  differing settings appended, so that a legend tells them apart and :func:`pool_seeds` pools
+  only runs that differ in their seeds: two 'dats (n=16)' runs planning 23 and 31 steps become
+  'dats (n=16, horizon=23)' and 'dats (n=16, horizon=31)'. A setting is named by its last part
+  unless two differing ones share it; past ``most`` settings the rest are counted. Curves of a
+  label whose runs differ only in the seeds keep it."""
+  groups: dict[str, list[dict]] = {}
+  for label, cfg, _ in curves:
+    groups.setdefault(label, []).append(_flat(cfg))
+  differing = {}
+  for label, flats in groups.items():
+    keys = sorted({k for f in flats for k in f} - set(POOLABLE))
+    differing[label] = [k for k in keys if len({repr(f.get(k)) for f in flats}) > 1]
+  out = []
+  for label, cfg, rows in curves:
+    keys = differing[label]
+    if keys:
+      flat = _flat(cfg)
+      leaves = [k.rsplit(".", 1)[-1] for k in keys]
+      names = [leaf if leaves.count(leaf) == 1 else key for key, leaf in zip(keys, leaves)]
+      parts = [f"{name}={flat.get(key)}" for name, key in zip(names, keys)][:most]
+      if len(keys) > most:
+        parts.append(f"+{len(keys) - most} more")
+      label = (f"{label[:-1]}, {', '.join(parts)})" if label.endswith(")")
+               else f"{label} ({', '.join(parts)})")
+    out.append((label, cfg, rows))
+  return out
+
+
 def shared_seed(configs: list[dict]) -> int | None:
   """A base ``seed`` that two of the configs share (their seeds would count twice), or None."""
   seeds = [c["seed"] for c in configs]

@@ -420,7 +420,7 @@ def _devices(args):
 
 def cmd_plot(args) -> int:
   from dats_jax.cli.plots import learning_curves
-  from dats_jax.cli.pooling import pool_seeds
+  from dats_jax.cli.pooling import distinguish_labels, pool_seeds
   from dats_jax.config import with_implicit_options
   curves = []
   for d in args.runs:
@@ -438,6 +438,7 @@ def cmd_plot(args) -> int:
       curves += [(run_label(one), one, part) for _, one, part in _by_delay(config, rows)]
     else:
       curves.append((run_label(cfg), cfg, rows))
+  curves = distinguish_labels(curves)
   if args.pool_seeds:
     curves = pool_seeds(curves)
   out = args.out or str(Path(args.runs[0]) / "comparison.png")
