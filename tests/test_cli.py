@@ -452,6 +452,37 @@ def test_plot_pools_the_seeds_of_runs_that_differ_only_in_seed(tmp_path, capsys,
   assert [r["eval/returns"] for r in drawn[1][1]] == [[1.0], [2.0]]
 
 
+def test_stats_quotes_window_means_against_a_hand_count(tmp_path, capsys):
+  a = _fake_run(tmp_path / "a", 0, [[-5.0, -7.0], [-1.0, 2.0], [3.0, -4.0], [6.0, 8.0]])
+  b = _fake_run(tmp_path / "b", 2, [[-6.0, -9.0], [-3.0, -2.0], [1.0, 5.0], [2.0, -1.0]])
+  out = tmp_path / "s.json"
+  code = main(["stats", a, b, "--pool-seeds", "--trials", "1-2", "3", "--json", str(out)])
+  printed = capsys.readouterr().out
+  assert code == 0
+  [s] = json.loads(out.read_text())
+  assert s["curve"] == "dats (n=1), 4 seeds" and s["seeds"] == 4 and s["last_trial"] == 3
+  w12, w3 = s["windows"]
+  # trials 1-2 per seed: (-1+3)/2, (2-4)/2, (-3+1)/2, (-2+5)/2
+  assert w12["per_seed"] == [1.0, -1.0, -1.0, 1.5]
+  assert w12["mean"] == pytest.approx(0.125) and w12["std"] == pytest.approx(
+      np.std([1.0, -1.0, -1.0, 1.5]))
+  assert (w12["episodes_above"], w12["episodes"]) == (4, 8)   # 3, 2, 1, 5
+  assert w3["per_seed"] == [6.0, 8.0, 2.0, -1.0] and w3["episodes_above"] == 3
+  assert s["final"] == {"trial": 3, "mean": 3.75, "std": pytest.approx(np.std([6, 8, 2, -1]))}
+  assert s["first_trial_above"] == 2        # trial means: -1.0, 1.25, 3.75
+  assert s["random"] == [-5.0, -7.0, -6.0, -9.0] and s["best"] == [6.0, 8.0, 2.0, 5.0]
+  assert "| dats (n=1), 4 seeds | 4 | 0.1 ± 1.1 (1.0, -1.0, -1.0, 1.5) |" in printed
+  assert "| 3 of 4 | 2 |" in printed
+  main(["stats", a, "--above", "10"])       # default: the last 10 trials, here 1-3
+  printed = capsys.readouterr().out
+  assert "| dats (n=1) | 2 | 2.3 ± 0.3 (2.7, 2.0) | 7.0 ± 1.0 (trial 3) | 0 of 6 | never |" \
+      in printed   # seed 0: (-1 + 3 + 6) / 3, seed 1: (2 - 4 + 8) / 3
+  for bad, match in ((["--trials", "2-9"], "runs past the last trial (3)"),
+                     (["--trials", "x"], "FIRST-LAST"), (["--trials", "3-1"], "run forward")):
+    code, err = _run(["stats", a] + bad, capsys)
+    assert code == 2 and match in err and "Traceback" not in err
+
+
 def test_distinguish_labels_names_what_differs():
   from dats_jax.cli.pooling import distinguish_labels, pool_seeds
   cfg = {"algo": "dats", "seed": 0, "seeds": 2, "trials": 50,

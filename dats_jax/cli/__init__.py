@@ -5,6 +5,7 @@
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
     dats-jax table DIR [DIR ...] --out DIR      # transfer folders of other seeds, pooled
     dats-jax plot DIR [DIR ...] [--pool-seeds] [--out FILE]
+    dats-jax stats DIR [DIR ...] [--pool-seeds] [--trials 41-50 ...] [--json FILE]
     dats-jax bench planner|model|profile|env [--small] [--out FILE]
     dats-jax envs
 """
@@ -98,7 +99,7 @@ def _cmd_bench(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
   from dats_jax.agents import ALGOS
   from dats_jax.agents import MODEL_FREE_ALGOS
-  from dats_jax.cli import train, transfer
+  from dats_jax.cli import stats, train, transfer
 
   ap = _Parser(prog="dats-jax", description="Delay-aware model-based RL (DATS) in JAX.")
   ap.add_argument("--version", action="version", version=f"dats-jax {dats_jax.__version__}")
@@ -154,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="merge the runs that differ only in --seed into one curve over all "
                  "their seeds")
   p.set_defaults(func=train.cmd_plot)
+  stats.add_parser(sub)
   p = sub.add_parser("envs", help="list the registered tasks")
   p.set_defaults(func=_cmd_envs)
   p = sub.add_parser("bench", help="time the planner, the model trainer or the tasks' "

@@ -418,12 +418,15 @@ def _devices(args):
         from None
 
 
-def cmd_plot(args) -> int:
-  from dats_jax.cli.plots import learning_curves
+def load_curves(runs, pool: bool) -> list[tuple[str, dict, list[dict]]]:
+  """(label, config dict, metrics rows) per curve of the run folders ``runs``: one per run, one
+  per delay of a sweep; labels that would clash across differing settings name them, and with
+  ``pool`` the runs that differ only in their seeds are merged (raises UsageError on a folder
+  that is not a run's or on runs that cannot be pooled)."""
   from dats_jax.cli.pooling import distinguish_labels, pool_seeds
   from dats_jax.config import with_implicit_options
   curves = []
-  for d in args.runs:
+  for d in runs:
     path = Path(d) / METRICS
     try:
       rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -439,8 +442,12 @@ def cmd_plot(args) -> int:
     else:
       curves.append((run_label(cfg), cfg, rows))
   curves = distinguish_labels(curves)
-  if args.pool_seeds:
-    curves = pool_seeds(curves)
+  return pool_seeds(curves) if pool else curves
+
+
+def cmd_plot(args) -> int:
+  from dats_jax.cli.plots import learning_curves
+  curves = load_curves(args.runs, args.pool_seeds)
   out = args.out or str(Path(args.runs[0]) / "comparison.png")
   learning_curves([(label, rows) for label, _, rows in curves], out, title=args.title)
   print(f"wrote {out}", file=sys.stderr)
