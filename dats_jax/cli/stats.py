@@ -97,9 +97,9 @@ def cmd_stats(args) -> int:
   windows = [parse_window(w) for w in args.trials] if args.trials else None
   results = []
   for label, _, rows in load_curves(args.runs, args.pool_seeds):
-    returns = returns_by_trial(rows)
-    last = returns.shape[0] - 1
     try:
+      returns = returns_by_trial(rows)
+      last = returns.shape[0] - 1
       stats = window_stats(returns, windows or [(max(1, last - 9), last)], args.above)
     except UsageError as err:
       raise UsageError(f"{label}: {err}") from None
