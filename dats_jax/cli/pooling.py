@@ -15,14 +15,20 @@ def config_differences(a: dict, b: dict) -> list[str]:
   return sorted(k for k in set(a) | set(b) if k not in POOLABLE and a.get(k) != b.get(k))
 
 
+def _as_json(v):
+  """A config value as config.json holds it: tuples (a TrainConfig's) as lists."""
+  return [_as_json(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
 def _flat(cfg: dict, prefix: str = "") -> dict:
-  """A config's leaves under dotted names: {"planner.horizon": 23, ...}."""
+  """A config's leaves under dotted names, as config.json holds them: {"planner.horizon": 23,
+  "ensemble.hidden_sizes": [64, 64], ...} (a sweep's per-delay configs hold tuples)."""
   out = {}
   for k, v in cfg.items():
     if isinstance(v, dict):
       out.update(_flat(v, f"{prefix}{k}."))
     else:
-      out[prefix + k] = v
+      out[prefix + k] = _as_json(v)
   return out
 
 
