@@ -495,6 +495,7 @@ def test_distinguish_labels_names_what_differs():
   as_tuples = {**cfg, "seed": 4, "hidden": (64, (1, 2))}   # a sweep's TrainConfig.to_dict()
   same = [("x", {**cfg, "hidden": [64, [1, 2]]}, []), ("x", as_tuples, [])]
   assert [label for label, _, _ in distinguish_labels(same)] == ["x", "x"]
+  assert len(pool_seeds(distinguish_labels(same))[0][2]) == 0   # pooled, not refused
   with pytest.raises(Exception, match="share --seed 0"):   # still pooled only by the seeds
     pool_seeds(distinguish_labels(curves[:3] + [("dats (n=16)", {**cfg, "seed": 0}, [])]))
   many = [("x", cfg, []), ("x", {**cfg, "trials": 9, "seeds": 1,

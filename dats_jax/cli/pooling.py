@@ -11,12 +11,17 @@ POOLABLE = ("seed", "seeds")   # config fields in which pooled runs (`plot --poo
 
 
 def config_differences(a: dict, b: dict) -> list[str]:
-  """The fields of two run configs that differ, leaving out :data:`POOLABLE`, sorted."""
-  return sorted(k for k in set(a) | set(b) if k not in POOLABLE and a.get(k) != b.get(k))
+  """The fields of two run configs that differ, leaving out :data:`POOLABLE`, sorted (values
+  compared as config.json holds them)."""
+  return sorted(k for k in set(a) | set(b)
+                if k not in POOLABLE and _as_json(a.get(k)) != _as_json(b.get(k)))
 
 
 def _as_json(v):
-  """A config value as config.json holds it: tuples (a TrainConfig's) as lists."""
+  """A config value as config.json holds it: tuples (a TrainConfig's) as lists, inside dicts
+  too."""
+  if isinstance(v, dict):
+    return {k: _as_json(x) for k, x in v.items()}
   return [_as_json(x) for x in v] if isinstance(v, (list, tuple)) else v
 
 

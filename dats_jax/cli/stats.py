@@ -86,8 +86,8 @@ def format_table(results: list[tuple[str, dict]]) -> str:
                    else f"{w['mean']:.1f}")
     f = s["final"]
     cells.append(f"{f['mean']:.1f} ± {f['std']:.1f} (trial {f['trial']})")
-    w = s["windows"][-1] if s["windows"] else None
-    cells.append(f"{w['episodes_above']} of {w['episodes']}" if w else "-")
+    w = s["windows"][-1]
+    cells.append(f"{w['episodes_above']} of {w['episodes']}")
     cells.append(str(s["first_trial_above"]) if s["first_trial_above"] is not None else "never")
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
