@@ -864,3 +864,49 @@ def test_plant_data_refits_with_the_plant_planners_transitions(tmp_path, capsys)
     mod.main([a if a != "4" else "2" for a in again])
   with pytest.raises(SystemExit, match="held out"):
     mod.main(again + ["--train-episodes", "2"])
+
+
+def test_fixed_baselines_match_a_python_loop(tmp_path, capsys):
+  """experiments/fixed_baselines.py: each episode's return is that of stepping the task by hand
+  with the same reset and actions; zero actions cost nothing, random ones cost control; a run's
+  episodes split into the returns it logged."""
+  mod = _experiment_script("fixed_baselines")
+  from dats_jax import envs
+  env = envs.make("pendulum-mbbl")
+  res = mod.baselines("pendulum-mbbl", 6, 3, seed=4, dims=(2,))
+  for name, scale in (("zero", 0.0), ("random", 1.0)):
+    for i, key in enumerate(jax.random.split(jax.random.key(4), 3)):
+      k_reset, k_act = jax.random.split(key)
+      acts = scale * jax.random.uniform(k_act, (6, env.action_size), minval=-1.0, maxval=1.0)
+      state, total = env.reset(k_reset), 0.0
+      for a in acts:
+        state = env.step(state, a)
+        total += float(state.reward)
+      assert res[name]["returns"][i] == pytest.approx(total, rel=1e-5, abs=1e-4)
+  assert res["zero"]["control_part_mean"] == 0.0
+  assert res["random"]["control_part_mean"] < 0.0
+  assert res["random"]["state_part_mean"] + res["random"]["control_part_mean"] == pytest.approx(
+      res["random"]["mean"], rel=1e-5)
+  out = tmp_path / "b.json"
+  assert mod.main(["--env", "pendulum-mbbl", "--steps", "6", "--seeds", "3", "--seed", "4",
+                   "--out", str(out)]) == 0
+  assert json.loads(out.read_text())["zero"]["returns"] == pytest.approx(res["zero"]["returns"])
+  with pytest.raises(SystemExit, match="must be positive"):
+    mod.main(["--env", "pendulum-mbbl", "--steps", "0"])
+
+  run = tmp_path / "run"
+  assert _run(["train", "--env", "pendulum-mbbl", "--seeds", "2", "--trials", "2", "--out",
+               str(run)] + TINY, capsys)[0] == 0
+  logged = [json.loads(x)["eval/returns"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+  parts = mod.run_parts(run, (1, 2))
+  assert parts["returns"] == pytest.approx([logged[1][0], logged[2][0], logged[1][1],
+                                             logged[2][1]], abs=0.02)
+  assert parts["state_part_mean"] + parts["control_part_mean"] == pytest.approx(parts["mean"])
+  assert mod.run_parts(run)["trials"] == [0, 2]
+  with pytest.raises(ValueError, match="outside"):
+    mod.run_parts(run, (2, 3))
+  with pytest.raises(SystemExit, match="20-step episodes"):
+    mod.main(["--env", "pendulum-mbbl", "--steps", "6", "--seeds", "2", "--runs", str(run)])
+  assert mod.main(["--env", "pendulum-mbbl", "--steps", "20", "--seeds", "2", "--runs",
+                   str(run), "--out", str(out)]) == 0
+  assert json.loads(out.read_text())["runs"][str(run)]["trials"] == [0, 2]
