@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dats_jax import envs
+from dats_jax import envs, provenance
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from prefix_returns import load_full_trials  # noqa: E402  (sibling scripts)
@@ -124,6 +124,7 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"env": args.env, "steps": args.steps, "seeds": args.seeds,
                                     "seed": args.seed, "wall_s": time.perf_counter() - t0,
+                                    "environment": provenance.environment(),
                                     **res, "runs": runs}, indent=1))
   return 0
 
