@@ -363,7 +363,7 @@ def test_bench_writes_json_with_environment(tmp_path, capsys, which, key):
   assert _run(["bench", which, "--small", "--out", str(out)], capsys)[0] == 0
   record = json.loads(out.read_text())
   assert record["benchmark"] == which
-  assert {"device", "jax", "commit", "xla_flags", "date"} <= set(record["environment"])
+  assert {"device", "host_cpu", "jax", "commit", "xla_flags", "date"} <= set(record["environment"])
   assert record["environment"]["dats_jax"] == dats_jax.__version__  # installed or not
   assert all(r[key] > 0 for r in record["results"]) and record["results"]
   if which == "env":  # every case stepped its tasks and kept the state finite
@@ -910,3 +910,17 @@ def test_fixed_baselines_match_a_python_loop(tmp_path, capsys):
   assert mod.main(["--env", "pendulum-mbbl", "--steps", "20", "--seeds", "2", "--runs",
                    str(run), "--out", str(out)]) == 0
   assert json.loads(out.read_text())["runs"][str(run)]["trials"] == [0, 2]
+
+
+def test_host_cpu_names_the_model_and_its_vector_extensions(tmp_path):
+  """provenance.host_cpu reads /proc/cpuinfo's first model name and the vector extensions XLA
+  compiles for (x86 flags, ARM features), and falls back to platform where the file is missing."""
+  from dats_jax import provenance
+  x86 = tmp_path / "x86"
+  x86.write_text("processor\t: 0\nmodel name\t: AMD EPYC 9654\nflags\t\t: fpu sse2 avx fma avx2 "
+                 "avx512f avx512bw\n\nprocessor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
+  assert provenance.host_cpu(str(x86)) == "AMD EPYC 9654 [avx avx2 fma avx512f]"
+  arm = tmp_path / "arm"
+  arm.write_text("processor\t: 0\nFeatures\t: fp asimd sve\nCPU part\t: 0xd4f\n")
+  assert provenance.host_cpu(str(arm)) == "0xd4f [asimd sve]"
+  assert provenance.host_cpu(str(tmp_path / "missing"))
