@@ -219,12 +219,24 @@ def test_task_options_reach_the_config_and_old_mjx_configs_are_refused(tmp_path,
   assert sorted(os.listdir(tmp_path)) == ["config.json"]
 
 
-def test_plot_and_version(tmp_path, capsys):
+def test_plot_and_version(tmp_path, capsys, monkeypatch):
   out = tmp_path / "run"
   assert _run(["train", "--trials", "1", "--out", str(out)] + TINY, capsys)[0] == 0
   assert _run(["plot", str(out), str(out), "--out", str(tmp_path / "c.png")], capsys)[0] == 0
   assert (tmp_path / "c.png").stat().st_size > 1000
   assert _run(["plot", str(tmp_path / "nothing")], capsys)[0] == 2
+  import matplotlib.pyplot as plt
+  figs = []
+  monkeypatch.setattr(plt, "close", figs.append)   # keep the figure to look at its lines
+  assert _run(["plot", str(out), "--reference", "zero actions=188.4", "--reference", "b=c=-2",
+               "--out", str(tmp_path / "r.png")], capsys)[0] == 0
+  levels = {ln.get_label(): ln.get_ydata()[0] for ln in figs[0].axes[0].lines
+            if ln.get_linestyle() == "--"}
+  assert levels == {"zero actions (188.4)": 188.4, "b=c (-2)": -2.0}
+  for bad in ("188.4", "=3", "zero=high"):
+    with pytest.raises(SystemExit):
+      main(["plot", str(out), "--reference", bad])
+    assert "LABEL=RETURN" in capsys.readouterr().err
   with pytest.raises(SystemExit) as exc:
     main(["--version"])
   assert exc.value.code == 0 and "dats-jax" in capsys.readouterr().out

@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--pool-seeds", action="store_true",
                  help="merge the runs that differ only in --seed into one curve over all "
                  "their seeds")
+  p.add_argument("--reference", type=_reference, action="append", metavar="LABEL=RETURN",
+                 help="a dashed level to read the curves against, e.g. 'zero actions=188.4' "
+                 "(repeatable)")
   p.set_defaults(func=train.cmd_plot)
   stats.add_parser(sub)
   p = sub.add_parser("envs", help="list the registered tasks")
@@ -165,6 +168,18 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", help="write the JSON to this file instead of stdout")
   p.set_defaults(func=_cmd_bench)
   return ap
+
+
+def _reference(text: str) -> tuple[str, float]:
+  """``LABEL=RETURN`` of ``plot --reference`` as (label, return)."""
+  label, sep, value = text.rpartition("=")
+  try:
+    if not (sep and label.strip()):
+      raise ValueError
+    return label.strip(), float(value)
+  except ValueError:
+    raise argparse.ArgumentTypeError(
+        f"expected LABEL=RETURN (e.g. 'zero actions=188.4'), got {text!r}") from None
 
 
 def main(argv=None) -> int:

@@ -9,9 +9,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def learning_curves(runs: list[tuple[str, list[dict]]], path, title: str | None = None):
-  """Return (mean +- std over seeds) against environment steps, one line per run."""
+def learning_curves(runs: list[tuple[str, list[dict]]], path, title: str | None = None,
+                    references: tuple[tuple[str, float], ...] = ()):
+  """Return (mean +- std over seeds) against environment steps, one line per run; each
+  (label, return) of ``references`` (say, what zero actions score) as a dashed level."""
   fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+  for (label, level), color in zip(references, ("0.3", "0.55", "0.75", "0.15")):
+    ax.axhline(level, color=color, ls="--", lw=1.0, label=f"{label} ({level:g})")
   for label, rows in runs:
     if not rows:
       continue

@@ -449,6 +449,7 @@ def cmd_plot(args) -> int:
   from dats_jax.cli.plots import learning_curves
   curves = load_curves(args.runs, args.pool_seeds)
   out = args.out or str(Path(args.runs[0]) / "comparison.png")
-  learning_curves([(label, rows) for label, _, rows in curves], out, title=args.title)
+  learning_curves([(label, rows) for label, _, rows in curves], out, title=args.title,
+                  references=tuple(args.reference or ()))
   print(f"wrote {out}", file=sys.stderr)
   return 0
