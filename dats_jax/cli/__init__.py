@@ -4,7 +4,7 @@
     dats-jax train --resume DIR [--trials T]
     dats-jax transfer --env pendulum --train-delays 1 2 4 8 --test-delays 1 2 4 8 16
     dats-jax table DIR [DIR ...] --out DIR      # transfer folders of other seeds, pooled
-    dats-jax plot DIR [DIR ...] [--pool-seeds] [--out FILE]
+    dats-jax plot DIR [DIR ...] [--pool-seeds] [--reference LABEL=RETURN ...] [--out FILE]
     dats-jax stats DIR [DIR ...] [--pool-seeds] [--trials 41-50 ...] [--json FILE]
     dats-jax bench planner|model|profile|env [--small] [--out FILE]
     dats-jax envs
