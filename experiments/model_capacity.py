@@ -24,7 +24,6 @@ fall step.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import pathlib
@@ -36,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from model_error import last_trial, phase_means, run_errors, save_error_axes  # noqa: E402
+from model_error import (error_parser, last_trial, phase_means, run_errors,  # noqa: E402
+                         save_error_axes)
 from replan_horizon import first_below, plan_episodes  # noqa: E402
 
 from dats_jax.config import TrainConfig  # noqa: E402
@@ -106,15 +106,10 @@ def replan(run_dir: pathlib.Path, ensemble: EnsembleConfig, model_state, seed: i
 
 
 def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("run_dir", type=pathlib.Path)
+  ap = error_parser(__doc__.splitlines()[0], "JSON file (per ensemble and run: phases)")
   ap.add_argument("--ensembles", nargs="+", default=["run", "paper"],
                   help="run: the run's own ensemble (replays its fit); or a preset's; "
                        "NAME@EPOCHS trains each fit for EPOCHS epochs")
-  ap.add_argument("--k", type=int, nargs="+", default=[1, 15], help="open-loop steps")
-  ap.add_argument("--window", type=int, default=50)
-  ap.add_argument("--fallen", type=float, default=-2.0)
-  ap.add_argument("--out", type=pathlib.Path, help="JSON file (per ensemble and run: phases)")
   ap.add_argument("--replan", action="store_true",
                   help="also plan one fresh episode per run with each ensemble's models")
   ap.add_argument("--seed", type=int, default=12345, help="keys of the --replan episodes")

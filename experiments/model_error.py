@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from prefix_returns import load_full_trials  # noqa: E402  (sibling scripts)
+from prefix_returns import finish_axes, load_full_trials  # noqa: E402  (sibling scripts)
 from replan_horizon import first_below  # noqa: E402
 
 
@@ -96,13 +96,20 @@ def phase_means(err: np.ndarray, fall: int | None, k: int) -> dict:
           "after_fall": mean(fall, fall + 100)}
 
 
-def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def error_parser(description: str, out_help: str) -> argparse.ArgumentParser:
+  """The options of the scripts that score a run's models on its last trial: RUN_DIR, --k,
+  --window and --fallen (the fall detector's), --out."""
+  ap = argparse.ArgumentParser(description=description)
   ap.add_argument("run_dir", type=pathlib.Path)
   ap.add_argument("--k", type=int, nargs="+", default=[1, 15], help="open-loop steps")
   ap.add_argument("--window", type=int, default=50)
   ap.add_argument("--fallen", type=float, default=-2.0)
-  ap.add_argument("--out", type=pathlib.Path, help="JSON file (per run: fall, phase means)")
+  ap.add_argument("--out", type=pathlib.Path, help=out_help)
+  return ap
+
+
+def main(argv=None) -> int:
+  ap = error_parser(__doc__.splitlines()[0], "JSON file (per run: fall, phase means)")
   ap.add_argument("--per-dim", action="store_true",
                   help="also each observation dimension's error over the whole trial")
   ap.add_argument("--no-plot", action="store_true")
@@ -146,16 +153,8 @@ def _plot(path, runs, ks):
 
 def save_error_axes(fig, axes, path):
   """Log scale, labels and grid on a row of error-per-start-step axes; saves and closes."""
-  import matplotlib.pyplot as plt
-  for ax in axes:
-    ax.set_yscale("log")
-    ax.set_xlabel("start step of the last trial")
-    ax.grid(alpha=0.3)
-  axes[0].set_ylabel("mean |error| / buffer std")
-  axes[0].legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  finish_axes(fig, axes, path, "start step of the last trial", "mean |error| / buffer std",
+              log=True)
 
 
 if __name__ == "__main__":

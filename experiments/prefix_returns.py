@@ -126,9 +126,19 @@ def _plot(path, first, full, delays, steps):
       ax.plot(x, m, marker=".", label=f"n={n}, {int((delays == n).sum())} seeds")
       ax.fill_between(x, m - sd, m + sd, alpha=0.2)
     ax.set_title(title, fontsize=10)
-    ax.set_xlabel("trial (0: random actions)")
+  finish_axes(fig, axes, path, "trial (0: random actions)", "return (mean +- std over seeds)")
+
+
+def finish_axes(fig, axes, path, xlabel: str, ylabel: str, log: bool = False):
+  """Labels, grid (and a log y scale) on a row of ``axes``, the legend on the first; saves the
+  figure to ``path`` and closes it (the diagnostic scripts' figures)."""
+  import matplotlib.pyplot as plt
+  for ax in axes:
+    if log:
+      ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
     ax.grid(alpha=0.3)
-  axes[0].set_ylabel("return (mean +- std over seeds)")
+  axes[0].set_ylabel(ylabel)
   axes[0].legend(fontsize=8)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
