@@ -39,31 +39,40 @@ BASELINES = ("zero", "random")
 def episode_parts(env, steps: int, key: jax.Array, scale: jax.Array):
   """One episode of actions ``scale * U[-1, 1]^A`` (scale 0: zero actions).
 
-  Returns (rewards [T], zero-action rewards [T], observations [T, S]): the rewards, the
-  ``reward_fn(obs, 0, next_obs)`` of the same transitions, and the observations ``obs`` they
-  start from."""
+  Returns (rewards [T], zero-action rewards [T], observations [T, S], alive [T]): the
+  rewards, the ``reward_fn(obs, 0, next_obs)`` of the same transitions, the observations
+  ``obs`` they start from, and 1 for the steps taken before the episode ended (a task's
+  termination; the rewards after it are 0)."""
   k_reset, k_act = jax.random.split(key)
   acts = scale * jax.random.uniform(k_act, (steps, env.action_size), minval=-1.0, maxval=1.0)
 
-  def step(state, a):
+  def step(carry, a):
+    state, alive = carry
     nxt = env.step(state, a)
     free = env.reward_fn(state.obs, jnp.zeros_like(a), nxt.obs)
-    return nxt, (nxt.reward, free, state.obs)
+    out = (alive * nxt.reward, alive * free, state.obs, alive)
+    return (nxt, alive * (1.0 - nxt.done)), out
 
-  _, out = jax.lax.scan(step, env.reset(k_reset), acts)
+  _, out = jax.lax.scan(step, (env.reset(k_reset), jnp.float32(1.0)), acts)
   return out
 
 
-def summarize(r, free, obs, dims) -> dict:
+def summarize(r, free, obs, dims, alive=None) -> dict:
   """Per-episode split of rewards ``r`` [E, T] (zero-action rewards ``free`` [E, T], start
-  observations ``obs`` [E, T, S]): returns, their mean and std over episodes, the mean state
-  and control parts, and each of ``dims``' mean over all steps."""
+  observations ``obs`` [E, T, S], ``alive`` [E, T]: the steps taken, default all): returns,
+  their mean and std over episodes, the mean state and control parts, the mean length, and
+  each of ``dims``' mean over the steps taken."""
   r, free, obs = np.asarray(r, np.float64), np.asarray(free, np.float64), np.asarray(obs)
+  alive = np.ones_like(r) if alive is None else np.asarray(alive, np.float64)
+  bad = [d for d in dims if not -obs.shape[-1] <= d < obs.shape[-1]]
+  if bad:
+    raise ValueError(f"--dims {bad} outside the {obs.shape[-1]} observation dimensions")
   ret = r.sum(-1)
   return {"returns": ret.tolist(), "mean": float(ret.mean()), "std": float(ret.std()),
           "state_part_mean": float(free.sum(-1).mean()),
           "control_part_mean": float((r - free).sum(-1).mean()),
-          "obs_mean": {str(d): float(obs[..., d].mean()) for d in dims}}
+          "length_mean": float(alive.sum(-1).mean()),
+          "obs_mean": {str(d): float((obs[..., d] * alive).sum() / alive.sum()) for d in dims}}
 
 
 def baselines(env_name: str, steps: int, seeds: int, seed: int = 0, dims=()) -> dict:
@@ -73,8 +82,11 @@ def baselines(env_name: str, steps: int, seeds: int, seed: int = 0, dims=()) -> 
   env = envs.make(env_name)
   run = jax.jit(jax.vmap(lambda k, s: episode_parts(env, steps, k, s), in_axes=(0, None)))
   keys = jax.random.split(jax.random.key(seed), seeds)
-  return {name: summarize(*jax.device_get(run(keys, jnp.float32(scale))), dims)
-          for name, scale in zip(BASELINES, (0.0, 1.0))}
+  out = {}
+  for name, scale in zip(BASELINES, (0.0, 1.0)):
+    r, free, obs, alive = jax.device_get(run(keys, jnp.float32(scale)))
+    out[name] = summarize(r, free, obs, dims, alive)
+  return out
 
 
 def run_parts(run_dir: pathlib.Path, trials=None, dims=()) -> dict:
@@ -118,6 +130,7 @@ def main(argv=None) -> int:
                        f"--steps {args.steps} of --env {args.env}")
   for name, r in [*res.items(), *runs.items()]:
     print(f"{name}: {r['mean']:.1f} +- {r['std']:.1f} over {len(r['returns'])} episodes "
+          f"of {r['length_mean']:.0f} steps on average "
           f"(state part {r['state_part_mean']:.1f}, control part {r['control_part_mean']:.1f}"
           + "".join(f", obs[{d}] {v:.3f}" for d, v in r["obs_mean"].items()) + ")")
   if args.out:

@@ -895,6 +895,21 @@ def test_fixed_baselines_match_a_python_loop(tmp_path, capsys):
         state = env.step(state, a)
         total += float(state.reward)
       assert res[name]["returns"][i] == pytest.approx(total, rel=1e-5, abs=1e-4)
+  cart = envs.make("cartpole")          # episodes that end: nothing counts after the end
+  res_c = mod.baselines("cartpole", 80, 3, seed=4, dims=(0,))
+  for i, key in enumerate(jax.random.split(jax.random.key(4), 3)):
+    k_reset, k_act = jax.random.split(key)
+    acts = jax.random.uniform(k_act, (80, cart.action_size), minval=-1.0, maxval=1.0)
+    state, total, steps = cart.reset(k_reset), 0.0, 0
+    for a in acts:
+      state, steps = cart.step(state, a), steps + 1
+      total += float(state.reward)
+      if float(state.done):
+        break
+    assert steps < 80 and res_c["random"]["returns"][i] == pytest.approx(total, abs=1e-4)
+  assert res_c["random"]["length_mean"] < 80
+  with pytest.raises(ValueError, match="outside the 4 observation"):
+    mod.baselines("cartpole", 5, 1, dims=(4,))
   assert res["zero"]["control_part_mean"] == 0.0
   assert res["random"]["control_part_mean"] < 0.0
   assert res["random"]["state_part_mean"] + res["random"]["control_part_mean"] == pytest.approx(
