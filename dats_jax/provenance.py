@@ -72,7 +72,8 @@ def environment() -> dict:
   dev = jax.devices()[0]
   versions = {pkg.replace("-", "_"): _version(pkg) for pkg in PACKAGES}
   return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-          "device_count": jax.device_count(), "host_cpu": host_cpu(), "python": platform.python_version(),
-          "jax": jax.__version__, **versions, "dats_jax": dats_jax.__version__,
+          "device_count": jax.device_count(), "host_cpu": host_cpu(),
+          "python": platform.python_version(), "jax": jax.__version__, **versions,
+          "dats_jax": dats_jax.__version__,
           "commit": commit(), "xla_flags": os.environ.get("XLA_FLAGS") or None,
           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}

@@ -103,7 +103,8 @@ def run_parts(run_dir: pathlib.Path, trials=None, dims=()) -> dict:
   r = exp.task.reward_fn(obs, act, nxt)
   free = exp.task.reward_fn(obs, jnp.zeros_like(act), nxt)
   eps = lambda x: np.asarray(x).reshape(-1, T, *x.shape[2:])  # noqa: E731  [runs * trials, T]
-  return {"env": cfg.env, "steps": T, "trials": [first, last], **summarize(eps(r), eps(free), eps(obs), dims)}
+  return {"env": cfg.env, "steps": T, "trials": [first, last],
+          **summarize(eps(r), eps(free), eps(obs), dims)}
 
 
 def main(argv=None) -> int:
