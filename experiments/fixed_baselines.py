@@ -57,6 +57,13 @@ def episode_parts(env, steps: int, key: jax.Array, scale: jax.Array):
   return out
 
 
+def check_dims(dims, size: int) -> None:
+  """ValueError naming the ``dims`` outside an observation of ``size`` dimensions."""
+  bad = [d for d in dims if not -size <= d < size]
+  if bad:
+    raise ValueError(f"--dims {bad} outside the {size} observation dimensions")
+
+
 def summarize(r, free, obs, dims, alive=None) -> dict:
   """Per-episode split of rewards ``r`` [E, T] (zero-action rewards ``free`` [E, T], start
   observations ``obs`` [E, T, S], ``alive`` [E, T]: the steps taken, default all): returns,
@@ -64,9 +71,7 @@ def summarize(r, free, obs, dims, alive=None) -> dict:
   each of ``dims``' mean over the steps taken."""
   r, free, obs = np.asarray(r, np.float64), np.asarray(free, np.float64), np.asarray(obs)
   alive = np.ones_like(r) if alive is None else np.asarray(alive, np.float64)
-  bad = [d for d in dims if not -obs.shape[-1] <= d < obs.shape[-1]]
-  if bad:
-    raise ValueError(f"--dims {bad} outside the {obs.shape[-1]} observation dimensions")
+  check_dims(dims, obs.shape[-1])
   ret = r.sum(-1)
   return {"returns": ret.tolist(), "mean": float(ret.mean()), "std": float(ret.std()),
           "state_part_mean": float(free.sum(-1).mean()),
@@ -80,6 +85,7 @@ def baselines(env_name: str, steps: int, seeds: int, seed: int = 0, dims=()) -> 
   if steps < 1 or seeds < 1:
     raise ValueError(f"steps and seeds must be positive, got {steps} and {seeds}")
   env = envs.make(env_name)
+  check_dims(dims, env.observation_size)   # before the episodes are played, not after
   run = jax.jit(jax.vmap(lambda k, s: episode_parts(env, steps, k, s), in_axes=(0, None)))
   keys = jax.random.split(jax.random.key(seed), seeds)
   out = {}
@@ -120,15 +126,15 @@ def main(argv=None) -> int:
   ap.add_argument("--out", type=pathlib.Path, help="JSON file")
   args = ap.parse_args(argv)
   t0 = time.perf_counter()
-  try:
-    res = baselines(args.env, args.steps, args.seeds, args.seed, args.dims)
+  try:   # the runs first: a run of another task is refused before the baselines are played
     runs = {str(d): run_parts(d, args.trials, args.dims) for d in args.runs}
+    for name, r in runs.items():
+      if (r["env"], r["steps"]) != (args.env, args.steps):
+        raise SystemExit(f"{name} played {r['steps']}-step episodes of {r['env']}, not "
+                         f"--steps {args.steps} of --env {args.env}")
+    res = baselines(args.env, args.steps, args.seeds, args.seed, args.dims)
   except ValueError as e:
     raise SystemExit(str(e))
-  for name, r in runs.items():
-    if (r["env"], r["steps"]) != (args.env, args.steps):
-      raise SystemExit(f"{name} played {r['steps']}-step episodes of {r['env']}, not "
-                       f"--steps {args.steps} of --env {args.env}")
   for name, r in [*res.items(), *runs.items()]:
     print(f"{name}: {r['mean']:.1f} +- {r['std']:.1f} over {len(r['returns'])} episodes "
           f"of {r['length_mean']:.0f} steps on average "
