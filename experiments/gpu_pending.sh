@@ -3,23 +3,26 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "rollout table1 wpets plant") picks and orders the pieces:
+# $OUT/pending.txt. GPU_PENDING (default "oracle") picks and orders the pieces; the times are
+# what each took on an H200 on 2026-12-19 (commit e586499), wheel install and compiles included:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
-#            step loop, then planner ms per action beside the per-step wgmma kernel), ~130 s
-#   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU),
-#            estimated 250-300 s (not yet measured)
-#   wpets    #8: W-PETS on the swing-up at the paper's sizes, ~190 s
+#            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
+#   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
+#            (ran: results/table1_pendulum-mbbl_paper_h200)
+#   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
 #   plant    #8: the walker2d-mbbl and ant-mbbl plant steps (one copy, 1000 steps): gymnasium's
-#            contacts with the converged and with brax's solver, and brax's contacts and solver
-#            (on the CPU the converged solver costs the ant 5x, the walker nothing), ~150 s
+#            contacts with the converged and with brax's solver, and brax's contacts and solver,
+#            340 s (ran: benchmarks/results/plant_steps_h200_e586499.json)
 #   oracle   #8: is Walker2d's fall after ~200 steps the planner's? The quick preset's CEM
 #            (100/10/3, horizon 15) planning with the plant itself (walker2d-mbbl, converged
-#            solver), 4 episodes of 1000 steps at n = 1 and 8, with fall steps and the states
-#            (on the CPU 12-16 s a step; one episode each fell, at steps ~85 and 120), ~200 s
+#            solver), 4 episodes of 300 steps at n = 1, with fall steps and the states (on the
+#            CPU one 1000-step episode fell at step ~85). On the H200 it ran at 1.0 s a step
+#            after about 60 s of setup and compile and reached step 265 of 300 in a 320 s call,
+#            so ~370 s; n = 8 needs a call of its own (ORACLE_DELAY=8)
 #   oracle30 #8: the paper's CEM (500/50/5) at horizon 30 with the plant (walker2d-mbbl), 4
-#            episodes of 300 steps at n = 1 and 8, fall steps and states; on the CPU the quick
-#            CEM at horizon 30 recovered at n = 1 and fell at n = 8 (one 150-step episode each);
-#            ~250 s (a guess: 3.3x the sequential plant steps of oracle, not yet measured)
+#            episodes of 120 steps at n = ORACLE_DELAY (default 8; on the CPU the quick CEM at
+#            horizon 30 recovered at n = 1 and fell at n = 8, one 150-step episode each): about
+#            3.3x oracle's sequential plant steps, so ~3.3 s a step, ~460 s (a guess)
 set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
@@ -29,17 +32,17 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-rollout table1 wpets plant}; do
+for p in ${GPU_PENDING:-oracle}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
       | tee "$OUT/rollout_log.txt" ;;
-    table1) piece table1 300 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
+    table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;
     wpets) piece wpets 200 && GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh \
       wpets-d1 --algo wpets --env pendulum --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" ;;
-    plant) piece plant 150 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 -c "
+    plant) piece plant 350 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 -c "
 import json, jax, sys; from dats_jax import benchmarking
 rows = [benchmarking.env_stepping(e, 1, 1000, contacts=c, solver=s)
         for e in ('walker2d-mbbl', 'ant-mbbl')
@@ -48,14 +51,15 @@ json.dump({'device': str(jax.devices()[0]), 'jax': jax.__version__, 'commit': '$
            'rows': rows}, open('$OUT/plant.json', 'w'), indent=1)
 for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/step, compile',
                      round(r['compile_s'], 1), 's')" 2>&1 | tee "$OUT/plant_log.txt" ;;
-    oracle) piece oracle 200 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
-      experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 8 --horizons 15 \
-      --population 100 --iterations 3 --episodes 4 --falls --out "$OUT/oracle_walker2d.json" \
+    oracle) piece oracle 370 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
+      experiments/oracle_horizon.py --env walker2d-mbbl --delays ${ORACLE_DELAY:-1} --horizons 15 \
+      --population 100 --iterations 3 --episodes 4 --steps 300 --falls \
+      --out "$OUT/oracle_walker2d.json" \
       --obs-out "$OUT/oracle_walker2d_obs.npz" 2>&1 \
       | tee "$OUT/oracle_log.txt" ;;
-    oracle30) piece oracle30 250 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
-      experiments/oracle_horizon.py --env walker2d-mbbl --delays 1 8 --horizons 30 --episodes 4 \
-      --steps 300 --falls --out "$OUT/oracle30_walker2d.json" \
+    oracle30) piece oracle30 460 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
+      experiments/oracle_horizon.py --env walker2d-mbbl --delays ${ORACLE_DELAY:-8} --horizons 30 \
+      --episodes 4 --steps 120 --falls --out "$OUT/oracle30_walker2d.json" \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
     *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
