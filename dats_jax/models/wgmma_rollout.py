@@ -17,9 +17,10 @@ last two columns, and two spare hidden units whose pre-activation c makes swish(
 the weight rows that meet them hold the bias's bf16 high and low parts. The starting states
 (float32), the noise and the per-column constants are loaded from shared memory straight into
 registers, and layer 0 multiplies the state from registers, so no state copy sits in shared
-memory. With ``activations="registers"`` (experimental, not yet timed on a card) the hidden
-layers' outputs stay in registers too, as the next product's A operand, which leaves room for
-5 slots at 128 rows instead of 3.
+memory. With ``activations="registers"`` (experimental) the hidden layers' outputs stay in
+registers too, as the next product's A operand, which leaves room for 5 slots at 128 rows
+instead of 3; on an H200 it is as accurate but slower (5.7 against 5.2 ms per walker2d
+action, same card; benchmarks/README.md), so "smem" is the default.
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
@@ -392,7 +393,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       activations in registers 5 at both).
     activations: "smem" (a shared-memory buffer between layers) or "registers" (each layer's
       output is the next one's wgmma A operand in registers: more room for the ring, more
-      register pressure; experimental).
+      register pressure; experimental, slower on an H200).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
