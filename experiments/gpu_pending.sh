@@ -18,7 +18,10 @@
 #            solver), 4 episodes of 300 steps at n = 1, with fall steps and the states (on the
 #            CPU one 1000-step episode fell at step ~85). On the H200 it ran at 1.0 s a step
 #            after about 60 s of setup and compile and reached step 265 of 300 in a 320 s call,
-#            so ~370 s; n = 8 needs a call of its own (ORACLE_DELAY=8)
+#            so ~370 s; n = 8 needs a call of its own (ORACLE_DELAY=8). Both oracle pieces run
+#            with --resume: a call cut off mid-row leaves OUT.partial.npz under $OUT; copy that
+#            call's oracle*.json/.npz files into .oracle/ (ignored), carry it, and the next call
+#            continues the row from its last saved chunk
 #   oracle30 #8: the paper's CEM (500/50/5) at horizon 30 with the plant (walker2d-mbbl), 4
 #            episodes of 120 steps at n = ORACLE_DELAY (default 8; on the CPU the quick CEM at
 #            horizon 30 recovered at n = 1 and fell at n = 8, one 150-step episode each): about
@@ -28,6 +31,9 @@ limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
 PLANNER=(--planner-kernel wgmma --planner-dtype bfloat16 --planner-block-rows 128)
 left() { echo $((limit - SECONDS)); }
+resume_oracle() {  # an earlier call's oracle files, carried in .oracle/, continue there
+  if [ -d .oracle ]; then cp .oracle/oracle* "$OUT"/ 2>/dev/null; fi; return 0
+}
 piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
@@ -51,15 +57,15 @@ json.dump({'device': str(jax.devices()[0]), 'jax': jax.__version__, 'commit': '$
            'rows': rows}, open('$OUT/plant.json', 'w'), indent=1)
 for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/step, compile',
                      round(r['compile_s'], 1), 's')" 2>&1 | tee "$OUT/plant_log.txt" ;;
-    oracle) piece oracle 370 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
-      experiments/oracle_horizon.py --env walker2d-mbbl --delays ${ORACLE_DELAY:-1} --horizons 15 \
-      --population 100 --iterations 3 --episodes 4 --steps 300 --falls \
-      --out "$OUT/oracle_walker2d.json" \
-      --obs-out "$OUT/oracle_walker2d_obs.npz" 2>&1 \
-      | tee "$OUT/oracle_log.txt" ;;
-    oracle30) piece oracle30 460 && . benchmarks/gpu_setup.sh && timeout $(($(left) - 5)) python3 \
-      experiments/oracle_horizon.py --env walker2d-mbbl --delays ${ORACLE_DELAY:-8} --horizons 30 \
-      --episodes 4 --steps 120 --falls --out "$OUT/oracle30_walker2d.json" \
+    oracle) piece oracle 370 && . benchmarks/gpu_setup.sh && resume_oracle \
+      && timeout $(($(left) - 5)) python3 experiments/oracle_horizon.py --env walker2d-mbbl \
+      --delays ${ORACLE_DELAY:-1} --horizons 15 --population 100 --iterations 3 --episodes 4 \
+      --steps 300 --falls --out "$OUT/oracle_walker2d.json" --resume \
+      --obs-out "$OUT/oracle_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle_log.txt" ;;
+    oracle30) piece oracle30 460 && . benchmarks/gpu_setup.sh && resume_oracle \
+      && timeout $(($(left) - 5)) python3 experiments/oracle_horizon.py --env walker2d-mbbl \
+      --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
+      --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
     *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac

@@ -21,7 +21,10 @@ T, S] per row, in an .npz); with ``--falls`` also the step each episode falls (t
 first step whose ``--window``-step mean reward is below ``--fallen``, -1 if none; as
 ``prefix_returns.py --falls``). Each episode runs ``--chunk`` steps per jitted call under a
 progress bar (the numbers of one call, to float rounding), and ``--out`` / ``--obs-out`` are
-rewritten after each row, so an interrupted run keeps the rows it finished.
+rewritten after each row, so an interrupted run keeps the rows it finished. With ``--out``,
+the row in progress is also saved after each chunk (``OUT.partial.npz``: the episodes' state
+and steps so far); ``--resume`` with the same settings skips the rows in ``--out`` and
+continues the saved row from its last chunk, with the numbers of an uninterrupted run.
 """
 
 import argparse
@@ -48,17 +51,74 @@ def default_chunk(steps: int, most: int = 10) -> int:
 
 def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
                     population: int, iterations: int = 5, steps: int | None = None,
-                    chunk: int | None = None, progress_fn=None):
+                    chunk: int | None = None, progress_fn=None, on_chunk=None, resume=None):
   """Per-step rewards [episodes, T] and the observations reached [episodes, T, S] of the
   true-model planner at ``delay`` and ``horizon``, ``chunk`` steps per call (progress_fn(done)
-  after each)."""
+  after each; ``on_chunk`` and ``resume`` as ``make_true_model_episodes``'s, with a chunk)."""
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
   run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True,
                                  chunk=chunk)
-  out = run(jax.random.split(jax.random.key(seed), episodes), delay, progress_fn=progress_fn)
+  keys = jax.random.split(jax.random.key(seed), episodes)
+  if chunk is None:
+    out = run(keys, delay, progress_fn=progress_fn)
+  else:
+    out = run(keys, delay, progress_fn=progress_fn, on_chunk=on_chunk, resume=resume)
   return np.asarray(out.reward), np.asarray(out.obs)
+
+
+def settings(args, task) -> dict:
+  """What a resumed run must share with the run it continues."""
+  return dict(env=args.env, population=args.population, iterations=args.iterations,
+              steps=args.steps or task.episode_length, episodes=args.episodes, seed=args.seed,
+              env_options=envs.options(args.env))
+
+
+def save_partial(path: str, row: str, fixed: dict, done: int, leaves) -> None:
+  """The row in progress after ``done`` steps: its settings and the state leaves, written to a
+  temporary file and moved over ``path`` (a crash mid-write leaves the last one whole)."""
+  arrays, keys = {}, []
+  for i, leaf in enumerate(leaves):
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      keys.append(i)
+      leaf = jax.random.key_data(leaf)
+    arrays[f"leaf_{i}"] = np.asarray(leaf)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  tmp = path + ".tmp.npz"
+  np.savez(tmp, row=row, settings=json.dumps(fixed, sort_keys=True), done=done,
+           count=len(leaves), key_leaves=np.asarray(keys, np.int64), **arrays)
+  os.replace(tmp, path)
+
+
+def load_partial(path: str, row: str, fixed: dict):
+  """(steps done, leaves) saved for ``row`` under the same settings, else None."""
+  if not os.path.exists(path):
+    return None
+  with np.load(path) as z:
+    if str(z["row"]) != row or json.loads(str(z["settings"])) != fixed:
+      return None
+    keys = set(z["key_leaves"].tolist())
+    leaves = [jax.random.wrap_key_data(z[f"leaf_{i}"]) if i in keys else z[f"leaf_{i}"]
+              for i in range(int(z["count"]))]
+    return int(z["done"]), leaves
+
+
+def finished_rows(args, fixed: dict):
+  """--resume: the rows and observations of ``--out`` / ``--obs-out``, which must hold a run
+  with the same settings."""
+  if not args.out or not os.path.exists(args.out):
+    return [], {}
+  with open(args.out) as f:
+    doc = json.load(f)
+  for k, v in fixed.items():
+    if doc.get(k) != v:
+      sys.exit(f"--resume: {args.out} was written with {k}={doc.get(k)!r}, not {v!r}")
+  observations = {}
+  if args.obs_out and os.path.exists(args.obs_out):
+    with np.load(args.obs_out) as z:
+      observations = {k: z[k] for k in z.files}
+  return doc["rows"], observations
 
 
 def write(args, task, rows, observations):
@@ -100,7 +160,12 @@ def main(argv=None):
   ap.add_argument("--out", help="JSON file (rows and the settings)")
   ap.add_argument("--obs-out",
                   help=".npz file: each row's observations reached, key n{delay}_h{horizon}")
+  ap.add_argument("--resume", action="store_true",
+                  help="continue an interrupted run of the same settings: skip the rows in "
+                       "--out and continue the row saved in OUT.partial.npz")
   args = ap.parse_args(argv)
+  if args.resume and not args.out:
+    sys.exit("--resume needs the --out of the run it continues")
   task = envs.make(args.env)
   try:
     jax.eval_shape(task.true_dynamics, np.zeros((1, task.observation_size), np.float32),
@@ -111,22 +176,36 @@ def main(argv=None):
   chunk = args.chunk or default_chunk(steps)
   if steps % chunk:
     sys.exit(f"--chunk {chunk} does not divide the {steps} steps")
-  rows, observations = [], {}
   for n in args.delays:
     for h in args.horizons:
       if h <= n:
         sys.exit(f"horizon {h} leaves no action to optimise at delay {n}")
-      t = time.perf_counter()
-      with tqdm(total=steps, desc=f"n={n} H={h}", unit="step", leave=False) as bar:
-        rewards, observations[f"n{n}_h{h}"] = episode_rewards(
+  fixed = settings(args, task)
+  rows, observations = finished_rows(args, fixed) if args.resume else ([], {})
+  done_rows = {(r["delay"], r["horizon"]) for r in rows}
+  partial = args.out + ".partial.npz" if args.out else None
+  for n in args.delays:
+    for h in args.horizons:
+      if (n, h) in done_rows:
+        continue
+      name, t = f"n{n}_h{h}", time.perf_counter()
+      saved = load_partial(partial, name, {**fixed, "chunk": chunk}) if args.resume else None
+      on_chunk = None if partial is None else (
+          lambda done, leaves, name=name: save_partial(partial, name, {**fixed, "chunk": chunk},
+                                                       done, leaves))
+      with tqdm(total=steps, initial=saved[0] if saved else 0, desc=f"n={n} H={h}", unit="step",
+                leave=False) as bar:
+        rewards, observations[name] = episode_rewards(
             task, n, h, args.episodes, args.seed, args.population, args.iterations, steps,
-            chunk, lambda done: bar.update(done - bar.n))
+            chunk, lambda done: bar.update(done - bar.n), on_chunk=on_chunk, resume=saved)
       r = rewards.sum(axis=1)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),
                  below_zero=int((r < 0).sum()), episodes=int(r.size),
                  seconds=time.perf_counter() - t, returns=r.tolist(),
                  rewards=np.round(rewards, 5).tolist())
+      if saved:
+        row["resumed_after_step"] = saved[0]   # seconds: this process's part only
       line = (f"n={n:2d} H={h:3d} ({h - n:2d} optimised): {row['mean']:7.1f} ± {row['std']:5.1f}"
               f"  min {row['min']:7.1f}  below 0: {row['below_zero']}/{row['episodes']}")
       if args.falls:
@@ -136,6 +215,8 @@ def main(argv=None):
       rows.append(row)
       print(line, flush=True)
       write(args, task, rows, observations)
+      if partial is not None and os.path.exists(partial):
+        os.remove(partial)             # the row is in --out now
 
 
 if __name__ == "__main__":

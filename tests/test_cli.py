@@ -808,6 +808,51 @@ def test_oracle_horizon_keeps_the_rows_it_finished_when_interrupted(tmp_path, mo
   assert mod.default_chunk(12) == 6 and mod.default_chunk(1000) == 10 and mod.default_chunk(7) == 7
 
 
+def test_oracle_horizon_resumes_the_row_it_was_interrupted_in(tmp_path, monkeypatch):
+  """experiments/oracle_horizon.py --resume: interrupted after the first chunk of its second
+  row, it skips the finished row, continues the second from the saved chunk (not from step 0)
+  and writes what an uninterrupted run writes; other settings are refused."""
+  mod = _experiment_script("oracle_horizon")
+  base = ["--env", "pendulum", "--delays", "1", "2", "--horizons", "4", "--population", "10",
+          "--iterations", "1", "--episodes", "1", "--steps", "6", "--chunk", "3"]
+  files = lambda d: ["--out", str(tmp_path / d / "o.json"),
+                     "--obs-out", str(tmp_path / d / "o.npz")]
+  mod.main(base + files("straight"))
+  real_save, real_episodes, resumed, chunks = mod.save_partial, mod.episode_rewards, [], []
+
+  def save_then_stop(path, row, fixed, done, leaves):
+    real_save(path, row, fixed, done, leaves)
+    if row == "n2_h4" and done == 3:
+      raise KeyboardInterrupt
+  monkeypatch.setattr(mod, "save_partial", save_then_stop)
+  with pytest.raises(KeyboardInterrupt):
+    mod.main(base + files("cut"))
+  partial = tmp_path / "cut" / "o.json.partial.npz"
+  assert partial.exists()
+  monkeypatch.setattr(mod, "save_partial", real_save)
+
+  def recorded(*a, **k):
+    resumed.append((a[1], None if k["resume"] is None else k["resume"][0]))
+    progress = a[9]
+    return real_episodes(*a[:9], lambda done: (chunks.append(done), progress(done)), **k)
+  monkeypatch.setattr(mod, "episode_rewards", recorded)
+  with pytest.raises(SystemExit, match="population=10"):
+    mod.main(base[:7] + ["--population", "12"] + base[9:] + files("cut") + ["--resume"])
+  mod.main(base + files("cut") + ["--resume"])
+  assert resumed == [(2, 3)]              # row n = 1 skipped, row n = 2 from step 3 ...
+  assert chunks == [6]                    # ... where only its second chunk ran
+  assert not partial.exists()
+  got = json.loads((tmp_path / "cut" / "o.json").read_text())["rows"]
+  want = json.loads((tmp_path / "straight" / "o.json").read_text())["rows"]
+  assert [r["rewards"] for r in got] == [r["rewards"] for r in want]
+  assert got[1]["resumed_after_step"] == 3 and "resumed_after_step" not in want[1]
+  for key in ("n1_h4", "n2_h4"):
+    np.testing.assert_array_equal(np.load(tmp_path / "cut" / "o.npz")[key],
+                                  np.load(tmp_path / "straight" / "o.npz")[key])
+  with pytest.raises(SystemExit, match="needs the --out"):
+    mod.main(base + ["--resume"])
+
+
 def test_plant_data_refits_with_the_plant_planners_transitions(tmp_path, capsys):
   """experiments/plant_data.py: the plant episodes are the task's own transitions; the control
   refit on the run's buffer alone is one more training call on that buffer, the plant rows

@@ -37,7 +37,11 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   ``chunk`` (C, dividing T) runs the episodes C steps per jitted call instead of in one, and
   calls ``progress_fn(steps_done)`` once each chunk has run: the same steps and keys, so the
   same numbers with something to show during a long episode (equal to the one call to float
-  rounding). Without it, one jitted call.
+  rounding). Without it, one jitted call. Chunked, the returned function also takes
+  ``on_chunk(steps_done, leaves)``, called after each chunk with the leaves (a list of arrays)
+  of the episodes' state and their outputs so far, and ``resume=(steps_done, leaves)`` from
+  such a call (the same keys and delay), which continues from there: the steps after it are
+  those of the uninterrupted call, the same compiled chunks on the same inputs.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
@@ -77,14 +81,27 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   start_all = jax.jit(jax.vmap(start, in_axes=(0, None)))
   advance_all = jax.jit(jax.vmap(advance, in_axes=(0, 0, None)), static_argnums=2)
 
-  def chunked(keys, delay, random_actions=False, progress_fn=None):
+  def chunked(keys, delay, random_actions=False, progress_fn=None, on_chunk=None, resume=None):
     carry, step_keys = start_all(keys, delay)
-    parts = []
-    for t in range(0, steps, chunk):
+    parts, done = [], 0
+    if resume is not None:
+      done, leaves = resume
+      if done % chunk or not 0 < done <= steps:
+        raise ValueError(f"resume after {done} steps: not a whole number of {chunk}-step chunks "
+                         f"of the {steps}")
+      shape = jax.eval_shape(lambda c, k: advance_all(c, k, random_actions), carry,
+                             step_keys[:, :chunk])
+      carry, out = jax.tree.unflatten(jax.tree.structure(shape), leaves)
+      parts.append(out)
+    for t in range(done, steps, chunk):
       carry, out = advance_all(carry, step_keys[:, t:t + chunk], random_actions)
       parts.append(out)
-      if progress_fn is not None:
+      if progress_fn is not None or on_chunk is not None:
         jax.block_until_ready(out)     # the chunk has run, not only been dispatched
+      if on_chunk is not None:
+        parts = [jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)]
+        on_chunk(t + chunk, jax.tree.leaves((carry, parts[0])))
+      if progress_fn is not None:
         progress_fn(t + chunk)
     out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
     return out if per_step else out.sum(axis=1)
