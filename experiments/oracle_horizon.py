@@ -75,6 +75,11 @@ def settings(args, task) -> dict:
               env_options=envs.options(args.env))
 
 
+def _as_json(x):
+  """``x`` as it reads back from JSON (tuples as lists), for comparing with a file's."""
+  return json.loads(json.dumps(x, sort_keys=True))
+
+
 def save_partial(path: str, row: str, fixed: dict, done: int, leaves) -> None:
   """The row in progress after ``done`` steps: its settings and the state leaves, written to a
   temporary file and moved over ``path`` (a crash mid-write leaves the last one whole)."""
@@ -96,7 +101,7 @@ def load_partial(path: str, row: str, fixed: dict):
   if not os.path.exists(path):
     return None
   with np.load(path) as z:
-    if str(z["row"]) != row or json.loads(str(z["settings"])) != fixed:
+    if str(z["row"]) != row or json.loads(str(z["settings"])) != _as_json(fixed):
       return None
     keys = set(z["key_leaves"].tolist())
     leaves = [jax.random.wrap_key_data(z[f"leaf_{i}"]) if i in keys else z[f"leaf_{i}"]
@@ -111,7 +116,7 @@ def finished_rows(args, fixed: dict):
     return [], {}
   with open(args.out) as f:
     doc = json.load(f)
-  for k, v in fixed.items():
+  for k, v in _as_json(fixed).items():
     if doc.get(k) != v:
       sys.exit(f"--resume: {args.out} was written with {k}={doc.get(k)!r}, not {v!r}")
   observations = {}
