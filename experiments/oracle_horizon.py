@@ -81,18 +81,13 @@ def _as_json(x):
 
 
 def save_partial(path: str, row: str, fixed: dict, done: int, leaves) -> None:
-  """The row in progress after ``done`` steps: its settings and the state leaves, written to a
-  temporary file and moved over ``path`` (a crash mid-write leaves the last one whole)."""
-  arrays, keys = {}, []
-  for i, leaf in enumerate(leaves):
-    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-      keys.append(i)
-      leaf = jax.random.key_data(leaf)
-    arrays[f"leaf_{i}"] = np.asarray(leaf)
+  """The row in progress after ``done`` steps: its settings and the state leaves (plain arrays:
+  the episodes' state holds no PRNG keys), written to a temporary file and moved over ``path``
+  (a crash mid-write leaves the last one whole)."""
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   tmp = path + ".tmp.npz"
   np.savez(tmp, row=row, settings=json.dumps(fixed, sort_keys=True), done=done,
-           count=len(leaves), key_leaves=np.asarray(keys, np.int64), **arrays)
+           count=len(leaves), **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
   os.replace(tmp, path)
 
 
@@ -103,10 +98,7 @@ def load_partial(path: str, row: str, fixed: dict):
   with np.load(path) as z:
     if str(z["row"]) != row or json.loads(str(z["settings"])) != _as_json(fixed):
       return None
-    keys = set(z["key_leaves"].tolist())
-    leaves = [jax.random.wrap_key_data(z[f"leaf_{i}"]) if i in keys else z[f"leaf_{i}"]
-              for i in range(int(z["count"]))]
-    return int(z["done"]), leaves
+    return int(z["done"]), [z[f"leaf_{i}"] for i in range(int(z["count"]))]
 
 
 def finished_rows(args, fixed: dict):
@@ -134,10 +126,7 @@ def write(args, task, rows, observations):
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-      json.dump(dict(env=args.env, population=args.population, iterations=args.iterations,
-                     steps=args.steps or task.episode_length, episodes=args.episodes,
-                     seed=args.seed, env_options=envs.options(args.env),
-                     propagation="expectation (true dynamics)",
+      json.dump(dict(**settings(args, task), propagation="expectation (true dynamics)",
                      falls=dict(window=args.window, fallen=args.fallen) if args.falls else None,
                      rows=rows), f, indent=2)
 
@@ -189,15 +178,15 @@ def main(argv=None):
   rows, observations = finished_rows(args, fixed) if args.resume else ([], {})
   done_rows = {(r["delay"], r["horizon"]) for r in rows}
   partial = args.out + ".partial.npz" if args.out else None
+  chunked = {**fixed, "chunk": chunk}          # a saved row continues only with its chunk
   for n in args.delays:
     for h in args.horizons:
       if (n, h) in done_rows:
         continue
       name, t = f"n{n}_h{h}", time.perf_counter()
-      saved = load_partial(partial, name, {**fixed, "chunk": chunk}) if args.resume else None
+      saved = load_partial(partial, name, chunked) if args.resume else None
       on_chunk = None if partial is None else (
-          lambda done, leaves, name=name: save_partial(partial, name, {**fixed, "chunk": chunk},
-                                                       done, leaves))
+          lambda done, leaves, name=name: save_partial(partial, name, chunked, done, leaves))
       with tqdm(total=steps, initial=saved[0] if saved else 0, desc=f"n={n} H={h}", unit="step",
                 leave=False) as bar:
         rewards, observations[name] = episode_rewards(

@@ -81,6 +81,8 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   start_all = jax.jit(jax.vmap(start, in_axes=(0, None)))
   advance_all = jax.jit(jax.vmap(advance, in_axes=(0, 0, None)), static_argnums=2)
 
+  join = lambda parts: jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
+
   def chunked(keys, delay, random_actions=False, progress_fn=None, on_chunk=None, resume=None):
     carry, step_keys = start_all(keys, delay)
     parts, done = [], 0
@@ -99,10 +101,10 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
       if progress_fn is not None or on_chunk is not None:
         jax.block_until_ready(out)     # the chunk has run, not only been dispatched
       if on_chunk is not None:
-        parts = [jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)]
+        parts = [join(parts)]
         on_chunk(t + chunk, jax.tree.leaves((carry, parts[0])))
       if progress_fn is not None:
         progress_fn(t + chunk)
-    out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *parts)
+    out = join(parts)
     return out if per_step else out.sum(axis=1)
   return chunked
