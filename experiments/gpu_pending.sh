@@ -7,6 +7,10 @@
 # what each took on an H200 on 2026-12-19 (commit e586499), wheel install and compiles included:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
+#   ptxas    #7: why the registers variant is slower: the whole-horizon kernel compiled with
+#            ptxas's verbose report and the SASS (smem at 3 slots, registers at 5 and at 3),
+#            each timed and checked as in rollout; registers, spill bytes and local loads/stores
+#            per kernel from benchmarks/ptxas_report.py into ptxas.json (~90 s, a guess)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -43,6 +47,15 @@ for p in ${GPU_PENDING:-oracle}; do
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
       | tee "$OUT/rollout_log.txt" ;;
+    ptxas) piece ptxas 100 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic"
+      MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic" \
+      timeout $(($(left) - 10)) python3 benchmarks/wgmma_rollout_check.py \
+      --case 128,0,2000,smem --case 128,0,2000,registers --case 128,3,2000,registers \
+      --out "$OUT/ptxas_check.json" > "$OUT/ptxas_log.txt" 2>&1
+      python3 benchmarks/ptxas_report.py "$OUT/mosaic" "$OUT/ptxas_log.txt" \
+        --out "$OUT/ptxas.json" 2>&1 | tee "$OUT/ptxas_summary.txt" | head -40
+      grep wgmma-rollout "$OUT/ptxas_log.txt" | cut -c1-400
+      gzip -q -r "$OUT/mosaic" 2>/dev/null; du -sh "$OUT/mosaic"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;
@@ -67,7 +80,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -1,0 +1,110 @@
+"""Registers, spills and local-memory traffic of the Mosaic GPU kernels a run compiled.
+
+    MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO=dump \\
+      python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem ... > log.txt 2>&1
+    python benchmarks/ptxas_report.py dump log.txt --out ptxas.json
+
+Reads ptxas's verbose report (``Used N registers``, ``N bytes spill stores``) and the SASS
+(counts of local loads and stores, ``LDL``/``STL``, which is where spilled registers go; and of
+the ``WARPGROUP``/``HGMMA`` and ``SETMAXNREG`` instructions) from every file given or found
+under a directory given, in the order they appear, one row per compiled entry function. Mosaic
+GPU writes the report to a file under MOSAIC_GPU_DUMP_TO (or to stdout without it), so both the
+directory and the captured log are accepted.
+"""
+
+import argparse
+import json
+import os
+import re
+import sys
+
+_ENTRY = re.compile(r"Compiling entry function '([^']+)' for '([^']+)'")
+_FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
+_USED = re.compile(r"Used (\d+) registers")
+_SMEM = re.compile(r"(\d+) bytes smem")
+_SASS_FN = re.compile(r"^\s*Function : (\S+)", re.M)
+_SASS_COUNTS = {"local_loads": r"\bLDL(?:\.\S+)?\s", "local_stores": r"\bSTL(?:\.\S+)?\s",
+                "wgmma": r"\bHGMMA\.", "setmaxnreg": r"\bUSETMAXREG\b|\bSETMAXNREG\b",
+                "instructions": r"/\*[0-9a-f]{4,}\*/"}
+
+
+def parse_ptxas(text: str) -> list[dict]:
+  """One dict per entry function in a ptxas ``-v`` report: name, arch, registers, stack frame
+  and spill bytes (and shared memory where ptxas states it)."""
+  rows, row = [], None
+  for line in text.splitlines():
+    m = _ENTRY.search(line)
+    if m:
+      row = {"function": m.group(1), "arch": m.group(2)}
+      rows.append(row)
+      continue
+    if row is None:
+      continue
+    m = _FRAME.search(line)
+    if m:
+      row.update(stack_frame_bytes=int(m.group(1)), spill_store_bytes=int(m.group(2)),
+                 spill_load_bytes=int(m.group(3)))
+    m = _USED.search(line)
+    if m:
+      row["registers"] = int(m.group(1))
+      m = _SMEM.search(line)
+      if m:
+        row["smem_bytes"] = int(m.group(1))
+  return rows
+
+
+def parse_sass(text: str) -> list[dict]:
+  """One dict per ``Function :`` section of a SASS listing: counts of local loads and stores
+  (spill traffic), warpgroup MMAs, register reallocations and instructions."""
+  starts = [(m.start(), m.group(1)) for m in _SASS_FN.finditer(text)]
+  rows = []
+  for i, (at, name) in enumerate(starts):
+    body = text[at:starts[i + 1][0] if i + 1 < len(starts) else len(text)]
+    rows.append({"function": name, **{k: len(re.findall(p, body)) for k, p in
+                                      _SASS_COUNTS.items()}})
+  return rows
+
+
+def _files(paths):
+  for p in paths:
+    if os.path.isdir(p):
+      for root, _, names in sorted(os.walk(p)):
+        for n in sorted(names):
+          yield os.path.join(root, n)
+    elif os.path.exists(p):
+      yield p
+
+
+def report(paths) -> dict:
+  """``{"ptxas": [...], "sass": [...]}`` over every file (or directory's files), each row with
+  the file it came from."""
+  out = {"ptxas": [], "sass": []}
+  for f in _files(paths):
+    with open(f, errors="replace") as fh:
+      text = fh.read()
+    for key, parse in (("ptxas", parse_ptxas), ("sass", parse_sass)):
+      out[key] += [{"file": os.path.basename(f), **r} for r in parse(text)]
+  return out
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("paths", nargs="+", help="dump directories and log files")
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  rep = report(args.paths)
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(rep, f, indent=1)
+  for r in rep["ptxas"]:
+    print(f"{r['file']}: {r['function']} ({r['arch']}): {r.get('registers')} registers, "
+          f"spill stores/loads {r.get('spill_store_bytes')}/{r.get('spill_load_bytes')} B, "
+          f"stack {r.get('stack_frame_bytes')} B", file=sys.stderr)
+  for r in rep["sass"]:
+    print(f"{r['file']}: {r['function']}: {r['instructions']} instructions, LDL {r['local_loads']},"
+          f" STL {r['local_stores']}, HGMMA {r['wgmma']}, SETMAXNREG {r['setmaxnreg']}",
+          file=sys.stderr)
+
+
+if __name__ == "__main__":
+  main()

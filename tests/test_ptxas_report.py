@@ -1,0 +1,65 @@
+"""benchmarks/ptxas_report.py: the registers, spills and local-memory traffic it reads from a
+ptxas report and a SASS listing (hand-written here in the tools' formats)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+
+def _module():
+  path = Path(__file__).parent.parent / "benchmarks" / "ptxas_report.py"
+  spec = importlib.util.spec_from_file_location("ptxas_report", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+PTXAS = """\
+ptxas info    : 0 bytes gmem
+ptxas info    : Compiling entry function 'kernel_a' for 'sm_90a'
+ptxas info    : Function properties for kernel_a
+    0 bytes stack frame, 0 bytes spill stores, 0 bytes spill loads
+ptxas info    : Used 168 registers, used 1 barriers, 384 bytes cmem[0]
+ptxas info    : Compiling entry function 'kernel_b' for 'sm_90a'
+ptxas info    : Function properties for kernel_b
+    96 bytes stack frame, 120 bytes spill stores, 88 bytes spill loads
+ptxas info    : Used 255 registers, 1024 bytes smem, 384 bytes cmem[0]
+"""
+
+SASS = """\
+	code for sm_90a
+		Function : kernel_b
+        /*0000*/                   MOV R1, c[0x0][0x28] ;
+        /*0010*/                   USETMAXREG.DEALLOC.CTAPOOL 0x18 ;
+        /*0020*/                   STL.64 [R1+0x8], R4 ;
+        /*0030*/                   HGMMA.64x128x16.F32.BF16 R24, gdesc[UR4], R24 ;
+        /*0040*/                   LDL.64 R4, [R1+0x8] ;
+        /*0050*/                   LDL R6, [R1+0x10] ;
+		Function : kernel_a
+        /*0000*/                   MOV R1, c[0x0][0x28] ;
+        /*0010*/                   EXIT ;
+"""
+
+
+def test_ptxas_and_sass_counts(tmp_path):
+  mod = _module()
+  rows = mod.parse_ptxas(PTXAS)
+  assert [r["function"] for r in rows] == ["kernel_a", "kernel_b"]
+  assert rows[0] == {"function": "kernel_a", "arch": "sm_90a", "stack_frame_bytes": 0,
+                     "spill_store_bytes": 0, "spill_load_bytes": 0, "registers": 168}
+  assert rows[1]["registers"] == 255 and rows[1]["smem_bytes"] == 1024
+  assert (rows[1]["spill_store_bytes"], rows[1]["spill_load_bytes"]) == (120, 88)
+  sass = mod.parse_sass(SASS)
+  assert sass[0] == {"function": "kernel_b", "local_loads": 2, "local_stores": 1, "wgmma": 1,
+                     "setmaxnreg": 1, "instructions": 6}
+  assert sass[1]["local_loads"] == sass[1]["local_stores"] == 0 and sass[1]["instructions"] == 2
+  # A dump directory and a log file together; each row names its file.
+  (tmp_path / "dump").mkdir()
+  (tmp_path / "dump" / "k.ptxas").write_text(PTXAS)
+  (tmp_path / "dump" / "k.sass").write_text(SASS)
+  (tmp_path / "log.txt").write_text("noise\n" + PTXAS)
+  out = tmp_path / "r.json"
+  mod.main([str(tmp_path / "dump"), str(tmp_path / "log.txt"), "--out", str(out)])
+  rep = json.loads(out.read_text())
+  assert [r["file"] for r in rep["ptxas"]] == ["k.ptxas"] * 2 + ["log.txt"] * 2
+  assert [r["file"] for r in rep["sass"]] == ["k.sass"] * 2
