@@ -8,13 +8,31 @@ Two parts, one JSON line per case (written as each finishes, so a cut-off run ke
 fused-kernel tile sizes, per propagation; ``profile``: kernels launched per plan, their busy
 time and the top kernels (jax.profiler trace) for the baseline and the fused variants. A case
 that fails (e.g. a Triton tile too large for shared memory) is recorded with its error.
+A case's ``"rollout"`` dict (e.g. ``{"swish": "tanh", "overlap": true}``) times the
+whole-horizon kernel with those :func:`wgmma_rollout.rollout_sampled` options in place of its
+defaults, so a kernel variant is timed in the planner before it becomes the default.
 """
 
 import argparse
+import contextlib
+import functools
 import json
 import sys
 
 from dats_jax import benchmarking
+from dats_jax.models import wgmma_rollout
+
+
+@contextlib.contextmanager
+def _rollout_options(options):
+  """wgmma_rollout.rollout_sampled with ``options`` as its defaults, for the block's calls."""
+  original = wgmma_rollout.rollout_sampled
+  if options:
+    wgmma_rollout.rollout_sampled = functools.partial(original, **options)
+  try:
+    yield
+  finally:
+    wgmma_rollout.rollout_sampled = original
 
 
 def sweep_cases(small: bool):
@@ -58,8 +76,10 @@ def main(argv=None):
     p = case.get("particles", 1 if case["propagation"] == "expectation" else
                  (5 if args.small else 20))
     full = {"problem": "walker2d", "particles": p, **size, **case}
+    options = full.pop("rollout", None)
     try:
-      row = {"part": part, **fn(**full)}
+      with _rollout_options(options):
+        row = {"part": part, **fn(**full), **({"rollout": options} if options else {})}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result, not a crash
       row = {"part": part, **full, "error": f"{type(e).__name__}: {str(e)[:400]}"}
     row["environment"] = env

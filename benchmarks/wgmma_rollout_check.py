@@ -3,13 +3,16 @@
     python benchmarks/wgmma_rollout_check.py --out check.json          # walker2d sizes (GPU)
     python benchmarks/wgmma_rollout_check.py --small --out check.json  # CPU interpreter
     python benchmarks/wgmma_rollout_check.py --case 64,4,1000 --case 128,2,2000  # block,slots,rows
+    python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap
 
 Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
 instance with the default ring and with 2 slots at 2,000 rows per member, and 64 rows at 1,000)
 and with a float32 step loop of the flax ensemble on the same bf16-rounded noise; reports the largest state error per step
 count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS[,ACTIVATIONS]``
 picks rows per instance, ring slots (0: the default), rows per member and where the
-activations stay between layers (smem, the default, or registers); ROWS sets how many instances run
+activations stay between layers (smem, the default, or registers); two more fields pick the
+swish form (exact, the default, or tanh) and whether a chunk's MMAs overlap the next chunk's
+wait (overlap, or serial, the default); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -26,22 +29,34 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
 
 
+def _case(text: str) -> tuple:
+  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA]]]" -> the tuple, defaults filled in."""
+  parts = text.split(",")
+  if not 3 <= len(parts) <= 6:
+    raise SystemExit(f"--case takes BLOCK,SLOTS,ROWS[,smem|registers[,exact|tanh"
+                     f"[,serial|overlap]]], got {text!r}")
+  where, swish, mma = (parts[3:] + ["smem", "exact", "serial"][len(parts) - 3:])[:3]
+  if where not in ("smem", "registers") or swish not in ("exact", "tanh") or \
+      mma not in ("serial", "overlap"):
+    raise SystemExit(f"--case {text!r}: activations smem|registers, swish exact|tanh, "
+                     f"MMAs serial|overlap")
+  return (*(int(v) for v in parts[:3]), where, swish, mma)
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--small", action="store_true")
   ap.add_argument("--out")
   ap.add_argument("--case", action="append", default=[],
-                  help="BLOCK,SLOTS,ROWS[,smem|registers] (repeatable; SLOTS 0 = the most "
-                  "that fit)")
+                  help="BLOCK,SLOTS,ROWS[,smem|registers[,exact|tanh[,serial|overlap]]] "
+                  "(repeatable; SLOTS 0 = the most that fit)")
   args = ap.parse_args(argv)
   if args.small:
-    k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, [(64, 0, 70, "smem")]
+    k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]
   else:
     k, s, a, hidden, h, r, cases = 5, 17, 6, (200, 200, 200, 200), 30, 2000, [
-        (128, 0, 2000, "smem"), (128, 2, 2000, "smem"), (64, 0, 1000, "smem")]
-  if args.case:
-    cases = [(*(int(v) for v in c.split(",")[:3]), (c.split(",") + ["smem"])[3])
-             for c in args.case]
+        "128,0,2000", "128,2,2000", "64,0,1000"]
+  cases = [_case(c) for c in (args.case or cases)]
   r = max(c[2] for c in cases)
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
@@ -71,23 +86,25 @@ def main(argv=None):
          "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
-  for block, slots, rows, where in cases:
-    fn = lambda p, x, block=block, slots=slots or None, rows=rows, where=where: (  # noqa: E731
-        wgmma_rollout.rollout_sampled(p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows],
-                                      block_rows=block, slots=slots, activations=where))
+  for block, slots, rows, where, swish, overlap in cases:
+    fn = lambda p, x, block=block, slots=slots or None, rows=rows, where=where, swish=swish, \
+        overlap=overlap: wgmma_rollout.rollout_sampled(  # noqa: E731
+            p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], block_rows=block, slots=slots,
+            activations=where, swish=swish, overlap=overlap == "overlap")
     instances = k * -(-rows // block)
+    variant = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
+               "activations": where, "swish": swish, "mma": overlap}
     try:
       res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
       got = res.pop("output")
       err = jnp.abs(got - ref[:, :, :rows]).max(axis=(0, 2, 3))      # [H]
-      row = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
-             "activations": where, "instances": instances, **res, "max_abs_err_by_step": [float(e) for e in err],
+      row = {**variant, "instances": instances, **res,
+             "max_abs_err_by_step": [float(e) for e in err],
              "ref_abs_max": float(jnp.abs(ref).max()),
              "ms_per_model_step": res["run_ms_median"] / h,
              "us_per_chunk": 1e3 * res["run_ms_median"] / (h * chunks)}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result
-      row = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
-             "activations": where, "error": f"{type(e).__name__}: {str(e)[:600]}"}
+      row = {**variant, "error": f"{type(e).__name__}: {str(e)[:600]}"}
     out["cases"].append(row)
     msg = row.get("error") or (f"{row['run_ms_median']:.3f} ms for {h} steps "
                                f"({row['us_per_chunk']:.2f} us a weight chunk), compile "
@@ -96,7 +113,7 @@ def main(argv=None):
                                f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
                                f"{row['ref_abs_max']:.1f})")
     print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, activations in {where}, "
-          f"{rows} rows per member "
+          f"{swish} swish, {overlap} MMAs, {rows} rows per member "
           f"({instances} instances): {msg}", file=sys.stderr, flush=True)
   if args.out:
     with open(args.out, "w") as f:

@@ -377,7 +377,12 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
         jnp.stack([x0, -x0]))                # the seeds axis folds into the member axis
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
     three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3)
+    # swish through tanh, each chunk's MMAs overlapping the next chunk's wait (its slot freed
+    # one chunk later: with 2 slots, the tightest ring).
+    fast = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2, swish="tanh",
+                              overlap=True)
   assert got.shape == (k, h, r, 3)
+  np.testing.assert_allclose(fast, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
   np.testing.assert_allclose(three, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
@@ -387,6 +392,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
   with pytest.raises(ValueError, match="'smem' or 'registers'"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, activations="tmem")
+  with pytest.raises(ValueError, match="computes swish as one of"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, swish="sigmoid")
   with pytest.raises(ValueError, match="2 to 5 ring slots"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=6)
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
@@ -399,7 +406,8 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   """At the paper's walker2d sizes the whole-horizon kernel lowers through Mosaic GPU for CUDA
   from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
   3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it; also
-  with the activations kept in registers (the interpreter cannot run register operands)."""
+  with the activations kept in registers (the interpreter cannot run register operands), and
+  with swish through tanh and overlapping chunk MMAs."""
   from dats_jax.models import wgmma_rollout as wr
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
@@ -409,10 +417,12 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   assert wr._shared_bytes(256, 2, 3) <= wr._SHARED_MEMORY_BYTES < wr._shared_bytes(256, 2, 4)
   # Activations kept in registers (the next layer's A operand) free 64 KiB at 128 rows: 5 slots.
   assert wr._slots(256, 2, 15, "registers") == 5
-  for rows, activations in ((64, "smem"), (128, "smem"), (128, "registers")):
-    call = jax.vmap(lambda x, a, e: wr.rollout_sampled(packed, x, a, e, block_rows=rows,
-                                                       activations=activations,
-                                                       interpret=False))
+  for rows, activations, fast in ((64, "smem", False), (128, "smem", False),
+                                  (128, "registers", False), (128, "smem", True),
+                                  (128, "registers", True)):
+    call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
+        packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
+        swish="tanh" if fast else "exact", overlap=fast))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
     assert "mosaic_gpu" in exported.mlir_module()

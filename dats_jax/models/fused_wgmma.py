@@ -110,6 +110,16 @@ def _swish(h):
   return h / (1.0 + jnp.exp(-h))
 
 
+def _swish_tanh(h):
+  """swish(h) as t + t tanh(t), t = h / 2 (the same function): under Mosaic GPU's approx_math
+  one tanh.approx.f32 per element instead of an ex2.approx and an IEEE division."""
+  t = 0.5 * h
+  return t + t * jnp.tanh(t)
+
+
+SWISH = {"exact": _swish, "tanh": _swish_tanh}
+
+
 def _layout(packed: WGMMAPacked):
   """Static sizes (I', H', L, C) read off the packed shapes."""
   _, c, _, h = packed.ring.shape

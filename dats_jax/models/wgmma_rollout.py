@@ -46,7 +46,7 @@ from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN,
-                                         _interpret_params, _round_up, _swish, _transforms,
+                                         SWISH, _interpret_params, _round_up, _transforms,
                                          fold_vmap_into_members)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
@@ -173,7 +173,8 @@ def _slots(h: int, groups: int, c: int, activations: str = "smem") -> int:
 
 
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
-                 groups: int, slots: int, activations: str, interpret: bool):
+                 groups: int, slots: int, activations: str, swish: str, overlap: bool,
+                 interpret: bool):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
@@ -192,6 +193,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
   wgmma_layout = plgpu.Layout.WGMMA
   keep_h = activations == "smem" or interpret
+  swish_fn = SWISH[swish]
 
   def load(ref, idx, layout):
     """ref[idx] into registers with ``layout``; the interpreter knows only plain reads."""
@@ -254,13 +256,28 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
 
-        def chunk(phase, j, pieces, acc):
-          s = slot(phase, j)
-          plgpu.barrier_wait(ready.at[s])
-          for x, w in pieces(ring_s.at[s]):
-            plgpu.wgmma(acc, x, w)
-          plgpu.wgmma_wait(0)
-          plgpu.barrier_arrive(consumed.at[s])
+        def chunks(phase, items, acc):
+          """The (j, pieces) chunks of one product into acc, each as its slot fills. With
+          ``overlap`` a chunk's MMAs are issued before the previous chunk's have finished, and
+          that chunk's slot is released once they have (wgmma_wait(n): at most the n groups
+          just issued still run); without, each chunk's MMAs finish before the next wait."""
+          last = None
+          for j, pieces in items:
+            s = slot(phase, j)
+            plgpu.barrier_wait(ready.at[s])
+            ops = pieces(ring_s.at[s])
+            for x, w in ops:
+              plgpu.wgmma(acc, x, w)
+            if overlap and last is not None:
+              plgpu.wgmma_wait(len(ops))
+              plgpu.barrier_arrive(consumed.at[last])
+            if not overlap:
+              plgpu.wgmma_wait(0)
+              plgpu.barrier_arrive(consumed.at[s])
+            last = s
+          if overlap:
+            plgpu.wgmma_wait(0)
+            plgpu.barrier_arrive(consumed.at[last])
 
         def column(n):
           """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, 64]."""
@@ -279,13 +296,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
           def first(acc):
             plgpu.wgmma(acc, a_s.at[mine], ak_s)
-            chunk(phase, 0, lambda w: [(x, w)], acc)
+            chunks(phase, [(0, lambda w: [(x, w)])], acc)
             plgpu.barrier_arrive(a_free.at[0])
             return acc[...]
 
           def activate(out):
             """swish(out) in bf16 -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
-            act = _swish(out).astype(bf)
+            act = swish_fn(out).astype(bf)
             if h_s is None:
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
             h_s.at[mine][...] = act
@@ -295,15 +312,15 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           piece = activate(pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32)))
           for n in range(1, layers + 1):
             def hidden(acc, n=n, piece=piece):
-              for i, j in enumerate(j for j in range(c) if owner[j] == n):
-                chunk(phase, j, lambda w, i=i: [(piece(i), w)], acc)
+              chunks(phase, [(j, lambda w, i=i: [(piece(i), w)]) for i, j in
+                             enumerate(j for j in range(c) if owner[j] == n)], acc)
               return acc[...]
             piece = activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)))
 
           def head(j):
             def run(acc):
-              chunk(phase, j, lambda w: [(piece(m), w.at[:, cols(m)])
-                                          for m in range(h // CHUNK)], acc)
+              chunks(phase, [(j, lambda w: [(piece(m), w.at[:, cols(m)])
+                                            for m in range(h // CHUNK)])], acc)
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
           mean, raw = head(c - 2), head(c - 1)
@@ -366,17 +383,20 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(groups: int, slots: int, activations: str, interpret: bool):
+def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
+               interpret: bool):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
-                                 interpret=interpret))
+                                 swish=swish, overlap=overlap, interpret=interpret))
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
+                                             "overlap", "interpret"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
-                    activations: str = "smem", interpret: bool | None = None) -> jax.Array:
+                    activations: str = "smem", swish: str = "exact", overlap: bool = False,
+                    interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -394,6 +414,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     activations: "smem" (a shared-memory buffer between layers) or "registers" (each layer's
       output is the next one's wgmma A operand in registers: more room for the ring, more
       register pressure; experimental, slower on an H200).
+    swish: how the hidden activations compute swish: "exact" (h / (1 + exp(-h))) or "tanh"
+      (h/2 + h/2 tanh(h/2), one approximate tanh an element on the GPU).
+    overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
+      ring slot is then released one chunk later).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -422,6 +446,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       actions.astype(jnp.bfloat16))
   eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
       noise.astype(jnp.bfloat16))
-  out = _batchable(groups, slots, activations, interpret)(packed.ring, packed.action_kernel, packed.consts,
-                                             x, acts, eps)
+  if swish not in SWISH:
+    raise ValueError(f"kernel 'wgmma-rollout' computes swish as one of {sorted(SWISH)}, "
+                     f"got {swish!r}")
+  out = _batchable(groups, slots, activations, swish, bool(overlap), interpret)(
+      packed.ring, packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]
