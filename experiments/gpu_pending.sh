@@ -12,8 +12,9 @@
 #            swish exact or through tanh and each chunk's MMAs serial or overlapping the next
 #            wait, and registers at 5 and 3 slots; registers, spill bytes and local loads and
 #            stores per kernel from benchmarks/ptxas_report.py into ptxas.json (~150 s, a guess)
-#   fastplan #7: planner ms per action (TSinf walker2d, n = 4, 1 seed) with those kernel
-#            variants in one process (~120 s, a guess)
+#   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) with those kernel variants in
+#            one process: TSinf with wgmma-rollout, and E with the per-step wgmma kernel (the
+#            paper preset's setting) with swish through tanh and overlapping MMAs (~170 s, a guess)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -60,15 +61,19 @@ for p in ${GPU_PENDING:-oracle}; do
         --out "$OUT/ptxas.json" 2>&1 | tee "$OUT/ptxas_summary.txt" | head -40
       grep -E "wgmma-rollout|Error" "$OUT/ptxas_log.txt" | cut -c1-400
       gzip -q -r "$OUT/mosaic" 2>/dev/null; du -sh "$OUT/mosaic"; } ;;
-    fastplan) piece fastplan 120 && { . benchmarks/gpu_setup.sh
+    fastplan) piece fastplan 170 && { . benchmarks/gpu_setup.sh
       W='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "tsinf", '
       W+='"kernel": "wgmma-rollout", "block_rows": 128'
+      E='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "expectation", '
+      E+='"particles": 1, "kernel": "wgmma", "block_rows": 128'
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
         --case "{$W, \"rollout\": {\"swish\": \"tanh\"}}" \
         --case "{$W, \"rollout\": {\"overlap\": true}}" \
         --case "{$W, \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
         --case "{$W, \"activations\": \"registers\", \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
+        --case "{$E}" --case "{$E, \"wgmma\": {\"swish\": \"tanh\"}}" \
+        --case "{$E, \"wgmma\": {\"swish\": \"tanh\", \"overlap\": true}}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \

@@ -152,7 +152,8 @@ def _interpret_params():
   return params()
 
 
-def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, interpret: bool):
+def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, swish: str,
+                 overlap: bool, interpret: bool):
   """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', 64] float32.
 
   Warp-specialised: ``groups`` compute warp groups take 64 rows each; one more issues the TMA
@@ -202,12 +203,23 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, in
           def run(acc):
             plgpu.wgmma(acc, ones_s, (bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)]
                                       if n <= layers else out_bias_s))
+            last = None       # with overlap: the slot whose MMAs may still run
             for j, f in enumerate(f for f in range(c) if owner[f] == n):
               plgpu.barrier_wait(ready.at[f % slots])
-              for a, b in pieces(j, ring_s.at[f % slots]):
+              ops = pieces(j, ring_s.at[f % slots])
+              for a, b in ops:
                 plgpu.wgmma(acc, a, b)
+              if not overlap:
+                plgpu.wgmma_wait(0)
+                plgpu.barrier_arrive(consumed.at[f % slots])
+                continue
+              if last is not None:
+                plgpu.wgmma_wait(len(ops))   # all but the MMAs just issued are done
+                plgpu.barrier_arrive(consumed.at[last])
+              last = f % slots
+            if last is not None:
               plgpu.wgmma_wait(0)
-              plgpu.barrier_arrive(consumed.at[f % slots])
+              plgpu.barrier_arrive(consumed.at[last])
             return acc[...]
           return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, width), jnp.float32))
 
@@ -215,7 +227,7 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, in
         src = x_s.at[mine]
         for n in range(layers + 1):
           out = product(n, h, lambda j, w, src=src: [(src.at[:, cols(j)], w)])
-          h_s.at[mine][...] = _swish(out).astype(bf)
+          h_s.at[mine][...] = SWISH[swish](out).astype(bf)
           plgpu.commit_smem()
           src = h_s.at[mine]
         # The output kernel is one ring chunk: W_out's 64-row pieces side by side.
@@ -251,7 +263,7 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, in
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(group: int, groups: int, interpret: bool):
+def _batchable(group: int, groups: int, swish: str, overlap: bool, interpret: bool):
   """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
   makes one kernel launch, and nested vmaps fold in turn."""
@@ -259,7 +271,7 @@ def _batchable(group: int, groups: int, interpret: bool):
   def call(ring, bias, out_bias, x):
     ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
     return _kernel_call(ring, bias, out_bias, ones, x, x_group=group, groups=groups,
-                        interpret=interpret)
+                        swish=swish, overlap=overlap, interpret=interpret)
   return fold_vmap_into_members(call)
 
 
@@ -280,9 +292,9 @@ def fold_vmap_into_members(fn):
   return call
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "interpret"))
-def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128,
-            interpret: bool | None = None):
+@functools.partial(jax.jit, static_argnames=("block_rows", "swish", "overlap", "interpret"))
+def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str = "exact",
+            overlap: bool = False, interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
   Args:
@@ -291,6 +303,10 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128,
       un-normalised inputs.
     block_rows: rows per kernel instance, 64 (one compute warp group) or 128 (two, sharing
       each weight chunk: half the weight traffic).
+    swish: "exact" (h / (1 + exp(-h))) or "tanh" (h/2 + h/2 tanh(h/2), one approximate tanh
+      an element on the GPU).
+    overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
+      ring slot is then released one chunk later).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -304,7 +320,9 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128,
   r = x.shape[-2]
   x = _pad(x, x.shape[:-2] + (_round_up(r, block_rows), i)).astype(jnp.bfloat16)
   k = packed.ring.shape[0]
-  call = _batchable(k if x.ndim == 2 else 1, groups, interpret)
+  if swish not in SWISH:
+    raise ValueError(f"kernel 'wgmma' computes swish as one of {sorted(SWISH)}, got {swish!r}")
+  call = _batchable(k if x.ndim == 2 else 1, groups, swish, bool(overlap), interpret)
   out = call(packed.ring, packed.bias, packed.out_bias, x[None] if x.ndim == 2 else x)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)

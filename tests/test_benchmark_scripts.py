@@ -1,14 +1,15 @@
-"""benchmarks/ptxas_report.py: the registers, spills and local-memory traffic it reads from a
-ptxas report and a SASS listing (hand-written here in the tools' formats)."""
+"""The benchmark scripts' own logic: benchmarks/ptxas_report.py's reading of a ptxas report and
+a SASS listing (hand-written here in the tools' formats), and benchmarks/profile_planner.py's
+per-case kernel options."""
 
 import importlib.util
 import json
 from pathlib import Path
 
 
-def _module():
-  path = Path(__file__).parent.parent / "benchmarks" / "ptxas_report.py"
-  spec = importlib.util.spec_from_file_location("ptxas_report", path)
+def _module(name="ptxas_report"):
+  path = Path(__file__).parent.parent / "benchmarks" / f"{name}.py"
+  spec = importlib.util.spec_from_file_location(name, path)
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
   return mod
@@ -63,3 +64,29 @@ def test_ptxas_and_sass_counts(tmp_path):
   rep = json.loads(out.read_text())
   assert [r["file"] for r in rep["ptxas"]] == ["k.ptxas"] * 2 + ["log.txt"] * 2
   assert [r["file"] for r in rep["sass"]] == ["k.sass"] * 2
+
+
+def test_profile_planner_kernel_options_apply_inside_the_block_only():
+  """A case's "rollout" / "wgmma" dicts become the kernels' defaults while the case is timed
+  (the planner looks the entry points up as it traces), are popped from the case, and the
+  originals come back afterwards, also when the timing fails."""
+  import functools
+
+  from dats_jax.models import fused_wgmma, wgmma_rollout
+  mod = _module("profile_planner")
+  original = (wgmma_rollout.rollout_sampled, fused_wgmma.forward)
+  case = {"kernel": "wgmma-rollout", "rollout": {"swish": "tanh", "overlap": True},
+          "wgmma": {"swish": "tanh"}}
+  try:
+    with mod._kernel_options(case):
+      assert case == {"kernel": "wgmma-rollout"}
+      patched = wgmma_rollout.rollout_sampled
+      assert isinstance(patched, functools.partial) and patched.func is original[0]
+      assert patched.keywords == {"swish": "tanh", "overlap": True}
+      assert fused_wgmma.forward.keywords == {"swish": "tanh"}
+      raise RuntimeError("a failing case")
+  except RuntimeError:
+    pass
+  assert (wgmma_rollout.rollout_sampled, fused_wgmma.forward) == original
+  with mod._kernel_options({"kernel": "xla"}):
+    assert (wgmma_rollout.rollout_sampled, fused_wgmma.forward) == original
