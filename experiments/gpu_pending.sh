@@ -8,13 +8,14 @@
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
 #   ptxas    #7: what the whole-horizon kernel's time goes to: compiled with ptxas's verbose
-#            report and the SASS, checked and timed as in rollout, for smem (3 slots) with
-#            swish exact or through tanh and each chunk's MMAs serial or overlapping the next
-#            wait, and registers at 5 and 3 slots; registers, spill bytes and local loads and
-#            stores per kernel from benchmarks/ptxas_report.py into ptxas.json (~150 s, a guess)
-#   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) with those kernel variants in
-#            one process: TSinf with wgmma-rollout, and E with the per-step wgmma kernel (the
-#            paper preset's setting) with swish through tanh and overlapping MMAs (~170 s, a guess)
+#            report and the SASS, checked and timed as in rollout, at 128 rows for smem (3
+#            slots) with swish exact or through tanh and each chunk's MMAs serial or overlapping
+#            the next wait, and registers (5 slots) with both (PTXAS_CASES overrides the list);
+#            registers, spill bytes and local loads and stores per kernel from
+#            benchmarks/ptxas_report.py into ptxas.json (~120 s, a guess)
+#   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
+#            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
+#            each by default and with swish through tanh and overlapping MMAs (~100 s, a guess)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -51,29 +52,25 @@ for p in ${GPU_PENDING:-oracle}; do
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
       | tee "$OUT/rollout_log.txt" ;;
-    ptxas) piece ptxas 150 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic"
+    ptxas) piece ptxas 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic" \
       timeout $(($(left) - 10)) python3 benchmarks/wgmma_rollout_check.py \
-      $(for c in smem smem,tanh smem,exact,overlap smem,tanh,overlap registers \
-        registers,tanh,overlap; do echo --case 128,0,2000,$c; done) \
-      --case 128,3,2000,registers --out "$OUT/ptxas_check.json" > "$OUT/ptxas_log.txt" 2>&1
+      $(for c in ${PTXAS_CASES:-smem smem,tanh,overlap smem,tanh smem,exact,overlap \
+        registers,tanh,overlap}; do echo --case 128,0,2000,$c; done) \
+      --out "$OUT/ptxas_check.json" > "$OUT/ptxas_log.txt" 2>&1
       python3 benchmarks/ptxas_report.py "$OUT/mosaic" "$OUT/ptxas_log.txt" \
         --out "$OUT/ptxas.json" 2>&1 | tee "$OUT/ptxas_summary.txt" | head -40
       grep -E "wgmma-rollout|Error" "$OUT/ptxas_log.txt" | cut -c1-400
       gzip -q -r "$OUT/mosaic" 2>/dev/null; du -sh "$OUT/mosaic"; } ;;
-    fastplan) piece fastplan 170 && { . benchmarks/gpu_setup.sh
+    fastplan) piece fastplan 100 && { . benchmarks/gpu_setup.sh
       W='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "tsinf", '
       W+='"kernel": "wgmma-rollout", "block_rows": 128'
       E='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "expectation", '
       E+='"particles": 1, "kernel": "wgmma", "block_rows": 128'
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, \"rollout\": {\"swish\": \"tanh\"}}" \
-        --case "{$W, \"rollout\": {\"overlap\": true}}" \
         --case "{$W, \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
-        --case "{$W, \"activations\": \"registers\", \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
-        --case "{$E}" --case "{$E, \"wgmma\": {\"swish\": \"tanh\"}}" \
-        --case "{$E, \"wgmma\": {\"swish\": \"tanh\", \"overlap\": true}}" \
+        --case "{$E}" --case "{$E, \"wgmma\": {\"swish\": \"tanh\", \"overlap\": true}}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
