@@ -3,8 +3,9 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "oracle") picks and orders the pieces; the times are
-# what each took on an H200 on 2026-12-19 (commit e586499), wheel install and compiles included:
+# $OUT/pending.txt. GPU_PENDING (default "fastplan ptxas oracle": the first two fit one call,
+# oracle then needs the next) picks and orders the pieces; the times are what each took on an
+# H200 on 2026-12-19 (commit e586499), wheel install and compiles included, or a guess:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
 #   ptxas    #7: what the whole-horizon kernel's time goes to: compiled with ptxas's verbose
@@ -47,7 +48,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-oracle}; do
+for p in ${GPU_PENDING:-fastplan ptxas oracle}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
