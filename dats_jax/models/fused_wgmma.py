@@ -120,6 +120,34 @@ def _swish_tanh(h):
 SWISH = {"exact": _swish, "tanh": _swish_tanh}
 
 
+def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
+  """Multiply-accumulates weight-ring chunks into ``acc`` (inside a compute warp group).
+
+  ``chunks`` lists (slot, pieces): pieces(ring_s.at[slot]) gives the (A, B) operand pairs of
+  the chunk in that slot. Each chunk waits for ``ready[slot]``; its slot is released with
+  ``consumed[slot]`` once its MMAs have finished: before the next chunk's wait, or with
+  ``overlap`` after the next chunk's MMAs are issued (``wgmma_wait(n)``: at most the n groups
+  just issued still run), so one chunk's MMAs overlap the next chunk's wait.
+  """
+  last = None
+  for s, pieces in chunks:
+    plgpu.barrier_wait(ready.at[s])
+    ops = pieces(ring_s.at[s])
+    for a, b in ops:
+      plgpu.wgmma(acc, a, b)
+    if not overlap:
+      plgpu.wgmma_wait(0)
+      plgpu.barrier_arrive(consumed.at[s])
+      continue
+    if last is not None:
+      plgpu.wgmma_wait(len(ops))
+      plgpu.barrier_arrive(consumed.at[last])
+    last = s
+  if last is not None:
+    plgpu.wgmma_wait(0)
+    plgpu.barrier_arrive(consumed.at[last])
+
+
 def _layout(packed: WGMMAPacked):
   """Static sizes (I', H', L, C) read off the packed shapes."""
   _, c, _, h = packed.ring.shape
@@ -203,23 +231,9 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
           def run(acc):
             plgpu.wgmma(acc, ones_s, (bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)]
                                       if n <= layers else out_bias_s))
-            last = None       # with overlap: the slot whose MMAs may still run
-            for j, f in enumerate(f for f in range(c) if owner[f] == n):
-              plgpu.barrier_wait(ready.at[f % slots])
-              ops = pieces(j, ring_s.at[f % slots])
-              for a, b in ops:
-                plgpu.wgmma(acc, a, b)
-              if not overlap:
-                plgpu.wgmma_wait(0)
-                plgpu.barrier_arrive(consumed.at[f % slots])
-                continue
-              if last is not None:
-                plgpu.wgmma_wait(len(ops))   # all but the MMAs just issued are done
-                plgpu.barrier_arrive(consumed.at[last])
-              last = f % slots
-            if last is not None:
-              plgpu.wgmma_wait(0)
-              plgpu.barrier_arrive(consumed.at[last])
+            ring_products(acc, [(f % slots, functools.partial(pieces, j)) for j, f in
+                                enumerate(f for f in range(c) if owner[f] == n)],
+                          ring_s, ready, consumed, overlap)
             return acc[...]
           return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, width), jnp.float32))
 

@@ -45,9 +45,9 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN,
-                                         SWISH, _interpret_params, _round_up, _transforms,
-                                         fold_vmap_into_members)
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, SWISH,
+                                         _interpret_params, _round_up, _transforms,
+                                         fold_vmap_into_members, ring_products)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
@@ -257,27 +257,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.barrier_wait(loaded.at[0])
 
         def chunks(phase, items, acc):
-          """The (j, pieces) chunks of one product into acc, each as its slot fills. With
-          ``overlap`` a chunk's MMAs are issued before the previous chunk's have finished, and
-          that chunk's slot is released once they have (wgmma_wait(n): at most the n groups
-          just issued still run); without, each chunk's MMAs finish before the next wait."""
-          last = None
-          for j, pieces in items:
-            s = slot(phase, j)
-            plgpu.barrier_wait(ready.at[s])
-            ops = pieces(ring_s.at[s])
-            for x, w in ops:
-              plgpu.wgmma(acc, x, w)
-            if overlap and last is not None:
-              plgpu.wgmma_wait(len(ops))
-              plgpu.barrier_arrive(consumed.at[last])
-            if not overlap:
-              plgpu.wgmma_wait(0)
-              plgpu.barrier_arrive(consumed.at[s])
-            last = s
-          if overlap:
-            plgpu.wgmma_wait(0)
-            plgpu.barrier_arrive(consumed.at[last])
+          """The (j, pieces) chunks of one product of step phase ``phase`` into acc."""
+          ring_products(acc, [(slot(phase, j), pieces) for j, pieces in items], ring_s, ready,
+                        consumed, overlap)
 
         def column(n):
           """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, 64]."""
