@@ -20,7 +20,10 @@ registers, and layer 0 multiplies the state from registers, so no state copy sit
 memory. With ``activations="registers"`` (experimental) the hidden layers' outputs stay in
 registers too, as the next product's A operand, which leaves room for 5 slots at 128 rows
 instead of 3; on an H200 it is as accurate but slower (5.7 against 5.2 ms per walker2d
-action, same card; benchmarks/README.md), so "smem" is the default.
+action, same card; benchmarks/README.md), so "smem" is the default. Two more options, not
+yet timed on a card: ``swish="tanh"`` (the same function through one approximate tanh an
+element, in place of an exp and a division) and ``overlap=True`` (a chunk's MMAs run while the
+next chunk is awaited; :func:`fused_wgmma.ring_products`).
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
