@@ -87,10 +87,10 @@ def main(argv=None):
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
   for block, slots, rows, where, swish, overlap in cases:
-    fn = lambda p, x, block=block, slots=slots or None, rows=rows, where=where, swish=swish, \
-        overlap=overlap: wgmma_rollout.rollout_sampled(  # noqa: E731
-            p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], block_rows=block, slots=slots,
-            activations=where, swish=swish, overlap=overlap == "overlap")
+    opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
+                overlap=overlap == "overlap")
+    fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
+        p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)
     variant = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
                "activations": where, "swish": swish, "mma": overlap}
