@@ -17,6 +17,10 @@
 #   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
 #            each by default and with swish through tanh and overlapping MMAs (~100 s, a guess)
+#   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
+#            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
+#            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess)
+#   e2e      #7: the same with the kernel's defaults, the baseline on the same card (~200 s)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -73,6 +77,10 @@ for p in ${GPU_PENDING:-fastplan ptxas oracle}; do
         --case "{$W, \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
         --case "{$E}" --case "{$E, \"wgmma\": {\"swish\": \"tanh\", \"overlap\": true}}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
+    e2efast|e2e) piece $p 200 && { opts=(); [ $p = e2efast ] && \
+      opts=(--planner-swish tanh --planner-mma overlap)
+      GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
+        --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" "${opts[@]}"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;
@@ -97,7 +105,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

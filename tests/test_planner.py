@@ -414,29 +414,54 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
     PlannerConfig(**base, kernel="wgmma", activations="registers")
 
 
-def test_planner_passes_the_activations_option_to_the_wgmma_rollout_kernel(monkeypatch):
-  """PlannerConfig.activations (--planner-activations) reaches wgmma_rollout.rollout_sampled;
-  the interpreter runs both settings alike, so the call itself is what is checked."""
+def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
+  """PlannerConfig.activations, swish and mma (--planner-activations, --planner-swish,
+  --planner-mma) reach wgmma_rollout.rollout_sampled and fused_wgmma.forward; the interpreter
+  runs every setting alike, so the calls themselves are what is checked; a bad value or an
+  option of a kernel that lacks it is refused at construction."""
   from dats_jax.planning import propagation
   seen = []
 
-  def fake(packed, x0, actions, noise, **kw):
-    seen.append(kw)
+  def fake_rollout(packed, x0, actions, noise, **kw):
+    seen.append(("rollout", kw))
     return jnp.zeros(actions.shape[:-1] + x0.shape[-1:])
 
-  monkeypatch.setattr(propagation.wgmma_rollout, "rollout_sampled", fake)
-  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16,), weight_decays=(0, 0)), 3, 1)
+  def fake_forward(packed, x, **kw):
+    seen.append(("wgmma", kw))
+    out = jnp.zeros((2, x.shape[-2], 3))     # (mean, logvar) [K, B, S] for both members
+    return out, out
+
+  monkeypatch.setattr(propagation.wgmma_rollout, "rollout_sampled", fake_rollout)
+  monkeypatch.setattr(propagation.fused_wgmma, "forward", fake_forward)
+  model = DynamicsModel(EnsembleConfig(ensemble_size=2, hidden_sizes=(16,),
+                                       weight_decays=(0, 0)), 3, 1)
   state = model.init(jax.random.key(0))
-  for where in ("smem", "registers"):
-    cfg = PlannerConfig(horizon=3, population=8, elites=2, iterations=1, propagation="tsinf",
-                        particles=5, compute_dtype="bfloat16", kernel="wgmma-rollout",
-                        block_rows=64, activations=where)
+  base = dict(horizon=3, population=8, elites=2, iterations=1, compute_dtype="bfloat16",
+              block_rows=64)
+  settings = [("wgmma-rollout", "tsinf", dict(activations="smem")),
+              ("wgmma-rollout", "tsinf", dict(activations="registers", swish="tanh",
+                                             mma="overlap")),
+              ("wgmma", "expectation", dict(swish="tanh")),
+              ("wgmma", "expectation", dict(mma="overlap"))]
+  for kernel, prop, options in settings:
+    cfg = PlannerConfig(**base, kernel=kernel, propagation=prop,
+                        particles=2 if prop == "tsinf" else 1, **options)
     planner = make_model_planner(cfg, model, lambda o, a, nxt: -jnp.sum(nxt ** 2, -1),
                                  lambda nxt: jnp.zeros(nxt.shape[:-1]), 1)
     _, ps, _ = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                            jnp.full((2, 1), 0.5), 2)
     assert ps.mean.shape == (3, 1)
-  assert [kw["activations"] for kw in seen] == ["smem", "registers"]
+  rollouts = [kw for name, kw in seen if name == "rollout"]
+  assert [(kw["activations"], kw["swish"], kw["overlap"]) for kw in rollouts] == [
+      ("smem", "exact", False), ("registers", "tanh", True)]
+  steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
+  assert steps == {("tanh", False), ("exact", True)}
+  with pytest.raises(ValueError, match="exact or tanh"):
+    PlannerConfig(**base, kernel="wgmma", propagation="expectation", swish="fast")
+  with pytest.raises(ValueError, match="serial or overlap"):
+    PlannerConfig(**base, kernel="wgmma", propagation="expectation", mma="async")
+  with pytest.raises(ValueError, match="option of the wgmma kernels"):
+    PlannerConfig(**base, kernel="fused", propagation="expectation", swish="tanh")
 
 
 def test_planner_vmaps_over_seeds():

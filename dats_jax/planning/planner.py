@@ -57,6 +57,10 @@ class PlannerConfig:
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   activations: str = "smem"  # wgmma-rollout: hidden activations between layers in shared
                            # memory, or in "registers" (room for 5 ring slots; experimental)
+  swish: str = "exact"     # wgmma kernels: "tanh" computes swish through one approximate tanh
+                           # an element (the same function; experimental)
+  mma: str = "serial"      # wgmma kernels: "overlap" issues each weight chunk's MMAs before the
+                           # previous chunk's finish (experimental)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -85,6 +89,14 @@ class PlannerConfig:
     if self.activations != "smem" and self.kernel != "wgmma-rollout":
       raise ValueError(f"activations={self.activations!r} is an option of kernel "
                        f"'wgmma-rollout', not {self.kernel!r}")
+    if self.swish not in ("exact", "tanh"):
+      raise ValueError(f"swish must be exact or tanh, got {self.swish!r}")
+    if self.mma not in ("serial", "overlap"):
+      raise ValueError(f"mma must be serial or overlap, got {self.mma!r}")
+    for name, default in (("swish", "exact"), ("mma", "serial")):
+      if getattr(self, name) != default and not wgmma:
+        raise ValueError(f"{name}={getattr(self, name)!r} is an option of the wgmma kernels "
+                         f"('wgmma', 'wgmma-rollout'), not {self.kernel!r}")
     if self.kernel == "rollout" and self.propagation not in ROLLOUT_PROPAGATIONS:
       raise ValueError(f"kernel 'rollout' needs propagation {', '.join(ROLLOUT_PROPAGATIONS)}; "
                        f"got {self.propagation!r}")
@@ -246,9 +258,10 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
 def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
-  (propagation, compute_dtype, kernel, block_rows, num_warps, activations); ``act`` takes a
-  ModelState."""
+  (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma);
+  ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
-                                    config.activations)
+                                    config.activations, config.swish,
+                                    config.mma == "overlap")
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

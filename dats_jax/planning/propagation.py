@@ -64,7 +64,8 @@ def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
-                          activations: str = "smem"):
+                          activations: str = "smem", swish: str = "exact",
+                          overlap: bool = False):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -88,6 +89,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       "wgmma-rollout" (TSinf, bf16: the whole horizon in one Mosaic GPU kernel per CEM
       iteration, :mod:`dats_jax.models.wgmma_rollout`; single steps on XLA as for "rollout";
       ``activations`` "smem" or "registers" says where its hidden activations stay).
+    swish, overlap: the wgmma kernels' options (:func:`fused_wgmma.forward`): swish "exact"
+      or "tanh" (one approximate tanh an element), and whether a weight chunk's MMAs overlap
+      the previous chunk's wait.
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
@@ -135,7 +139,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel in ("fused", "fused-split"):
       return fused.forward(prepared, x, block_rows=block_rows, num_warps=num_warps)
     if kernel == "wgmma":
-      return fused_wgmma.forward(prepared, x, block_rows=block_rows)
+      return fused_wgmma.forward(prepared, x, block_rows=block_rows, swish=swish,
+                                 overlap=overlap)
     params, norm = prepared[:2]
     if x.ndim == 2:
       x = jnp.broadcast_to(x, (params["max_logvar"].shape[0],) + x.shape)
@@ -185,7 +190,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
-                                           activations=activations)
+                                           activations=activations, swish=swish,
+                                           overlap=overlap)
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
