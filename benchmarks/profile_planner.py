@@ -8,39 +8,15 @@ Two parts, one JSON line per case (written as each finishes, so a cut-off run ke
 fused-kernel tile sizes, per propagation; ``profile``: kernels launched per plan, their busy
 time and the top kernels (jax.profiler trace) for the baseline and the fused variants. A case
 that fails (e.g. a Triton tile too large for shared memory) is recorded with its error.
-A case's ``"rollout"`` dict (e.g. ``{"swish": "tanh", "overlap": true}``) times the
-whole-horizon kernel with those :func:`wgmma_rollout.rollout_sampled` options in place of its
-defaults, and a ``"wgmma"`` dict the per-step kernel's (:func:`fused_wgmma.forward`), so a
-kernel variant is timed in the planner before it becomes the default.
+A case's keys are PlannerConfig fields, so a kernel variant (e.g. ``{"kernel": "wgmma",
+"swish": "tanh", "mma": "overlap"}``) is timed in the planner before it becomes the default.
 """
 
 import argparse
-import contextlib
-import functools
 import json
 import sys
 
 from dats_jax import benchmarking
-from dats_jax.models import fused_wgmma, wgmma_rollout
-
-_KERNELS = {"rollout": (wgmma_rollout, "rollout_sampled"), "wgmma": (fused_wgmma, "forward")}
-
-
-@contextlib.contextmanager
-def _kernel_options(case):
-  """Pops the case's "rollout" and "wgmma" dicts; inside the block those kernels' entry points
-  take them as their defaults (the planner looks them up as it traces)."""
-  saved = []
-  try:
-    for key, (module, name) in _KERNELS.items():
-      options = case.pop(key, None)
-      if options:
-        saved.append((module, name, getattr(module, name)))
-        setattr(module, name, functools.partial(getattr(module, name), **options))
-    yield
-  finally:
-    for module, name, fn in saved:
-      setattr(module, name, fn)
 
 
 def sweep_cases(small: bool):
@@ -84,10 +60,8 @@ def main(argv=None):
     p = case.get("particles", 1 if case["propagation"] == "expectation" else
                  (5 if args.small else 20))
     full = {"problem": "walker2d", "particles": p, **size, **case}
-    options = {key: full[key] for key in _KERNELS if key in full}
     try:
-      with _kernel_options(full):
-        row = {"part": part, **fn(**full), **options}
+      row = {"part": part, **fn(**full)}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result, not a crash
       row = {"part": part, **full, "error": f"{type(e).__name__}: {str(e)[:400]}"}
     row["environment"] = env

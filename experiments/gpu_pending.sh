@@ -72,10 +72,10 @@ for p in ${GPU_PENDING:-fastplan ptxas oracle}; do
       W+='"kernel": "wgmma-rollout", "block_rows": 128'
       E='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "expectation", '
       E+='"particles": 1, "kernel": "wgmma", "block_rows": 128'
+      FAST='"swish": "tanh", "mma": "overlap"'
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, \"rollout\": {\"swish\": \"tanh\", \"overlap\": true}}" \
-        --case "{$E}" --case "{$E, \"wgmma\": {\"swish\": \"tanh\", \"overlap\": true}}" \
+        --case "{$W, $FAST}" --case "{$E}" --case "{$E, $FAST}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     e2efast|e2e) piece $p 200 && { opts=(); [ $p = e2efast ] && \
       opts=(--planner-swish tanh --planner-mma overlap)

@@ -1,10 +1,12 @@
 """The benchmark scripts' own logic: benchmarks/ptxas_report.py's reading of a ptxas report and
-a SASS listing (hand-written here in the tools' formats), and benchmarks/profile_planner.py's
-per-case kernel options."""
+a SASS listing (hand-written here in the tools' formats), and the kernel options that
+benchmarks/profile_planner.py's cases pass to the benchmark problem."""
 
 import importlib.util
 import json
 from pathlib import Path
+
+import pytest
 
 
 def _module(name="ptxas_report"):
@@ -66,27 +68,15 @@ def test_ptxas_and_sass_counts(tmp_path):
   assert [r["file"] for r in rep["sass"]] == ["k.sass"] * 2
 
 
-def test_profile_planner_kernel_options_apply_inside_the_block_only():
-  """A case's "rollout" / "wgmma" dicts become the kernels' defaults while the case is timed
-  (the planner looks the entry points up as it traces), are popped from the case, and the
-  originals come back afterwards, also when the timing fails."""
-  import functools
-
-  from dats_jax.models import fused_wgmma, wgmma_rollout
-  mod = _module("profile_planner")
-  original = (wgmma_rollout.rollout_sampled, fused_wgmma.forward)
-  case = {"kernel": "wgmma-rollout", "rollout": {"swish": "tanh", "overlap": True},
-          "wgmma": {"swish": "tanh"}}
-  try:
-    with mod._kernel_options(case):
-      assert case == {"kernel": "wgmma-rollout"}
-      patched = wgmma_rollout.rollout_sampled
-      assert isinstance(patched, functools.partial) and patched.func is original[0]
-      assert patched.keywords == {"swish": "tanh", "overlap": True}
-      assert fused_wgmma.forward.keywords == {"swish": "tanh"}
-      raise RuntimeError("a failing case")
-  except RuntimeError:
-    pass
-  assert (wgmma_rollout.rollout_sampled, fused_wgmma.forward) == original
-  with mod._kernel_options({"kernel": "xla"}):
-    assert (wgmma_rollout.rollout_sampled, fused_wgmma.forward) == original
+def test_planner_case_takes_and_records_the_wgmma_kernel_options():
+  """profile_planner's cases are PlannerConfig fields: the wgmma kernels' swish and mma
+  options reach the benchmark problem and its record, and a bad one is refused there."""
+  from dats_jax import benchmarking
+  small = dict(problem="pendulum", population=8, elites=2, iterations=1, hidden=(16,),
+               horizon=3, propagation="expectation", particles=1, compute_dtype="bfloat16",
+               delay=1, max_delay=2)
+  _, _, info = benchmarking.planner_case(kernel="wgmma", swish="tanh", mma="overlap", **small)
+  assert (info["kernel"], info["swish"], info["mma"]) == ("wgmma", "tanh", "overlap")
+  assert "swish" not in benchmarking.planner_case(kernel="xla", **small)[2]
+  with pytest.raises(ValueError, match="serial or overlap"):
+    benchmarking.planner_case(kernel="wgmma", mma="eager", **small)
