@@ -9,7 +9,11 @@
 
 The MJX tasks whose observation holds the state (``walker2d-mbbl``, ``ant-mbbl``, halfcheetah;
 with their default converged solver) plan with the plant itself, rebuilt from each predicted
-observation (``MJXTask.true_dynamics``).
+observation (``MJXTask.true_dynamics``). On a CPU, ``--model native`` predicts with the same
+model on MuJoCo's C engine instead (``dats_jax.envs.native``: about 14 ms for 500 walker2d rows
+on 2 cores, against seconds with MJX there), while the episodes still step the MJX task; the two
+engines agree to float32 rounding while the walker is up and can part in many-contact states
+(lying on the floor).
 
 No model is learned: the planner (CEM as in the paper's preset: 500/50/5, alpha 0.1, E) rolls
 the true dynamics through the pending actions, so a shortfall here is the planner's or the
@@ -51,15 +55,16 @@ def default_chunk(steps: int, most: int = 10) -> int:
 
 def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
                     population: int, iterations: int = 5, steps: int | None = None,
-                    chunk: int | None = None, progress_fn=None, on_chunk=None, resume=None):
+                    chunk: int | None = None, progress_fn=None, on_chunk=None, resume=None,
+                    dynamics=None):
   """Per-step rewards [episodes, T] and the observations reached [episodes, T, S] of the
   true-model planner at ``delay`` and ``horizon``, ``chunk`` steps per call (progress_fn(done)
-  after each; ``on_chunk`` and ``resume`` as ``make_true_model_episodes``'s, with a chunk)."""
+  after each; ``on_chunk``, ``resume`` and ``dynamics`` as ``make_true_model_episodes``'s)."""
   cfg = PlannerConfig(horizon=horizon, population=population, elites=population // 10,
                       iterations=iterations, particles=1, propagation="expectation",
                       horizon_includes_delay=True)
   run = make_true_model_episodes(task, cfg, max_delay=max(delay, 1), steps=steps, per_step=True,
-                                 chunk=chunk)
+                                 chunk=chunk, dynamics=dynamics)
   keys = jax.random.split(jax.random.key(seed), episodes)
   if chunk is None:
     out = run(keys, delay, progress_fn=progress_fn)
@@ -70,9 +75,12 @@ def episode_rewards(task, delay: int, horizon: int, episodes: int, seed: int,
 
 def settings(args, task) -> dict:
   """What a resumed run must share with the run it continues."""
-  return dict(env=args.env, population=args.population, iterations=args.iterations,
-              steps=args.steps or task.episode_length, episodes=args.episodes, seed=args.seed,
-              env_options=envs.options(args.env))
+  fixed = dict(env=args.env, population=args.population, iterations=args.iterations,
+               steps=args.steps or task.episode_length, episodes=args.episodes, seed=args.seed,
+               env_options=envs.options(args.env))
+  if args.model != "mjx":              # files written before --model read as mjx
+    fixed["model"] = args.model
+  return fixed
 
 
 def _as_json(x):
@@ -151,6 +159,11 @@ def main(argv=None):
   ap.add_argument("--chunk", type=int, default=None,
                   help="steps per jitted call, a divisor of the steps (default: the largest "
                        "up to 10); the progress bar moves once per chunk")
+  ap.add_argument("--model", choices=("mjx", "native"), default="mjx",
+                  help="what the planner predicts with: the MJX task's true_dynamics, or the "
+                       "same model on MuJoCo's C engine (CPU threads; MJX tasks only)")
+  ap.add_argument("--threads", type=int, default=None,
+                  help="--model native: CPU threads (default: every core)")
   ap.add_argument("--out", help="JSON file (rows and the settings)")
   ap.add_argument("--obs-out",
                   help=".npz file: each row's observations reached, key n{delay}_h{horizon}")
@@ -166,6 +179,13 @@ def main(argv=None):
                    np.zeros((1, task.action_size), np.float32))
   except (AttributeError, NotImplementedError) as err:
     sys.exit(f"{args.env} has no true dynamics to plan with ({err})")
+  dynamics = None
+  if args.model == "native":
+    from dats_jax.envs.native import native_dynamics
+    try:
+      dynamics = native_dynamics(task, args.threads)
+    except (TypeError, NotImplementedError) as err:
+      sys.exit(f"--model native: {err}")
   steps = args.steps or task.episode_length
   chunk = args.chunk or default_chunk(steps)
   if steps % chunk:
@@ -191,7 +211,8 @@ def main(argv=None):
                 leave=False) as bar:
         rewards, observations[name] = episode_rewards(
             task, n, h, args.episodes, args.seed, args.population, args.iterations, steps,
-            chunk, lambda done: bar.update(done - bar.n), on_chunk=on_chunk, resume=saved)
+            chunk, lambda done: bar.update(done - bar.n), on_chunk=on_chunk, resume=saved,
+            dynamics=dynamics)
       r = rewards.sum(axis=1)
       row = dict(delay=n, horizon=h, optimised_steps=h - n, mean=float(r.mean()),
                  std=float(r.std()), min=float(r.min()), max=float(r.max()),

@@ -24,7 +24,7 @@ class EpisodeSteps(NamedTuple):
 
 
 def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps: int | None = None,
-                             per_step: bool = False, chunk: int | None = None):
+                             per_step: bool = False, chunk: int | None = None, dynamics=None):
   """``returns(keys, delay, random_actions=False, progress_fn=None)``: the return [E] of one
   episode per key ([E] keys), the planner acting through a delay of ``delay`` (<=
   ``max_delay``) steps on ``task`` and predicting with ``task.true_dynamics``.
@@ -42,10 +42,14 @@ def make_true_model_episodes(task, config: PlannerConfig, max_delay: int, steps:
   of the episodes' state and their outputs so far, and ``resume=(steps_done, leaves)`` from
   such a call (the same keys and delay), which continues from there: the steps after it are
   those of the uninterrupted call, the same compiled chunks on the same inputs.
+
+  ``dynamics(obs [..., S], action [..., A]) -> [..., S]`` is what the planner predicts with
+  (default ``task.true_dynamics``; e.g. :func:`dats_jax.envs.native.native_dynamics`, the
+  same plant on MuJoCo's C engine); the episodes step ``task`` itself.
   """
   from dats_jax.delay import DelayedEnv      # delay imports brax; keep planning light
   env = DelayedEnv(task, 0, max_delay=max_delay)
-  planner = make_planner(config, true_propagator(task.true_dynamics), task.reward_fn,
+  planner = make_planner(config, true_propagator(dynamics or task.true_dynamics), task.reward_fn,
                          task.termination_fn, task.action_size)
   steps = steps or task.episode_length
   if chunk is not None and (chunk < 1 or steps % chunk):

@@ -1,0 +1,93 @@
+"""An MJX task's true dynamics on MuJoCo's C engine: the plant as a planner's model, on CPUs.
+
+``MJXTask.true_dynamics`` steps MJX, which on a CPU costs milliseconds a row (a CEM plan of the
+paper's sizes at walker2d's horizon is 75,000 rows a step); MuJoCo's C engine
+(``mujoco.rollout``, one thread pool over the rows) steps the same model in float64 about two
+orders of magnitude faster there. :func:`native_dynamics` returns a drop-in replacement for
+``task.true_dynamics`` that JAX code (a jitted planner) can call through ``jax.pure_callback``.
+
+The model is the task's: the MuJoCo model MJX was built from, with the solver options of the
+MJX system (brax keeps its own budget in the MuJoCo model; the task's ``solver`` override lives
+in the system), the same frame skip, control mapping and observation. The two agree to float32
+rounding on one step where the solver converges (tests/test_envs.py pins it down); the chaotic
+growth of that rounding is the only difference over a trajectory.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import jax
+import numpy as np
+
+# The solver options the MJX system holds and MuJoCo's model may hold differently.
+_SOLVER_FIELDS = ("timestep", "iterations", "ls_iterations", "tolerance", "ls_tolerance",
+                  "solver", "cone", "integrator", "impratio")
+
+
+def native_model(task):
+  """A copy of ``task``'s MuJoCo model with the MJX system's solver options."""
+  import mujoco  # noqa: F401  (MjModel's module; imported by the task already)
+  model = copy.deepcopy(task.sys.mj_model)
+  for name in _SOLVER_FIELDS:
+    value = getattr(task.sys.opt, name, None)
+    if value is not None:
+      setattr(model.opt, name, type(getattr(model.opt, name))(np.asarray(value).item()))
+  return model
+
+
+def native_dynamics(task, threads: int | None = None):
+  """``dynamics(obs [..., S], action [..., A]) -> [..., S]``: ``task.true_dynamics`` stepped
+  by MuJoCo's C engine on ``threads`` CPU threads (default: every core).
+
+  The state is rebuilt from the observation as ``true_dynamics`` does (the excluded positions
+  at 0), held for the task's frame skip under the action's controls, and observed again.
+  Callable from jitted code (one host call per application, every leading dimension and any
+  vmap folded into one batch of rows). Tasks whose observation does not hold the state raise
+  NotImplementedError, as ``true_dynamics`` does.
+  """
+  import mujoco
+  from mujoco import rollout
+
+  from dats_jax.envs.mjx_tasks import MJXTask
+  if not isinstance(task, MJXTask):
+    raise TypeError(f"native dynamics need an MJX task, got {type(task).__name__}")
+  if task.qvel_clip is not None or type(task)._obs is not MJXTask._obs:
+    raise NotImplementedError(f"{type(task).__name__}'s observation does not hold its state")
+  model = native_model(task)
+  threads = threads or os.cpu_count() or 1
+  datas = [mujoco.MjData(model) for _ in range(threads)]
+  nq, nv, ex = model.nq, model.nv, task.exclude_qpos
+  frames = int(task._n_frames)
+  lo, hi = np.asarray(task._ctrl_lo, np.float64), np.asarray(task._ctrl_hi, np.float64)
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  nstate = mujoco.mj_stateSize(model, spec)
+  template = np.zeros(nstate)
+  probe = mujoco.MjData(model)
+  mujoco.mj_getState(model, probe, template, spec)   # time, act, mocap... at their defaults
+  q_at = 1                                           # FULLPHYSICS: [time, qpos, qvel, ...]
+
+  def host(obs, action):
+    lead = obs.shape[:-1]
+    o = np.asarray(obs, np.float64).reshape(-1, obs.shape[-1])
+    a = np.broadcast_to(np.asarray(action, np.float64),
+                        lead + action.shape[-1:]).reshape(-1, action.shape[-1])
+    state = np.tile(template, (o.shape[0], 1))
+    state[:, q_at + ex:q_at + nq] = o[:, :nq - ex]
+    state[:, q_at + ex] -= task.height_offset
+    state[:, q_at + nq:q_at + nq + nv] = o[:, nq - ex:]
+    ctrl = lo + (np.clip(a, -1.0, 1.0) + 1.0) * 0.5 * (hi - lo)
+    control = np.repeat(ctrl[:, None, :], frames, axis=1)
+    out, _ = rollout.rollout(model, datas, state, control, persistent_pool=True)
+    last = out[:, -1]
+    nxt = np.concatenate([last[:, q_at + ex:q_at + nq], last[:, q_at + nq:q_at + nq + nv]], -1)
+    nxt[:, 0] += task.height_offset
+    return nxt.astype(obs.dtype).reshape(lead + (obs.shape[-1],))
+
+  def dynamics(obs, action):
+    out = jax.ShapeDtypeStruct(obs.shape, obs.dtype)
+    return jax.pure_callback(host, out, obs, action, vmap_method="broadcast_all")
+
+  dynamics.model = model
+  return dynamics
