@@ -59,25 +59,45 @@ def test_mjx_task_resets_and_steps(name, compile_count):
 def test_the_next_observation_follows_from_the_observation_with_the_converged_solver(name, solver):
   """With the converged solver, ``true_dynamics`` (the state rebuilt from the observation)
   predicts ``step``'s next observation through falls and landings; with brax's 1-iteration
-  ant solver it cannot, since the step then depends on the solver's warm start."""
+  ant solver it cannot, since the step then depends on the solver's warm start. For the
+  walker the same model on MuJoCo's C engine (``native_dynamics``, float64) predicts it too,
+  falls included (three of the four walkers below half their start height for 15-21 of the 60
+  steps); for
+  the ant the two engines part (see dats_jax/envs/native.py)."""
+  from dats_jax.envs.native import native_dynamics
   task = envs.make(name, solver=solver)
   assert int(task.sys.opt.iterations) == (100 if solver == "converged" else 1)
+  native = native_dynamics(task, threads=2)
+  assert native.model.opt.iterations == int(task.sys.opt.iterations)
 
   @jax.jit
-  def errors(keys, actions):  # [B] keys, [T, B, A] -> [T, B]
+  def errors(keys, actions):  # [B] keys, [T, B, A] -> 3 x [T, B]
     def body(s, a):
       n = jax.vmap(task.step)(s, a)
-      return n, jnp.abs(n.obs - task.true_dynamics(s.obs, a)).max(-1)
+      return n, (jnp.abs(n.obs - task.true_dynamics(s.obs, a)).max(-1),
+                 jnp.abs(n.obs - native(s.obs, a)).max(-1), s.obs[..., 0])
     return jax.lax.scan(body, jax.vmap(task.reset)(keys), actions)[1]
 
   actions = jax.random.uniform(jax.random.key(1), (60, 4, task.action_size), minval=-1, maxval=1)
-  err = np.asarray(errors(jax.random.split(jax.random.key(0), 4), actions))
+  err, native_err, height = map(np.asarray, errors(jax.random.split(jax.random.key(0), 4),
+                                                   actions))
   if solver == "converged":   # measured: at most 9e-4 over 300 steps of 8 copies, either task
     assert err.max() < 1e-2, err.max()
   else:                       # measured: 0.13 by the third step, up to 17 in 300 steps
     assert err.max() > 0.05, err.max()
+  if name == "walker2d-mbbl":  # measured: at most 1.3e-4 (1.4e-4 over 200 steps of one copy)
+    assert (height < 0.5 * height[0]).sum(0).max() > 10   # a fall among the steps
+    assert native_err.max() < 1e-2, native_err.max()
   with pytest.raises(ValueError, match="solver must be one of converged, brax"):
     envs.make(name, solver="exact")
+
+
+def test_native_dynamics_needs_an_mjx_task_whose_observation_holds_the_state():
+  from dats_jax.envs.native import native_dynamics
+  with pytest.raises(NotImplementedError, match="does not hold its state"):
+    native_dynamics(envs.make("walker2d"))      # velocities clipped in the observation
+  with pytest.raises(TypeError, match="MJX task"):
+    native_dynamics(envs.make("pendulum"))
 
 
 GYM_ASSETS = {"walker2d": "walker2d", "walker2d-mbbl": "walker2d", "hopper": "hopper",

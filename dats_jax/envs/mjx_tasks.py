@@ -32,6 +32,7 @@ Actions in [-1, 1] are mapped affinely onto each actuator's control range.
 from __future__ import annotations
 
 import functools
+from xml.etree import ElementTree
 
 import jax
 import jax.numpy as jnp
@@ -50,29 +51,57 @@ SOLVERS = ("converged", "brax")
 CONVERGED = {"opt.iterations": 100, "opt.ls_iterations": 50}
 
 
-def _gymnasium_contacts(mj: mujoco.MjModel, robot: tuple[int, int, float],
+def _gymnasium_contacts(worldbody: ElementTree.Element, robot: tuple[int, int, float],
                         brax_only: tuple[str, ...]) -> None:
-  """Gives ``mj``'s geoms gymnasium's contacts in place: ``robot`` = (contype, conaffinity,
-  margin) for the robot's geoms, contype = conaffinity = 1 and the same margin for the
-  world's (the floor); the geoms only brax's model has, ``brax_only``, touch nothing."""
+  """Gives the model's geoms gymnasium's contacts, in its MJCF before MuJoCo compiles it:
+  ``robot`` = (contype, conaffinity, margin) for the robot's geoms (those inside a body),
+  contype = conaffinity = 1 and the same margin for the world's (the floor); the geoms only
+  brax's model has, ``brax_only``, touch nothing.
+
+  Set in the MJCF, not on the compiled model: MuJoCo's C engine also filters by the bodies'
+  compiled filters and bounding-volume hierarchies, which only then include every geom that
+  can touch (MJX reads the geoms' own filters only, so it is the same either way)."""
+  contype, conaffinity, margin = robot
+  world = set(map(id, worldbody.findall("geom")))
+  for geom in worldbody.iter("geom"):
+    if geom.get("name") in brax_only:
+      geom.set("contype", "0")
+      geom.set("conaffinity", "0")
+      continue
+    mine = id(geom) in world
+    geom.set("contype", str(1 if mine else contype))
+    geom.set("conaffinity", str(1 if mine else conaffinity))
+    geom.set("margin", repr(float(margin)))
+
+
+def _check_contacts(mj: mujoco.MjModel, robot: tuple[int, int, float],
+                    brax_only: tuple[str, ...]) -> None:
+  """The compiled model holds what :func:`_gymnasium_contacts` set (brax fuses bodies
+  without joints into their parents, which could move a robot geom into the world)."""
   contype, conaffinity, margin = robot
   for i in range(mj.ngeom):
     if mj.geom(i).name in brax_only:
-      mj.geom_contype[i] = mj.geom_conaffinity[i] = 0
-      continue
-    world = mj.geom_bodyid[i] == 0
-    mj.geom_contype[i] = 1 if world else contype
-    mj.geom_conaffinity[i] = 1 if world else conaffinity
-    mj.geom_margin[i] = margin
+      want = (0, 0)
+    else:
+      world = mj.geom_bodyid[i] == 0
+      want = (1, 1) if world else (contype, conaffinity)
+      if abs(mj.geom_margin[i] - margin) > 1e-12:
+        raise AssertionError(f"geom {mj.geom(i).name!r}: margin {mj.geom_margin[i]}")
+    got = (int(mj.geom_contype[i]), int(mj.geom_conaffinity[i]))
+    if got != want:
+      raise AssertionError(f"geom {mj.geom(i).name!r}: contacts {got}, not {want}")
 
 
 def _load_system(xml_name: str, overrides: dict | None, contacts=None,
                  brax_only: tuple[str, ...] = ()):
   path = epath.resource_path("brax") / "envs/assets" / xml_name
-  mj = mjcf.load_mjmodel(path)
-  if contacts is not None:
-    _gymnasium_contacts(mj, contacts, brax_only)
-  sys = mjcf.load_model(mj)
+  if contacts is None:
+    sys = mjcf.load_model(mjcf.load_mjmodel(path))
+  else:
+    root = ElementTree.fromstring(path.read_text())
+    _gymnasium_contacts(root.find("worldbody"), contacts, brax_only)
+    sys = mjcf.loads(ElementTree.tostring(root, encoding="unicode"), asset_path=path.parent)
+    _check_contacts(sys.mj_model, contacts, brax_only)
   if overrides:
     sys = sys.tree_replace(overrides)
   return sys

@@ -2,38 +2,47 @@
 
 ``MJXTask.true_dynamics`` steps MJX, which on a CPU costs milliseconds a row (a CEM plan of the
 paper's sizes at walker2d's horizon is 75,000 rows a step); MuJoCo's C engine
-(``mujoco.rollout``, one thread pool over the rows) steps the same model in float64 about two
-orders of magnitude faster there. :func:`native_dynamics` returns a drop-in replacement for
-``task.true_dynamics`` that JAX code (a jitted planner) can call through ``jax.pure_callback``.
+(``mujoco.rollout``, one thread pool over the rows) steps the same model in float64 50-100
+times faster there. :func:`native_dynamics` returns a drop-in replacement for
+``task.true_dynamics`` that JAX code (a jitted planner) calls through ``jax.pure_callback``.
 
-The model is the task's: the MuJoCo model MJX was built from, with the solver options of the
-MJX system (brax keeps its own budget in the MuJoCo model; the task's ``solver`` override lives
-in the system), the same frame skip, control mapping and observation. The two agree to float32
-rounding on one step where the solver converges (tests/test_envs.py pins it down); the chaotic
-growth of that rounding is the only difference over a trajectory.
+The model is the task's: the MuJoCo model MJX was built from, with the options of the MJX
+system (the task's overrides, e.g. ``solver="converged"``, live there and not in MuJoCo's), the
+same frame skip, control mapping and observation.
+
+Measured (2-core CPU, mujoco 4.2.0, 2026-12-20): on ``walker2d-mbbl`` (converged solver) the
+one-step prediction matches MJX's step to 1.4e-4 over 200 random-action steps, falls and lying
+included (tests/test_mjx_tasks.py pins it down), and 500 rows take 14-26 ms on 2 threads
+(MJX there: about 2.7 ms a row). On ``ant-mbbl`` the engines part: up to 0.15 in the first 5
+steps from a reset whose ankles start 0.21 inside the floor, and 6.5 within 60 random steps, so
+it is no model of the ant's MJX plant.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import enum
 import os
 
 import jax
 import numpy as np
 
-# The solver options the MJX system holds and MuJoCo's model may hold differently.
-_SOLVER_FIELDS = ("timestep", "iterations", "ls_iterations", "tolerance", "ls_tolerance",
-                  "solver", "cone", "integrator", "impratio")
-
 
 def native_model(task):
-  """A copy of ``task``'s MuJoCo model with the MJX system's solver options."""
-  import mujoco  # noqa: F401  (MjModel's module; imported by the task already)
+  """A copy of ``task``'s MuJoCo model with the MJX system's options (``sys.opt``: solver
+  budget, flags, timestep, ...), which the task's overrides set there and not in MuJoCo's."""
   model = copy.deepcopy(task.sys.mj_model)
-  for name in _SOLVER_FIELDS:
-    value = getattr(task.sys.opt, name, None)
-    if value is not None:
-      setattr(model.opt, name, type(getattr(model.opt, name))(np.asarray(value).item()))
+  for field in dataclasses.fields(task.sys.opt):
+    if field.name.startswith("_") or not hasattr(model.opt, field.name):
+      continue
+    value = getattr(task.sys.opt, field.name)
+    value = np.asarray(int(value) if isinstance(value, enum.Enum) else value)
+    current = getattr(model.opt, field.name)
+    if isinstance(current, np.ndarray):
+      current[...] = value
+    else:
+      setattr(model.opt, field.name, type(current)(value.item()))
   return model
 
 
