@@ -128,3 +128,29 @@ def test_floor_contacts_are_gymnasiums(name):
   assert int(brax.geom_contype.sum()) < int(ours.geom_contype.sum())
   with pytest.raises(ValueError, match="contacts"):
     envs.make(name, contacts="none")
+
+
+@pytest.mark.parametrize("name,pose", [("walker2d-mbbl", {1: -1.23, 2: 1.5708}),  # lying
+                                       ("ant-mbbl", {2: 0.03})])                   # squashed
+def test_the_c_engine_finds_every_floor_contact_the_geom_filters_allow(name, pose):
+  """In a pose where much of the robot is inside the floor, MuJoCo's C engine (which
+  native_dynamics steps) reports a contact for every geom pair the geoms' filters allow and
+  ``mj_geomDistance`` finds penetrating: its broad phase filters by compiled body filters and
+  bounding volumes, which miss geoms whose filters were changed after compiling."""
+  import mujoco
+
+  from dats_jax.envs.native import native_model
+  model = native_model(envs.make(name))
+  data = mujoco.MjData(model)
+  data.qpos[:] = model.qpos0
+  for i, v in pose.items():
+    data.qpos[i] = v
+  mujoco.mj_forward(model, data)
+  allowed = lambda a, b: bool(model.geom_contype[a] & model.geom_conaffinity[b]
+                              or model.geom_contype[b] & model.geom_conaffinity[a])
+  want = {(a, b) for a in range(model.ngeom) for b in range(a + 1, model.ngeom)
+          if model.geom_bodyid[a] != model.geom_bodyid[b] and allowed(a, b)
+          and mujoco.mj_geomDistance(model, data, a, b, 1.0, None) < 0}
+  got = {tuple(sorted(g)) for g in data.contact.geom[:data.ncon]}
+  assert len(want) >= 3, want
+  assert want <= got, sorted(model.geom(a).name + "/" + model.geom(b).name for a, b in want - got)
