@@ -3,9 +3,10 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "fastplan ptxas oracle": the first two fit one call,
-# oracle then needs the next) picks and orders the pieces; the times are what each took on an
-# H200 on 2026-12-19 (commit e586499), wheel install and compiles included, or a guess:
+# $OUT/pending.txt. GPU_PENDING (default "e2efast e2e": the pendulum run with and without the
+# wgmma options, which decides their default; one call) picks and orders the pieces; the times
+# are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
+# compiles included, or a guess:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
 #   ptxas    #7: what the whole-horizon kernel's time goes to: compiled with ptxas's verbose
@@ -13,13 +14,16 @@
 #            slots) with swish exact or through tanh and each chunk's MMAs serial or overlapping
 #            the next wait, and registers (5 slots) with both (PTXAS_CASES overrides the list);
 #            registers, spill bytes and local loads and stores per kernel from
-#            benchmarks/ptxas_report.py into ptxas.json (~120 s, a guess)
+#            benchmarks/ptxas_report.py into ptxas.json (74 s for the first two cases on an
+#            H200, 2026-12-20: benchmarks/results/*_h200_0920530*)
 #   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
-#            each by default and with swish through tanh and overlapping MMAs (~100 s, a guess)
+#            each by default and with swish through tanh and overlapping MMAs (78 s on an
+#            H200, 2026-12-20: 11-13% faster with both options)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
-#            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess)
+#            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess;
+#            the two need GPU_PENDING_LIMIT=590 and a call's whole 600 s)
 #   e2e      #7: the same with the kernel's defaults, the baseline on the same card (~200 s)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
@@ -36,7 +40,9 @@
 #            with --resume: a call cut off mid-row leaves OUT.partial.npz under $OUT; copy that
 #            call's oracle*.json/.npz files into .oracle/ (ignored), carry it, and the next call
 #            continues the row from its last saved chunk
-#   oracle30 #8: the paper's CEM (500/50/5) at horizon 30 with the plant (walker2d-mbbl), 4
+#   oracle30 #8 (answered on the CPU instead, 2026-12-20: oracle_horizon.py --model native,
+#            experiments/RESULTS.md): the paper's CEM (500/50/5) at horizon 30 with the plant
+#            (walker2d-mbbl), 4
 #            episodes of 120 steps at n = ORACLE_DELAY (default 8; on the CPU the quick CEM at
 #            horizon 30 recovered at n = 1 and fell at n = 8, one 150-step episode each): about
 #            3.3x oracle's sequential plant steps, so ~3.3 s a step, ~460 s (a guess)
@@ -52,7 +58,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-fastplan ptxas oracle}; do
+for p in ${GPU_PENDING:-e2efast e2e}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
