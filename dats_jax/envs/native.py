@@ -15,10 +15,11 @@ one-step prediction matches MJX's step to 1.4e-4 over 200 random-action steps, f
 included (tests/test_mjx_tasks.py pins it down), and 500 rows take 14-26 ms on 2 threads
 (MJX there: about 2.7 ms a row). On ``ant-mbbl`` the engines part: up to 0.15 in the first 5
 steps from a reset whose ankles start 0.21 inside the floor, and 6.5 within 60 random steps, so
-it is no model of the ant's MJX plant. The model is the same: one physics step of MJX in
-float64 (``JAX_ENABLE_X64=1``) matches the C engine to 1.7e-15 from a reset with a floor
-contact, and MJX in float32 differs from it by 0.03 in one step, which the ant's stiff contacts
-then amplify.
+it is no model of the ant's MJX plant. The model looks the same and the precision is what
+differs. From a reset with 3 floor contacts, one physics step of MJX in float32 differs from the
+C engine by 0.03 in a velocity, which the ant's stiff contacts then amplify. With
+``JAX_ENABLE_X64=1`` (whose reset draws another start, with 1 contact) MJX in float64 matches it
+to 1.7e-15.
 """
 
 from __future__ import annotations
