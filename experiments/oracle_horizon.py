@@ -11,9 +11,9 @@ The MJX tasks whose observation holds the state (``walker2d-mbbl``, ``ant-mbbl``
 with their default converged solver) plan with the plant itself, rebuilt from each predicted
 observation (``MJXTask.true_dynamics``). On a CPU, ``--model native`` predicts with the same
 model on MuJoCo's C engine instead (``dats_jax.envs.native``: about 14 ms for 500 walker2d rows
-on 2 cores, against seconds with MJX there), while the episodes still step the MJX task; the two
-engines agree to float32 rounding while the walker is up and can part in many-contact states
-(lying on the floor).
+on 2 cores, against seconds with MJX there), while the episodes still step the MJX task. On
+walker2d-mbbl the two engines agree to 1.4e-4 over 200 steps, falls included; on ant-mbbl they
+part (MJX's float32; see that module).
 
 No model is learned: the planner (CEM as in the paper's preset: 500/50/5, alpha 0.1, E) rolls
 the true dynamics through the pending actions, so a shortfall here is the planner's or the

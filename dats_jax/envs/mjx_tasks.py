@@ -169,6 +169,12 @@ class MJXTask(TaskMixin, PipelineEnv):
       qpos = qpos.at[0].add(self.height_offset)
     return jnp.concatenate([qpos, qvel])
 
+  @property
+  def observation_holds_state(self) -> bool:
+    """Whether the observation holds the state but for the excluded positions: velocities
+    unclipped and the standard observation (reacher's is not)."""
+    return self.qvel_clip is None and type(self)._obs is MJXTask._obs
+
   def true_dynamics(self, obs: jax.Array, action: jax.Array) -> jax.Array:
     """The plant's next observation from an observation: [..., S], [..., A] -> [..., S].
 
@@ -179,7 +185,7 @@ class MJXTask(TaskMixin, PipelineEnv):
     lacks, so at contact changes the two differ. Tasks whose observation clips the velocities
     (walker2d, hopper) or does not hold the state (reacher) raise instead.
     """
-    if self.qvel_clip is not None or type(self)._obs is not MJXTask._obs:
+    if not self.observation_holds_state:
       raise NotImplementedError(f"{type(self).__name__}'s observation does not hold its state")
     nq = self.sys.q_size()
     lead = obs.shape[:-1]

@@ -66,7 +66,7 @@ def native_dynamics(task, threads: int | None = None):
   from dats_jax.envs.mjx_tasks import MJXTask
   if not isinstance(task, MJXTask):
     raise TypeError(f"native dynamics need an MJX task, got {type(task).__name__}")
-  if task.qvel_clip is not None or type(task)._obs is not MJXTask._obs:
+  if not task.observation_holds_state:
     raise NotImplementedError(f"{type(task).__name__}'s observation does not hold its state")
   model = native_model(task)
   threads = threads or os.cpu_count() or 1
@@ -77,8 +77,7 @@ def native_dynamics(task, threads: int | None = None):
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
   nstate = mujoco.mj_stateSize(model, spec)
   template = np.zeros(nstate)
-  probe = mujoco.MjData(model)
-  mujoco.mj_getState(model, probe, template, spec)   # time, act, mocap... at their defaults
+  mujoco.mj_getState(model, datas[0], template, spec)  # time, act, mocap... at their defaults
   q_at = 1                                           # FULLPHYSICS: [time, qpos, qvel, ...]
 
   def host(obs, action):
