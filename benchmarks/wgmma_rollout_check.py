@@ -4,6 +4,7 @@
     python benchmarks/wgmma_rollout_check.py --small --out check.json  # CPU interpreter
     python benchmarks/wgmma_rollout_check.py --case 64,4,1000 --case 128,2,2000  # block,slots,rows
     python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap
+    python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap,smem,pieces
 
 Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
 instance with the default ring and with 2 slots at 2,000 rows per member, and 64 rows at 1,000)
@@ -12,7 +13,9 @@ count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS[,AC
 picks rows per instance, ring slots (0: the default), rows per member and where the
 activations stay between layers (smem, the default, or registers); two more fields pick the
 swish form (exact, the default, or tanh) and whether a chunk's MMAs overlap the next chunk's
-wait (overlap, or serial, the default); ROWS sets how many instances run
+wait (overlap, or serial, the default); two more where each step's state waits during the MLP
+(registers, the default, or smem: read again from shared memory) and how the activations are
+stored (whole, the default, or pieces: 64 columns at a time); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -29,18 +32,21 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
 
 
+CHOICES = (("smem", "registers"), ("exact", "tanh"), ("serial", "overlap"),
+           ("registers", "smem"), ("whole", "pieces"))   # the first of each is the default
+USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
+
+
 def _case(text: str) -> tuple:
-  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA]]]" -> the tuple, defaults filled in."""
+  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA[,STATE[,STORE]]]]]" -> the tuple, defaults
+  filled in."""
   parts = text.split(",")
-  if not 3 <= len(parts) <= 6:
-    raise SystemExit(f"--case takes BLOCK,SLOTS,ROWS[,smem|registers[,exact|tanh"
-                     f"[,serial|overlap]]], got {text!r}")
-  where, swish, mma = (parts[3:] + ["smem", "exact", "serial"][len(parts) - 3:])[:3]
-  if where not in ("smem", "registers") or swish not in ("exact", "tanh") or \
-      mma not in ("serial", "overlap"):
-    raise SystemExit(f"--case {text!r}: activations smem|registers, swish exact|tanh, "
-                     f"MMAs serial|overlap")
-  return (*(int(v) for v in parts[:3]), where, swish, mma)
+  if not 3 <= len(parts) <= 3 + len(CHOICES):
+    raise SystemExit(f"--case takes {USAGE}, got {text!r}")
+  named = parts[3:] + [c[0] for c in CHOICES[len(parts) - 3:]]
+  if any(v not in c for v, c in zip(named, CHOICES)):
+    raise SystemExit(f"--case {text!r}: takes {USAGE}")
+  return (*(int(v) for v in parts[:3]), *named)
 
 
 def main(argv=None):
@@ -48,8 +54,7 @@ def main(argv=None):
   ap.add_argument("--small", action="store_true")
   ap.add_argument("--out")
   ap.add_argument("--case", action="append", default=[],
-                  help="BLOCK,SLOTS,ROWS[,smem|registers[,exact|tanh[,serial|overlap]]] "
-                  "(repeatable; SLOTS 0 = the most that fit)")
+                  help=f"{USAGE} (repeatable; SLOTS 0 = the most that fit)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]
@@ -86,14 +91,15 @@ def main(argv=None):
          "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
-  for block, slots, rows, where, swish, overlap in cases:
+  for block, slots, rows, where, swish, overlap, state_in, store in cases:
     opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
-                overlap=overlap == "overlap")
+                overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces")
     fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
         p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)
     variant = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
-               "activations": where, "swish": swish, "mma": overlap}
+               "activations": where, "swish": swish, "mma": overlap, "state": state_in,
+               "store": store}
     try:
       res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
       got = res.pop("output")
@@ -113,7 +119,8 @@ def main(argv=None):
                                f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
                                f"{row['ref_abs_max']:.1f})")
     print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, activations in {where}, "
-          f"{swish} swish, {overlap} MMAs, {rows} rows per member "
+          f"{swish} swish, {overlap} MMAs, state in {state_in}, {store} stores, "
+          f"{rows} rows per member "
           f"({instances} instances): {msg}", file=sys.stderr, flush=True)
   if args.out:
     with open(args.out, "w") as f:

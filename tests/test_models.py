@@ -386,9 +386,10 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
     three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3)
     # swish through tanh, each chunk's MMAs overlapping the next chunk's wait (its slot freed
-    # one chunk later: with 2 slots, the tightest ring).
+    # one chunk later: with 2 slots, the tightest ring); the state read again from shared
+    # memory each step and the activations stored 64 columns at a time.
     fast = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2, swish="tanh",
-                              overlap=True)
+                              overlap=True, state_in="smem", piecewise=True)
   assert got.shape == (k, h, r, 3)
   np.testing.assert_allclose(fast, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
@@ -402,6 +403,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, activations="tmem")
   with pytest.raises(ValueError, match="computes swish as one of"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, swish="sigmoid")
+  with pytest.raises(ValueError, match="'registers' or 'smem'"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, state_in="tmem")
   with pytest.raises(ValueError, match="2 to 5 ring slots"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=6)
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
@@ -415,7 +418,8 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
   3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it; also
   with the activations kept in registers (the interpreter cannot run register operands), and
-  with swish through tanh and overlapping chunk MMAs."""
+  with swish through tanh and overlapping chunk MMAs, the state read from shared memory each
+  step and the activations stored 64 columns at a time."""
   from dats_jax.models import wgmma_rollout as wr
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
@@ -428,9 +432,11 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   for rows, activations, fast in ((64, "smem", False), (128, "smem", False),
                                   (128, "registers", False), (128, "smem", True),
                                   (128, "registers", True)):
+    # "fast" also reads the state from shared memory and stores activations piece by piece.
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
         packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
-        swish="tanh" if fast else "exact", overlap=fast))
+        swish="tanh" if fast else "exact", overlap=fast, state_in="smem" if fast else
+        "registers", piecewise=fast))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
     assert "mosaic_gpu" in exported.mlir_module()

@@ -179,7 +179,7 @@ def _slots(h: int, groups: int, c: int, activations: str = "smem") -> int:
 
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
-                 interpret: bool):
+                 state_in: str, piecewise: bool, interpret: bool):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
@@ -187,7 +187,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   the C weight chunks through the ring (``slots`` of them, 2 <= slots <= C) and the noise.
   With ``activations="registers"`` each layer's bf16 output stays in registers as the next
   layer's wgmma A operand instead of a shared-memory buffer (the interpreter, which multiplies
-  shared-memory operands only, still gets the buffer).
+  shared-memory operands only, still gets the buffer). With ``state_in="smem"`` a step reads
+  its state from the shared-memory buffer the last step's states left from (the start states
+  at step 0) instead of carrying it in registers through the MLP; with ``piecewise`` each
+  layer's activations are computed and stored 64 columns at a time. Both lower the compute
+  warp groups' peak register count (the accumulator alone is 128 registers a thread at H' 256).
   """
   k, c, _, h = ring.shape
   layers = (c - 3) // (h // CHUNK)
@@ -271,11 +275,16 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           v = load(consts_s, n, wgmma_layout.reduce(0))
           return lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
 
-        state = load(out_s, mine, wgmma_layout)      # float32 start states
+        carried = state_in == "registers"
+        start = load(out_s, mine, wgmma_layout) if carried else None   # float32 start states
 
         def step(t, phase, state):
           plgpu.barrier_wait(a_ready.at[0])
+          if not carried:           # the last step's states (step 0: the start states)
+            state = load(out_s, mine, wgmma_layout)
           x = state.astype(bf)      # layer 0's state operand, from registers
+          if not carried:
+            state = None            # not live through the MLP: read again at the end
           if x_s:                   # the interpreter multiplies shared-memory operands only
             x_s[0].at[mine][...] = x
             plgpu.commit_smem()
@@ -289,10 +298,15 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
           def activate(out):
             """swish(out) in bf16 -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
-            act = swish_fn(out).astype(bf)
             if h_s is None:
+              act = swish_fn(out).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
-            h_s.at[mine][...] = act
+            if piecewise:
+              for i in range(h // CHUNK):
+                h_s.at[mine].at[:, cols(i)][...] = swish_fn(
+                    out[:, i * CHUNK:(i + 1) * CHUNK]).astype(bf)
+            else:
+              h_s.at[mine][...] = swish_fn(out).astype(bf)
             plgpu.commit_smem()
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
@@ -318,15 +332,17 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           plgpu.barrier_wait(n_ready.at[0])
           eps = load(n_s, mine, wgmma_layout).astype(f32)
           plgpu.barrier_arrive(n_free.at[0])
+          if state is None:
+            state = load(out_s, mine, wgmma_layout)
           nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
           plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
           out_s.at[mine][...] = nxt
           plgpu.commit_smem()
           plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
-          return nxt
+          return nxt if carried else None
 
-        _steps(step, horizon, c, slots, state)
+        _steps(step, horizon, c, slots, start)
         plgpu.wait_smem_to_gmem(0)
 
     pl.run_scoped(
@@ -371,18 +387,20 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
-               interpret: bool):
+               state_in: str, piecewise: bool, interpret: bool):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
-                                 swish=swish, overlap=overlap, interpret=interpret))
+                                 swish=swish, overlap=overlap, state_in=state_in,
+                                 piecewise=piecewise, interpret=interpret))
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
-                                             "overlap", "interpret"))
+                                             "overlap", "state_in", "piecewise", "interpret"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "exact", overlap: bool = False,
+                    state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
@@ -405,6 +423,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       (h/2 + h/2 tanh(h/2), one approximate tanh an element on the GPU).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
       ring slot is then released one chunk later).
+    state_in: where a step's state waits while the MLP runs: "registers" (carried) or "smem"
+      (read again from the buffer the last step's states leave from; experimental).
+    piecewise: compute and store each layer's activations 64 columns at a time instead of all at
+      once (activations="smem" only; experimental).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -436,6 +458,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if swish not in SWISH:
     raise ValueError(f"kernel 'wgmma-rollout' computes swish as one of {sorted(SWISH)}, "
                      f"got {swish!r}")
-  out = _batchable(groups, slots, activations, swish, bool(overlap), interpret)(
+  if state_in not in ("registers", "smem"):
+    raise ValueError(f"kernel 'wgmma-rollout' keeps the state in 'registers' or 'smem', "
+                     f"got {state_in!r}")
+  out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
+                   interpret)(
       packed.ring, packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]
