@@ -277,8 +277,10 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
     for g, r in zip(got, ref):   # bf16 operands, float32 accumulation
       assert g.shape == r.shape == (3, 70, 3)
       np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
-  # swish through tanh, each chunk's MMAs overlapping the next chunk's wait.
-  fast = fused_wgmma.forward(packed, x, block_rows=64, swish="tanh", overlap=True)
+  # swish through tanh, each chunk's MMAs overlapping the next chunk's wait, the activations
+  # stored 64 columns at a time.
+  fast = fused_wgmma.forward(packed, x, block_rows=64, swish="tanh", overlap=True,
+                             piecewise=True)
   for g, r in zip(fast, ref):
     np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
   with pytest.raises(ValueError, match="computes swish as one of"):
@@ -309,7 +311,7 @@ def test_wgmma_kernel_lowers_for_a_gpu():
   """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
   (layouts, swizzles and copies checked; 212-220 KiB of shared memory, under the 227 KiB
   limit), with one and two compute warp groups, vmapped over seeds as the planner calls it;
-  also with swish through tanh and overlapping chunk MMAs."""
+  also with swish through tanh, overlapping chunk MMAs and activations stored piecewise."""
   from dats_jax.models import fused_wgmma
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
@@ -318,7 +320,8 @@ def test_wgmma_kernel_lowers_for_a_gpu():
   for rows, fast in ((64, False), (128, False), (128, True)):
     call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, block_rows=rows, interpret=False,
                                                      swish="tanh" if fast else "exact",
-                                                     overlap=fast), in_axes=(None, 0))
+                                                     overlap=fast, piecewise=fast),
+                    in_axes=(None, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed,
                                                                     jnp.zeros((2, 500, 23)))
     assert "mosaic_gpu" in exported.mlir_module()

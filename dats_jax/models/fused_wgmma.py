@@ -181,12 +181,13 @@ def _interpret_params():
 
 
 def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, swish: str,
-                 overlap: bool, interpret: bool):
+                 overlap: bool, piecewise: bool, interpret: bool):
   """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', 64] float32.
 
   Warp-specialised: ``groups`` compute warp groups take 64 rows each; one more issues the TMA
   copies, refilling a ring slot once every compute group has arrived on its "consumed"
-  barrier.
+  barrier. With ``piecewise`` each layer's activations are computed and stored 64 columns at
+  a time (a lower peak register count beside the 128-register accumulator).
   """
   k, c, _, h = ring.shape
   layers = bias.shape[1] // BIAS_ROWS - 1
@@ -241,7 +242,12 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
         src = x_s.at[mine]
         for n in range(layers + 1):
           out = product(n, h, lambda j, w, src=src: [(src.at[:, cols(j)], w)])
-          h_s.at[mine][...] = SWISH[swish](out).astype(bf)
+          if piecewise:
+            for j in range(h // CHUNK):
+              h_s.at[mine].at[:, cols(j)][...] = SWISH[swish](
+                  out[:, j * CHUNK:(j + 1) * CHUNK]).astype(bf)
+          else:
+            h_s.at[mine][...] = SWISH[swish](out).astype(bf)
           plgpu.commit_smem()
           src = h_s.at[mine]
         # The output kernel is one ring chunk: W_out's 64-row pieces side by side.
@@ -277,7 +283,8 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(group: int, groups: int, swish: str, overlap: bool, interpret: bool):
+def _batchable(group: int, groups: int, swish: str, overlap: bool, piecewise: bool,
+               interpret: bool):
   """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
   makes one kernel launch, and nested vmaps fold in turn."""
@@ -285,7 +292,8 @@ def _batchable(group: int, groups: int, swish: str, overlap: bool, interpret: bo
   def call(ring, bias, out_bias, x):
     ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
     return _kernel_call(ring, bias, out_bias, ones, x, x_group=group, groups=groups,
-                        swish=swish, overlap=overlap, interpret=interpret)
+                        swish=swish, overlap=overlap, piecewise=piecewise,
+                        interpret=interpret)
   return fold_vmap_into_members(call)
 
 
@@ -306,9 +314,10 @@ def fold_vmap_into_members(fn):
   return call
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "swish", "overlap", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "swish", "overlap", "piecewise",
+                                             "interpret"))
 def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str = "exact",
-            overlap: bool = False, interpret: bool | None = None):
+            overlap: bool = False, piecewise: bool = False, interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
   Args:
@@ -321,6 +330,8 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
       an element on the GPU).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
       ring slot is then released one chunk later).
+    piecewise: compute and store each layer's activations 64 columns at a time instead of all
+      at once (experimental).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -336,7 +347,8 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
   k = packed.ring.shape[0]
   if swish not in SWISH:
     raise ValueError(f"kernel 'wgmma' computes swish as one of {sorted(SWISH)}, got {swish!r}")
-  call = _batchable(k if x.ndim == 2 else 1, groups, swish, bool(overlap), interpret)
+  call = _batchable(k if x.ndim == 2 else 1, groups, swish, bool(overlap), bool(piecewise),
+                    interpret)
   out = call(packed.ring, packed.bias, packed.out_bias, x[None] if x.ndim == 2 else x)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)

@@ -1,0 +1,93 @@
+"""The per-step Mosaic GPU kernel (``--planner-kernel wgmma``) in each of its variants, timed.
+
+    python benchmarks/wgmma_variants.py --out variants.json                  # GPU, paper sizes
+    python benchmarks/wgmma_variants.py --variant exact,serial,whole --variant tanh,overlap,pieces
+    python benchmarks/wgmma_variants.py --small                              # CPU interpreter
+
+``--variant SWISH,MMA,STORE`` picks the swish form (exact | tanh), whether a chunk's MMAs
+overlap the next chunk's wait (serial | overlap) and how each layer's activations are stored
+(whole | pieces: 64 columns at a time); default: all eight. Each variant runs one ensemble
+forward (bf16 operands, 128 rows per instance) on the walker2d TSinf rows (2,000 per member,
+each member its own) and on the pendulum e2e rows (5,000 shared by every member: 10 seeds x
+500 candidates with one particle), against the flax ensemble in float32 at "highest"
+precision; it reports compile time apart from the median run time and the largest mean and
+log-variance errors. With MOSAIC_GPU_DUMP_PTXAS=1 (and MOSAIC_GPU_DUMP_TO) the kernels' ptxas
+reports come out in variant order, for benchmarks/ptxas_report.py.
+"""
+
+import argparse
+import itertools
+import sys
+
+import jax
+import numpy as np
+
+from dats_jax import benchmarking
+from dats_jax.models import DynamicsModel, EnsembleConfig, fused_wgmma
+
+CHOICES = (("exact", "tanh"), ("serial", "overlap"), ("whole", "pieces"))
+PROBLEMS = (("walker2d", 2000, False), ("pendulum", 5000, True))   # (problem, rows, shared)
+
+
+def _variant(text: str) -> tuple[str, str, str]:
+  parts = tuple(text.split(","))
+  if len(parts) != len(CHOICES) or any(p not in c for p, c in zip(parts, CHOICES)):
+    raise SystemExit(f"--variant takes {','.join('|'.join(c) for c in CHOICES)}, got {text!r}")
+  return parts
+
+
+def run(variants, hidden, rows_scale: float, repeats: int, block_rows: int) -> list[dict]:
+  """One row per (problem, variant): sizes, timing and errors (or the error message)."""
+  out = []
+  for problem, rows, shared in PROBLEMS:
+    spec = benchmarking.PLANNER_PROBLEMS[problem]
+    s, a = spec["obs_size"], spec["action_size"]
+    rows = max(1, int(rows * rows_scale))
+    model = DynamicsModel(EnsembleConfig(5, hidden, weight_decays=(0.0,) * (len(hidden) + 1)),
+                          s, a)
+    state = model.init(jax.random.key(0))
+    params = model.elite_params(state)
+    k = params["max_logvar"].shape[0]
+    x = jax.random.normal(jax.random.key(1), ((rows,) if shared else (k, rows)) + (s + a,))
+    with jax.default_matmul_precision("highest"):
+      ref = [np.asarray(r) for r in jax.jit(model.apply)(
+          params, state.normalizer, np.broadcast_to(x, (k,) + x.shape) if shared else x)]
+    packed = fused_wgmma.pack(params, state.normalizer)
+    for swish, mma, store in variants:
+      row = {"problem": problem, "rows": rows, "shared": shared, "members": k,
+             "hidden": list(hidden), "block_rows": block_rows, "swish": swish, "mma": mma,
+             "store": store}
+      fn = lambda p, x, swish=swish, mma=mma, store=store: fused_wgmma.forward(  # noqa: E731
+          p, x, block_rows=block_rows, swish=swish, overlap=mma == "overlap",
+          piecewise=store == "pieces")
+      try:
+        t = benchmarking.time_jitted(fn, packed, x, repeats=repeats)
+        got = [np.asarray(g) for g in t.pop("output")]
+        row.update(t, max_abs_err_mean=float(np.max(np.abs(got[0] - ref[0]))),
+                   max_abs_err_logvar=float(np.max(np.abs(got[1] - ref[1]))))
+      except Exception as e:  # noqa: BLE001 - a failing variant is a result
+        row["error"] = f"{type(e).__name__}: {str(e)[:600]}"
+      out.append(row)
+  return out
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--small", action="store_true", help="tiny sizes, for the CPU interpreter")
+  ap.add_argument("--variant", action="append", default=[], type=_variant)
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  variants = args.variant or list(itertools.product(*CHOICES))
+  hidden, scale, repeats, block = (((32, 32), 0.02, 2, 64) if args.small
+                                   else ((200, 200, 200, 200), 1.0, 20, 128))
+  rows = run(variants, hidden, scale, repeats, block)
+  for r in rows:
+    print(f"{r['problem']} {r['rows']} rows, {r['swish']} swish, {r['mma']} MMAs, "
+          f"{r['store']} stores: " + (r.get("error") or
+          f"{r['run_ms_median']:.4f} ms (compile {r['compile_s']:.1f} s), max error mean "
+          f"{r['max_abs_err_mean']:.2e}, logvar {r['max_abs_err_logvar']:.2e}"), file=sys.stderr)
+  print(benchmarking.write_record("wgmma_variants", args.out, cases=rows))
+
+
+if __name__ == "__main__":
+  main()
