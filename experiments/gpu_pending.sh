@@ -20,6 +20,10 @@
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
 #            each by default and with swish through tanh and overlapping MMAs (78 s on an
 #            H200, 2026-12-20: 11-13% faster with both options)
+#   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
+#            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
+#            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
+#            (benchmarks/wgmma_variants.py; ~100 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess;
@@ -83,6 +87,14 @@ for p in ${GPU_PENDING:-e2efast e2e}; do
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
         --case "{$W, $FAST}" --case "{$E}" --case "{$E, $FAST}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
+    variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
+      MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
+        timeout $(($(left) - 10)) python3 benchmarks/wgmma_variants.py \
+        --out "$OUT/wgmma_variants.json" > "$OUT/variants_log.txt" 2>&1
+      python3 benchmarks/ptxas_report.py "$OUT/mosaic_variants" --out "$OUT/ptxas_variants.json" \
+        2>&1 | grep -v "^ptxas\|SASS" | head -20
+      grep -E "rows,|Error" "$OUT/variants_log.txt" | cut -c1-300
+      rm -rf "$OUT/mosaic_variants"; } ;;
     e2efast|e2e) piece $p 200 && { opts=(); [ $p = e2efast ] && \
       opts=(--planner-swish tanh --planner-mma overlap)
       GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
@@ -111,7 +123,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"
