@@ -28,7 +28,8 @@
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess;
 #            the two need GPU_PENDING_LIMIT=590 and a call's whole 600 s)
-#   e2e      #7: the same with the kernel's defaults, the baseline on the same card (~200 s)
+#   e2e      #7: the same with swish exact and serial MMAs (the options' first values), the
+#            baseline on the same card (~200 s)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -95,8 +96,8 @@ for p in ${GPU_PENDING:-e2efast e2e}; do
         2>&1 | grep -v "^ptxas\|SASS" | head -20
       grep -E "rows,|Error" "$OUT/variants_log.txt" | cut -c1-300
       rm -rf "$OUT/mosaic_variants"; } ;;
-    e2efast|e2e) piece $p 200 && { opts=(); [ $p = e2efast ] && \
-      opts=(--planner-swish tanh --planner-mma overlap)
+    e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
+      [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap)
       GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
         --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" "${opts[@]}"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
