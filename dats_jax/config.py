@@ -139,10 +139,15 @@ class TrainConfig:
 
 
 def with_implicit_options(d: dict) -> dict:
-  """A config dict with the task options that older configs left implicit written out: an MJX
-  task's config without a ``solver`` option predates it, and every such run used brax's."""
+  """A config dict with the options that older configs left implicit written out: an MJX
+  task's config without a ``solver`` option predates it, and every such run used brax's; a
+  planner without ``swish`` or ``mma`` predates them, and ran swish exactly with serial MMAs
+  (since 2026-12-20 the wgmma kernels default to "tanh" and "overlap")."""
   if d.get("env") in envs.MJX_TASKS and "solver" not in (d.get("env_options") or {}):
     d = {**d, "env_options": {**(d.get("env_options") or {}), "solver": "brax"}}
+  planner = d.get("planner")
+  if isinstance(planner, dict) and not {"swish", "mma"} <= planner.keys():
+    d = {**d, "planner": {"swish": "exact", "mma": "serial", **planner}}
   return d
 
 

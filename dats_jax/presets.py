@@ -19,13 +19,14 @@ import copy
 _PAPER_ENSEMBLE = dict(ensemble_size=5, hidden_sizes=(200, 200, 200, 200),
                        weight_decays=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), learning_rate=1e-3,
                        batch_size=32, epochs=5)
+_KERNEL_DEFAULTS = dict(swish=None, mma=None)   # each kernel's own (a config without them is old)
 _PAPER_CEM = dict(population=500, elites=50, iterations=5, alpha=0.1, particles=1,
-                  propagation="expectation", horizon_includes_delay=True)
+                  propagation="expectation", horizon_includes_delay=True, **_KERNEL_DEFAULTS)
 _QUICK_ENSEMBLE = dict(ensemble_size=5, hidden_sizes=(64, 64, 64),
                        weight_decays=(2.5e-5, 5e-5, 7.5e-5, 1e-4), learning_rate=1e-3,
                        batch_size=32, epochs=5)
 _QUICK_CEM = dict(population=100, elites=10, iterations=3, alpha=0.1, particles=5,
-                  propagation="ts1", horizon_includes_delay=True)
+                  propagation="ts1", horizon_includes_delay=True, **_KERNEL_DEFAULTS)
 
 _HORIZON = {"pendulum": 50, "pendulum-mbbl": 50, "cartpole": 60}
 _LONG = dict(trials=300)          # MuJoCo tasks: 300 trials of 1000 steps

@@ -417,8 +417,10 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
 def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
   """PlannerConfig.activations, swish and mma (--planner-activations, --planner-swish,
   --planner-mma) reach wgmma_rollout.rollout_sampled and fused_wgmma.forward; the interpreter
-  runs every setting alike, so the calls themselves are what is checked; a bad value or an
-  option of a kernel that lacks it is refused at construction."""
+  runs every setting alike, so the calls themselves are what is checked. The wgmma kernels
+  default to swish through tanh and overlapping MMAs, the others to exact and serial; a bad
+  value or an option of a kernel that lacks it is refused at construction, and a stored config
+  from before the options existed reads as exact and serial (what it ran)."""
   from dats_jax.planning import propagation
   seen = []
 
@@ -439,10 +441,10 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
   base = dict(horizon=3, population=8, elites=2, iterations=1, compute_dtype="bfloat16",
               block_rows=64)
   settings = [("wgmma-rollout", "tsinf", dict(activations="smem")),
-              ("wgmma-rollout", "tsinf", dict(activations="registers", swish="tanh",
-                                             mma="overlap")),
-              ("wgmma", "expectation", dict(swish="tanh")),
-              ("wgmma", "expectation", dict(mma="overlap"))]
+              ("wgmma-rollout", "tsinf", dict(activations="registers", swish="exact",
+                                             mma="serial")),
+              ("wgmma", "expectation", dict(mma="serial")),
+              ("wgmma", "expectation", dict(swish="exact"))]
   for kernel, prop, options in settings:
     cfg = PlannerConfig(**base, kernel=kernel, propagation=prop,
                         particles=2 if prop == "tsinf" else 1, **options)
@@ -453,9 +455,19 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     assert ps.mean.shape == (3, 1)
   rollouts = [kw for name, kw in seen if name == "rollout"]
   assert [(kw["activations"], kw["swish"], kw["overlap"]) for kw in rollouts] == [
-      ("smem", "exact", False), ("registers", "tanh", True)]
+      ("smem", "tanh", True), ("registers", "exact", False)]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
+  plain = PlannerConfig(**base, kernel="fused", propagation="expectation")
+  assert (plain.swish, plain.mma) == ("exact", "serial")
+  from dats_jax.trainer import TrainConfig
+  old = TrainConfig(env="pendulum", planner=PlannerConfig(
+      **base, kernel="wgmma", propagation="expectation")).to_dict()
+  assert (old["planner"]["swish"], old["planner"]["mma"]) == ("tanh", "overlap")
+  for name in ("swish", "mma"):
+    del old["planner"][name]
+  read = TrainConfig.from_dict(old).planner
+  assert (read.swish, read.mma) == ("exact", "serial")
   with pytest.raises(ValueError, match="exact or tanh"):
     PlannerConfig(**base, kernel="wgmma", propagation="expectation", swish="fast")
   with pytest.raises(ValueError, match="serial or overlap"):

@@ -53,11 +53,11 @@ OVERRIDES = [
      "wgmma-rollout: hidden activations between layers in smem (default) or registers (more "
      "room for the weight ring; experimental)"),
     ("planner-swish", "planner.swish", str,
-     "wgmma kernels: swish computed exactly (default) or through one approximate tanh an "
-     "element (tanh; the same function; experimental)"),
+     "wgmma kernels: swish computed through one approximate tanh an element (tanh, their "
+     "default; the same function) or exactly (exact)"),
     ("planner-mma", "planner.mma", str,
-     "wgmma kernels: each weight chunk's MMAs serial (default) or overlapping the previous "
-     "chunk's wait (overlap; experimental)"),
+     "wgmma kernels: each weight chunk's MMAs overlapping the previous chunk's wait "
+     "(overlap, their default) or serial"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

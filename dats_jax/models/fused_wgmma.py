@@ -316,8 +316,8 @@ def fold_vmap_into_members(fn):
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "swish", "overlap", "piecewise",
                                              "interpret"))
-def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str = "exact",
-            overlap: bool = False, piecewise: bool = False, interpret: bool | None = None):
+def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str = "tanh",
+            overlap: bool = True, piecewise: bool = False, interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
   Args:
@@ -326,10 +326,10 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
       un-normalised inputs.
     block_rows: rows per kernel instance, 64 (one compute warp group) or 128 (two, sharing
       each weight chunk: half the weight traffic).
-    swish: "exact" (h / (1 + exp(-h))) or "tanh" (h/2 + h/2 tanh(h/2), one approximate tanh
-      an element on the GPU).
+    swish: "tanh" (h/2 + h/2 tanh(h/2), one approximate tanh an element on the GPU; the
+      default) or "exact" (h / (1 + exp(-h))).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
-      ring slot is then released one chunk later).
+      ring slot is then released one chunk later; the default) or wait for them.
     piecewise: compute and store each layer's activations 64 columns at a time instead of all
       at once (experimental).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.

@@ -399,7 +399,7 @@ def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: b
                                              "overlap", "state_in", "piecewise", "interpret"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
-                    activations: str = "smem", swish: str = "exact", overlap: bool = False,
+                    activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
@@ -419,10 +419,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     activations: "smem" (a shared-memory buffer between layers) or "registers" (each layer's
       output is the next one's wgmma A operand in registers: more room for the ring, more
       register pressure; experimental, slower on an H200).
-    swish: how the hidden activations compute swish: "exact" (h / (1 + exp(-h))) or "tanh"
-      (h/2 + h/2 tanh(h/2), one approximate tanh an element on the GPU).
+    swish: how the hidden activations compute swish: "tanh" (h/2 + h/2 tanh(h/2), one
+      approximate tanh an element on the GPU; the default) or "exact" (h / (1 + exp(-h))).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
-      ring slot is then released one chunk later).
+      ring slot is then released one chunk later; the default) or wait for them.
     state_in: where a step's state waits while the MLP runs: "registers" (carried) or "smem"
       (read again from the buffer the last step's states leave from; experimental).
     piecewise: compute and store each layer's activations 64 columns at a time instead of all at

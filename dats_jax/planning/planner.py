@@ -57,10 +57,12 @@ class PlannerConfig:
   num_warps: int = 8       # fused kernel: Triton warps per instance (128 x 8 was fastest)
   activations: str = "smem"  # wgmma-rollout: hidden activations between layers in shared
                            # memory, or in "registers" (room for 5 ring slots; experimental)
-  swish: str = "exact"     # wgmma kernels: "tanh" computes swish through one approximate tanh
-                           # an element (the same function; experimental)
-  mma: str = "serial"      # wgmma kernels: "overlap" issues each weight chunk's MMAs before the
-                           # previous chunk's finish (experimental)
+  swish: str | None = None  # wgmma kernels: "tanh" (their default) computes swish through one
+                           # approximate tanh an element, "exact" as h / (1 + exp(-h)); other
+                           # kernels: "exact" only; None: the kernel's default
+  mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
+                           # MMAs before the previous chunk's finish, "serial" waits; other
+                           # kernels: "serial" only; None: the kernel's default
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -89,6 +91,9 @@ class PlannerConfig:
     if self.activations != "smem" and self.kernel != "wgmma-rollout":
       raise ValueError(f"activations={self.activations!r} is an option of kernel "
                        f"'wgmma-rollout', not {self.kernel!r}")
+    for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
+      if getattr(self, name) is None:
+        object.__setattr__(self, name, fast if wgmma else plain)
     if self.swish not in ("exact", "tanh"):
       raise ValueError(f"swish must be exact or tanh, got {self.swish!r}")
     if self.mma not in ("serial", "overlap"):

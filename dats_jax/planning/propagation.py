@@ -64,8 +64,8 @@ def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
 
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
-                          activations: str = "smem", swish: str = "exact",
-                          overlap: bool = False):
+                          activations: str = "smem", swish: str = "tanh",
+                          overlap: bool = True):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -89,9 +89,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       "wgmma-rollout" (TSinf, bf16: the whole horizon in one Mosaic GPU kernel per CEM
       iteration, :mod:`dats_jax.models.wgmma_rollout`; single steps on XLA as for "rollout";
       ``activations`` "smem" or "registers" says where its hidden activations stay).
-    swish, overlap: the wgmma kernels' options (:func:`fused_wgmma.forward`): swish "exact"
-      or "tanh" (one approximate tanh an element), and whether a weight chunk's MMAs overlap
-      the previous chunk's wait.
+    swish, overlap: the wgmma kernels' options (:func:`fused_wgmma.forward`): swish "tanh"
+      (one approximate tanh an element; the default) or "exact", and whether a weight chunk's
+      MMAs overlap the previous chunk's wait (the default); other kernels ignore them.
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
