@@ -3,7 +3,7 @@
     python benchmarks/wgmma_rollout_check.py --out check.json          # walker2d sizes (GPU)
     python benchmarks/wgmma_rollout_check.py --small --out check.json  # CPU interpreter
     python benchmarks/wgmma_rollout_check.py --case 64,4,1000 --case 128,2,2000  # block,slots,rows
-    python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap
+    python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,exact,serial   # the earlier kernel
     python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap,smem,pieces
 
 Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
@@ -12,8 +12,8 @@ and with a float32 step loop of the flax ensemble on the same bf16-rounded noise
 count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS[,ACTIVATIONS]``
 picks rows per instance, ring slots (0: the default), rows per member and where the
 activations stay between layers (smem, the default, or registers); two more fields pick the
-swish form (exact, the default, or tanh) and whether a chunk's MMAs overlap the next chunk's
-wait (overlap, or serial, the default); two more where each step's state waits during the MLP
+swish form (tanh, the default, or exact) and whether a chunk's MMAs overlap the next chunk's
+wait (overlap, the default, or serial); two more where each step's state waits during the MLP
 (registers, the default, or smem: read again from shared memory) and how the activations are
 stored (whole, the default, or pieces: 64 columns at a time); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
@@ -32,7 +32,7 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
 
 
-CHOICES = (("smem", "registers"), ("exact", "tanh"), ("serial", "overlap"),
+CHOICES = (("smem", "registers"), ("tanh", "exact"), ("overlap", "serial"),
            ("registers", "smem"), ("whole", "pieces"))   # the first of each is the default
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 

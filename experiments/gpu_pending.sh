@@ -3,33 +3,35 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "e2efast e2e": the pendulum run with and without the
-# wgmma options, which decides their default; one call) picks and orders the pieces; the times
+# $OUT/pending.txt. GPU_PENDING (default "variants fastplan": the per-step kernel's variants,
+# then the planner with and without the wgmma options, to be timed on an H100, the card the
+# issue's target names) picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
 #            step loop, then planner ms per action beside the smem kernel), 102 s (ran: slower)
 #   ptxas    #7: what the whole-horizon kernel's time goes to: compiled with ptxas's verbose
 #            report and the SASS, checked and timed as in rollout, at 128 rows for smem (3
-#            slots) with swish exact or through tanh and each chunk's MMAs serial or overlapping
-#            the next wait, and registers (5 slots) with both (PTXAS_CASES overrides the list);
-#            registers, spill bytes and local loads and stores per kernel from
-#            benchmarks/ptxas_report.py into ptxas.json (74 s for the first two cases on an
-#            H200, 2026-12-20: benchmarks/results/*_h200_0920530*)
+#            slots) with swish exact or through tanh (the default) and each chunk's MMAs serial
+#            or overlapping the next wait (the default), and registers (5 slots) with the
+#            defaults (PTXAS_CASES overrides the list; fields 7-8 pick the state's place and
+#            piecewise stores); registers, spill bytes and local loads and stores per kernel
+#            from benchmarks/ptxas_report.py into ptxas.json (74 s for two cases on an H200,
+#            2026-12-20: benchmarks/results/*_h200_0920530*, *_h200_daf089a*)
 #   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
-#            each by default and with swish through tanh and overlapping MMAs (78 s on an
-#            H200, 2026-12-20: 11-13% faster with both options)
+#            each by default (swish through tanh, overlapping MMAs) and with swish exact and
+#            serial MMAs (78 s on an H200, 2026-12-20: the options 11-13% faster)
 #   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
 #            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
 #            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
 #            (benchmarks/wgmma_variants.py; ~100 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
-#            time (target 120 s; 193 s on an H100 with the defaults) and returns (~200 s, a guess;
-#            the two need GPU_PENDING_LIMIT=590 and a call's whole 600 s)
-#   e2e      #7: the same with swish exact and serial MMAs (the options' first values), the
-#            baseline on the same card (~200 s)
+#            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
+#            daf089a; the two need GPU_PENDING_LIMIT=470 or more)
+#   e2e      #7: the same with swish exact and serial MMAs, the baseline on the same card (ran:
+#            174 s, same returns: benchmarks/results/e2e_pendulum_wgmma_tanh_overlap_h200_daf089a)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
 #            (ran: results/table1_pendulum-mbbl_paper_h200)
 #   wpets    #8: W-PETS on the swing-up at the paper's sizes, 188 s (ran: fig3_pendulum/wpets-d1)
@@ -63,7 +65,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-e2efast e2e}; do
+for p in ${GPU_PENDING:-variants fastplan}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -71,8 +73,8 @@ for p in ${GPU_PENDING:-e2efast e2e}; do
     ptxas) piece ptxas 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic" \
       timeout $(($(left) - 10)) python3 benchmarks/wgmma_rollout_check.py \
-      $(for c in ${PTXAS_CASES:-smem smem,tanh,overlap smem,tanh smem,exact,overlap \
-        registers,tanh,overlap}; do echo --case 128,0,2000,$c; done) \
+      $(for c in ${PTXAS_CASES:-smem,exact,serial smem smem,tanh,serial smem,exact,overlap \
+        registers}; do echo --case 128,0,2000,$c; done) \
       --out "$OUT/ptxas_check.json" > "$OUT/ptxas_log.txt" 2>&1
       python3 benchmarks/ptxas_report.py "$OUT/mosaic" "$OUT/ptxas_log.txt" \
         --out "$OUT/ptxas.json" 2>&1 | tee "$OUT/ptxas_summary.txt" | head -40
@@ -83,10 +85,10 @@ for p in ${GPU_PENDING:-e2efast e2e}; do
       W+='"kernel": "wgmma-rollout", "block_rows": 128'
       E='"problem": "walker2d", "compute_dtype": "bfloat16", "propagation": "expectation", '
       E+='"particles": 1, "kernel": "wgmma", "block_rows": 128'
-      FAST='"swish": "tanh", "mma": "overlap"'
+      PLAIN='"swish": "exact", "mma": "serial"'   # the defaults are tanh and overlap
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, $FAST}" --case "{$E}" --case "{$E, $FAST}" \
+        --case "{$W, $PLAIN}" --case "{$E}" --case "{$E, $PLAIN}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \

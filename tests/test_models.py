@@ -277,11 +277,11 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
     for g, r in zip(got, ref):   # bf16 operands, float32 accumulation
       assert g.shape == r.shape == (3, 70, 3)
       np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
-  # swish through tanh, each chunk's MMAs overlapping the next chunk's wait, the activations
-  # stored 64 columns at a time.
-  fast = fused_wgmma.forward(packed, x, block_rows=64, swish="tanh", overlap=True,
-                             piecewise=True)
-  for g, r in zip(fast, ref):
+  # The defaults (above) compute swish through tanh and overlap each chunk's MMAs with the
+  # next chunk's wait; here swish exactly, serial MMAs, activations stored 64 columns at a time.
+  plain = fused_wgmma.forward(packed, x, block_rows=64, swish="exact", overlap=False,
+                              piecewise=True)
+  for g, r in zip(plain, ref):
     np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
   with pytest.raises(ValueError, match="computes swish as one of"):
     fused_wgmma.forward(packed, x, swish="relu")
@@ -311,16 +311,18 @@ def test_wgmma_kernel_lowers_for_a_gpu():
   """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
   (layouts, swizzles and copies checked; 212-220 KiB of shared memory, under the 227 KiB
   limit), with one and two compute warp groups, vmapped over seeds as the planner calls it;
-  also with swish through tanh, overlapping chunk MMAs and activations stored piecewise."""
+  by default (swish through tanh, overlapping chunk MMAs) and with swish exact, serial MMAs
+  and activations stored piecewise."""
   from dats_jax.models import fused_wgmma
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fused_wgmma.pack(model.elite_params(state), state.normalizer)
   assert fused_wgmma._slots(*fused_wgmma._layout(packed)[:3], groups=2) >= 2
-  for rows, fast in ((64, False), (128, False), (128, True)):
+  for rows, plain in ((64, False), (128, False), (128, True)):
     call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, block_rows=rows, interpret=False,
-                                                     swish="tanh" if fast else "exact",
-                                                     overlap=fast, piecewise=fast),
+                                                     **({} if not plain else dict(
+                                                         swish="exact", overlap=False,
+                                                         piecewise=True))),
                     in_axes=(None, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed,
                                                                     jnp.zeros((2, 500, 23)))
@@ -388,13 +390,14 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
         jnp.stack([x0, -x0]))                # the seeds axis folds into the member axis
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
     three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3)
-    # swish through tanh, each chunk's MMAs overlapping the next chunk's wait (its slot freed
-    # one chunk later: with 2 slots, the tightest ring); the state read again from shared
-    # memory each step and the activations stored 64 columns at a time.
-    fast = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2, swish="tanh",
-                              overlap=True, state_in="smem", piecewise=True)
+    # The defaults compute swish through tanh and overlap each chunk's MMAs with the next
+    # chunk's wait (its slot freed one chunk later: with 2 slots, the tightest ring); here
+    # swish exactly, serial MMAs, the state read again from shared memory each step and the
+    # activations stored 64 columns at a time.
+    plain = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2, swish="exact",
+                               overlap=False, state_in="smem", piecewise=True)
   assert got.shape == (k, h, r, 3)
-  np.testing.assert_allclose(fast, ref, rtol=0.02, atol=0.02)
+  np.testing.assert_allclose(plain, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
   np.testing.assert_allclose(three, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
@@ -421,8 +424,9 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
   3 ring slots, under the 227 KiB limit), vmapped over seeds as the planner calls it; also
   with the activations kept in registers (the interpreter cannot run register operands), and
-  with swish through tanh and overlapping chunk MMAs, the state read from shared memory each
-  step and the activations stored 64 columns at a time."""
+  by default (swish through tanh, overlapping chunk MMAs) and with swish exact, serial MMAs,
+  the state read from shared memory each step and the activations stored 64 columns at a
+  time."""
   from dats_jax.models import wgmma_rollout as wr
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
@@ -432,14 +436,14 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   assert wr._shared_bytes(256, 2, 3) <= wr._SHARED_MEMORY_BYTES < wr._shared_bytes(256, 2, 4)
   # Activations kept in registers (the next layer's A operand) free 64 KiB at 128 rows: 5 slots.
   assert wr._slots(256, 2, 15, "registers") == 5
-  for rows, activations, fast in ((64, "smem", False), (128, "smem", False),
-                                  (128, "registers", False), (128, "smem", True),
-                                  (128, "registers", True)):
-    # "fast" also reads the state from shared memory and stores activations piece by piece.
+  for rows, activations, plain in ((64, "smem", False), (128, "smem", False),
+                                   (128, "registers", False), (128, "smem", True),
+                                   (128, "registers", True)):
+    # "plain": swish exact, serial MMAs, the state from shared memory, piecewise stores.
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
         packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
-        swish="tanh" if fast else "exact", overlap=fast, state_in="smem" if fast else
-        "registers", piecewise=fast))
+        **({} if not plain else dict(swish="exact", overlap=False, state_in="smem",
+                                     piecewise=True))))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
     assert "mosaic_gpu" in exported.mlir_module()

@@ -20,12 +20,14 @@ registers, and layer 0 multiplies the state from registers, so no state copy sit
 memory. With ``activations="registers"`` (experimental) the hidden layers' outputs stay in
 registers too, as the next product's A operand, which leaves room for 5 slots at 128 rows
 instead of 3; on an H200 it is as accurate but slower (5.7 against 5.2 ms per walker2d
-action, same card; benchmarks/README.md), so "smem" is the default. Two more options:
-``swish="tanh"`` (the same function through one approximate tanh an element, in place of an
-exp and a division) and ``overlap=True`` (a chunk's MMAs run while the next chunk is awaited;
-:func:`fused_wgmma.ring_products`). Together they took the kernel from 0.995 to 0.888 ms for 30
-walker2d steps on an H200, states as accurate (2.57e-3 against 2.58e-3 after 30 steps); they
-stay off by default until an end-to-end run shows equal returns.
+action, same card; benchmarks/README.md), so "smem" is the default. Two more options, on by
+default: ``swish="tanh"`` (the same function through one approximate tanh an element, in place
+of an exp and a division) and ``overlap=True`` (a chunk's MMAs run while the next chunk is
+awaited; :func:`fused_wgmma.ring_products`). Together they took the kernel from 0.995 to 0.888
+ms for 30 walker2d steps on an H200, states as accurate (2.57e-3 against 2.58e-3 after 30
+steps), and the paper's pendulum run from 174 to 157 s with the same returns (last 10 trials
+169.3 either way, 10 seeds; benchmarks/README.md); ``swish="exact"``, ``overlap=False`` give
+the earlier kernel.
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
