@@ -38,15 +38,25 @@ def write_record(name: str, out: str | None = None, **parts) -> str:
   return text
 
 
-def time_jitted(fn, *args, repeats: int = 10) -> dict:
+def time_jitted(fn, *args, repeats: int = 10, warmup_s: float = 0.25) -> dict:
   """Compiles ``jax.jit(fn)`` for ``args`` (timed apart), then times ``repeats`` runs.
 
-  Returns compile_s, run_ms_median, run_ms_min and the compiled output of the last run.
+  Before timing, the compiled function runs once (first-run allocations) and then again until
+  ``warmup_s`` seconds of runs have passed: on an H200 the first millisecond kernel timed in a
+  process, after one warm-up run, took 1.14 ms against 0.79-0.86 ms for the same kernel later
+  in the process (benchmarks/README.md, "Fewer live registers"), as if the card's clocks were
+  still rising.
+
+  Returns compile_s, run_ms_median, run_ms_min, warmup_runs and the compiled output of the
+  last run.
   """
   t0 = time.perf_counter()
   compiled = jax.jit(fn).lower(*args).compile()
   compile_s = time.perf_counter() - t0
-  jax.block_until_ready(compiled(*args))  # warm-up: first-run allocations
+  warm, t0 = 0, time.perf_counter()
+  while warm == 0 or time.perf_counter() - t0 < warmup_s:
+    jax.block_until_ready(compiled(*args))
+    warm += 1
   times = []
   for _ in range(repeats):
     t = time.perf_counter()
@@ -54,7 +64,7 @@ def time_jitted(fn, *args, repeats: int = 10) -> dict:
     jax.block_until_ready(out)
     times.append(1e3 * (time.perf_counter() - t))
   return {"compile_s": compile_s, "run_ms_median": statistics.median(times),
-          "run_ms_min": min(times), "output": out}
+          "run_ms_min": min(times), "warmup_runs": warm, "output": out}
 
 
 def _bench_reward(obs, action, next_obs):

@@ -80,3 +80,32 @@ def test_planner_case_takes_and_records_the_wgmma_kernel_options():
   assert "swish" not in benchmarking.planner_case(kernel="xla", **small)[2]
   with pytest.raises(ValueError, match="serial or overlap"):
     benchmarking.planner_case(kernel="wgmma", mma="eager", **small)
+
+
+def test_time_jitted_warms_up_for_the_given_time_before_timing():
+  """The compiled function runs until ``warmup_s`` seconds have passed (and no run longer),
+  then ``repeats`` timed runs follow: counted and clocked by a host callback that takes at
+  least 40 ms a call."""
+  import time
+
+  import jax
+  import jax.numpy as jnp
+
+  from dats_jax import benchmarking
+  calls = []
+
+  def slow(x):
+    start = time.perf_counter()
+    time.sleep(0.04)
+    calls.append((start, time.perf_counter()))
+    return x
+
+  fn = lambda x: jax.pure_callback(slow, jax.ShapeDtypeStruct((), jnp.float32), x)  # noqa: E731
+  res = benchmarking.time_jitted(fn, jnp.float32(1.0), repeats=2, warmup_s=0.2)
+  warm = res["warmup_runs"]
+  assert warm >= 2 and len(calls) == warm + 2          # 40 ms runs cannot fill 0.2 s in one
+  assert calls[warm - 2][1] - calls[0][0] < 0.2        # it stopped once 0.2 s had passed
+  assert res["run_ms_min"] >= 40.0
+  calls.clear()
+  assert benchmarking.time_jitted(fn, jnp.float32(1.0), repeats=1, warmup_s=0)["warmup_runs"] == 1
+  assert len(calls) == 2
