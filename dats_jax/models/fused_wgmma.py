@@ -120,6 +120,18 @@ def _swish_tanh(h):
 SWISH = {"exact": _swish, "tanh": _swish_tanh}
 
 
+def store_activations(dst, out, swish: str, piecewise: bool):
+  """dst[...] = swish(out) in bf16 (a shared-memory ref and an accumulator's value [64, H']);
+  with ``piecewise`` 64 columns at a time, so fewer results are live beside ``out``."""
+  fn = SWISH[swish]
+  if not piecewise:
+    dst[...] = fn(out).astype(jnp.bfloat16)
+    return
+  for j in range(out.shape[1] // CHUNK):
+    dst.at[:, pl.ds(j * CHUNK, CHUNK)][...] = fn(
+        out[:, j * CHUNK:(j + 1) * CHUNK]).astype(jnp.bfloat16)
+
+
 def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
   """Multiply-accumulates weight-ring chunks into ``acc`` (inside a compute warp group).
 
@@ -242,12 +254,7 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
         src = x_s.at[mine]
         for n in range(layers + 1):
           out = product(n, h, lambda j, w, src=src: [(src.at[:, cols(j)], w)])
-          if piecewise:
-            for j in range(h // CHUNK):
-              h_s.at[mine].at[:, cols(j)][...] = SWISH[swish](
-                  out[:, j * CHUNK:(j + 1) * CHUNK]).astype(bf)
-          else:
-            h_s.at[mine][...] = SWISH[swish](out).astype(bf)
+          store_activations(h_s.at[mine], out, swish, piecewise)
           plgpu.commit_smem()
           src = h_s.at[mine]
         # The output kernel is one ring chunk: W_out's 64-row pieces side by side.

@@ -54,7 +54,8 @@ from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, SWISH,
                                          _interpret_params, _round_up, _transforms,
-                                         fold_vmap_into_members, ring_products)
+                                         fold_vmap_into_members, ring_products,
+                                         store_activations)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
@@ -282,11 +283,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
         def step(t, phase, state):
           plgpu.barrier_wait(a_ready.at[0])
-          if not carried:           # the last step's states (step 0: the start states)
-            state = load(out_s, mine, wgmma_layout)
-          x = state.astype(bf)      # layer 0's state operand, from registers
-          if not carried:
-            state = None            # not live through the MLP: read again at the end
+          # Not carried (state None): the last step's states (step 0: the start states), read
+          # here and again at the end, so that they are not live through the MLP.
+          x = (state if carried else load(out_s, mine, wgmma_layout)).astype(bf)
           if x_s:                   # the interpreter multiplies shared-memory operands only
             x_s[0].at[mine][...] = x
             plgpu.commit_smem()
@@ -303,12 +302,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             if h_s is None:
               act = swish_fn(out).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
-            if piecewise:
-              for i in range(h // CHUNK):
-                h_s.at[mine].at[:, cols(i)][...] = swish_fn(
-                    out[:, i * CHUNK:(i + 1) * CHUNK]).astype(bf)
-            else:
-              h_s.at[mine][...] = swish_fn(out).astype(bf)
+            store_activations(h_s.at[mine], out, swish, piecewise)
             plgpu.commit_smem()
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
