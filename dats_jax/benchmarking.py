@@ -42,10 +42,10 @@ def time_jitted(fn, *args, repeats: int = 10, warmup_s: float = 0.25) -> dict:
   """Compiles ``jax.jit(fn)`` for ``args`` (timed apart), then times ``repeats`` runs.
 
   Before timing, the compiled function runs once (first-run allocations) and then again until
-  ``warmup_s`` seconds of runs have passed: on an H200 the first millisecond kernel timed in a
-  process, after one warm-up run, took 1.14 ms against 0.79-0.86 ms for the same kernel later
-  in the process (benchmarks/README.md, "Fewer live registers"), as if the card's clocks were
-  still rising.
+  ``warmup_s`` seconds of runs have passed: on an H200 a millisecond kernel timed first in its
+  process, after one warm-up run, took 1.14 ms, and 0.79-0.82 ms when timed after another
+  kernel in a second process (benchmarks/README.md, "Fewer live registers"), as if the card's
+  clocks were still rising.
 
   Returns compile_s, run_ms_median, run_ms_min, warmup_runs and the compiled output of the
   last run.
