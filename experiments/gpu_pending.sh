@@ -26,6 +26,11 @@
 #            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
 #            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
 #            (benchmarks/wgmma_variants.py; ~100 s, a guess)
+#   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
+#            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
+#            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
+#            and 128 rows with 2 (16 steps), summed per region and chunk
+#            (benchmarks/wgmma_rollout_profile.py; raw traces under $OUT/traces; ~100 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
@@ -98,6 +103,11 @@ for p in ${GPU_PENDING:-variants fastplan}; do
         2>&1 | grep -v "^ptxas\|SASS" | head -20
       grep -E "rows,|Error" "$OUT/variants_log.txt" | cut -c1-300
       rm -rf "$OUT/mosaic_variants"; } ;;
+    profile) piece profile 100 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_profile.py \
+        --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
+        | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
+      gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
     e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
       [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap)
       GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
@@ -126,7 +136,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -109,3 +109,60 @@ def test_time_jitted_warms_up_for_the_given_time_before_timing():
   calls.clear()
   assert benchmarking.time_jitted(fn, jnp.float32(1.0), repeats=1, warmup_s=0)["warmup_runs"] == 1
   assert len(calls) == 2
+
+
+def _events(tid, regions):
+  """Chrome-trace B/E events of (name, begin, end) regions in clock cycles, as Mosaic GPU's
+  profiler writes them (ts in thousands of cycles)."""
+  out = []
+  for name, b, e in regions:
+    out += [{"name": name, "ph": "B", "ts": b / 1e3, "pid": 1, "tid": tid},
+            {"name": name, "ph": "E", "ts": e / 1e3, "pid": 1, "tid": tid}]
+  return out
+
+
+def test_kernel_trace_is_summed_per_role_region_step_and_chunk():
+  """benchmarks/wgmma_rollout_profile.py's reading of a kernel trace: one instance with one
+  compute warp group (tid 1) and the copy warp group (tid 2), two steps of two chunks."""
+  mod = _module("wgmma_rollout_profile")
+  compute = [("actions_wait", 0, 10), ("chunk_wait", 10, 110), ("mma_wait", 150, 170),
+             ("chunk_wait", 170, 190), ("mma_drain", 200, 260), ("swish", 260, 300),
+             ("actions_wait", 400, 405), ("chunk_wait", 405, 505), ("mma_wait", 505, 525),
+             ("chunk_wait", 525, 545), ("mma_drain", 545, 605), ("swish", 605, 800)]
+  copy = [("slot_wait", 5, 105), ("slot_wait", 300, 700)]
+  trace = {"traceEvents": _events(1, compute) + _events(2, copy)}
+  by_tid = mod.regions(trace)
+  assert by_tid[1][:2] == [("actions_wait", 0.0, 10.0), ("chunk_wait", 10.0, 110.0)]
+  got = mod.summarise(by_tid, groups=1, chunks=2)
+  comp = got["compute"]
+  assert comp["warp_groups"] == 1 and comp["mean_span_cycles"] == 800
+  assert comp["regions"]["chunk_wait"]["count_per_warp_group"] == 4
+  assert comp["regions"]["chunk_wait"]["cycles_per_warp_group"] == 240
+  assert comp["regions"]["swish"]["share"] == pytest.approx(235 / 800)
+  inside = 10 + 100 + 20 + 20 + 60 + 40 + 5 + 100 + 20 + 20 + 60 + 195
+  assert comp["outside_regions_share"] == pytest.approx(1 - inside / 800)
+  assert comp["step_cycles"] == {"median": 400, "min": 400, "max": 400, "n": 1}
+  # Chunk 0 waited 100 cycles for its weights each step, and its MMAs 20 cycles (mma_wait
+  # after chunk 1 is issued); chunk 1 waited 20 and drained 60.
+  assert comp["per_chunk"] == [{"chunk": 0, "chunk_wait": 100, "mma_wait": 20},
+                               {"chunk": 1, "chunk_wait": 20, "mma_drain": 60}]
+  assert got["copy"]["regions"]["slot_wait"]["cycles_per_warp_group"] == 500
+  assert got["copy"]["mean_span_cycles"] == 695
+
+
+def test_kernel_trace_longer_than_the_spare_shared_memory_is_refused():
+  """rollout_sampled with trace_dir checks, before lowering, that a compute warp group's
+  regions fit the shared memory the kernel leaves spare (2 steps at walker2d sizes, 128 rows,
+  3 slots; more at 64 rows)."""
+  import jax
+  import jax.numpy as jnp
+  from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout as wr
+  model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
+  state = model.init(jax.random.key(0))
+  packed = wr.pack_rollout(model.elite_params(state), state.normalizer, 17,
+                           model.absolute_targets)
+  assert wr.trace_events(256, 2, 3) == 100 and wr.trace_events(256, 1, 3) > 1900
+  with pytest.raises(ValueError, match="trace at most 2 steps"):
+    wr.rollout_sampled(packed, jnp.zeros((5, 128, 17)), jnp.zeros((5, 3, 128, 6)),
+                       jnp.zeros((5, 3, 128, 17)), block_rows=128, slots=3, interpret=False,
+                       trace_dir="unused")

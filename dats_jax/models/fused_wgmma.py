@@ -143,20 +143,24 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
   """
   last = None
   for s, pieces in chunks:
-    plgpu.barrier_wait(ready.at[s])
+    with jax.named_scope("chunk_wait"):   # the kernel trace's regions (see trace_dir)
+      plgpu.barrier_wait(ready.at[s])
     ops = pieces(ring_s.at[s])
     for a, b in ops:
       plgpu.wgmma(acc, a, b)
     if not overlap:
-      plgpu.wgmma_wait(0)
+      with jax.named_scope("mma_wait"):
+        plgpu.wgmma_wait(0)
       plgpu.barrier_arrive(consumed.at[s])
       continue
     if last is not None:
-      plgpu.wgmma_wait(len(ops))
+      with jax.named_scope("mma_wait"):
+        plgpu.wgmma_wait(len(ops))
       plgpu.barrier_arrive(consumed.at[last])
     last = s
   if last is not None:
-    plgpu.wgmma_wait(0)
+    with jax.named_scope("mma_drain"):
+      plgpu.wgmma_wait(0)
     plgpu.barrier_arrive(consumed.at[last])
 
 

@@ -182,7 +182,8 @@ def _slots(h: int, groups: int, c: int, activations: str = "smem") -> int:
 
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
-                 state_in: str, piecewise: bool, interpret: bool):
+                 state_in: str, piecewise: bool, interpret: bool,
+                 trace: tuple[str, int] | None = None):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
@@ -195,6 +196,10 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   at step 0) instead of carrying it in registers through the MLP; with ``piecewise`` each
   layer's activations are computed and stored 64 columns at a time. Both lower the compute
   warp groups' peak register count (the accumulator alone is 128 registers a thread at H' 256).
+  With ``trace`` = (directory, events) each warp group records the clock at the entry and exit
+  of the named regions (``jax.named_scope``: chunk_wait, mma_wait, swish, slot_wait, ...), at
+  most ``events`` of them, and each call writes them to the directory as a Chrome trace
+  (Mosaic GPU's profiler; the buffer takes the spare shared memory).
   """
   k, c, _, h = ring.shape
   layers = (c - 3) // (h // CHUNK)
@@ -237,21 +242,25 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         def step(t, phase, carry):
           @pl.when(t > 0)           # the last actions went into layer 0 of step t - 1
           def _():
-            plgpu.barrier_wait(a_free.at[0])
+            with jax.named_scope("actions_free_wait"):
+              plgpu.barrier_wait(a_free.at[0])
           plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
           for j in range(c):
             s = slot(phase, j)
             if j < slots:
               @pl.when(t > 0)       # step t - 1's last chunks are done with the slot
               def _():
-                plgpu.barrier_wait(consumed.at[s])
+                with jax.named_scope("slot_wait"):
+                  plgpu.barrier_wait(consumed.at[s])
             else:
-              plgpu.barrier_wait(consumed.at[s])
+              with jax.named_scope("slot_wait"):
+                plgpu.barrier_wait(consumed.at[s])
             plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
             if j == 1:              # step t - 1's noise is used
               @pl.when(t > 0)
               def _():
-                plgpu.barrier_wait(n_free.at[0])
+                with jax.named_scope("noise_free_wait"):
+                  plgpu.barrier_wait(n_free.at[0])
               plgpu.copy_gmem_to_smem(noise_g.at[member, t, rows], n_s, n_ready.at[0])
           return carry
 
@@ -282,7 +291,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         start = load(out_s, mine, wgmma_layout) if carried else None   # float32 start states
 
         def step(t, phase, state):
-          plgpu.barrier_wait(a_ready.at[0])
+          with jax.named_scope("actions_wait"):
+            plgpu.barrier_wait(a_ready.at[0])
           # Not carried (state None): the last step's states (step 0: the start states), read
           # here and again at the end, so that they are not live through the MLP.
           x = (state if carried else load(out_s, mine, wgmma_layout)).astype(bf)
@@ -302,8 +312,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             if h_s is None:
               act = swish_fn(out).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
-            store_activations(h_s.at[mine], out, swish, piecewise)
-            plgpu.commit_smem()
+            with jax.named_scope("swish"):
+              store_activations(h_s.at[mine], out, swish, piecewise)
+              plgpu.commit_smem()
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
           piece = activate(pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32)))
@@ -321,19 +332,24 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
           mean, raw = head(c - 2), head(c - 1)
-          hi = column(0)
-          logvar = hi - _softplus(hi - raw)
-          lo = column(1)
-          logvar = lo + _softplus(logvar - lo)
-          plgpu.barrier_wait(n_ready.at[0])
-          eps = load(n_s, mine, wgmma_layout).astype(f32)
-          plgpu.barrier_arrive(n_free.at[0])
-          if state is None:
-            state = load(out_s, mine, wgmma_layout)
-          nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
-          plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
-          out_s.at[mine][...] = nxt
-          plgpu.commit_smem()
+          with jax.named_scope("logvar"):
+            hi = column(0)
+            logvar = hi - _softplus(hi - raw)
+            lo = column(1)
+            logvar = lo + _softplus(logvar - lo)
+          with jax.named_scope("noise_wait"):
+            plgpu.barrier_wait(n_ready.at[0])
+          with jax.named_scope("sample"):
+            eps = load(n_s, mine, wgmma_layout).astype(f32)
+            plgpu.barrier_arrive(n_free.at[0])
+            if state is None:
+              state = load(out_s, mine, wgmma_layout)
+            nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
+          with jax.named_scope("states_out_wait"):
+            plgpu.wait_smem_to_gmem(0)          # step t - 1's states have left out_s
+          with jax.named_scope("states_out"):
+            out_s.at[mine][...] = nxt
+            plgpu.commit_smem()
           plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
           return nxt if carried else None
@@ -364,7 +380,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   return plgpu.kernel(
       body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
-      compiler_params=plgpu.CompilerParams(approx_math=True),
+      compiler_params=plgpu.CompilerParams(
+          approx_math=True, **({} if trace is None else dict(profile_dir=trace[0],
+                                                             profile_space=trace[1]))),
       interpret=_interpret_params() if interpret else None,
   )(ring, action_kernel, consts, x0, actions, noise)
 
@@ -383,21 +401,29 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
-               state_in: str, piecewise: bool, interpret: bool):
+               state_in: str, piecewise: bool, interpret: bool, trace=None):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
-                                 piecewise=piecewise, interpret=interpret))
+                                 piecewise=piecewise, interpret=interpret, trace=trace))
+
+
+def trace_events(h: int, groups: int, slots: int, activations: str = "smem") -> int:
+  """How many regions each warp group can record in the shared memory the kernel leaves spare
+  (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
+  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations) - 1024
+  return max(0, (spare // (groups + 1) - 12) // 16)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
-                                             "overlap", "state_in", "piecewise", "interpret"))
+                                             "overlap", "state_in", "piecewise", "interpret",
+                                             "trace_dir"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
-                    interpret: bool | None = None) -> jax.Array:
+                    interpret: bool | None = None, trace_dir: str | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -424,6 +450,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     piecewise: compute and store each layer's activations 64 columns at a time instead of all at
       once (activations="smem" only; experimental).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
+    trace_dir: on the GPU, each call writes its warp groups' named regions (chunk_wait,
+      mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome trace in this
+      directory, as many regions as the spare shared memory holds (:func:`trace_events`;
+      later ones are not recorded). For finding where the kernel's time goes; slower.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
@@ -457,7 +487,17 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if state_in not in ("registers", "smem"):
     raise ValueError(f"kernel 'wgmma-rollout' keeps the state in 'registers' or 'smem', "
                      f"got {state_in!r}")
+  trace = None
+  if trace_dir is not None and not interpret:
+    space = trace_events(h, groups, slots, activations)
+    layers = (c - 3) // (h // CHUNK)
+    needed = horizon * (2 * c + layers + 9) + 4   # a compute warp group's regions, at most
+    if needed > space:
+      raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
+                       f"{space} fit in the spare shared memory at {block_rows} rows and {slots} "
+                       f"slots: trace at most {(space - 4) // (2 * c + layers + 9)} steps")
+    trace = (trace_dir, space)
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret)(
+                   interpret, trace)(
       packed.ring, packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]

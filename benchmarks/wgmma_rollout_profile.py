@@ -1,0 +1,174 @@
+"""Where the whole-horizon kernel's time goes, region by region, from its own clock (GPU only).
+
+    python benchmarks/wgmma_rollout_profile.py --out profile.json --trace-dir traces/
+    python benchmarks/wgmma_rollout_profile.py --case 128,3,2 --case 64,3,30 --case 128,2,16
+
+Each ``--case BLOCK,SLOTS,STEPS`` rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
+hidden units, bf16) through STEPS steps of ``wgmma_rollout.rollout_sampled`` with
+``trace_dir``: every warp group records the SM clock at the entry and exit of the kernel's
+named regions (Mosaic GPU's profiler, into the shared memory the kernel leaves spare, which
+bounds STEPS: 2 at 128 rows with 3 slots, 16 with 2, 30 or more at 64 rows). The trace is read
+back and summed per role (compute warp groups, the copy warp group) and region: cycles and
+share of the warp group's span, the cycles outside every region (MMA issue, address
+arithmetic, the swish of the heads), each step's cycles, and for each of a step's C chunks
+how long the compute warp groups waited for its weights (chunk_wait) and for its MMAs
+(mma_wait, mma_drain). The kernel is also timed without the trace, so the figures can be
+read against the untraced kernel. Writes JSON with device, versions and commit; the raw
+traces stay in ``--trace-dir``.
+"""
+
+import argparse
+import collections
+import glob
+import json
+import os
+import statistics
+import sys
+import tempfile
+
+import jax
+
+from dats_jax import benchmarking
+from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
+
+
+def _case(text: str) -> tuple[int, int, int]:
+  parts = text.split(",")
+  if len(parts) != 3 or not all(p.isdigit() for p in parts):
+    raise SystemExit(f"--case takes BLOCK,SLOTS,STEPS, got {text!r}")
+  return tuple(int(p) for p in parts)
+
+
+def regions(trace: dict) -> dict[int, list[tuple[str, float, float]]]:
+  """{tid: [(name, begin, end), ...]} in clock cycles from the trace's B/E events, in order."""
+  out, open_ = collections.defaultdict(list), {}
+  for e in trace["traceEvents"]:
+    key = (e["tid"], e["name"])
+    if e["ph"] == "B":
+      open_[key] = e["ts"] * 1e3
+    elif key in open_:
+      out[e["tid"]].append((e["name"], open_.pop(key), e["ts"] * 1e3))
+  return dict(out)
+
+
+def summarise(by_tid: dict, groups: int, chunks: int) -> dict:
+  """Per role (compute, copy): each region's cycles summed over that role's warp groups and its
+  share of their spans, the cycles outside regions, each step's cycles (between a compute warp
+  group's actions_wait entries) and the per-chunk waits of a step (chunk index = order of
+  chunk_wait within the step)."""
+  per = groups + 1
+  roles = {"compute": [], "copy": []}
+  for tid, rs in by_tid.items():
+    roles["copy" if (tid - 1) % per == groups else "compute"].append(rs)
+  out = {}
+  for role, lists in roles.items():
+    if not lists:
+      continue
+    spans = [rs[-1][2] - rs[0][1] for rs in lists]
+    total = collections.Counter()
+    count = collections.Counter()
+    for rs in lists:
+      for name, b, e in rs:
+        total[name] += e - b
+        count[name] += 1
+    span = sum(spans)
+    out[role] = {
+        "warp_groups": len(lists), "mean_span_cycles": span / len(lists),
+        "regions": {n: {"count_per_warp_group": count[n] / len(lists),
+                        "cycles_per_warp_group": total[n] / len(lists),
+                        "share": total[n] / span} for n in sorted(total, key=total.get,
+                                                                  reverse=True)},
+        "outside_regions_share": 1 - sum(total.values()) / span}
+    if role != "compute":
+      continue
+    steps, waits = [], collections.defaultdict(lambda: collections.defaultdict(list))
+    for rs in lists:
+      starts = [b for n, b, _ in rs if n == "actions_wait"]
+      steps += [b - a for a, b in zip(starts, starts[1:])]
+      step, j = -1, 0
+      for name, b, e in rs:
+        if name == "actions_wait":
+          step, j = step + 1, 0
+        elif name == "chunk_wait":
+          waits[j]["chunk_wait"].append(e - b)
+          j += 1
+        elif name in ("mma_wait", "mma_drain") and j:
+          waits[j - 1][name].append(e - b)
+    out[role]["step_cycles"] = {"median": statistics.median(steps), "min": min(steps),
+                                "max": max(steps), "n": len(steps)} if steps else None
+    out[role]["per_chunk"] = [
+        {"chunk": j, **{n: statistics.mean(v) for n, v in waits[j].items()}}
+        for j in sorted(waits) if j < chunks]
+  return out
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--case", action="append", default=[],
+                  help="BLOCK,SLOTS,STEPS (repeatable; default 128,3,2 64,3,30 128,2,16)")
+  ap.add_argument("--rows", type=int, default=2000, help="rows per member")
+  ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  if jax.default_backend() != "gpu":
+    raise SystemExit("the kernel trace needs a GPU (Mosaic GPU's profiler runs on the card)")
+  cases = [_case(c) for c in (args.case or ["128,3,2", "64,3,30", "128,2,16"])]
+  k, s, a, hidden, r = 5, 17, 6, (200, 200, 200, 200), args.rows
+  model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
+  state = model.init(jax.random.key(0))
+  packed = wgmma_rollout.pack_rollout(model.elite_params(state), state.normalizer, s,
+                                      model.absolute_targets)
+  chunks = packed.ring.shape[1]
+  root = args.trace_dir or tempfile.mkdtemp(prefix="wgmma_trace_")
+  rows = []
+  for block, slots, steps in cases:
+    keys = jax.random.split(jax.random.key(steps), 3)
+    x0 = jax.random.normal(keys[0], (k, r, s))
+    acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
+    eps = jax.random.normal(keys[2], (k, steps, r, s))
+    kw = dict(block_rows=block, slots=slots)
+    plain = benchmarking.time_jitted(
+        jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
+        x0, acts, eps)
+    plain.pop("output")
+    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}")
+    os.makedirs(folder, exist_ok=True)
+    traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
+                                                                   trace_dir=folder, **kw))
+    for _ in range(3):                 # the last call's trace is read (the first compiles)
+      jax.block_until_ready(traced(x0, acts, eps))
+    jax.effects_barrier()
+    last = sorted(glob.glob(os.path.join(folder, "*trace.json")), key=os.path.getmtime)[-1]
+    with open(last) as f:
+      summary = summarise(regions(json.load(f)), block // 64, chunks)
+    span = summary["compute"]["mean_span_cycles"]
+    row = {"block_rows": block, "slots": slots, "steps": steps, "rows_per_member": r,
+           "instances": k * -(-r // block), "chunks_per_step": chunks,
+           "untraced_ms": plain["run_ms_median"], "compile_s": plain["compile_s"],
+           "trace_file": os.path.relpath(last, root), **summary}
+    rows.append(row)
+    comp = summary["compute"]
+    print(f"rows {block}, slots {slots}, {steps} steps: untraced {plain['run_ms_median']:.3f} ms; "
+          f"compute span {span:.0f} cycles, step median "
+          f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
+    for role in ("compute", "copy"):
+      for n, v in summary.get(role, {}).get("regions", {}).items():
+        print(f"  {role:7s} {n:18s} {v['count_per_warp_group']:6.1f} x "
+              f"{v['cycles_per_warp_group'] / max(v['count_per_warp_group'], 1):8.0f} cycles = "
+              f"{100 * v['share']:5.1f}%")
+      if role in summary:
+        print(f"  {role:7s} outside regions {100 * summary[role]['outside_regions_share']:5.1f}%")
+    for c in comp["per_chunk"]:
+      print("   chunk", c["chunk"], {n: round(v) for n, v in c.items() if n != "chunk"})
+  result = {"benchmark": "wgmma_rollout_profile", "environment": benchmarking.environment(),
+            "kernel": "wgmma-rollout", "dtype": "bfloat16",
+            "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
+            "trace_dir": root}
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(result, f, indent=1)
+  return result
+
+
+if __name__ == "__main__":
+  sys.exit(0 if main() else 1)
