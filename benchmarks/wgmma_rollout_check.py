@@ -12,7 +12,8 @@ and with a float32 step loop of the flax ensemble on the same bf16-rounded noise
 count and the kernel's time alone (compile apart). ``--case BLOCK,SLOTS,ROWS[,ACTIVATIONS]``
 picks rows per instance, ring slots (0: the default), rows per member and where the
 activations stay between layers (smem, the default, or registers); two more fields pick the
-swish form (tanh, the default, or exact) and whether a chunk's MMAs overlap the next chunk's
+swish form (tanh, the default, exact, or tanh-bf16: on packed bf16 pairs) and whether a
+chunk's MMAs overlap the next chunk's
 wait (overlap, the default, or serial); two more where each step's state waits during the MLP
 (registers, the default, or smem: read again from shared memory) and how the activations are
 stored (whole, the default, or pieces: 64 columns at a time); ROWS sets how many instances run
@@ -32,7 +33,7 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
 
 
-CHOICES = (("smem", "registers"), ("tanh", "exact"), ("overlap", "serial"),
+CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
            ("registers", "smem"), ("whole", "pieces"))   # the first of each is the default
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 

@@ -2,8 +2,9 @@
 
     python benchmarks/wgmma_rollout_profile.py --out profile.json --trace-dir traces/
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2 --case 64,3,30 --case 128,2,16
+    python benchmarks/wgmma_rollout_profile.py --case 128,3,2,exact --case 128,3,2,tanh-bf16
 
-Each ``--case BLOCK,SLOTS,STEPS`` rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
+Each ``--case BLOCK,SLOTS,STEPS[,SWISH]`` rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
 hidden units, bf16) through STEPS steps of ``wgmma_rollout.rollout_sampled`` with
 ``trace_dir``: every warp group records the SM clock at the entry and exit of the kernel's
 named regions (Mosaic GPU's profiler, into the shared memory the kernel leaves spare, which
@@ -32,11 +33,15 @@ from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 
 
-def _case(text: str) -> tuple[int, int, int]:
+SWISH = ("tanh", "exact", "tanh-bf16")   # the first is the kernel's default
+
+
+def _case(text: str) -> tuple[int, int, int, str]:
   parts = text.split(",")
-  if len(parts) != 3 or not all(p.isdigit() for p in parts):
-    raise SystemExit(f"--case takes BLOCK,SLOTS,STEPS, got {text!r}")
-  return tuple(int(p) for p in parts)
+  if (len(parts) not in (3, 4) or not all(p.isdigit() for p in parts[:3])
+      or parts[3:] and parts[3] not in SWISH):
+    raise SystemExit(f"--case takes BLOCK,SLOTS,STEPS[,{'|'.join(SWISH)}], got {text!r}")
+  return (*(int(p) for p in parts[:3]), (parts[3:] or [SWISH[0]])[0])
 
 
 def regions(trace: dict) -> dict[int, list[tuple[str, float, float]]]:
@@ -105,14 +110,16 @@ def summarise(by_tid: dict, groups: int, chunks: int) -> dict:
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--case", action="append", default=[],
-                  help="BLOCK,SLOTS,STEPS (repeatable; default 128,3,2 64,3,30 128,2,16)")
+                  help="BLOCK,SLOTS,STEPS[,SWISH] (repeatable; default 128,3,2 64,3,30 "
+                  "128,2,16 128,3,2,tanh-bf16)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if jax.default_backend() != "gpu":
     raise SystemExit("the kernel trace needs a GPU (Mosaic GPU's profiler runs on the card)")
-  cases = [_case(c) for c in (args.case or ["128,3,2", "64,3,30", "128,2,16"])]
+  cases = [_case(c) for c in (args.case or ["128,3,2", "64,3,30", "128,2,16",
+                                            "128,3,2,tanh-bf16"])]
   k, s, a, hidden, r = 5, 17, 6, (200, 200, 200, 200), args.rows
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
@@ -121,17 +128,17 @@ def main(argv=None):
   chunks = packed.ring.shape[1]
   root = args.trace_dir or tempfile.mkdtemp(prefix="wgmma_trace_")
   rows = []
-  for block, slots, steps in cases:
+  for block, slots, steps, swish in cases:
     keys = jax.random.split(jax.random.key(steps), 3)
     x0 = jax.random.normal(keys[0], (k, r, s))
     acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
     eps = jax.random.normal(keys[2], (k, steps, r, s))
-    kw = dict(block_rows=block, slots=slots)
+    kw = dict(block_rows=block, slots=slots, swish=swish)
     plain = benchmarking.time_jitted(
         jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
         x0, acts, eps)
     plain.pop("output")
-    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}")
+    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}")
     os.makedirs(folder, exist_ok=True)
     traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
                                                                    trace_dir=folder, **kw))
@@ -142,13 +149,14 @@ def main(argv=None):
     with open(last) as f:
       summary = summarise(regions(json.load(f)), block // 64, chunks)
     span = summary["compute"]["mean_span_cycles"]
-    row = {"block_rows": block, "slots": slots, "steps": steps, "rows_per_member": r,
+    row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish,
+           "rows_per_member": r,
            "instances": k * -(-r // block), "chunks_per_step": chunks,
            "untraced_ms": plain["run_ms_median"], "compile_s": plain["compile_s"],
            "trace_file": os.path.relpath(last, root), **summary}
     rows.append(row)
     comp = summary["compute"]
-    print(f"rows {block}, slots {slots}, {steps} steps: untraced {plain['run_ms_median']:.3f} ms; "
+    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}: untraced {plain['run_ms_median']:.3f} ms; "
           f"compute span {span:.0f} cycles, step median "
           f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
     for role in ("compute", "copy"):

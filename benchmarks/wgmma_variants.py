@@ -4,9 +4,10 @@
     python benchmarks/wgmma_variants.py --variant exact,serial,whole --variant tanh,overlap,pieces
     python benchmarks/wgmma_variants.py --small                              # CPU interpreter
 
-``--variant SWISH,MMA,STORE`` picks the swish form (exact | tanh), whether a chunk's MMAs
-overlap the next chunk's wait (serial | overlap) and how each layer's activations are stored
-(whole | pieces: 64 columns at a time); default: all eight. Each variant runs one ensemble
+``--variant SWISH,MMA,STORE`` picks the swish form (exact | tanh | tanh-bf16), whether a
+chunk's MMAs overlap the next chunk's wait (serial | overlap) and how each layer's activations
+are stored (whole | pieces: 64 columns at a time); default: the eight of exact and tanh, then
+tanh-bf16 with overlapping MMAs and either store. Each variant runs one ensemble
 forward (bf16 operands, 128 rows per instance) on the walker2d TSinf rows (2,000 per member,
 each member its own) and on the pendulum e2e rows (5,000 shared by every member: 10 seeds x
 500 candidates with one particle), against the flax ensemble in float32 at "highest"
@@ -25,7 +26,9 @@ import numpy as np
 from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, fused_wgmma
 
-CHOICES = (("exact", "tanh"), ("serial", "overlap"), ("whole", "pieces"))
+CHOICES = (("exact", "tanh", "tanh-bf16"), ("serial", "overlap"), ("whole", "pieces"))
+DEFAULT = ([v for v in itertools.product(*CHOICES) if v[0] != "tanh-bf16"]
+           + [("tanh-bf16", "overlap", "whole"), ("tanh-bf16", "overlap", "pieces")])
 PROBLEMS = (("walker2d", 2000, False), ("pendulum", 5000, True))   # (problem, rows, shared)
 
 
@@ -77,7 +80,7 @@ def main(argv=None):
   ap.add_argument("--variant", action="append", default=[], type=_variant)
   ap.add_argument("--out")
   args = ap.parse_args(argv)
-  variants = args.variant or list(itertools.product(*CHOICES))
+  variants = args.variant or DEFAULT
   hidden, scale, repeats, block = (((32, 32), 0.02, 2, 64) if args.small
                                    else ((200, 200, 200, 200), 1.0, 20, 128))
   rows = run(variants, hidden, scale, repeats, block)

@@ -29,8 +29,9 @@
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
-#            and 128 rows with 2 (16 steps), summed per region and chunk
-#            (benchmarks/wgmma_rollout_profile.py; raw traces under $OUT/traces; ~100 s, a guess)
+#            and 128 rows with 2 (16 steps), and 128 rows, 3 slots with swish="tanh-bf16",
+#            summed per region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
+#            under $OUT/traces; ~120 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
@@ -103,7 +104,7 @@ for p in ${GPU_PENDING:-variants fastplan}; do
         2>&1 | grep -v "^ptxas\|SASS" | head -20
       grep -E "rows,|Error" "$OUT/variants_log.txt" | cut -c1-300
       rm -rf "$OUT/mosaic_variants"; } ;;
-    profile) piece profile 100 && { . benchmarks/gpu_setup.sh
+    profile) piece profile 120 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_profile.py \
         --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200

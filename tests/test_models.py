@@ -389,7 +389,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts, eps, block_rows=64))(
         jnp.stack([x0, -x0]))                # the seeds axis folds into the member axis
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
-    three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3)
+    # ... here with swish on packed bf16 pairs (emulated by the interpreter).
+    three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3, swish="tanh-bf16")
     # The defaults compute swish through tanh and overlap each chunk's MMAs with the next
     # chunk's wait (its slot freed one chunk later: with 2 slots, the tightest ring); here
     # swish exactly, serial MMAs, the state read again from shared memory each step and the
@@ -492,3 +493,22 @@ def test_sampled_rollout_kernel_matches_a_python_loop_of_each_member():
   assert float(spread.max()) > -1.5 and float(spread.min()) < -2.5   # both bounds bend
   assert got.shape == (k, h, r, 3)
   np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_packed_bf16_swish_emulation_is_swish_to_bf16_rounding():
+  """The interpreter's stand-in for swish="tanh-bf16" (t = h / 2 in bf16, tanh and t tanh t + t
+  each rounded to bf16): for h >= 0 within 3 bf16 steps of swish; below, t (1 + tanh t)
+  cancels, and the error is up to |t| times tanh's bf16 step near -1 (2^-8): 0.007 at h = -7,
+  where swish is -0.0064 (the float32 "tanh" form's approximate tanh, about 2^-11 off, has a
+  quarter of that)."""
+  from dats_jax.models import fused_wgmma
+  h = jnp.linspace(-12.0, 12.0, 4001)
+  got = fused_wgmma.swish_function("tanh-bf16", interpret=True)(h)
+  assert got.dtype == jnp.bfloat16
+  want = h / (1.0 + jnp.exp(-h))
+  err = jnp.abs(got.astype(jnp.float32) - want)
+  pos = h >= 0
+  assert float(jnp.max((err / jnp.maximum(want, 0.05))[pos])) < 3 * 2.0 ** -8
+  assert bool(jnp.all(err[~pos] <= jnp.abs(h[~pos]) / 2 * 2.0 ** -8 + 1e-3))
+  assert float(err[~pos].max()) > 2e-3    # the cancellation is there (the bound is not loose)
+  assert fused_wgmma.swish_function("tanh", interpret=True) is fused_wgmma.SWISH["tanh"]

@@ -54,7 +54,8 @@ OVERRIDES = [
      "room for the weight ring; experimental)"),
     ("planner-swish", "planner.swish", str,
      "wgmma kernels: swish computed through one approximate tanh an element (tanh, their "
-     "default; the same function) or exactly (exact)"),
+     "default; the same function), exactly (exact), or on packed bf16 pairs (tanh-bf16: "
+     "half the instructions, bf16 rounding inside; experimental)"),
     ("planner-mma", "planner.mma", str,
      "wgmma kernels: each weight chunk's MMAs overlapping the previous chunk's wait "
      "(overlap, their default) or serial"),

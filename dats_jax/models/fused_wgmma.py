@@ -117,13 +117,47 @@ def _swish_tanh(h):
   return t + t * jnp.tanh(t)
 
 
-SWISH = {"exact": _swish, "tanh": _swish_tanh}
+def _swish_bf16_emulated(h):
+  """What "tanh-bf16" computes, in XLA ops (the interpreter's path): t = h / 2 rounded to
+  bf16, tanh(t) rounded to bf16, t tanh(t) + t rounded once."""
+  t = (0.5 * h).astype(jnp.bfloat16).astype(jnp.float32)
+  th = jnp.tanh(t).astype(jnp.bfloat16).astype(jnp.float32)
+  return (t * th + t).astype(jnp.bfloat16)
 
 
-def store_activations(dst, out, swish: str, piecewise: bool):
+def _swish_bf16(h):
+  """swish(h) = t + t tanh(t), t = h / 2, on packed bf16 pairs (Mosaic GPU only): t rounded to
+  bf16, then tanh.approx.bf16x2 and fma.rn.bf16x2, one instruction per two elements each,
+  where "tanh" takes a tanh.approx.f32 and a float32 FMA per element and rounds at the end.
+  h: a WGMMA-layout float32 value [64, N] -> bf16 [64, N]."""
+  from jax.experimental.mosaic.gpu import fragmented_array as fa
+  packed = fa.FragmentedArray._lift_fast_packed_instr
+  tanh = packed("tanh.approx.bf16x2", "tanh.approx.bf16")
+  fma = packed("fma.rn.bf16x2", "fma.rn.bf16")
+  layout = plgpu.Layout.WGMMA
+
+  @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(
+      h.shape, jnp.bfloat16, layout=layout))
+  def run(_, t):
+    from jax._src.lib.mlir import ir
+    t = t.astype(ir.BF16Type.get())
+    return t._pointwise(fma, t._pointwise(tanh), t)   # t * tanh(t) + t
+
+  return run(0.5 * h)
+
+
+SWISH = {"exact": _swish, "tanh": _swish_tanh, "tanh-bf16": _swish_bf16}
+
+
+def swish_function(swish: str, interpret: bool):
+  """The activation for a swish option name; off the GPU "tanh-bf16" is emulated in XLA ops."""
+  return _swish_bf16_emulated if interpret and swish == "tanh-bf16" else SWISH[swish]
+
+
+def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = False):
   """dst[...] = swish(out) in bf16 (a shared-memory ref and an accumulator's value [64, H']);
   with ``piecewise`` 64 columns at a time, so fewer results are live beside ``out``."""
-  fn = SWISH[swish]
+  fn = swish_function(swish, interpret)
   if not piecewise:
     dst[...] = fn(out).astype(jnp.bfloat16)
     return
@@ -258,7 +292,7 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
         src = x_s.at[mine]
         for n in range(layers + 1):
           out = product(n, h, lambda j, w, src=src: [(src.at[:, cols(j)], w)])
-          store_activations(h_s.at[mine], out, swish, piecewise)
+          store_activations(h_s.at[mine], out, swish, piecewise, interpret)
           plgpu.commit_smem()
           src = h_s.at[mine]
         # The output kernel is one ring chunk: W_out's 64-row pieces side by side.
@@ -338,7 +372,8 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
     block_rows: rows per kernel instance, 64 (one compute warp group) or 128 (two, sharing
       each weight chunk: half the weight traffic).
     swish: "tanh" (h/2 + h/2 tanh(h/2), one approximate tanh an element on the GPU; the
-      default) or "exact" (h / (1 + exp(-h))).
+      default), "exact" (h / (1 + exp(-h))) or "tanh-bf16" (the same on packed bf16 pairs,
+      rounded to bf16 inside; experimental; emulated in XLA ops by the interpreter).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
       ring slot is then released one chunk later; the default) or wait for them.
     piecewise: compute and store each layer's activations 64 columns at a time instead of all

@@ -55,7 +55,7 @@ from dats_jax.models.fused_rollout import _softplus
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, SWISH,
                                          _interpret_params, _round_up, _transforms,
                                          fold_vmap_into_members, ring_products,
-                                         store_activations)
+                                         store_activations, swish_function)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
@@ -210,7 +210,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
   wgmma_layout = plgpu.Layout.WGMMA
   keep_h = activations == "smem" or interpret
-  swish_fn = SWISH[swish]
+  swish_fn = swish_function(swish, interpret)
 
   def load(ref, idx, layout):
     """ref[idx] into registers with ``layout``; the interpreter knows only plain reads."""
@@ -313,7 +313,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               act = swish_fn(out).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
             with jax.named_scope("swish"):
-              store_activations(h_s.at[mine], out, swish, piecewise)
+              store_activations(h_s.at[mine], out, swish, piecewise, interpret)
               plgpu.commit_smem()
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
@@ -442,7 +442,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       output is the next one's wgmma A operand in registers: more room for the ring, more
       register pressure; experimental, slower on an H200).
     swish: how the hidden activations compute swish: "tanh" (h/2 + h/2 tanh(h/2), one
-      approximate tanh an element on the GPU; the default) or "exact" (h / (1 + exp(-h))).
+      approximate tanh an element on the GPU; the default), "exact" (h / (1 + exp(-h))) or
+      "tanh-bf16" (the same on packed bf16 pairs, rounded to bf16 inside; experimental;
+      emulated in XLA ops by the interpreter).
     overlap: issue each weight chunk's MMAs before the previous chunk's have finished (its
       ring slot is then released one chunk later; the default) or wait for them.
     state_in: where a step's state waits while the MLP runs: "registers" (carried) or "smem"

@@ -58,8 +58,9 @@ class PlannerConfig:
   activations: str = "smem"  # wgmma-rollout: hidden activations between layers in shared
                            # memory, or in "registers" (room for 5 ring slots; experimental)
   swish: str | None = None  # wgmma kernels: "tanh" (their default) computes swish through one
-                           # approximate tanh an element, "exact" as h / (1 + exp(-h)); other
-                           # kernels: "exact" only; None: the kernel's default
+                           # approximate tanh an element, "exact" as h / (1 + exp(-h)),
+                           # "tanh-bf16" on packed bf16 pairs (experimental); other kernels:
+                           # "exact" only; None: the kernel's default
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other
                            # kernels: "serial" only; None: the kernel's default
@@ -94,8 +95,8 @@ class PlannerConfig:
     for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
       if getattr(self, name) is None:
         object.__setattr__(self, name, fast if wgmma else plain)
-    if self.swish not in ("exact", "tanh"):
-      raise ValueError(f"swish must be exact or tanh, got {self.swish!r}")
+    if self.swish not in ("exact", "tanh", "tanh-bf16"):
+      raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
     if self.mma not in ("serial", "overlap"):
       raise ValueError(f"mma must be serial or overlap, got {self.mma!r}")
     for name, default in (("swish", "exact"), ("mma", "serial")):
