@@ -99,6 +99,12 @@ def summarise(by_tid: dict, groups: int, chunks: int) -> dict:
           j += 1
         elif name in ("mma_wait", "mma_drain") and j:
           waits[j - 1][name].append(e - b)
+    first = min(lists, key=lambda rs: rs[0][1])
+    starts = [b for n, b, _ in first if n == "actions_wait"]
+    if len(starts) > 1:   # the second step of the earliest compute warp group, from its start
+      lo, hi = starts[1], starts[2] if len(starts) > 2 else float("inf")
+      out[role]["timeline_step_1"] = [(n, round(b - lo), round(e - b)) for n, b, e in first
+                                      if lo <= b < hi]
     out[role]["step_cycles"] = {"median": statistics.median(steps), "min": min(steps),
                                 "max": max(steps), "n": len(steps)} if steps else None
     out[role]["per_chunk"] = [

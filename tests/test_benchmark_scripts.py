@@ -146,6 +146,8 @@ def test_kernel_trace_is_summed_per_role_region_step_and_chunk():
   # after chunk 1 is issued); chunk 1 waited 20 and drained 60.
   assert comp["per_chunk"] == [{"chunk": 0, "chunk_wait": 100, "mma_wait": 20},
                                {"chunk": 1, "chunk_wait": 20, "mma_drain": 60}]
+  assert comp["timeline_step_1"][:3] == [("actions_wait", 0, 5), ("chunk_wait", 5, 100),
+                                         ("mma_wait", 105, 20)]
   assert got["copy"]["regions"]["slot_wait"]["cycles_per_warp_group"] == 500
   assert got["copy"]["mean_span_cycles"] == 695
 
