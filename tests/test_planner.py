@@ -468,7 +468,7 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     del old["planner"][name]
   read = TrainConfig.from_dict(old).planner
   assert (read.swish, read.mma) == ("exact", "serial")
-  with pytest.raises(ValueError, match="exact or tanh"):
+  with pytest.raises(ValueError, match="exact, tanh or tanh-bf16"):
     PlannerConfig(**base, kernel="wgmma", propagation="expectation", swish="fast")
   with pytest.raises(ValueError, match="serial or overlap"):
     PlannerConfig(**base, kernel="wgmma", propagation="expectation", mma="async")
