@@ -5,6 +5,7 @@
     python benchmarks/wgmma_rollout_check.py --case 64,4,1000 --case 128,2,2000  # block,slots,rows
     python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,exact,serial   # the earlier kernel
     python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap,smem,pieces
+    python benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem,tanh,overlap,registers,whole,halves
 
 Rolls K members' rows through H steps of TSinf with the kernel (by default: 128 rows per
 instance with the default ring and with 2 slots at 2,000 rows per member, and 64 rows at 1,000)
@@ -16,7 +17,9 @@ swish form (tanh, the default, exact, or tanh-bf16: on packed bf16 pairs) and wh
 chunk's MMAs overlap the next chunk's
 wait (overlap, the default, or serial); two more where each step's state waits during the MLP
 (registers, the default, or smem: read again from shared memory) and how the activations are
-stored (whole, the default, or pieces: 64 columns at a time); ROWS sets how many instances run
+stored (whole, the default, or pieces: 64 columns at a time), and one more whether the ring
+streams whole 64-row chunks (full, the default) or each as two of half the columns (halves:
+twice the slots); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -34,12 +37,12 @@ from dats_jax.models.dynamics import Normalizer
 
 
 CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
-           ("registers", "smem"), ("whole", "pieces"))   # the first of each is the default
+           ("registers", "smem"), ("whole", "pieces"), ("full", "halves"))   # first: default
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 
 
 def _case(text: str) -> tuple:
-  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA[,STATE[,STORE]]]]]" -> the tuple, defaults
+  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA[,STATE[,STORE[,CHUNKS]]]]]]" -> the tuple, defaults
   filled in."""
   parts = text.split(",")
   if not 3 <= len(parts) <= 3 + len(CHOICES):
@@ -92,15 +95,16 @@ def main(argv=None):
          "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
-  for block, slots, rows, where, swish, overlap, state_in, store in cases:
+  for block, slots, rows, where, swish, overlap, state_in, store, width in cases:
     opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
-                overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces")
+                overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces",
+                half_chunks=width == "halves")
     fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
         p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)
     variant = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
                "activations": where, "swish": swish, "mma": overlap, "state": state_in,
-               "store": store}
+               "store": store, "chunks": width}
     try:
       res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
       got = res.pop("output")
@@ -120,7 +124,7 @@ def main(argv=None):
                                f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
                                f"{row['ref_abs_max']:.1f})")
     print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, activations in {where}, "
-          f"{swish} swish, {overlap} MMAs, state in {state_in}, {store} stores, "
+          f"{swish} swish, {overlap} MMAs, state in {state_in}, {store} stores, {width} chunks, "
           f"{rows} rows per member "
           f"({instances} instances): {msg}", file=sys.stderr, flush=True)
   if args.out:

@@ -3,8 +3,10 @@
     python benchmarks/wgmma_rollout_profile.py --out profile.json --trace-dir traces/
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2 --case 64,3,30 --case 128,2,16
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2,exact --case 128,3,2,tanh-bf16
+    python benchmarks/wgmma_rollout_profile.py --case 128,5,4,tanh,halves
 
-Each ``--case BLOCK,SLOTS,STEPS[,SWISH]`` rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
+Each ``--case BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]]`` (CHUNKS: full, or halves for
+``half_chunks``) rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
 hidden units, bf16) through STEPS steps of ``wgmma_rollout.rollout_sampled`` with
 ``trace_dir``: every warp group records the SM clock at the entry and exit of the kernel's
 named regions (Mosaic GPU's profiler, into the shared memory the kernel leaves spare, which
@@ -33,15 +35,18 @@ from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 
 
-SWISH = ("tanh", "exact", "tanh-bf16")   # the first is the kernel's default
+SWISH = ("tanh", "exact", "tanh-bf16")   # the first of each is the kernel's default
+CHUNKS = ("full", "halves")
 
 
-def _case(text: str) -> tuple[int, int, int, str]:
+def _case(text: str) -> tuple[int, int, int, str, str]:
   parts = text.split(",")
-  if (len(parts) not in (3, 4) or not all(p.isdigit() for p in parts[:3])
-      or parts[3:] and parts[3] not in SWISH):
-    raise SystemExit(f"--case takes BLOCK,SLOTS,STEPS[,{'|'.join(SWISH)}], got {text!r}")
-  return (*(int(p) for p in parts[:3]), (parts[3:] or [SWISH[0]])[0])
+  usage = f"BLOCK,SLOTS,STEPS[,{'|'.join(SWISH)}[,{'|'.join(CHUNKS)}]]"
+  if (len(parts) not in (3, 4, 5) or not all(p.isdigit() for p in parts[:3])
+      or any(v not in c for v, c in zip(parts[3:], (SWISH, CHUNKS)))):
+    raise SystemExit(f"--case takes {usage}, got {text!r}")
+  named = parts[3:] + [c[0] for c in (SWISH, CHUNKS)[len(parts) - 3:]]
+  return (*(int(p) for p in parts[:3]), *named)
 
 
 def regions(trace: dict) -> dict[int, list[tuple[str, float, float]]]:
@@ -116,8 +121,8 @@ def summarise(by_tid: dict, groups: int, chunks: int) -> dict:
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--case", action="append", default=[],
-                  help="BLOCK,SLOTS,STEPS[,SWISH] (repeatable; default 128,3,2 64,3,30 "
-                  "128,2,16 128,3,2,tanh-bf16)")
+                  help="BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]] (repeatable; default 128,3,2 "
+                  "64,3,30 128,2,16 128,3,2,tanh-bf16 128,5,4,tanh,halves)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
@@ -125,7 +130,7 @@ def main(argv=None):
   if jax.default_backend() != "gpu":
     raise SystemExit("the kernel trace needs a GPU (Mosaic GPU's profiler runs on the card)")
   cases = [_case(c) for c in (args.case or ["128,3,2", "64,3,30", "128,2,16",
-                                            "128,3,2,tanh-bf16"])]
+                                            "128,3,2,tanh-bf16", "128,5,4,tanh,halves"])]
   k, s, a, hidden, r = 5, 17, 6, (200, 200, 200, 200), args.rows
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
@@ -134,17 +139,17 @@ def main(argv=None):
   chunks = packed.ring.shape[1]
   root = args.trace_dir or tempfile.mkdtemp(prefix="wgmma_trace_")
   rows = []
-  for block, slots, steps, swish in cases:
+  for block, slots, steps, swish, width in cases:
     keys = jax.random.split(jax.random.key(steps), 3)
     x0 = jax.random.normal(keys[0], (k, r, s))
     acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
     eps = jax.random.normal(keys[2], (k, steps, r, s))
-    kw = dict(block_rows=block, slots=slots, swish=swish)
+    kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width == "halves")
     plain = benchmarking.time_jitted(
         jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
         x0, acts, eps)
     plain.pop("output")
-    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}")
+    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}_{width}")
     os.makedirs(folder, exist_ok=True)
     traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
                                                                    trace_dir=folder, **kw))
@@ -153,16 +158,17 @@ def main(argv=None):
     jax.effects_barrier()
     last = sorted(glob.glob(os.path.join(folder, "*trace.json")), key=os.path.getmtime)[-1]
     with open(last) as f:
-      summary = summarise(regions(json.load(f)), block // 64, chunks)
+      summary = summarise(regions(json.load(f)), block // 64,
+                          chunks * (2 if width == "halves" else 1))
     span = summary["compute"]["mean_span_cycles"]
-    row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish,
+    row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish, "chunks": width,
            "rows_per_member": r,
            "instances": k * -(-r // block), "chunks_per_step": chunks,
            "untraced_ms": plain["run_ms_median"], "compile_s": plain["compile_s"],
            "trace_file": os.path.relpath(last, root), **summary}
     rows.append(row)
     comp = summary["compute"]
-    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}: untraced {plain['run_ms_median']:.3f} ms; "
+    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}, {width} chunks: untraced {plain['run_ms_median']:.3f} ms; "
           f"compute span {span:.0f} cycles, step median "
           f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
     for role in ("compute", "copy"):

@@ -391,6 +391,9 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
     # ... here with swish on packed bf16 pairs (emulated by the interpreter).
     three = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3, swish="tanh-bf16")
+    # Each chunk streamed as two of half the columns (10 ring chunks a step), in 3 slots: the
+    # slot pattern again changes from step to step, and each layer sums into two accumulators.
+    halves = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3, half_chunks=True)
     # The defaults compute swish through tanh and overlap each chunk's MMAs with the next
     # chunk's wait (its slot freed one chunk later: with 2 slots, the tightest ring); here
     # swish exactly, serial MMAs, the state read again from shared memory each step and the
@@ -401,6 +404,7 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   np.testing.assert_allclose(plain, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
   np.testing.assert_allclose(three, ref, rtol=0.02, atol=0.02)
+  np.testing.assert_allclose(halves, ref, rtol=0.02, atol=0.02)
   np.testing.assert_allclose(seeds[0], ref, rtol=0.02, atol=0.02)
   ref_neg, _ = _sampled_rollout_reference(model, params, norm, -x0, acts, bf16_eps)
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
@@ -414,6 +418,11 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, state_in="tmem")
   with pytest.raises(ValueError, match="2 to 5 ring slots"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=6)
+  with pytest.raises(ValueError, match="2 to 10 ring slots"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=11, half_chunks=True)
+  with pytest.raises(ValueError, match="half chunks with activations='smem'"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, half_chunks=True,
+                       activations="registers")
   wide = DynamicsModel(EnsembleConfig(2, (255,), weight_decays=(0, 0)), 3, 1)
   with pytest.raises(ValueError, match="at most 254"):
     s = wide.init(jax.random.key(0))
@@ -437,12 +446,20 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   assert wr._shared_bytes(256, 2, 3) <= wr._SHARED_MEMORY_BYTES < wr._shared_bytes(256, 2, 4)
   # Activations kept in registers (the next layer's A operand) free 64 KiB at 128 rows: 5 slots.
   assert wr._slots(256, 2, 15, "registers") == 5
-  for rows, activations, plain in ((64, "smem", False), (128, "smem", False),
-                                   (128, "registers", False), (128, "smem", True),
-                                   (128, "registers", True)):
+  # Half-width chunks: 6 slots of 16 KiB in the 3 slots' room at 128 rows; at 64 rows 9 fit,
+  # but 6 divide the 30 ring chunks of a step.
+  assert wr._slots(256, 2, 15, "smem", 2) == 6 and wr._slots(256, 1, 15, "smem", 2) == 6
+  assert wr._shared_bytes(256, 2, 6, "smem", 2) == wr._shared_bytes(256, 2, 3)
+  for rows, activations, plain, halves in ((64, "smem", False, False),
+                                           (128, "smem", False, False),
+                                           (128, "registers", False, False),
+                                           (128, "smem", True, False),
+                                           (128, "registers", True, False),
+                                           (128, "smem", False, True)):
     # "plain": swish exact, serial MMAs, the state from shared memory, piecewise stores.
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
         packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
+        half_chunks=halves,
         **({} if not plain else dict(swish="exact", overlap=False, state_in="smem",
                                      piecewise=True))))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(

@@ -170,7 +170,8 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
   """Multiply-accumulates weight-ring chunks into ``acc`` (inside a compute warp group).
 
   ``chunks`` lists (slot, pieces): pieces(ring_s.at[slot]) gives the (A, B) operand pairs of
-  the chunk in that slot. Each chunk waits for ``ready[slot]``; its slot is released with
+  the chunk in that slot, or (accumulator, A, B) triples to multiply into another accumulator
+  than ``acc``. Each chunk waits for ``ready[slot]``; its slot is released with
   ``consumed[slot]`` once its MMAs have finished: before the next chunk's wait, or with
   ``overlap`` after the next chunk's MMAs are issued (``wgmma_wait(n)``: at most the n groups
   just issued still run), so one chunk's MMAs overlap the next chunk's wait.
@@ -180,8 +181,8 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
     with jax.named_scope("chunk_wait"):   # the kernel trace's regions (see trace_dir)
       plgpu.barrier_wait(ready.at[s])
     ops = pieces(ring_s.at[s])
-    for a, b in ops:
-      plgpu.wgmma(acc, a, b)
+    for op in ops:
+      plgpu.wgmma(*(op if len(op) == 3 else (acc, *op)))
     if not overlap:
       with jax.named_scope("mma_wait"):
         plgpu.wgmma_wait(0)

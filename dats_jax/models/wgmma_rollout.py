@@ -156,34 +156,44 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
                        action.astype(jnp.bfloat16), consts)
 
 
-def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem") -> int:
+def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem",
+                  halves: int = 1) -> int:
   """Shared memory of one instance: actions, noise, activations (unless they stay in
-  registers), ring, action kernel (bf16); constants and the states (float32: the starting
-  states in, each step's out); the barriers."""
+  registers), ring (slots of H' / halves columns), action kernel (bf16); constants and the
+  states (float32: the starting states in, each step's out); the barriers."""
   rows = groups * BLOCK_ROWS
   hidden = h if activations == "smem" else 0
-  return (2 * (rows * (ACTIONS + STATES + hidden) + slots * CHUNK * h + ACTIONS * h)
+  return (2 * (rows * (ACTIONS + STATES + hidden) + slots * CHUNK * h // halves + ACTIONS * h)
           + 4 * (3 * STATES + rows * STATES) + _BARRIER_BYTES)
 
 
-def _slots(h: int, groups: int, c: int, activations: str = "smem") -> int:
-  """Ring slots by default: the most (at most MAX_SLOTS and C) that fit shared memory and
-  divide C, else the most that fit, at least 2.
+def _halve(ring: jax.Array) -> jax.Array:
+  """[K, C, 64, H'] -> [K, 2C, 64, H'/2]: each chunk as its left then its right columns (a
+  hidden layer's first and last H'/2 outputs; a head's first and last pieces)."""
+  k, c, rows, h = ring.shape
+  return jnp.stack([ring[..., :h // 2], ring[..., h // 2:]], axis=2).reshape(
+      k, 2 * c, rows, h // 2)
+
+
+def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int = 1) -> int:
+  """Ring slots by default: the most (at most MAX_SLOTS and C, times ``halves``) that fit
+  shared memory and divide the ring chunks of a step, C times ``halves``, else the most that
+  fit, at least 2.
 
   A count that divides C keeps each chunk's slot the same from step to step, so the kernel's
   loop body holds one step; otherwise it holds slots / gcd(C, slots) steps. On an H100 at
   walker2d sizes (C = 15, 64 rows, 80 instances) 3 slots took 1.35 us a chunk, 2 slots 2.09
   and 4 slots (four steps a loop body) 2.36 (benchmarks/README.md).
   """
-  fits = [n for n in range(2, min(MAX_SLOTS, c) + 1)
-          if _shared_bytes(h, groups, n, activations) <= _SHARED_MEMORY_BYTES] or [2]
-  return max(fits, key=lambda n: (c % n == 0, n))
+  fits = [n for n in range(2, halves * min(MAX_SLOTS, c) + 1)
+          if _shared_bytes(h, groups, n, activations, halves) <= _SHARED_MEMORY_BYTES] or [2]
+  return max(fits, key=lambda n: (halves * c % n == 0, n))
 
 
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
-                 trace: tuple[str, int] | None = None):
+                 trace: tuple[str, int] | None = None, halves: int = 1):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
@@ -199,9 +209,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   With ``trace`` = (directory, events) each warp group records the clock at the entry and exit
   of the named regions (``jax.named_scope``: chunk_wait, mma_wait, swish, slot_wait, ...), at
   most ``events`` of them, and each call writes them to the directory as a Chrome trace
-  (Mosaic GPU's profiler; the buffer takes the spare shared memory).
+  (Mosaic GPU's profiler; the buffer takes the spare shared memory). With ``halves`` = 2 the
+  ring holds each chunk as two of half the columns ([K, 2C, 64, H'/2], :func:`_halve`): twice
+  the slots in the same shared memory, each layer's product in two accumulators of H'/2
+  columns.
   """
-  k, c, _, h = ring.shape
+  k, cs, _, w = ring.shape          # cs ring chunks of w columns
+  h, c = w * halves, cs // halves   # H' and C: the chunks of 64 rows by H' columns
   layers = (c - 3) // (h // CHUNK)
   _, horizon, r, _ = noise.shape
   block = groups * BLOCK_ROWS
@@ -228,8 +242,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
       h_s = scratch[0] if keep_h else None
       x_s = scratch[1:] if interpret else ()
 
-      def slot(phase, j):           # ring slot of chunk j of a step: static, given the phase
-        return (phase * c + j) % slots
+      def slot(phase, j):           # ring slot of ring chunk j of a step: static, given the phase
+        return (phase * cs + j) % slots
 
       @pl.when(wg == groups)
       def _memory():
@@ -245,7 +259,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             with jax.named_scope("actions_free_wait"):
               plgpu.barrier_wait(a_free.at[0])
           plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
-          for j in range(c):
+          for j in range(cs):
             s = slot(phase, j)
             if j < slots:
               @pl.when(t > 0)       # step t - 1's last chunks are done with the slot
@@ -264,8 +278,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.copy_gmem_to_smem(noise_g.at[member, t, rows], n_s, n_ready.at[0])
           return carry
 
-        _steps(step, horizon, c, slots)
-        for f in range(horizon * c, horizon * c + slots):   # every phase observed
+        _steps(step, horizon, cs, slots)
+        for f in range(horizon * cs, horizon * cs + slots):   # every phase observed
           plgpu.barrier_wait(consumed.at[f % slots])
         plgpu.barrier_wait(n_free.at[0])
         plgpu.barrier_wait(a_free.at[0])
@@ -301,34 +315,45 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             plgpu.commit_smem()
             x = x_s[0].at[mine]
 
-          def first(acc):
-            plgpu.wgmma(acc, a_s.at[mine], ak_s)
-            chunks(phase, [(0, lambda w: [(x, w)])], acc)
+          def first(*accs):         # one accumulator per ring chunk of a 64-row chunk
+            for q, acc in enumerate(accs):
+              plgpu.wgmma(acc, a_s.at[mine], ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
+            chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
+                           for q, acc in enumerate(accs)], None)
             plgpu.barrier_arrive(a_free.at[0])
-            return acc[...]
+            return [acc[...] for acc in accs]
 
-          def activate(out):
-            """swish(out) in bf16 -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
+          def activate(outs):
+            """swish(outs) in bf16 (outs: the layer's column blocks) -> piece(i): its columns
+            64i..64i+63 as a wgmma A operand."""
             if h_s is None:
-              act = swish_fn(out).astype(bf)
+              act = swish_fn(outs[0]).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
             with jax.named_scope("swish"):
-              store_activations(h_s.at[mine], out, swish, piecewise, interpret)
+              for q, out in enumerate(outs):
+                store_activations(h_s.at[mine] if halves == 1 else
+                                  h_s.at[mine].at[:, pl.ds(q * w, w)], out, swish, piecewise,
+                                  interpret)
               plgpu.commit_smem()
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
-          piece = activate(pl.run_scoped(first, plgpu.ACC((BLOCK_ROWS, h), f32)))
+          accs = [plgpu.ACC((BLOCK_ROWS, w), f32)] * halves
+          piece = activate(pl.run_scoped(first, *accs))
           for n in range(1, layers + 1):
-            def hidden(acc, n=n, piece=piece):
-              chunks(phase, [(j, lambda w, i=i: [(piece(i), w)]) for i, j in
-                             enumerate(j for j in range(c) if owner[j] == n)], acc)
-              return acc[...]
-            piece = activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)))
+            def hidden(*accs, n=n, piece=piece):
+              chunks(phase, [(j * halves + q, lambda wr, i=i, acc=acc: [(acc, piece(i), wr)])
+                             for i, j in enumerate(j for j in range(c) if owner[j] == n)
+                             for q, acc in enumerate(accs)], None)
+              return [acc[...] for acc in accs]
+            piece = activate(pl.run_scoped(hidden, *accs))
 
           def head(j):
+            per = h // CHUNK // halves    # 64-row pieces of the head in each ring chunk
             def run(acc):
-              chunks(phase, [(j, lambda w: [(piece(m), w.at[:, cols(m)])
-                                            for m in range(h // CHUNK)])], acc)
+              chunks(phase, [(j * halves + q, lambda wr, q=q: [(piece(q * per + m),
+                                                                 wr.at[:, cols(m)])
+                                                                for m in range(per)])
+                             for q in range(halves)], acc)
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
           mean, raw = head(c - 2), head(c - 1)
@@ -354,14 +379,14 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
           return nxt if carried else None
 
-        _steps(step, horizon, c, slots, start)
+        _steps(step, horizon, cs, slots, start)
         plgpu.wait_smem_to_gmem(0)
 
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
-        plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((slots, CHUNK, w), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((3, STATES), f32),
         plgpu.SMEM((block, STATES), f32),
@@ -401,29 +426,32 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
-               state_in: str, piecewise: bool, interpret: bool, trace=None):
+               state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
-                                 piecewise=piecewise, interpret=interpret, trace=trace))
+                                 piecewise=piecewise, interpret=interpret, trace=trace,
+                                 halves=halves))
 
 
-def trace_events(h: int, groups: int, slots: int, activations: str = "smem") -> int:
+def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
+                 halves: int = 1) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
   (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
-  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations) - 1024
+  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations, halves) - 1024
   return max(0, (spare // (groups + 1) - 12) // 16)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
-                                             "trace_dir"))
+                                             "trace_dir", "half_chunks"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
-                    interpret: bool | None = None, trace_dir: str | None = None) -> jax.Array:
+                    interpret: bool | None = None, trace_dir: str | None = None,
+                    half_chunks: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -456,6 +484,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome trace in this
       directory, as many regions as the spare shared memory holds (:func:`trace_events`;
       later ones are not recorded). For finding where the kernel's time goes; slower.
+    half_chunks: stream each 64-row weight chunk as two of half the columns (16 KiB at H' 256),
+      so that twice the slots fit the same shared memory (6 at walker2d sizes, 128 rows) and
+      more of the ring is in flight while a chunk is multiplied; activations="smem" and H' of
+      at least 128 only (experimental).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
@@ -466,15 +498,19 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if activations not in ("smem", "registers"):
     raise ValueError(f"kernel 'wgmma-rollout' keeps activations in 'smem' or 'registers', "
                      f"got {activations!r}")
-  slots = _slots(h, groups, c, activations) if slots is None else slots
-  if not 2 <= slots <= min(MAX_SLOTS, c):
-    raise ValueError(f"kernel 'wgmma-rollout' takes 2 to {min(MAX_SLOTS, c)} ring slots here, "
-                     f"got {slots}")
-  if _shared_bytes(h, groups, slots, activations) > _SHARED_MEMORY_BYTES:
-    raise ValueError(f"kernel 'wgmma-rollout' needs "
-                     f"{_shared_bytes(h, groups, slots, activations) // 1024} "
-                     f"KiB of shared memory at {block_rows} rows and {slots} ring slots (at "
-                     f"most {_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
+  halves = 2 if half_chunks else 1
+  if half_chunks and (activations != "smem" or h < 2 * CHUNK):
+    raise ValueError(f"kernel 'wgmma-rollout' streams half chunks with activations='smem' "
+                     f"and hidden layers padded to at least {2 * CHUNK} (here {h})")
+  slots = _slots(h, groups, c, activations, halves) if slots is None else slots
+  most = halves * min(MAX_SLOTS, c)
+  if not 2 <= slots <= most:
+    raise ValueError(f"kernel 'wgmma-rollout' takes 2 to {most} ring slots here, got {slots}")
+  need = _shared_bytes(h, groups, slots, activations, halves)
+  if need > _SHARED_MEMORY_BYTES:
+    raise ValueError(f"kernel 'wgmma-rollout' needs {need // 1024} KiB of shared memory at "
+                     f"{block_rows} rows and {slots} ring slots (at most "
+                     f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64")
   k, horizon, r, a = actions.shape
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
@@ -491,15 +527,17 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                      f"got {state_in!r}")
   trace = None
   if trace_dir is not None and not interpret:
-    space = trace_events(h, groups, slots, activations)
+    space = trace_events(h, groups, slots, activations, halves)
     layers = (c - 3) // (h // CHUNK)
-    needed = horizon * (2 * c + layers + 9) + 4   # a compute warp group's regions, at most
+    per_step = 2 * halves * c + layers + 9           # a compute warp group's regions, at most
+    needed = horizon * per_step + 4
     if needed > space:
       raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
                        f"{space} fit in the spare shared memory at {block_rows} rows and {slots} "
-                       f"slots: trace at most {(space - 4) // (2 * c + layers + 9)} steps")
+                       f"slots: trace at most {(space - 4) // per_step} steps")
     trace = (trace_dir, space)
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace)(
-      packed.ring, packed.action_kernel, packed.consts, x, acts, eps)
+                   interpret, trace, halves)(
+      _halve(packed.ring) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
+      x, acts, eps)
   return out[:, :, :r, :s]
