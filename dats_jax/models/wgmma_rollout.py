@@ -27,7 +27,11 @@ awaited; :func:`fused_wgmma.ring_products`). Together they took the kernel from 
 ms for 30 walker2d steps on an H200, states as accurate (2.57e-3 against 2.58e-3 after 30
 steps), and the paper's pendulum run from 174 to 157 s with the same returns (last 10 trials
 169.3 either way, 10 seeds; benchmarks/README.md); ``swish="exact"``, ``overlap=False`` give
-the earlier kernel.
+the earlier kernel. Two experimental options for the chunk time (about 1.9 us against 0.56 us of
+MMAs): ``half_chunks`` streams each chunk as two of half the columns, twice the slots in the
+same shared memory, and ``swish="tanh-bf16"`` computes swish on packed bf16 pairs; and
+``trace_dir`` records each warp group's named regions with Mosaic GPU's profiler
+(benchmarks/wgmma_rollout_profile.py sums them).
 
 Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
 std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
