@@ -3,9 +3,10 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants fastplan": the per-step kernel's variants,
-# then the planner with and without the wgmma options, to be timed on an H100, the card the
-# issue's target names) picks and orders the pieces; the times
+# $OUT/pending.txt. GPU_PENDING (default "profile fastplan variants": where the whole-horizon
+# kernel's time goes, with the half-chunk ring and the packed-bf16 swish beside it, then the
+# planner with and without the wgmma options, to be timed on an H100, the card the issue's
+# target names, then the per-step kernel's variants) picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
@@ -72,7 +73,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-variants fastplan}; do
+for p in ${GPU_PENDING:-profile fastplan variants}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
