@@ -168,7 +168,8 @@ def main(argv=None):
            "trace_file": os.path.relpath(last, root), **summary}
     rows.append(row)
     comp = summary["compute"]
-    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}, {width} chunks: untraced {plain['run_ms_median']:.3f} ms; "
+    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}, {width} chunks: "
+          f"untraced {plain['run_ms_median']:.3f} ms; "
           f"compute span {span:.0f} cycles, step median "
           f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
     for role in ("compute", "copy"):

@@ -321,7 +321,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
           def first(*accs):         # one accumulator per ring chunk of a 64-row chunk
             for q, acc in enumerate(accs):
-              plgpu.wgmma(acc, a_s.at[mine], ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
+              plgpu.wgmma(acc, a_s.at[mine],
+                          ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
             chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
                            for q, acc in enumerate(accs)], None)
             plgpu.barrier_arrive(a_free.at[0])
@@ -486,12 +487,14 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
     trace_dir: on the GPU, each call writes its warp groups' named regions (chunk_wait,
       mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome trace in this
-      directory, as many regions as the spare shared memory holds (:func:`trace_events`;
-      later ones are not recorded). For finding where the kernel's time goes; slower.
+      directory; the spare shared memory holds :func:`trace_events` regions a warp group, and
+      a horizon that may need more is refused (ValueError). For finding where the kernel's
+      time goes; slower.
     half_chunks: stream each 64-row weight chunk as two of half the columns (16 KiB at H' 256),
       so that twice the slots fit the same shared memory (6 at walker2d sizes, 128 rows) and
       more of the ring is in flight while a chunk is multiplied; activations="smem" and H' of
-      at least 128 only (experimental).
+      at least 128 only (experimental: the weights are re-laid out on every call, and the
+      planner does not pass it yet).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
