@@ -415,8 +415,8 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
 
 
 def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
-  """PlannerConfig.activations, swish and mma (--planner-activations, --planner-swish,
-  --planner-mma) reach wgmma_rollout.rollout_sampled and fused_wgmma.forward; the interpreter
+  """PlannerConfig.activations, swish, mma and half_chunks (--planner-activations,
+  --planner-swish, --planner-mma, --planner-chunks) reach wgmma_rollout.rollout_sampled and fused_wgmma.forward; the interpreter
   runs every setting alike, so the calls themselves are what is checked. The wgmma kernels
   default to swish through tanh and overlapping MMAs, the others to exact and serial; a bad
   value or an option of a kernel that lacks it is refused at construction, and a stored config
@@ -443,6 +443,7 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
   settings = [("wgmma-rollout", "tsinf", dict(activations="smem")),
               ("wgmma-rollout", "tsinf", dict(activations="registers", swish="exact",
                                              mma="serial")),
+              ("wgmma-rollout", "tsinf", dict(half_chunks=True)),
               ("wgmma", "expectation", dict(mma="serial")),
               ("wgmma", "expectation", dict(swish="exact"))]
   for kernel, prop, options in settings:
@@ -454,8 +455,10 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
                            jnp.full((2, 1), 0.5), 2)
     assert ps.mean.shape == (3, 1)
   rollouts = [kw for name, kw in seen if name == "rollout"]
-  assert [(kw["activations"], kw["swish"], kw["overlap"]) for kw in rollouts] == [
-      ("smem", "tanh", True), ("registers", "exact", False)]
+  assert [(kw["activations"], kw["swish"], kw["overlap"], kw["half_chunks"])
+          for kw in rollouts] == [("smem", "tanh", True, False),
+                                  ("registers", "exact", False, False),
+                                  ("smem", "tanh", True, True)]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
   plain = PlannerConfig(**base, kernel="fused", propagation="expectation")
@@ -474,6 +477,10 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     PlannerConfig(**base, kernel="wgmma", propagation="expectation", mma="async")
   with pytest.raises(ValueError, match="option of the wgmma kernels"):
     PlannerConfig(**base, kernel="fused", propagation="expectation", swish="tanh")
+  for kernel, activations in (("wgmma", "smem"), ("wgmma-rollout", "registers")):
+    with pytest.raises(ValueError, match="half_chunks is an option of kernel 'wgmma-rollout'"):
+      PlannerConfig(**base, kernel=kernel, propagation="tsinf", particles=2,
+                    activations=activations, half_chunks=True)
 
 
 def test_planner_vmaps_over_seeds():

@@ -59,6 +59,9 @@ OVERRIDES = [
     ("planner-mma", "planner.mma", str,
      "wgmma kernels: each weight chunk's MMAs overlapping the previous chunk's wait "
      "(overlap, their default) or serial"),
+    ("planner-chunks", "planner.half_chunks", str,
+     "wgmma-rollout with smem activations: each weight chunk streamed whole (default) or as "
+     "two halves of the columns (halves: twice the ring slots; experimental)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),
@@ -157,6 +160,10 @@ def resolve_config(args, algo: str, delay: int):
       if path == "ensemble.hidden_sizes":
         _set(d, "ensemble.weight_decays",
              (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
+    if path == "planner.half_chunks":
+      if value not in ("whole", "halves"):
+        raise UsageError(f"--{flag} takes whole or halves, got {value!r}")
+      value = value == "halves"
     _set(d, path, value)
   if args.initial_action is not None:
     try:

@@ -493,8 +493,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     half_chunks: stream each 64-row weight chunk as two of half the columns (16 KiB at H' 256),
       so that twice the slots fit the same shared memory (6 at walker2d sizes, 128 rows) and
       more of the ring is in flight while a chunk is multiplied; activations="smem" and H' of
-      at least 128 only (experimental: the weights are re-laid out on every call, and the
-      planner does not pass it yet).
+      at least 128 only (experimental: the weights are re-laid out on every call, a copy of
+      the ring; the planner passes PlannerConfig.half_chunks, ``--planner-chunks halves``).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")

@@ -64,6 +64,8 @@ class PlannerConfig:
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other
                            # kernels: "serial" only; None: the kernel's default
+  half_chunks: bool = False  # wgmma-rollout, activations smem: each weight chunk streamed as
+                           # two of half the columns, twice the ring slots (experimental)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -92,6 +94,9 @@ class PlannerConfig:
     if self.activations != "smem" and self.kernel != "wgmma-rollout":
       raise ValueError(f"activations={self.activations!r} is an option of kernel "
                        f"'wgmma-rollout', not {self.kernel!r}")
+    if self.half_chunks and (self.kernel != "wgmma-rollout" or self.activations != "smem"):
+      raise ValueError(f"half_chunks is an option of kernel 'wgmma-rollout' with activations "
+                       f"'smem', not {self.kernel!r} with {self.activations!r}")
     for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
       if getattr(self, name) is None:
         object.__setattr__(self, name, fast if wgmma else plain)
@@ -264,10 +269,11 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
 def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
-  (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma);
+  (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
+  half_chunks);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
-                                    config.mma == "overlap")
+                                    config.mma == "overlap", config.half_chunks)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)
