@@ -22,8 +22,8 @@
 #   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
 #            each by default (swish through tanh, overlapping MMAs), with swish exact and
-#            serial MMAs, with swish on packed bf16 pairs, and (TSinf) with half chunks (78 s for the first four on an
-#            H200, 2026-12-20: the options 11-13% faster)
+#            serial MMAs, with swish on packed bf16 pairs, and (TSinf) with half chunks (78 s
+#            for the first four on an H200, 2026-12-20: the options 11-13% faster)
 #   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
 #            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
 #            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
@@ -98,8 +98,8 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
       HALF='"half_chunks": true'                   # experimental: chunks as halves, 6 slots
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, $PLAIN}" --case "{$W, $BF}" --case "{$W, $HALF}" --case "{$E}" --case "{$E, $PLAIN}" \
-        --case "{$E, $BF}" \
+        --case "{$W, $PLAIN}" --case "{$W, $BF}" --case "{$W, $HALF}" --case "{$E}" \
+        --case "{$E, $PLAIN}" --case "{$E, $BF}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
