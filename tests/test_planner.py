@@ -418,9 +418,10 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
   """PlannerConfig.activations, swish, mma and half_chunks (--planner-activations,
   --planner-swish, --planner-mma, --planner-chunks) reach wgmma_rollout.rollout_sampled and
   fused_wgmma.forward; the interpreter runs every setting alike, so the calls themselves are
-  what is checked. The wgmma kernels default to swish through tanh and overlapping MMAs, the others to exact and serial; a bad
-  value or an option of a kernel that lacks it is refused at construction, and a stored config
-  from before the options existed reads as exact and serial (what it ran)."""
+  what is checked. The wgmma kernels default to swish through tanh and overlapping MMAs, the
+  others to exact and serial; a bad value or an option of a kernel that lacks it is refused at
+  construction, and a stored config from before the options existed reads as exact and serial
+  (what it ran)."""
   from dats_jax.planning import propagation
   seen = []
 
