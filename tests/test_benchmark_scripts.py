@@ -152,6 +152,34 @@ def test_kernel_trace_is_summed_per_role_region_step_and_chunk():
   assert got["copy"]["mean_span_cycles"] == 695
 
 
+def test_kernel_trace_timeline_windows_one_instance_and_draws_it(tmp_path):
+  """benchmarks/plot_kernel_trace.py: the window of one step of the second instance (one
+  compute warp group, tids 3 and 4) holds its regions from that step's actions_wait, clipped
+  to the next step's, and a gzipped trace becomes a PNG."""
+  import gzip
+  mod = _module("plot_kernel_trace")
+  compute = [("actions_wait", 0, 10), ("chunk_wait", 10, 110), ("swish", 260, 300),
+             ("actions_wait", 400, 405), ("chunk_wait", 405, 505), ("swish", 605, 800),
+             ("actions_wait", 900, 905)]
+  copy = [("slot_wait", 5, 105), ("slot_wait", 300, 700), ("slot_wait", 850, 950)]
+  other = [("actions_wait", 0, 1), ("swish", 1, 2)]
+  trace = {"traceEvents": _events(1, other) + _events(2, other) + _events(3, compute)
+           + _events(4, copy)}
+  rows, lo, span = mod.window(mod.regions(trace), groups=1, instance=1, first_step=1, steps=1)
+  assert (lo, span) == (0.0, 500.0)
+  assert rows[0] == ("compute 0", [("actions_wait", 0, 5), ("chunk_wait", 5, 105),
+                                   ("swish", 205, 400)])
+  assert rows[1] == ("copy", [("slot_wait", -100, 300), ("slot_wait", 450, 550)])
+  with pytest.raises(SystemExit, match="3 steps"):
+    mod.window(mod.regions(trace), groups=1, instance=1, first_step=3, steps=1)
+  path = tmp_path / "trace.json.gz"
+  with gzip.open(path, "wt") as f:
+    json.dump(trace, f)
+  out = tmp_path / "timeline.png"
+  assert mod.main([str(path), "--groups", "1", "--instance", "1", "--out", str(out)]) == 0
+  assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_kernel_trace_longer_than_the_spare_shared_memory_is_refused():
   """rollout_sampled with trace_dir checks, before lowering, that a compute warp group's
   regions fit the shared memory the kernel leaves spare (2 steps at walker2d sizes, 128 rows,
