@@ -5,8 +5,8 @@
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2,exact --case 128,3,2,tanh-bf16
     python benchmarks/wgmma_rollout_profile.py --case 128,5,4,tanh,halves
 
-Each ``--case BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]]`` (CHUNKS: full, or halves for
-``half_chunks``) rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
+Each ``--case BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]]`` (CHUNKS: full, halves for
+``half_chunks``, staggered for ``half_chunks`` and ``stagger``) rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
 hidden units, bf16) through STEPS steps of ``wgmma_rollout.rollout_sampled`` with
 ``trace_dir``: every warp group records the SM clock at the entry and exit of the kernel's
 named regions (Mosaic GPU's profiler, into the shared memory the kernel leaves spare, which
@@ -36,7 +36,7 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 
 
 SWISH = ("tanh", "exact", "tanh-bf16")   # the first of each is the kernel's default
-CHUNKS = ("full", "halves")
+CHUNKS = ("full", "halves", "staggered")
 
 
 def _case(text: str) -> tuple[int, int, int, str, str]:
@@ -122,7 +122,8 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--case", action="append", default=[],
                   help="BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]] (repeatable; default 128,3,2 "
-                  "64,3,30 128,2,16 128,3,2,tanh-bf16 128,5,4,tanh,halves)")
+                  "64,3,30 128,2,16 128,3,2,tanh-bf16 128,5,4,tanh,halves "
+                  "128,5,4,tanh,staggered)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
@@ -130,7 +131,8 @@ def main(argv=None):
   if jax.default_backend() != "gpu":
     raise SystemExit("the kernel trace needs a GPU (Mosaic GPU's profiler runs on the card)")
   cases = [_case(c) for c in (args.case or ["128,3,2", "64,3,30", "128,2,16",
-                                            "128,3,2,tanh-bf16", "128,5,4,tanh,halves"])]
+                                            "128,3,2,tanh-bf16", "128,5,4,tanh,halves",
+                                            "128,5,4,tanh,staggered"])]
   k, s, a, hidden, r = 5, 17, 6, (200, 200, 200, 200), args.rows
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
@@ -144,7 +146,8 @@ def main(argv=None):
     x0 = jax.random.normal(keys[0], (k, r, s))
     acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
     eps = jax.random.normal(keys[2], (k, steps, r, s))
-    kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width == "halves")
+    kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width != "full",
+              stagger=width == "staggered")
     plain = benchmarking.time_jitted(
         jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
         x0, acts, eps)
@@ -159,7 +162,7 @@ def main(argv=None):
     last = sorted(glob.glob(os.path.join(folder, "*trace.json")), key=os.path.getmtime)[-1]
     with open(last) as f:
       summary = summarise(regions(json.load(f)), block // 64,
-                          chunks * (2 if width == "halves" else 1))
+                          chunks * (1 if width == "full" else 2))
     span = summary["compute"]["mean_span_cycles"]
     row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish, "chunks": width,
            "rows_per_member": r,

@@ -85,7 +85,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
 
   ``fn(*args)`` plans one action for each of ``seeds`` vmapped seeds (DATS prefix of ``delay``
   steps included); ``compute_dtype`` and ``planner_options`` (kernel, unroll, block_rows,
-  num_warps, activations, swish, mma, half_chunks) are PlannerConfig fields.
+  num_warps, activations, swish, mma, half_chunks, stagger) are PlannerConfig fields.
   """
   spec = PLANNER_PROBLEMS[problem]
   s, a = spec["obs_size"], spec["action_size"]
@@ -111,7 +111,8 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
              if cfg.kernel != "xla" else {}),
-          **({"activations": cfg.activations, "half_chunks": cfg.half_chunks}
+          **({"activations": cfg.activations, "half_chunks": cfg.half_chunks,
+              "stagger": cfg.stagger}
              if cfg.kernel == "wgmma-rollout" else {}),
           **({"swish": cfg.swish, "mma": cfg.mma} if cfg.kernel.startswith("wgmma") else {}),
           "model_evaluations": seeds * particles * (population * h * iterations + delay)}

@@ -22,8 +22,9 @@
 #   fastplan #7: planner ms per action (walker2d, n = 4, 1 seed) in one process: TSinf with
 #            wgmma-rollout, and E with the per-step wgmma kernel (the paper preset's setting),
 #            each by default (swish through tanh, overlapping MMAs), with swish exact and
-#            serial MMAs, with swish on packed bf16 pairs, and (TSinf) with half chunks (78 s
-#            for the first four on an H200, 2026-12-20: the options 11-13% faster)
+#            serial MMAs, with swish on packed bf16 pairs, and (TSinf) with half chunks, plain
+#            and staggered (78 s for the first four on an H200, 2026-12-20: the options 11-13%
+#            faster)
 #   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
 #            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
 #            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
@@ -31,8 +32,9 @@
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
-#            and 128 rows with 2 (16 steps), and 128 rows, 3 slots with swish="tanh-bf16",
-#            summed per region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
+#            and 128 rows with 2 (16 steps), 128 rows, 3 slots with swish="tanh-bf16", and
+#            128 rows with 5 slots of half chunks, plain and staggered (4 steps), summed per
+#            region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
 #            under $OUT/traces; ~120 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
@@ -96,9 +98,11 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
       PLAIN='"swish": "exact", "mma": "serial"'   # the defaults are tanh and overlap
       BF='"swish": "tanh-bf16"'                    # experimental: swish on packed bf16 pairs
       HALF='"half_chunks": true'                   # experimental: chunks as halves, 6 slots
+      STAG="$HALF"', "stagger": true'              # and each layer's left swish staggered
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, $PLAIN}" --case "{$W, $BF}" --case "{$W, $HALF}" --case "{$E}" \
+        --case "{$W, $PLAIN}" --case "{$W, $BF}" --case "{$W, $HALF}" --case "{$W, $STAG}" \
+        --case "{$E}" \
         --case "{$E, $PLAIN}" --case "{$E, $BF}" \
         2>&1 | grep sweep | cut -c1-400; } ;;
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"

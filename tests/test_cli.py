@@ -220,17 +220,21 @@ def test_task_options_reach_the_config_and_old_mjx_configs_are_refused(tmp_path,
 
 
 def test_planner_chunks_flag_reaches_the_planner_config():
-  """--planner-chunks halves sets PlannerConfig.half_chunks; whole is the default; another
-  word, or halves with a kernel that lacks the option, is a usage error."""
+  """--planner-chunks halves sets PlannerConfig.half_chunks, staggered half_chunks and stagger;
+  whole is the default; another word, or halves with a kernel that lacks the option, is a
+  usage error."""
   from dats_jax.cli import build_parser
   from dats_jax.cli.train import UsageError, resolve_config
   rollout = ["train", "--planner-kernel", "wgmma-rollout", "--planner-dtype", "bfloat16",
              "--propagation", "tsinf", "--particles", "20"]
   parse = lambda extra: build_parser().parse_args(rollout + extra)
-  assert resolve_config(parse(["--planner-chunks", "halves"]), "dats", 1).planner.half_chunks
+  halves = resolve_config(parse(["--planner-chunks", "halves"]), "dats", 1).planner
+  assert halves.half_chunks and not halves.stagger
+  staggered = resolve_config(parse(["--planner-chunks", "staggered"]), "dats", 1).planner
+  assert staggered.half_chunks and staggered.stagger
   assert not resolve_config(parse(["--planner-chunks", "whole"]), "dats", 1).planner.half_chunks
   assert not resolve_config(parse([]), "dats", 1).planner.half_chunks
-  with pytest.raises(UsageError, match="--planner-chunks takes whole or halves"):
+  with pytest.raises(UsageError, match="--planner-chunks takes whole, halves or staggered"):
     resolve_config(parse(["--planner-chunks", "half"]), "dats", 1)
   with pytest.raises(UsageError, match="half_chunks is an option"):
     resolve_config(parse(["--planner-chunks", "halves", "--planner-activations", "registers"]),

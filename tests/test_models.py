@@ -429,6 +429,38 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
     wr.pack_rollout(wide.elite_params(s), s.normalizer, 3, wide.absolute_targets)
 
 
+def test_wgmma_rollout_staggered_halves_match_a_python_loop():
+  """rollout_sampled(half_chunks=True, stagger=True) at H' = 256 (one hidden-to-hidden
+  layer, 7 chunks, 14 ring halves): the halved ring holds each hidden layer's left halves
+  before its right halves and layer 0 and the heads as before, and the interpreted kernel
+  rolls the rows as the flax loop does (the products and their order within each
+  accumulator are plain half chunks'). Stagger needs half chunks, overlap and H' = 256."""
+  from dats_jax.models import wgmma_rollout as wr
+  model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (100, 250), 70)
+  packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
+  assert packed.ring.shape == (2, 7, 64, 256)
+  # Ring order: layer 0's halves (0, 1), then the hidden layer's chunks 1-4 left halves, then
+  # their right halves, then the two heads' halves.
+  order = [wr._half_index(j, q, 7, 256, True) for j in range(7) for q in range(2)]
+  assert order == [0, 1, 2, 6, 3, 7, 4, 8, 5, 9, 10, 11, 12, 13]
+  plain, staggered = wr._halve(packed.ring), wr._halve(packed.ring, stagger=True)
+  np.testing.assert_array_equal(staggered[:, order], plain)
+  assert not np.array_equal(staggered, plain)
+  ref, _ = _sampled_rollout_reference(model, params, norm, x0, acts,
+                                      eps.astype(jnp.bfloat16).astype(jnp.float32))
+  with jax.disable_jit():      # op by op, one compute warp group (see the test above)
+    got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=4, half_chunks=True,
+                             stagger=True)
+  np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)
+  for options in (dict(), dict(half_chunks=True, overlap=False)):
+    with pytest.raises(ValueError, match="staggers a layer's swish"):
+      wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, stagger=True, **options)
+  narrow = wr.pack_rollout(*_sampled_rollout_case(2, (40, 80), 70)[1:3], 3,
+                           model.absolute_targets)
+  with pytest.raises(ValueError, match=r"padded to 256 \(here 128\)"):
+    wr.rollout_sampled(narrow, x0, acts, eps, block_rows=64, half_chunks=True, stagger=True)
+
+
 def test_wgmma_rollout_kernel_lowers_for_a_gpu():
   """At the paper's walker2d sizes the whole-horizon kernel lowers through Mosaic GPU for CUDA
   from this CPU with one and two compute warp groups (221 KiB of shared memory at 128 rows with
@@ -455,11 +487,12 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
                                            (128, "registers", False, False),
                                            (128, "smem", True, False),
                                            (128, "registers", True, False),
-                                           (128, "smem", False, True)):
+                                           (128, "smem", False, True),
+                                           (128, "smem", False, "staggered")):
     # "plain": swish exact, serial MMAs, the state from shared memory, piecewise stores.
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
         packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
-        half_chunks=halves,
+        half_chunks=bool(halves), stagger=halves == "staggered",
         **({} if not plain else dict(swish="exact", overlap=False, state_in="smem",
                                      piecewise=True))))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(

@@ -415,7 +415,7 @@ def test_wgmma_rollout_kernel_scores_and_plans_like_xla_in_bf16():
 
 
 def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
-  """PlannerConfig.activations, swish, mma and half_chunks (--planner-activations,
+  """PlannerConfig.activations, swish, mma, half_chunks and stagger (--planner-activations,
   --planner-swish, --planner-mma, --planner-chunks) reach wgmma_rollout.rollout_sampled and
   fused_wgmma.forward; the interpreter runs every setting alike, so the calls themselves are
   what is checked. The wgmma kernels default to swish through tanh and overlapping MMAs, the
@@ -445,6 +445,7 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
               ("wgmma-rollout", "tsinf", dict(activations="registers", swish="exact",
                                              mma="serial")),
               ("wgmma-rollout", "tsinf", dict(half_chunks=True)),
+              ("wgmma-rollout", "tsinf", dict(half_chunks=True, stagger=True)),
               ("wgmma", "expectation", dict(mma="serial")),
               ("wgmma", "expectation", dict(swish="exact"))]
   for kernel, prop, options in settings:
@@ -456,10 +457,11 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
                            jnp.full((2, 1), 0.5), 2)
     assert ps.mean.shape == (3, 1)
   rollouts = [kw for name, kw in seen if name == "rollout"]
-  assert [(kw["activations"], kw["swish"], kw["overlap"], kw["half_chunks"])
-          for kw in rollouts] == [("smem", "tanh", True, False),
-                                  ("registers", "exact", False, False),
-                                  ("smem", "tanh", True, True)]
+  assert [(kw["activations"], kw["swish"], kw["overlap"], kw["half_chunks"], kw["stagger"])
+          for kw in rollouts] == [("smem", "tanh", True, False, False),
+                                  ("registers", "exact", False, False, False),
+                                  ("smem", "tanh", True, True, False),
+                                  ("smem", "tanh", True, True, True)]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
   plain = PlannerConfig(**base, kernel="fused", propagation="expectation")
@@ -482,6 +484,9 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     with pytest.raises(ValueError, match="half_chunks is an option of kernel 'wgmma-rollout'"):
       PlannerConfig(**base, kernel=kernel, propagation="tsinf", particles=2,
                     activations=activations, half_chunks=True)
+  for options in (dict(stagger=True), dict(half_chunks=True, stagger=True, mma="serial")):
+    with pytest.raises(ValueError, match="stagger needs half_chunks and mma 'overlap'"):
+      PlannerConfig(**base, kernel="wgmma-rollout", propagation="tsinf", particles=2, **options)
 
 
 def test_planner_vmaps_over_seeds():

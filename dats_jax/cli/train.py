@@ -61,7 +61,8 @@ OVERRIDES = [
      "(overlap, their default) or serial"),
     ("planner-chunks", "planner.half_chunks", str,
      "wgmma-rollout with smem activations: each weight chunk streamed whole (default) or as "
-     "two halves of the columns (halves: twice the ring slots; experimental)"),
+     "two halves of the columns (halves: twice the ring slots; staggered: also each layer's "
+     "left half's swish during its right half's last MMAs; experimental)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),
@@ -161,9 +162,10 @@ def resolve_config(args, algo: str, delay: int):
         _set(d, "ensemble.weight_decays",
              (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
     if path == "planner.half_chunks":
-      if value not in ("whole", "halves"):
-        raise UsageError(f"--{flag} takes whole or halves, got {value!r}")
-      value = value == "halves"
+      if value not in ("whole", "halves", "staggered"):
+        raise UsageError(f"--{flag} takes whole, halves or staggered, got {value!r}")
+      _set(d, "planner.stagger", value == "staggered")
+      value = value != "whole"
     _set(d, path, value)
   if args.initial_action is not None:
     try:

@@ -166,7 +166,7 @@ def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = F
         out[:, j * CHUNK:(j + 1) * CHUNK]).astype(jnp.bfloat16)
 
 
-def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
+def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None):
   """Multiply-accumulates weight-ring chunks into ``acc`` (inside a compute warp group).
 
   ``chunks`` lists (slot, pieces): pieces(ring_s.at[slot]) gives the (A, B) operand pairs of
@@ -174,10 +174,13 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
   than ``acc``. Each chunk waits for ``ready[slot]``; its slot is released with
   ``consumed[slot]`` once its MMAs have finished: before the next chunk's wait, or with
   ``overlap`` after the next chunk's MMAs are issued (``wgmma_wait(n)``: at most the n groups
-  just issued still run), so one chunk's MMAs overlap the next chunk's wait.
+  just issued still run), so one chunk's MMAs overlap the next chunk's wait. ``tail()``, if
+  given, runs once the last chunk's MMAs are issued, before they are awaited: with ``overlap``
+  the last two chunks' MMAs may still run then (one group each), so it may work on
+  accumulators and shared memory that those two do not touch.
   """
-  last = None
-  for s, pieces in chunks:
+  pending = []                            # slots whose MMAs may still run, oldest first
+  for n, (s, pieces) in enumerate(chunks):
     with jax.named_scope("chunk_wait"):   # the kernel trace's regions (see trace_dir)
       plgpu.barrier_wait(ready.at[s])
     ops = pieces(ring_s.at[s])
@@ -188,15 +191,18 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool):
         plgpu.wgmma_wait(0)
       plgpu.barrier_arrive(consumed.at[s])
       continue
-    if last is not None:
+    if pending and not (tail is not None and n == len(chunks) - 1):
       with jax.named_scope("mma_wait"):
         plgpu.wgmma_wait(len(ops))
-      plgpu.barrier_arrive(consumed.at[last])
-    last = s
-  if last is not None:
+      plgpu.barrier_arrive(consumed.at[pending.pop()])
+    pending.append(s)
+  if tail is not None:
+    tail()
+  if pending:
     with jax.named_scope("mma_drain"):
       plgpu.wgmma_wait(0)
-    plgpu.barrier_arrive(consumed.at[last])
+    for s in pending:
+      plgpu.barrier_arrive(consumed.at[s])
 
 
 def _layout(packed: WGMMAPacked):

@@ -29,7 +29,8 @@ steps), and the paper's pendulum run from 174 to 157 s with the same returns (la
 169.3 either way, 10 seeds; benchmarks/README.md); ``swish="exact"``, ``overlap=False`` give
 the earlier kernel. Two experimental options for the chunk time (about 1.9 us against 0.56 us of
 MMAs): ``half_chunks`` streams each chunk as two of half the columns, twice the slots in the
-same shared memory, and ``swish="tanh-bf16"`` computes swish on packed bf16 pairs; and
+same shared memory (with ``stagger`` each layer's left half's swish also runs during its right
+half's last MMAs), and ``swish="tanh-bf16"`` computes swish on packed bf16 pairs; and
 ``trace_dir`` records each warp group's named regions with Mosaic GPU's profiler
 (benchmarks/wgmma_rollout_profile.py sums them).
 
@@ -171,12 +172,31 @@ def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem"
           + 4 * (3 * STATES + rows * STATES) + _BARRIER_BYTES)
 
 
-def _halve(ring: jax.Array) -> jax.Array:
-  """[K, C, 64, H'] -> [K, 2C, 64, H'/2]: each chunk as its left then its right columns (a
-  hidden layer's first and last H'/2 outputs; a head's first and last pieces)."""
+def _half_index(j: int, q: int, c: int, h: int, stagger: bool) -> int:
+  """Where half q (0 left, 1 right columns) of chunk j sits in the halved ring of C chunks at
+  H' columns: right after the chunk's other half, or with ``stagger`` for a hidden layer's
+  chunks all their left halves first, then all their right halves (the order its MMAs run)."""
+  per = h // CHUNK                        # chunks of a hidden layer
+  if not stagger or not 1 <= j < c - 2:
+    return 2 * j + q
+  first = 1 + (j - 1) // per * per        # the layer's first chunk
+  return 2 * first + q * per + j - first
+
+
+def _halve(ring: jax.Array, stagger: bool = False) -> jax.Array:
+  """[K, C, 64, H'] -> [K, 2C, 64, H'/2]: each chunk as its left and its right columns (a
+  hidden layer's first and last H'/2 outputs; a head's first and last pieces), in the order of
+  :func:`_half_index`."""
   k, c, rows, h = ring.shape
-  return jnp.stack([ring[..., :h // 2], ring[..., h // 2:]], axis=2).reshape(
+  halved = jnp.stack([ring[..., :h // 2], ring[..., h // 2:]], axis=2).reshape(
       k, 2 * c, rows, h // 2)
+  if not stagger:
+    return halved
+  order = [0] * (2 * c)
+  for j in range(c):
+    for q in range(2):
+      order[_half_index(j, q, c, h, True)] = 2 * j + q
+  return halved[:, jnp.asarray(order)]
 
 
 def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int = 1) -> int:
@@ -197,7 +217,8 @@ def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int =
 def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
-                 trace: tuple[str, int] | None = None, halves: int = 1):
+                 trace: tuple[str, int] | None = None, halves: int = 1,
+                 stagger: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
@@ -216,7 +237,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   (Mosaic GPU's profiler; the buffer takes the spare shared memory). With ``halves`` = 2 the
   ring holds each chunk as two of half the columns ([K, 2C, 64, H'/2], :func:`_halve`): twice
   the slots in the same shared memory, each layer's product in two accumulators of H'/2
-  columns.
+  columns; with ``stagger`` as well, each layer multiplies its left half's chunks first, and
+  the left half's swish runs while the right half's last two chunks are multiplied (those read
+  only the right half of the layer's input, so the left half of the buffer is free).
   """
   k, cs, _, w = ring.shape          # cs ring chunks of w columns
   h, c = w * halves, cs // halves   # H' and C: the chunks of 64 rows by H' columns
@@ -295,10 +318,25 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
 
-        def chunks(phase, items, acc):
+        def chunks(phase, items, acc, tail=None):
           """The (j, pieces) chunks of one product of step phase ``phase`` into acc."""
           ring_products(acc, [(slot(phase, j), pieces) for j, pieces in items], ring_s, ready,
-                        consumed, overlap)
+                        consumed, overlap, tail)
+
+        def ring_index(j, q):       # ring chunk of half q of chunk j (j with whole chunks)
+          return j if halves == 1 else _half_index(j, q, c, h, stagger)
+
+        def left_swish(acc, running):
+          """With ``stagger``: a tail that stores swish(acc), the left half of a layer, while at
+          most ``running`` MMA groups still run (none of them on acc or on the left half of
+          the activations)."""
+          def tail():
+            with jax.named_scope("swish"):
+              out = plgpu.wgmma_accumulator_load(acc, wait_n=running)
+              store_activations(h_s.at[mine].at[:, pl.ds(0, w)], out, swish, piecewise,
+                                interpret)
+              plgpu.commit_smem()
+          return tail if stagger else None
 
         def column(n):
           """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, 64]."""
@@ -324,18 +362,18 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.wgmma(acc, a_s.at[mine],
                           ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
             chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
-                           for q, acc in enumerate(accs)], None)
+                           for q, acc in enumerate(accs)], None, left_swish(accs[0], 1))
             plgpu.barrier_arrive(a_free.at[0])
-            return [acc[...] for acc in accs]
+            return [acc[...] for acc in accs[stagger:]]
 
           def activate(outs):
-            """swish(outs) in bf16 (outs: the layer's column blocks) -> piece(i): its columns
-            64i..64i+63 as a wgmma A operand."""
+            """swish(outs) in bf16 (outs: the layer's column blocks, with ``stagger`` the right
+            half's only) -> piece(i): its columns 64i..64i+63 as a wgmma A operand."""
             if h_s is None:
               act = swish_fn(outs[0]).astype(bf)
               return lambda i: act[:, i * CHUNK:(i + 1) * CHUNK]
             with jax.named_scope("swish"):
-              for q, out in enumerate(outs):
+              for q, out in enumerate(outs, start=stagger):
                 store_activations(h_s.at[mine] if halves == 1 else
                                   h_s.at[mine].at[:, pl.ds(q * w, w)], out, swish, piecewise,
                                   interpret)
@@ -346,16 +384,19 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           piece = activate(pl.run_scoped(first, *accs))
           for n in range(1, layers + 1):
             def hidden(*accs, n=n, piece=piece):
-              chunks(phase, [(j * halves + q, lambda wr, i=i, acc=acc: [(acc, piece(i), wr)])
-                             for i, j in enumerate(j for j in range(c) if owner[j] == n)
-                             for q, acc in enumerate(accs)], None)
-              return [acc[...] for acc in accs]
+              items = [(ring_index(j, q), lambda wr, i=i, acc=acc: [(acc, piece(i), wr)])
+                       for i, j in enumerate(j for j in range(c) if owner[j] == n)
+                       for q, acc in enumerate(accs)]
+              # the order of the ring: with stagger the left half's chunks first
+              chunks(phase, sorted(items, key=lambda item: item[0]), None,
+                     left_swish(accs[0], 2))
+              return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
 
           def head(j):
             per = h // CHUNK // halves    # 64-row pieces of the head in each ring chunk
             def run(acc):
-              chunks(phase, [(j * halves + q, lambda wr, q=q: [(piece(q * per + m),
+              chunks(phase, [(ring_index(j, q), lambda wr, q=q: [(piece(q * per + m),
                                                                  wr.at[:, cols(m)])
                                                                 for m in range(per)])
                              for q in range(halves)], acc)
@@ -431,13 +472,14 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
-               state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1):
+               state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
+               stagger: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
                                  piecewise=piecewise, interpret=interpret, trace=trace,
-                                 halves=halves))
+                                 halves=halves, stagger=stagger))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
@@ -450,13 +492,13 @@ def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
-                                             "trace_dir", "half_chunks"))
+                                             "trace_dir", "half_chunks", "stagger"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None, trace_dir: str | None = None,
-                    half_chunks: bool = False) -> jax.Array:
+                    half_chunks: bool = False, stagger: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -495,6 +537,11 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       more of the ring is in flight while a chunk is multiplied; activations="smem" and H' of
       at least 128 only (experimental: the weights are re-laid out on every call, a copy of
       the ring; the planner passes PlannerConfig.half_chunks, ``--planner-chunks halves``).
+    stagger: with ``half_chunks`` and ``overlap``, at H' = 256: each layer multiplies its left
+      128 output columns' chunks first, then its right ones, and computes the left half's
+      swish while the right half's last two chunks (which read only the right half of the
+      layer's input) are multiplied, so a layer's swish overlaps its MMAs by half
+      (experimental; ``--planner-chunks staggered``).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
@@ -509,6 +556,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if half_chunks and (activations != "smem" or h < 2 * CHUNK):
     raise ValueError(f"kernel 'wgmma-rollout' streams half chunks with activations='smem' "
                      f"and hidden layers padded to at least {2 * CHUNK} (here {h})")
+  if stagger and not (half_chunks and overlap and h == 4 * CHUNK):
+    raise ValueError(f"kernel 'wgmma-rollout' staggers a layer's swish with half_chunks, "
+                     f"overlap and hidden layers padded to {4 * CHUNK} (here {h})")
   slots = _slots(h, groups, c, activations, halves) if slots is None else slots
   most = halves * min(MAX_SLOTS, c)
   if not 2 <= slots <= most:
@@ -536,7 +586,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if trace_dir is not None and not interpret:
     space = trace_events(h, groups, slots, activations, halves)
     layers = (c - 3) // (h // CHUNK)
-    per_step = 2 * halves * c + layers + 9           # a compute warp group's regions, at most
+    per_step = 2 * halves * c + (1 + stagger) * (layers + 1) + 8   # a compute warp group's regions
     needed = horizon * per_step + 4
     if needed > space:
       raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
@@ -544,7 +594,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                        f"slots: trace at most {(space - 4) // per_step} steps")
     trace = (trace_dir, space)
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace, halves)(
-      _halve(packed.ring) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
+                   interpret, trace, halves, bool(stagger))(
+      _halve(packed.ring, stagger) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
       x, acts, eps)
   return out[:, :, :r, :s]

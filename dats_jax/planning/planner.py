@@ -66,6 +66,9 @@ class PlannerConfig:
                            # kernels: "serial" only; None: the kernel's default
   half_chunks: bool = False  # wgmma-rollout, activations smem: each weight chunk streamed as
                            # two of half the columns, twice the ring slots (experimental)
+  stagger: bool = False    # with half_chunks and mma overlap: each layer's left half's swish
+                           # runs while its right half's last chunks are multiplied
+                           # (experimental; hidden layers padded to 256)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -102,6 +105,9 @@ class PlannerConfig:
         object.__setattr__(self, name, fast if wgmma else plain)
     if self.swish not in ("exact", "tanh", "tanh-bf16"):
       raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
+    if self.stagger and not (self.half_chunks and self.mma == "overlap"):
+      raise ValueError(f"stagger needs half_chunks and mma 'overlap', not half_chunks "
+                       f"{self.half_chunks} with mma {self.mma!r}")
     if self.mma not in ("serial", "overlap"):
       raise ValueError(f"mma must be serial or overlap, got {self.mma!r}")
     for name, default in (("swish", "exact"), ("mma", "serial")):
@@ -270,10 +276,11 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
   (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
-  half_chunks);
+  half_chunks, stagger);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
-                                    config.mma == "overlap", config.half_chunks)
+                                    config.mma == "overlap", config.half_chunks,
+                                    config.stagger)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -65,7 +65,8 @@ def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
                           activations: str = "smem", swish: str = "tanh",
-                          overlap: bool = True, half_chunks: bool = False):
+                          overlap: bool = True, half_chunks: bool = False,
+                          stagger: bool = False):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -93,7 +94,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       (one approximate tanh an element; the default) or "exact", and whether a weight chunk's
       MMAs overlap the previous chunk's wait (the default); other kernels ignore them.
     half_chunks: "wgmma-rollout" streams each weight chunk as two of half the columns
-      (:func:`wgmma_rollout.rollout_sampled`; experimental); other kernels ignore it.
+      (:func:`wgmma_rollout.rollout_sampled`; experimental), with ``stagger`` computing each
+      layer's left half's swish during its right half's last MMAs; other kernels ignore both.
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
@@ -193,7 +195,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
                                            activations=activations, swish=swish,
-                                           overlap=overlap, half_chunks=half_chunks)
+                                           overlap=overlap, half_chunks=half_chunks,
+                                           stagger=stagger)
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
