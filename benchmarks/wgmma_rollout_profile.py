@@ -141,6 +141,10 @@ def main(argv=None):
   chunks = packed.ring.shape[1]
   root = args.trace_dir or tempfile.mkdtemp(prefix="wgmma_trace_")
   rows = []
+  result = {"benchmark": "wgmma_rollout_profile", "environment": benchmarking.environment(),
+            "kernel": "wgmma-rollout", "dtype": "bfloat16",
+            "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
+            "trace_dir": root}
   for block, slots, steps, swish, width in cases:
     keys = jax.random.split(jax.random.key(steps), 3)
     x0 = jax.random.normal(keys[0], (k, r, s))
@@ -184,13 +188,9 @@ def main(argv=None):
         print(f"  {role:7s} outside regions {100 * summary[role]['outside_regions_share']:5.1f}%")
     for c in comp["per_chunk"]:
       print("   chunk", c["chunk"], {n: round(v) for n, v in c.items() if n != "chunk"})
-  result = {"benchmark": "wgmma_rollout_profile", "environment": benchmarking.environment(),
-            "kernel": "wgmma-rollout", "dtype": "bfloat16",
-            "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
-            "trace_dir": root}
-  if args.out:
-    with open(args.out, "w") as f:
-      json.dump(result, f, indent=1)
+    if args.out:                       # after every case: a call cut short keeps what ran
+      with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
   return result
 
 

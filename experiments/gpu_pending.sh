@@ -24,7 +24,8 @@
 #            each by default (swish through tanh, overlapping MMAs), with swish exact and
 #            serial MMAs, with swish on packed bf16 pairs, and (TSinf) with half chunks, plain
 #            and staggered (78 s for the first four on an H200, 2026-12-20: the options 11-13%
-#            faster)
+#            faster; a TSinf case compiles in about 19 s); FASTPLAN_CASES picks some of
+#            W W_PLAIN W_BF W_HALF W_STAG E E_PLAIN E_BF (W: TSinf, E: E; the default: all)
 #   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
 #            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
 #            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
@@ -35,7 +36,8 @@
 #            and 128 rows with 2 (16 steps), 128 rows, 3 slots with swish="tanh-bf16", and
 #            128 rows with 5 slots of half chunks, plain and staggered (4 steps), summed per
 #            region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
-#            under $OUT/traces; ~120 s, a guess)
+#            under $OUT/traces; ~120 s, a guess; two compiles a case); PROFILE_CASES (its
+#            --case values, space-separated) picks others
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
@@ -99,12 +101,13 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
       BF='"swish": "tanh-bf16"'                    # experimental: swish on packed bf16 pairs
       HALF='"half_chunks": true'                   # experimental: chunks as halves, 6 slots
       STAG="$HALF"', "stagger": true'              # and each layer's left swish staggered
+      declare -A CASE=([W]="{$W}" [W_PLAIN]="{$W, $PLAIN}" [W_BF]="{$W, $BF}"
+        [W_HALF]="{$W, $HALF}" [W_STAG]="{$W, $STAG}" [E]="{$E}" [E_PLAIN]="{$E, $PLAIN}"
+        [E_BF]="{$E, $BF}")
+      args=(); for c in ${FASTPLAN_CASES:-W W_PLAIN W_BF W_HALF W_STAG E E_PLAIN E_BF}; do
+        args+=(--case "${CASE[$c]:?unknown FASTPLAN_CASES entry $c}"); done
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
-        --out "$OUT/fastplan_planner.jsonl" --case "{$W}" \
-        --case "{$W, $PLAIN}" --case "{$W, $BF}" --case "{$W, $HALF}" --case "{$W, $STAG}" \
-        --case "{$E}" \
-        --case "{$E, $PLAIN}" --case "{$E, $BF}" \
-        2>&1 | grep sweep | cut -c1-400; } ;;
+        --out "$OUT/fastplan_planner.jsonl" "${args[@]}" 2>&1 | grep sweep | cut -c1-400; } ;;
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
         timeout $(($(left) - 10)) python3 benchmarks/wgmma_variants.py \
@@ -115,6 +118,7 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
       rm -rf "$OUT/mosaic_variants"; } ;;
     profile) piece profile 120 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_profile.py \
+        $(for c in ${PROFILE_CASES:-}; do echo --case $c; done) \
         --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
