@@ -431,12 +431,14 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
 
 def test_wgmma_rollout_staggered_halves_match_a_python_loop():
   """rollout_sampled(half_chunks=True, stagger=True) at H' = 256 (one hidden-to-hidden
-  layer, 7 chunks, 14 ring halves): the halved ring holds each hidden layer's left halves
+  layer, 7 chunks, 14 ring halves; 3 steps): the halved ring holds each hidden layer's left halves
   before its right halves and layer 0 and the heads as before, and the interpreted kernel
   rolls the rows as the flax loop does (the products and their order within each
   accumulator are plain half chunks'). Stagger needs half chunks, overlap and H' = 256."""
   from dats_jax.models import wgmma_rollout as wr
-  model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (100, 250), 70)
+  # One 64-row instance a member (60 rows, ragged) and 3 steps keep the interpreter brief; 4
+  # slots over 14 ring halves still move each half's slot from step to step.
+  model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (100, 250), 60, horizon=3)
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
   assert packed.ring.shape == (2, 7, 64, 256)
   # Ring order: layer 0's halves (0, 1), then the hidden layer's chunks 1-4 left halves, then
@@ -455,7 +457,7 @@ def test_wgmma_rollout_staggered_halves_match_a_python_loop():
   for options in (dict(), dict(half_chunks=True, overlap=False)):
     with pytest.raises(ValueError, match="staggers a layer's swish"):
       wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, stagger=True, **options)
-  narrow = wr.pack_rollout(*_sampled_rollout_case(2, (40, 80), 70)[1:3], 3,
+  narrow = wr.pack_rollout(*_sampled_rollout_case(2, (40, 80), 60)[1:3], 3,
                            model.absolute_targets)
   with pytest.raises(ValueError, match=r"padded to 256 \(here 128\)"):
     wr.rollout_sampled(narrow, x0, acts, eps, block_rows=64, half_chunks=True, stagger=True)
