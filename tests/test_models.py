@@ -387,29 +387,30 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   assert wr._slots(256, 1, 15) == 3 and wr._slots(256, 2, 15) == 3 and wr._slots(256, 1, 16) == 4
   # Rows roll independently, so the variants after the first take the first 40 rows (one
   # ragged block a member: half the interpreter's time); two blocks are checked by the first.
-  r40 = (x0[:, :40], acts[:, :, :40], eps[:, :, :40])
+  x40, acts40, eps40 = x0[:, :40], acts[:, :, :40], eps[:, :, :40]
   with jax.disable_jit():
     got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2)
-    seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, *r40[1:], block_rows=64))(
-        jnp.stack([r40[0], -r40[0]]))        # the seeds axis folds into the member axis
+    seeds = jax.vmap(lambda x: wr.rollout_sampled(packed, x, acts40, eps40, block_rows=64))(
+        jnp.stack([x40, -x40]))              # the seeds axis folds into the member axis
     # 3 slots: the slot pattern repeats every 3 steps (one loop pass, then 2 more steps).
     # ... here with swish on packed bf16 pairs (emulated by the interpreter).
-    three = wr.rollout_sampled(packed, *r40, block_rows=64, slots=3, swish="tanh-bf16")
+    three = wr.rollout_sampled(packed, x40, acts40, eps40, block_rows=64, slots=3,
+                               swish="tanh-bf16")
     # Each chunk streamed as two of half the columns (10 ring chunks a step), in 3 slots: the
     # slot pattern again changes from step to step, and each layer sums into two accumulators.
-    halves = wr.rollout_sampled(packed, *r40, block_rows=64, slots=3, half_chunks=True)
+    halves = wr.rollout_sampled(packed, x40, acts40, eps40, block_rows=64, slots=3,
+                                half_chunks=True)
     # The defaults compute swish through tanh and overlap each chunk's MMAs with the next
     # chunk's wait (its slot freed one chunk later: with 2 slots, the tightest ring); here
     # swish exactly, serial MMAs, the state read again from shared memory each step and the
     # activations stored 64 columns at a time.
-    plain = wr.rollout_sampled(packed, *r40, block_rows=64, slots=2, swish="exact",
+    plain = wr.rollout_sampled(packed, x40, acts40, eps40, block_rows=64, slots=2, swish="exact",
                                overlap=False, state_in="smem", piecewise=True)
   assert got.shape == (k, h, r, 3) and plain.shape == (k, h, 40, 3)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)   # bf16 operands, f32 states
   for variant in (plain, three, halves, seeds[0]):
     np.testing.assert_allclose(variant, ref[:, :, :40], rtol=0.02, atol=0.02)
-  ref_neg, _ = _sampled_rollout_reference(model, params, norm, -r40[0], r40[1],
-                                          bf16_eps[:, :, :40])
+  ref_neg, _ = _sampled_rollout_reference(model, params, norm, -x40, acts40, bf16_eps[:, :, :40])
   np.testing.assert_allclose(seeds[1], ref_neg, rtol=0.02, atol=0.02)
   with pytest.raises(ValueError, match="64 or 128"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=32)
