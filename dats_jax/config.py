@@ -14,7 +14,7 @@ import numpy as np
 from dats_jax import envs
 from dats_jax.agents import MODEL_FREE_ALGOS, SACConfig, check_model_free_config, variant
 from dats_jax.models import EnsembleConfig
-from dats_jax.planning import PlannerConfig
+from dats_jax.planning import PlannerConfig, canonical_propagation
 
 # Observation delays (TrainConfig.obs_delay): the agents of the delayed task (the augmented
 # state x_t = (s_{t-k}, the k executed actions since, the n pending) for wpets, sac-aug, rtac).
@@ -85,6 +85,8 @@ class TrainConfig:
     if self.initial_actions is not None:
       object.__setattr__(self, "initial_actions",
                          tuple(tuple(float(v) for v in row) for row in self.initial_actions))
+    if not model_free:
+      check_particles_split(self.planner, self.ensemble)
     if not model_free and variant(self.algo).delay_aware:
       check_horizon_covers(self.planner, top + self.obs_delay)
 
@@ -165,6 +167,18 @@ def metrics_at_delay(metrics: dict, config: TrainConfig, delay: int) -> dict:
   returns = np.asarray(metrics["eval/returns"])[pick]
   return {**metrics, "eval/returns": returns.tolist(), "eval/return_mean": float(returns.mean()),
           "eval/return_std": float(returns.std()), "train/delay": delay}
+
+
+def check_particles_split(planner, ensemble) -> None:
+  """Raises ValueError where trajectory sampling (TS1, TSinf) cannot give each of the model's
+  elite members the same number of particles: caught here, before the random trial, rather
+  than when the first plan is traced."""
+  mode = canonical_propagation(planner.propagation)
+  if mode in ("ts1", "tsinf") and planner.particles % ensemble.elites:
+    raise ValueError(f"particles ({planner.particles}) must be a multiple of the ensemble's "
+                     f"elite members ({ensemble.elites}) for {mode}: use --particles "
+                     f"{ensemble.elites * max(1, round(planner.particles / ensemble.elites))} "
+                     "or --propagation expectation")
 
 
 def check_horizon_covers(planner, lag: int) -> None:

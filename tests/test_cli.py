@@ -138,6 +138,7 @@ def test_resume_after_interruption_matches_uninterrupted(tmp_path, capsys, monke
     (["--population", "10", "--elites", "20"], "elites (20) must be in"),
     (["--horizon", "0"], "horizon must be >= 1"),
     (["--propagation", "magic"], "propagation must be one of"),
+    (["--particles", "2"], "particles (2) must be a multiple of the ensemble's elite members (5)"),
     (["--planner-kernel", "cuda"], "kernel must be one of xla, fused, fused-split, wgmma, rollout, wgmma-rollout"),
     (["--planner-unroll", "0"], "unroll must be >= 1"),
     (["--planner-block-rows", "24"], "block_rows must be a power of two >= 16"),

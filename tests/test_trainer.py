@@ -255,6 +255,9 @@ def test_observation_delay_feeds_the_planner_what_the_agent_has(algo, n):
     (dict(algo="wpets", delays=(1, 2)), "delay sweep is supported by dats and pets-blind"),
     (dict(delay=3, delays=(1, 2)), "one of delays"),
     (dict(delays=(1, 4), max_delay=2), "largest of delays"),
+    (dict(planner=PlannerConfig(particles=6, propagation="tsinf")), r"use --particles 5 or"),
+    (dict(algo="wpets", ensemble=EnsembleConfig(ensemble_size=4), planner=PlannerConfig(
+        particles=6)), r"particles \(6\) must be a multiple of the ensemble's elite members \(4\)"),
     (dict(env_options={"contacts": "brax"}), "takes no option.s. contacts"),
     (dict(env_options=[("n_frames", 2)]), "must be a dict"),
     (dict(env="ant-mbbl", env_options={"contacts": "none"}), "contacts must be one of"),
@@ -263,6 +266,17 @@ def test_observation_delay_feeds_the_planner_what_the_agent_has(algo, n):
 def test_train_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
     TrainConfig(**kwargs)
+
+
+def test_particles_need_splitting_over_the_members_only_for_trajectory_sampling():
+  """E and DS average or take one member, so any P passes; with 3 elites of 5, 6 particles do."""
+  for prop in ("expectation", "single"):
+    TrainConfig(planner=PlannerConfig(particles=2, propagation=prop))
+  TrainConfig(ensemble=EnsembleConfig(num_elites=3, holdout_fraction=0.1),
+              planner=PlannerConfig(particles=6))
+  with pytest.raises(ValueError, match=r"particles \(5\) .* elite members \(3\)"):
+    TrainConfig(ensemble=EnsembleConfig(num_elites=3, holdout_fraction=0.1),
+                planner=PlannerConfig(particles=5))
 
 
 @pytest.mark.mjx
