@@ -90,6 +90,12 @@ class SACConfig:
       raise ValueError("batch_size, num_envs and updates_per_step must be >= 1")
     if not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
       raise ValueError("gamma and tau must be in (0, 1]")
+    if any(h < 1 for h in self.hidden_sizes):
+      raise ValueError(f"hidden_sizes must be positive widths, got {self.hidden_sizes}")
+    for name in ("learning_rate", "init_alpha"):
+      value = getattr(self, name)
+      if not 0.0 < value < float("inf"):
+        raise ValueError(f"{name} must be positive and finite, got {value}")
 
 
 def check_model_free_config(algo: str, delay: int):

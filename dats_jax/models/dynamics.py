@@ -62,6 +62,8 @@ class EnsembleConfig:
                        f" incl. the output layer), got {len(self.weight_decays)}")
     if self.batch_size < 1 or self.epochs < 1:
       raise ValueError("batch_size and epochs must be >= 1")
+    if not 0.0 < self.learning_rate < float("inf"):
+      raise ValueError(f"learning_rate must be positive and finite, got {self.learning_rate}")
     if not 0.0 <= self.holdout_fraction < 1.0:
       raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
     if self.patience is not None and (self.patience < 1 or self.holdout_fraction == 0.0):
