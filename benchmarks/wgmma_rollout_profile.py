@@ -145,54 +145,74 @@ def main(argv=None):
             "kernel": "wgmma-rollout", "dtype": "bfloat16",
             "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
             "trace_dir": root}
-  for block, slots, steps, swish, width in cases:
-    keys = jax.random.split(jax.random.key(steps), 3)
-    x0 = jax.random.normal(keys[0], (k, r, s))
-    acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
-    eps = jax.random.normal(keys[2], (k, steps, r, s))
-    kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width != "full",
-              stagger=width == "staggered")
-    plain = benchmarking.time_jitted(
-        jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
-        x0, acts, eps)
-    plain.pop("output")
-    folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}_{width}")
-    os.makedirs(folder, exist_ok=True)
-    traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
-                                                                   trace_dir=folder, **kw))
-    for _ in range(3):                 # the last call's trace is read (the first compiles)
-      jax.block_until_ready(traced(x0, acts, eps))
-    jax.effects_barrier()
-    last = sorted(glob.glob(os.path.join(folder, "*trace.json")), key=os.path.getmtime)[-1]
-    with open(last) as f:
-      summary = summarise(regions(json.load(f)), block // 64,
-                          chunks * (1 if width == "full" else 2))
-    span = summary["compute"]["mean_span_cycles"]
-    row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish, "chunks": width,
-           "rows_per_member": r,
-           "instances": k * -(-r // block), "chunks_per_step": chunks,
-           "untraced_ms": plain["run_ms_median"], "compile_s": plain["compile_s"],
-           "trace_file": os.path.relpath(last, root), **summary}
+  for case in cases:
+    try:
+      row = _profile_case(packed, case, root, k, r, s, a, chunks)
+    except Exception as e:  # noqa: BLE001 - a failing case is a result; the others still run
+      row = dict(zip(("block_rows", "slots", "steps", "swish", "chunks"), case),
+                 error=f"{type(e).__name__}: {e}"[:2000])
+      print(f"case {case}: failed: {row['error']}", flush=True)
     rows.append(row)
-    comp = summary["compute"]
-    print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}, {width} chunks: "
-          f"untraced {plain['run_ms_median']:.3f} ms; "
-          f"compute span {span:.0f} cycles, step median "
-          f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
-    for role in ("compute", "copy"):
-      for n, v in summary.get(role, {}).get("regions", {}).items():
-        print(f"  {role:7s} {n:18s} {v['count_per_warp_group']:6.1f} x "
-              f"{v['cycles_per_warp_group'] / max(v['count_per_warp_group'], 1):8.0f} cycles = "
-              f"{100 * v['share']:5.1f}%")
-      if role in summary:
-        print(f"  {role:7s} outside regions {100 * summary[role]['outside_regions_share']:5.1f}%")
-    for c in comp["per_chunk"]:
-      print("   chunk", c["chunk"], {n: round(v) for n, v in c.items() if n != "chunk"})
     if args.out:                       # after every case: a call cut short keeps what ran
       with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
   return result
 
+
+def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
+  """One case's row: the untraced kernel's time, then the trace's summary (printed too).
+
+  A trace that fails (the profiler's own errors, no trace file) leaves the row with the
+  untraced time and ``trace_error``.
+  """
+  block, slots, steps, swish, width = case
+  keys = jax.random.split(jax.random.key(steps), 3)
+  x0 = jax.random.normal(keys[0], (k, r, s))
+  acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
+  eps = jax.random.normal(keys[2], (k, steps, r, s))
+  kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width != "full",
+            stagger=width == "staggered")
+  plain = benchmarking.time_jitted(
+      jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
+      x0, acts, eps)
+  plain.pop("output")
+  row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish, "chunks": width,
+         "rows_per_member": r, "instances": k * -(-r // block), "chunks_per_step": chunks,
+         "untraced_ms": plain["run_ms_median"], "compile_s": plain["compile_s"]}
+  print(f"rows {block}, slots {slots}, {steps} steps, swish {swish}, {width} chunks: "
+        f"untraced {plain['run_ms_median']:.3f} ms", flush=True)
+  folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}_{width}")
+  os.makedirs(folder, exist_ok=True)
+  try:
+    traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
+                                                                   trace_dir=folder, **kw))
+    for _ in range(3):                 # the last call's trace is read (the first compiles)
+      jax.block_until_ready(traced(x0, acts, eps))
+    jax.effects_barrier()
+    files = sorted(glob.glob(os.path.join(folder, "*trace.json")), key=os.path.getmtime)
+    if not files:
+      raise RuntimeError(f"no *trace.json in {folder} (it holds {os.listdir(folder)})")
+    with open(files[-1]) as f:
+      summary = summarise(regions(json.load(f)), block // 64,
+                          chunks * (1 if width == "full" else 2))
+  except Exception as e:  # noqa: BLE001 - the untraced time stands; say why the trace did not
+    row["trace_error"] = f"{type(e).__name__}: {e}"[:2000]
+    print(f"  trace failed: {row['trace_error']}", flush=True)
+    return row
+  row.update(trace_file=os.path.relpath(files[-1], root), **summary)
+  comp = summary["compute"]
+  print(f"  compute span {comp['mean_span_cycles']:.0f} cycles, step median "
+        f"{(comp['step_cycles'] or {}).get('median', float('nan')):.0f}", flush=True)
+  for role in ("compute", "copy"):
+    for n, v in summary.get(role, {}).get("regions", {}).items():
+      print(f"  {role:7s} {n:18s} {v['count_per_warp_group']:6.1f} x "
+            f"{v['cycles_per_warp_group'] / max(v['count_per_warp_group'], 1):8.0f} cycles = "
+            f"{100 * v['share']:5.1f}%")
+    if role in summary:
+      print(f"  {role:7s} outside regions {100 * summary[role]['outside_regions_share']:5.1f}%")
+  for c in comp["per_chunk"]:
+    print("   chunk", c["chunk"], {n: round(v) for n, v in c.items() if n != "chunk"})
+  return row
 
 if __name__ == "__main__":
   sys.exit(0 if main() else 1)
