@@ -267,11 +267,20 @@ class ModelFreeExperiment(Experiment):
   def _next_obs_size(self) -> int:
     return self.env.observation_size + 2  # [s', r, done]
 
+  def _ahead_thunks(self, state: RunState):
+    """The learning trial's program (updates inside the scan), for ``compile_ahead``."""
+    _, key_roll = self._trial_keys(state, max(state.trial, 1))
+    delays = self._delays(None)
+    return {"trial": lambda: self._trial.lower(key_roll, state.model, state.buffer, delays,
+                                               False).compile()}
+
   def run_trial(self, state: RunState, delay=None):
     delays = self._delays(delay)
     trial = state.trial
     _, key_roll = self._trial_keys(state, trial)
     t0 = time.perf_counter()
+    if trial > 0:
+      self._await_ahead("trial")
     agents, buffers, returns, m = self._trial(key_roll, state.model, state.buffer, delays,
                                               trial == 0)
     returns = gather(returns)

@@ -27,6 +27,7 @@ import dataclasses
 import json
 import os
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -43,7 +44,7 @@ from dats_jax.models import (DynamicsModel, ModelState, ReplayBuffer, replay_add
                              save_model)
 from dats_jax.planning import make_model_planner
 from dats_jax.sharding import gather, make_seed_mesh, shard_seeds
-from dats_jax.writer import BackgroundWriter
+from dats_jax.writer import BackgroundWriter, overlap_by_default
 
 CHECKPOINT_FORMAT = "dats-jax-checkpoint"
 def trial_metrics(trial: int, returns: np.ndarray, buffers: ReplayBuffer, delays,
@@ -193,6 +194,40 @@ class Experiment:
     placed = jax.tree_util.tree_map(lambda x: shard_seeds(x, self.mesh), arrays)
     return RunState(*placed, state.trial, state.history)
 
+  # ------------------------------------------------------------------ compiling ahead
+  def _ahead_thunks(self, state: RunState) -> dict[str, Callable[[], Any]]:
+    """What the next learning trial compiles, by the name ``run_trial`` waits on: the
+    ensemble's training step and the planning rollout, lowered for ``state``'s shapes."""
+    key_train, key_roll = self._trial_keys(state, max(state.trial, 1))
+    delays = self._delays(None)
+    return {"train": lambda: self._train.lower(key_train, state.model, state.buffer).compile(),
+            "plan": lambda: self._rollout.lower(key_roll, state.model, delays, False).compile()}
+
+  def compile_ahead(self, state: RunState) -> dict[str, Future]:
+    """Starts compiling the next learning trial's programs on background threads, each on
+    its own, while the caller goes on (trial 0's random actions, other compiles).
+
+    Compiling is most of a GPU run's first learning trial (the training step and the
+    planner, one after the other otherwise); jax keeps what these threads compile, so the
+    trial's own calls find it. ``run_trial`` waits for a program before calling it and
+    raises there what its compile raised; a process that exits meanwhile (Ctrl-C) waits for
+    the compiles in flight. Returns the futures by program ("train", "plan"; a model-free
+    run: "trial"), none when no trial is left.
+    """
+    if state.trial > self.config.trials:
+      return {}
+    thunks = self._ahead_thunks(state)
+    pool = ThreadPoolExecutor(len(thunks), thread_name_prefix="dats-jax-compile")
+    self._ahead = {name: pool.submit(fn) for name, fn in thunks.items()}
+    pool.shutdown(wait=False)
+    return dict(self._ahead)
+
+  def _await_ahead(self, name: str) -> None:
+    """Waits for ``compile_ahead``'s program ``name`` (if one was started), once."""
+    future: Future | None = getattr(self, "_ahead", {}).pop(name, None)
+    if future is not None:
+      future.result()
+
   def _delays(self, delay) -> jax.Array:
     """[runs] int32 delays from a scalar or a per-run sequence (None: the config's)."""
     d = np.broadcast_to(np.asarray(self.config.run_delays if delay is None else delay,
@@ -219,10 +254,13 @@ class Experiment:
     model = state.model
     t0 = time.perf_counter()
     if trial > 0:
+      self._await_ahead("train")
       model, mm = self._train(key_train, model, state.buffer)
       jax.block_until_ready(model)
       metrics.update({k: float(np.mean(gather(v))) for k, v in mm.items() if np.ndim(v) == 1})
     t1 = time.perf_counter()
+    if trial > 0:
+      self._await_ahead("plan")
     traj, pm = self._rollout(key_roll, model, delays, trial == 0)
     returns = gather(jnp.sum(traj.reward, axis=1))
     t2 = time.perf_counter()
@@ -330,15 +368,23 @@ def make_experiment(config: TrainConfig, devices: int | str | None = None) -> Ex
 
 def run(experiment: Experiment, state: RunState | None = None,
         progress_fn: Callable[[int, dict], None] | None = None,
-        checkpoint_path: str | os.PathLike | None = None) -> RunState:
+        checkpoint_path: str | os.PathLike | None = None,
+        compile_ahead: bool | None = None) -> RunState:
   """Runs every remaining trial, reporting each through ``progress_fn(trial, metrics)`` and
   checkpointing after each one when ``checkpoint_path`` is given.
+
+  With ``compile_ahead`` the first learning trial's programs compile on background threads
+  from the start (:meth:`Experiment.compile_ahead`), beside trial 0 and each other; ``None``
+  (the default): only on an accelerator, where the host is otherwise idle
+  (:func:`dats_jax.writer.overlap_by_default`).
 
   On an accelerator each checkpoint is written on a background thread while the next trial
   runs (:mod:`dats_jax.writer`); the function returns (or raises, Ctrl-C included) only once
   the last one is complete on disk.
   """
   state = experiment.init() if state is None else state
+  if overlap_by_default() if compile_ahead is None else compile_ahead:
+    experiment.compile_ahead(state)
   with BackgroundWriter() as writer:
     while state.trial <= experiment.config.trials:
       state, metrics = experiment.run_trial(state)

@@ -39,6 +39,10 @@
 #            region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
 #            under $OUT/traces; ~120 s, a guess; two compiles a case); PROFILE_CASES (its
 #            --case values, space-separated) picks others
+#   ahead    #7: what compiling ahead saves (--compile-ahead on: trial 1's training step and
+#            planner compile on background threads from the start, beside trial 0 and each
+#            other): the paper's pendulum run cut to 2 learning trials, off, on, off, on, each
+#            one process; wall times in each pendulum-ahead-*.tgz's wall.txt (~150 s, a guess)
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
@@ -124,6 +128,10 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
         --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
+    ahead) piece ahead 150 && for mode in off on off on; do   # ~35 s a run (a guess)
+      GPU_TRAIN_LIMIT=$(( ($(left) - 10) / 2 )) bash experiments/gpu_train.sh \
+        "pendulum-ahead-$mode-$SECONDS" --algo dats --env pendulum-mbbl --delay 1 --preset paper \
+        --seeds 10 --trials 2 "${PLANNER[@]}" --compile-ahead $mode; done ;;
     e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
       [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap)
       GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \

@@ -33,6 +33,7 @@ def _run(args, capsys):
 def test_train_writes_every_output(tmp_path, capsys, algo, delay, obs_delay):
   out = tmp_path / "run"
   lag = ["--obs-delay", str(obs_delay)] if obs_delay else []
+  lag += ["--compile-ahead", "on"] if algo == "wpets" else []   # as on a GPU: threads compile
   code, err = _run(["train", "--algo", algo, "--delay", str(delay), "--trials", "1",
                     "--seeds", "2", "--out", str(out)] + lag + TINY, capsys)
   assert code == 0, err

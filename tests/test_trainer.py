@@ -11,7 +11,8 @@ import pytest
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
 from dats_jax.planning.planner import Planner
-from dats_jax.trainer import Experiment, TrainConfig, metrics_at_delay, run
+from dats_jax.agents import SACConfig
+from dats_jax.trainer import Experiment, TrainConfig, make_experiment, metrics_at_delay, run
 from dats_jax.transfer import transfer_config, transfer_matrix, transfer_table
 
 TINY = dict(episode_length=20, seeds=2,
@@ -185,6 +186,27 @@ def test_planning_at_another_delay_compiles_nothing(compile_count):
   for n in (0, 2, 4):
     assert exp.evaluate(state, n).shape == (2,)
   assert compile_count() == before
+
+
+@pytest.mark.parametrize("algo", ["dats", "rtac"])
+def test_compile_ahead_compiles_what_the_first_learning_trial_runs(compile_count, algo):
+  """Experiment.compile_ahead compiles trial 1's programs (the ensemble's training step and the
+  planning rollout; a model-free run's trial) on background threads: they compile there, and
+  trial 1 then compiles nothing itself."""
+  extra = {} if algo == "dats" else {"sac": SACConfig(hidden_sizes=(16,), batch_size=8)}
+  cfg = TrainConfig(algo=algo, env="pendulum", delay=1, trials=1, **TINY, **extra)
+  exp = make_experiment(cfg)
+  state, _ = exp.run_trial(exp.init())
+  before = compile_count()
+  futures = exp.compile_ahead(state)
+  assert sorted(futures) == (["plan", "train"] if algo == "dats" else ["trial"])
+  for future in futures.values():
+    future.result()
+  ahead = compile_count() - before
+  state, metrics = exp.run_trial(state)
+  assert ahead >= len(futures) and compile_count() - before == ahead, (ahead, compile_count())
+  assert np.isfinite(metrics["eval/return_mean"])
+  assert exp.compile_ahead(state) == {}      # no trial left
 
 
 def _policy(xp, obs, pending, delay):

@@ -119,6 +119,11 @@ def add_run_options(p, with_delay=True):
                  help="fill the initial pending actions c_0..c_{n-1} with this value")
   p.add_argument("--devices", default=None,
                  help="shard the seeds over N local devices, or 'all' (seeds must divide)")
+  p.add_argument("--compile-ahead", default="auto", choices=["auto", "on", "off"],
+                 help="compile the first learning trial's training step and planner on "
+                 "background threads from the start, beside trial 0 and each other (on), or "
+                 "when the trial reaches them, one after the other (off); auto (default): on "
+                 "where an accelerator computes, off on the CPU")
   p.add_argument("--distributed", action="store_true",
                  help="call jax.distributed.initialize() first (multi-host; see README); "
                  "without the three options below JAX detects SLURM, Open MPI, etc.")
@@ -313,17 +318,20 @@ def _record_start(out: Path, trial: int):
   os.replace(tmp, path)
 
 
-def _train_folder(out: Path, config, devices, resume: bool):
+def _train_folder(out: Path, config, devices, resume: bool, compile_ahead: str = "auto"):
   """Runs ``config`` in the run folder ``out`` to its last trial (``resume``: from the folder's
   checkpoint), checkpointing and rewriting the metrics, summary and plot after every trial,
-  with a progress bar; ``out`` is locked against a second process meanwhile. Returns
-  (experiment, final state)."""
+  with a progress bar; ``out`` is locked against a second process meanwhile.
+  ``compile_ahead`` ("auto", "on", "off"): whether the first learning trial compiles on
+  background threads from the start (``Experiment.compile_ahead``; auto: off the CPU).
+  Returns (experiment, final state)."""
   with _folder_lock(out):
-    return _train_locked_folder(out, config, devices, resume)
+    return _train_locked_folder(out, config, devices, resume, compile_ahead)
 
 
-def _train_locked_folder(out: Path, config, devices, resume: bool):
+def _train_locked_folder(out: Path, config, devices, resume: bool, compile_ahead: str):
   from dats_jax.trainer import make_experiment
+  from dats_jax.writer import overlap_by_default
 
   try:
     exp = make_experiment(config, devices=devices)
@@ -342,6 +350,8 @@ def _train_locked_folder(out: Path, config, devices, resume: bool):
   else:
     state = exp.init()
     rows = []
+  if compile_ahead == "on" or (compile_ahead == "auto" and overlap_by_default()):
+    exp.compile_ahead(state)
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
   _record_start(out, state.trial)
   lag = f", observation delay {config.obs_delay}" if config.obs_delay else ""
@@ -411,7 +421,8 @@ def cmd_train(args) -> int:
                f"{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out)
 
-  state = _train_folder(out, config, _devices(args), resume=bool(args.resume))[1]
+  state = _train_folder(out, config, _devices(args), resume=bool(args.resume),
+                        compile_ahead=args.compile_ahead)[1]
   rows = list(state.history)
   last = rows[-1]
   print(f"final trial return {last['eval/return_mean']:.1f} ± {last['eval/return_std']:.1f} "

@@ -54,16 +54,17 @@ def cmd_transfer(args) -> int:
     (out / "train").mkdir()   # its config now, so that a Ctrl-C during compiles can resume
     (out / "train" / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
   devices = _devices(args)
+  ahead = args.compile_ahead
   exp, state = _train_folder(out / "train", config, devices,
-                             resume=(out / "train" / CHECKPOINT).exists())
+                             resume=(out / "train" / CHECKPOINT).exists(), compile_ahead=ahead)
   result = transfer_table(exp, state, spec["test_delays"],
                           test_horizon=spec.get("test_horizon"), devices=devices)
 
   def final_metrics(name, n, cfg_b):   # each baseline in its own resumable run folder
     folder = out / "baselines" / f"{name}-d{n}"
     folder.mkdir(parents=True, exist_ok=True)
-    return _train_folder(folder, cfg_b, devices,
-                         resume=(folder / CHECKPOINT).exists())[1].history[-1]
+    return _train_folder(folder, cfg_b, devices, resume=(folder / CHECKPOINT).exists(),
+                         compile_ahead=ahead)[1].history[-1]
 
   result["baselines"] = baseline_rows(config, spec["baselines"], spec["test_delays"],
                                       final_metrics)
