@@ -181,7 +181,9 @@ class Experiment:
     cfg = self.config
     seed_keys = jax.random.split(jax.random.key(cfg.seed), cfg.runs)
     learner_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2**31 - 1))(seed_keys)
-    learners = jax.vmap(self._init_learner)(learner_keys)
+    # One seed's init, looped over the seeds: the same numbers as vmapping it, but vmapping
+    # the random draws compiled in 11.6 s against 3.1 (paper ensemble, 10 seeds, 2-core CPU).
+    learners = jax.lax.map(self._init_learner, learner_keys)
     s, a, n = self.env.observation_size, self.task.action_size, self._next_obs_size()
     buffers = jax.vmap(lambda _: replay_init(self.capacity, s, a, n))(jnp.arange(cfg.runs))
     return self.place(RunState(seed_keys, learners, buffers, 0, ()))
