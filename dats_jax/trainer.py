@@ -214,9 +214,9 @@ class Experiment:
     trial's own calls find it. ``run_trial`` waits for a program before calling it and
     raises there what its compile raised; a process that exits meanwhile (Ctrl-C) waits for
     the compiles in flight. Returns the futures by program ("train", "plan"; a model-free
-    run: "trial"), none when no trial is left.
+    run: "trial"), none when no learning trial is left.
     """
-    if state.trial > self.config.trials:
+    if max(state.trial, 1) > self.config.trials:
       return {}
     thunks = self._ahead_thunks(state)
     pool = ThreadPoolExecutor(len(thunks), thread_name_prefix="dats-jax-compile")

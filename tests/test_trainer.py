@@ -207,6 +207,8 @@ def test_compile_ahead_compiles_what_the_first_learning_trial_runs(compile_count
   assert ahead >= len(futures) and compile_count() - before == ahead, (ahead, compile_count())
   assert np.isfinite(metrics["eval/return_mean"])
   assert exp.compile_ahead(state) == {}      # no trial left
+  random_only = make_experiment(dataclasses.replace(cfg, trials=0))
+  assert random_only.compile_ahead(random_only.init()) == {}   # no learning trial
 
 
 def _policy(xp, obs, pending, delay):
