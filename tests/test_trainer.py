@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dats_jax.agents import SACConfig
 from dats_jax.models import EnsembleConfig
 from dats_jax.planning import PlannerConfig
 from dats_jax.planning.planner import Planner
-from dats_jax.agents import SACConfig
 from dats_jax.trainer import Experiment, TrainConfig, make_experiment, metrics_at_delay, run
 from dats_jax.transfer import transfer_config, transfer_matrix, transfer_table
 
