@@ -368,6 +368,12 @@ def make_experiment(config: TrainConfig, devices: int | str | None = None) -> Ex
   return Experiment(config, devices)
 
 
+def wants_compile_ahead(compile_ahead: bool | None) -> bool:
+  """``compile_ahead`` as given, or for ``None`` whether an accelerator computes
+  (:func:`dats_jax.writer.overlap_by_default`: off the CPU, where the host is otherwise idle)."""
+  return overlap_by_default() if compile_ahead is None else compile_ahead
+
+
 def run(experiment: Experiment, state: RunState | None = None,
         progress_fn: Callable[[int, dict], None] | None = None,
         checkpoint_path: str | os.PathLike | None = None,
@@ -385,7 +391,7 @@ def run(experiment: Experiment, state: RunState | None = None,
   the last one is complete on disk.
   """
   state = experiment.init() if state is None else state
-  if overlap_by_default() if compile_ahead is None else compile_ahead:
+  if wants_compile_ahead(compile_ahead):
     experiment.compile_ahead(state)
   with BackgroundWriter() as writer:
     while state.trial <= experiment.config.trials:

@@ -330,8 +330,7 @@ def _train_folder(out: Path, config, devices, resume: bool, compile_ahead: str =
 
 
 def _train_locked_folder(out: Path, config, devices, resume: bool, compile_ahead: str):
-  from dats_jax.trainer import make_experiment
-  from dats_jax.writer import overlap_by_default
+  from dats_jax.trainer import make_experiment, wants_compile_ahead
 
   try:
     exp = make_experiment(config, devices=devices)
@@ -350,7 +349,7 @@ def _train_locked_folder(out: Path, config, devices, resume: bool, compile_ahead
   else:
     state = exp.init()
     rows = []
-  if compile_ahead == "on" or (compile_ahead == "auto" and overlap_by_default()):
+  if wants_compile_ahead({"auto": None, "on": True, "off": False}[compile_ahead]):
     exp.compile_ahead(state)
   (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
   _record_start(out, state.trial)
