@@ -2,12 +2,16 @@
 
     python benchmarks/wgmma_variants.py --out variants.json                  # GPU, paper sizes
     python benchmarks/wgmma_variants.py --variant exact,serial,whole --variant tanh,overlap,pieces
+    python benchmarks/wgmma_variants.py --variant tanh,overlap,whole,folded \
+        --variant tanh,overlap,whole,product
     python benchmarks/wgmma_variants.py --small                              # CPU interpreter
 
-``--variant SWISH,MMA,STORE`` picks the swish form (exact | tanh | tanh-bf16), whether a
-chunk's MMAs overlap the next chunk's wait (serial | overlap) and how each layer's activations
-are stored (whole | pieces: 64 columns at a time); default: the eight of exact and tanh, then
-tanh-bf16 with overlapping MMAs and either store. Each variant runs one ensemble
+``--variant SWISH,MMA,STORE[,BIASES]`` picks the swish form (exact | tanh | tanh-bf16), whether
+a chunk's MMAs overlap the next chunk's wait (serial | overlap), how each layer's activations
+are stored (whole | pieces: 64 columns at a time) and where the biases are (folded: in the
+weight ring, the default, with a third ring slot at 128 rows | product: a bias product ahead
+of each layer, 2 slots); default: the eight of exact and tanh, then tanh-bf16 with
+overlapping MMAs and either store, all with folded biases. Each variant runs one ensemble
 forward (bf16 operands, 128 rows per instance) on the walker2d TSinf rows (2,000 per member,
 each member its own) and on the pendulum e2e rows (5,000 shared by every member: 10 seeds x
 500 candidates with one particle), against the flax ensemble in float32 at "highest"
@@ -26,14 +30,18 @@ import numpy as np
 from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, fused_wgmma
 
-CHOICES = (("exact", "tanh", "tanh-bf16"), ("serial", "overlap"), ("whole", "pieces"))
-DEFAULT = ([v for v in itertools.product(*CHOICES) if v[0] != "tanh-bf16"]
-           + [("tanh-bf16", "overlap", "whole"), ("tanh-bf16", "overlap", "pieces")])
+CHOICES = (("exact", "tanh", "tanh-bf16"), ("serial", "overlap"), ("whole", "pieces"),
+           ("folded", "product"))
+DEFAULT = ([v + ("folded",) for v in itertools.product(*CHOICES[:3]) if v[0] != "tanh-bf16"]
+           + [("tanh-bf16", "overlap", "whole", "folded"),
+              ("tanh-bf16", "overlap", "pieces", "folded")])
 PROBLEMS = (("walker2d", 2000, False), ("pendulum", 5000, True))   # (problem, rows, shared)
 
 
-def _variant(text: str) -> tuple[str, str, str]:
+def _variant(text: str) -> tuple[str, str, str, str]:
   parts = tuple(text.split(","))
+  if len(parts) == len(CHOICES) - 1:
+    parts += (CHOICES[-1][0],)
   if len(parts) != len(CHOICES) or any(p not in c for p, c in zip(parts, CHOICES)):
     raise SystemExit(f"--variant takes {','.join('|'.join(c) for c in CHOICES)}, got {text!r}")
   return parts
@@ -55,11 +63,13 @@ def run(variants, hidden, rows_scale: float, repeats: int, block_rows: int) -> l
     with jax.default_matmul_precision("highest"):
       ref = [np.asarray(r) for r in jax.jit(model.apply)(
           params, state.normalizer, np.broadcast_to(x, (k,) + x.shape) if shared else x)]
-    packed = fused_wgmma.pack(params, state.normalizer)
-    for swish, mma, store in variants:
+    packs = {b: fused_wgmma.pack(params, state.normalizer, fold_biases=b == "folded")
+             for b in CHOICES[-1]}
+    for swish, mma, store, biases in variants:
+      packed = packs[biases]
       row = {"problem": problem, "rows": rows, "shared": shared, "members": k,
              "hidden": list(hidden), "block_rows": block_rows, "swish": swish, "mma": mma,
-             "store": store}
+             "store": store, "biases": biases}
       fn = lambda p, x, swish=swish, mma=mma, store=store: fused_wgmma.forward(  # noqa: E731
           p, x, block_rows=block_rows, swish=swish, overlap=mma == "overlap",
           piecewise=store == "pieces")
@@ -86,7 +96,7 @@ def main(argv=None):
   rows = run(variants, hidden, scale, repeats, block)
   for r in rows:
     print(f"{r['problem']} {r['rows']} rows, {r['swish']} swish, {r['mma']} MMAs, "
-          f"{r['store']} stores: " + (r.get("error") or
+          f"{r['store']} stores, {r['biases']} biases: " + (r.get("error") or
           f"{r['run_ms_median']:.4f} ms (compile {r['compile_s']:.1f} s), max error mean "
           f"{r['max_abs_err_mean']:.2e}, logvar {r['max_abs_err_logvar']:.2e}"), file=sys.stderr)
   print(benchmarking.write_record("wgmma_variants", args.out, cases=rows))

@@ -25,6 +25,7 @@ layers, C weight chunks of 64 rows.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -40,11 +41,19 @@ BLOCK_ROWS = 64      # rows per kernel instance: one warp group's wgmma M
 CHUNK = 64           # weight rows per ring slot (the 128-byte swizzle of bf16)
 BIAS_ROWS = 16       # K of the bias product (rows 0, 1: high and low bf16 parts)
 MAX_HIDDEN = 256     # wgmma's largest N; the float32 accumulator is 128 registers a thread
+ONES = 2             # spare columns that carry 1.0 into the next layer (bias high, low)
 _SHARED_MEMORY_BYTES = 227 * 1024
 
 
 class WGMMAPacked(NamedTuple):
-  """Planning-ready weights of K members for :func:`forward` (padded sizes primed)."""
+  """Planning-ready weights of K members for :func:`forward` (padded sizes primed).
+
+  With the biases folded (``pack``'s default where the padding leaves room) they ride in the
+  ring: the inputs' last two padded columns and two spare hidden units of every layer hold 1.0,
+  and the weight rows that meet them hold each bias's bf16 high and low parts, so a layer is
+  its ring chunks alone; ``bias`` and ``out_bias`` then have no rows (the shapes below with 16
+  replaced by 0 and, for ``bias``, (L + 1) * 16 by L + 1: only the layer count is kept).
+  """
 
   ring: jax.Array        # [K, C, 64, H'] bf16: layer 0's kernel, each hidden layer's, in 64-row
                          # chunks; last, the output kernel's 64-row pieces side by side
@@ -70,8 +79,52 @@ def _pad(x: jax.Array, sizes) -> jax.Array:
   return jnp.pad(x, [(0, s - d) for d, s in zip(x.shape, sizes)])
 
 
-def pack(params, normalizer) -> WGMMAPacked:
+def _unit_preactivation() -> float:
+  """c with swish(c) = c / (1 + exp(-c)) = 1 (Newton's method from 1.3)."""
+  c = 1.3
+  for _ in range(20):
+    s = 1.0 / (1.0 + math.exp(-c))
+    c -= (c * s - 1.0) / (s + c * s * (1.0 - s))
+  return c
+
+
+UNIT = _unit_preactivation()   # about 1.27846
+
+
+def _hi_lo(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+  hi = x.astype(jnp.bfloat16).astype(jnp.float32)
+  return hi, (x - hi).astype(jnp.bfloat16).astype(jnp.float32)
+
+
+def _with_bias(w: jax.Array, b: jax.Array, rows: int, cols: int, bias_row: int,
+               unit: bool) -> jax.Array:
+  """[K, rows, cols] float32: w [K, I, O] at the top left, bias b [K, O] as its high and low
+  parts in rows bias_row, bias_row + 1; with ``unit`` the last two columns are made 1.0 after
+  swish (their pre-activation is UNIT, from the same two rows)."""
+  k, i, o = w.shape
+  hi, lo = _hi_lo(b)
+  m = jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
+  m = m.at[:, bias_row, :o].set(hi).at[:, bias_row + 1, :o].set(lo)
+  if unit:
+    u_hi, u_lo = _hi_lo(jnp.float32(UNIT))
+    m = m.at[:, bias_row, cols - ONES:].set(u_hi).at[:, bias_row + 1, cols - ONES:].set(u_lo)
+  return m
+
+
+def _side_by_side(m: jax.Array) -> jax.Array:
+  """[K, H', 64] -> [K, 1, 64, H']: piece j (rows 64j...) becomes columns 64j..."""
+  k, h, o = m.shape
+  return jnp.moveaxis(m.reshape(k, h // CHUNK, CHUNK, o), 1, 2).reshape(k, 1, CHUNK, h)
+
+
+def pack(params, normalizer, fold_biases: bool | None = None) -> WGMMAPacked:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for :func:`forward`.
+
+  ``fold_biases``: put the biases in the ring (:class:`WGMMAPacked`), which drops each layer's
+  bias product and its 34 KiB of shared memory (at 128 rows a third ring slot fits), or keep
+  them apart (False); None (the default) folds them where the padding leaves two spare input
+  columns and two spare hidden units (at most 62 inputs and 62 modulo 64 hidden units, e.g.
+  200), and True raises ValueError where it does not.
 
   Raises ValueError when a hidden layer is wider than 256 or the outputs exceed 64 columns.
   """
@@ -80,24 +133,37 @@ def pack(params, normalizer) -> WGMMAPacked:
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
   kernels[0], b0 = fold_normalizer(kernels[0], params[names[0]]["bias"], normalizer)
   biases[0] = b0[:, 0, :]
-  k = kernels[0].shape[0]
-  h = _round_up(max(w.shape[2] for w in kernels[:-1]), CHUNK)
+  k, n_in, _ = kernels[0].shape
+  widest = max(w.shape[2] for w in kernels[:-1])
+  h = _round_up(widest, CHUNK)
   o = _round_up(kernels[-1].shape[2], CHUNK)
   if h > MAX_HIDDEN:
     raise ValueError(f"kernel 'wgmma' takes hidden layers of at most {MAX_HIDDEN} units, got "
-                     f"{max(w.shape[2] for w in kernels[:-1])}; use 'fused-split'")
+                     f"{widest}; use 'fused-split'")
   if o > CHUNK:
     raise ValueError(f"kernel 'wgmma' takes at most {CHUNK // 2} targets (2 x targets "
                      f"outputs), got {kernels[-1].shape[2] // 2}; use 'fused-split'")
-  i = _round_up(kernels[0].shape[1], CHUNK)
+  i = _round_up(n_in, CHUNK)
+  room = h - widest >= ONES and i - n_in >= ONES
+  if fold_biases and not room:
+    raise ValueError(f"folding the biases needs {ONES} spare input columns and hidden units "
+                     f"in the padding to 64; got {n_in} inputs and {widest} hidden units")
+  stats = params["max_logvar"], params["min_logvar"]
+  if room and fold_biases is not False:
+    chunks = [_with_bias(kernels[0], biases[0], i, h, i - ONES, True)]
+    chunks += [_with_bias(w, b, h, h, h - ONES, True) for w, b in zip(kernels[1:-1],
+                                                                        biases[1:-1])]
+    ring = jnp.concatenate(chunks, axis=1).reshape(k, -1, CHUNK, h)
+    out = _side_by_side(_with_bias(kernels[-1], biases[-1], h, CHUNK, h - ONES, False))
+    ring = jnp.concatenate([ring, out], axis=1).astype(jnp.bfloat16)
+    empty = lambda *shape: jnp.zeros((k, *shape), jnp.bfloat16)  # noqa: E731
+    return WGMMAPacked(ring, empty(len(names) - 1, 0), empty(0, CHUNK), *stats)
   ring = [_pad(kernels[0], (k, i, h))] + [_pad(w, (k, h, h)) for w in kernels[1:-1]]
   ring = jnp.concatenate(ring, axis=1).reshape(k, -1, CHUNK, h)
-  out = _pad(kernels[-1], (k, h, CHUNK)).reshape(k, h // CHUNK, CHUNK, CHUNK)
-  out = jnp.moveaxis(out, 1, 2).reshape(k, 1, CHUNK, h)      # piece j -> columns j*64 ...
+  out = _side_by_side(_pad(kernels[-1], (k, h, CHUNK)))
   ring = jnp.concatenate([ring, out], axis=1).astype(jnp.bfloat16)
   bias = jnp.concatenate([_split_bias(_pad(b, (k, h))) for b in biases[:-1]], axis=1)
-  return WGMMAPacked(ring, bias, _split_bias(_pad(biases[-1], (k, CHUNK))),
-                     params["max_logvar"], params["min_logvar"])
+  return WGMMAPacked(ring, bias, _split_bias(_pad(biases[-1], (k, CHUNK))), *stats)
 
 
 def _transforms(minor: int):
@@ -206,27 +272,32 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None
 
 
 def _layout(packed: WGMMAPacked):
-  """Static sizes (I', H', L, C) read off the packed shapes."""
+  """Static sizes (I', H', L, C) and whether the biases are folded, read off the shapes."""
   _, c, _, h = packed.ring.shape
-  layers = packed.bias.shape[1] // BIAS_ROWS - 1
+  folded = packed.bias.shape[-1] == 0
+  layers = packed.bias.shape[1] // (1 if folded else BIAS_ROWS) - 1
   i = (c - 1 - layers * h // CHUNK) * CHUNK
-  return i, h, layers, c
+  return i, h, layers, c, folded
 
 
-def _shared_bytes(i: int, h: int, layers: int, groups: int, slots: int) -> int:
-  """Shared memory of one instance: inputs, activations, ring, biases, ones, outputs."""
+def _shared_bytes(i: int, h: int, layers: int, groups: int, slots: int,
+                  folded: bool = False) -> int:
+  """Shared memory of one instance: inputs, activations, ring, outputs; unless the biases are
+  folded, the biases and the two ones blocks of their products."""
   rows = groups * BLOCK_ROWS
-  return 2 * (rows * (i + h) + slots * CHUNK * h + (layers + 1) * BIAS_ROWS * h
-              + BIAS_ROWS * CHUNK + BLOCK_ROWS * BIAS_ROWS) + 4 * rows * CHUNK
+  biases = 0 if folded else ((layers + 1) * BIAS_ROWS * h + BIAS_ROWS * CHUNK
+                             + BLOCK_ROWS * BIAS_ROWS)
+  return 2 * (rows * (i + h) + slots * CHUNK * h + biases) + 4 * rows * CHUNK
 
 
-def _slots(i: int, h: int, layers: int, groups: int) -> int:
+def _slots(i: int, h: int, layers: int, groups: int, folded: bool = False) -> int:
   """The most ring slots (at most 4) that fit shared memory; ValueError if not even 2."""
   for slots in (4, 3, 2):
-    if _shared_bytes(i, h, layers, groups, slots) <= _SHARED_MEMORY_BYTES:
+    if _shared_bytes(i, h, layers, groups, slots, folded) <= _SHARED_MEMORY_BYTES:
       return slots
-  raise ValueError(f"the packed ensemble needs {_shared_bytes(i, h, layers, groups, 2) // 1024}"
-                   f" KiB of shared memory at {groups * BLOCK_ROWS} rows per instance (at most "
+  raise ValueError(f"the packed ensemble needs "
+                   f"{_shared_bytes(i, h, layers, groups, 2, folded) // 1024} KiB of shared "
+                   f"memory at {groups * BLOCK_ROWS} rows per instance (at most "
                    f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64 or 'fused-split'")
 
 
@@ -237,36 +308,41 @@ def _interpret_params():
   return params()
 
 
-def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, swish: str,
+def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swish: str,
                  overlap: bool, piecewise: bool, interpret: bool):
   """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', 64] float32.
 
   Warp-specialised: ``groups`` compute warp groups take 64 rows each; one more issues the TMA
   copies, refilling a ring slot once every compute group has arrived on its "consumed"
-  barrier. With ``piecewise`` each layer's activations are computed and stored 64 columns at
-  a time (a lower peak register count beside the 128-register accumulator).
+  barrier. ``biases``: (bias, out_bias, ones) for a bias product ahead of each layer's
+  chunks, or () when they are folded into the ring (each accumulator then starts at zero).
+  With ``piecewise`` each layer's activations are computed and stored 64 columns at a time (a
+  lower peak register count beside the 128-register accumulator).
   """
   k, c, _, h = ring.shape
-  layers = bias.shape[1] // BIAS_ROWS - 1
   _, r, i = x.shape
   block = groups * BLOCK_ROWS
-  slots = _slots(i, h, layers, groups)
+  folded = not biases
+  slots = _slots(i, h, layers, groups, folded)
   n0 = i // CHUNK
   owner = [0] * n0 + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [layers + 1]
   bf = jnp.bfloat16
 
-  def body(ring_g, bias_g, out_bias_g, ones_g, x_g, out_g):
+  def body(ring_g, x_g, *rest):
+    *bias_g, out_g = rest             # (bias, out_bias, ones) in global memory, or ()
     member, row_block = lax.axis_index("k"), lax.axis_index("r")
     wg = lax.axis_index("wg")
 
-    def scoped(x_s, h_s, ring_s, bias_s, out_bias_s, ones_s, out_s, loaded, ready, consumed):
+    def scoped(x_s, h_s, ring_s, out_s, loaded, ready, consumed, *bias_s):
       @pl.when(wg == groups)
       def _memory():
         if groups > 1:
           plgpu.set_max_registers(40, action="decrease")
         rows = pl.ds(row_block * block, block)
-        for src, dst in ((x_g.at[member // x_group, rows], x_s), (bias_g.at[member], bias_s),
-                         (out_bias_g.at[member], out_bias_s), (ones_g, ones_s)):
+        srcs = [x_g.at[member // x_group, rows]]
+        if not folded:
+          srcs += [bias_g[0].at[member], bias_g[1].at[member], bias_g[2]]
+        for src, dst in zip(srcs, (x_s, *bias_s)):
           plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
         for f in range(c):
           if f >= slots:       # every compute group is done with the slot's last chunk
@@ -284,11 +360,13 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
         plgpu.barrier_wait(loaded.at[0])
 
         def product(n, width, pieces):
-          """Layer n: its bias, then the ring chunks it owns; pieces(j, slot) -> the (A, B)
-          operand pairs of its j-th chunk."""
+          """Layer n: its bias (unless folded), then the ring chunks it owns; pieces(j, slot)
+          -> the (A, B) operand pairs of its j-th chunk."""
           def run(acc):
-            plgpu.wgmma(acc, ones_s, (bias_s.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)]
-                                      if n <= layers else out_bias_s))
+            if not folded:
+              bias_rows, out_bias_rows, ones_rows = bias_s
+              plgpu.wgmma(acc, ones_rows, (bias_rows.at[pl.ds(n * BIAS_ROWS, BIAS_ROWS)]
+                                           if n <= layers else out_bias_rows))
             ring_products(acc, [(f % slots, functools.partial(pieces, j)) for j, f in
                                 enumerate(f for f in range(c) if owner[f] == n)],
                           ring_s, ready, consumed, overlap)
@@ -311,18 +389,20 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
                                                        BLOCK_ROWS)])
         plgpu.wait_smem_to_gmem(0)
 
+    bias_scratch = () if folded else (
+        plgpu.SMEM(((layers + 1) * BIAS_ROWS, h), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((BIAS_ROWS, CHUNK), bf, transforms=_transforms(BIAS_ROWS)),
+        plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)))
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, i), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
-        plgpu.SMEM(((layers + 1) * BIAS_ROWS, h), bf, transforms=_transforms(BIAS_ROWS)),
-        plgpu.SMEM((BIAS_ROWS, CHUNK), bf, transforms=_transforms(BIAS_ROWS)),
-        plgpu.SMEM((BLOCK_ROWS, BIAS_ROWS), bf, transforms=_transforms(BIAS_ROWS)),
         plgpu.SMEM((block, CHUNK), jnp.float32),
-        plgpu.Barrier(num_arrivals=4, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1 + len(bias_scratch), num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
+        *bias_scratch,
         collective_axes="wg",
     )
 
@@ -331,19 +411,21 @@ def _kernel_call(ring, bias, out_bias, ones, x, *, x_group: int, groups: int, sw
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
       compiler_params=plgpu.CompilerParams(approx_math=True),
       interpret=_interpret_params() if interpret else None,
-  )(ring, bias, out_bias, ones, x)
+  )(ring, x, *biases)
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(group: int, groups: int, swish: str, overlap: bool, piecewise: bool,
-               interpret: bool):
+def _batchable(group: int, groups: int, layers: int, folded: bool, swish: str, overlap: bool,
+               piecewise: bool, interpret: bool):
   """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
-  makes one kernel launch, and nested vmaps fold in turn."""
+  makes one kernel launch, and nested vmaps fold in turn. Its arguments: (ring, x) with the
+  biases folded, else (ring, x, bias, out_bias)."""
 
-  def call(ring, bias, out_bias, x):
-    ones = jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1)
-    return _kernel_call(ring, bias, out_bias, ones, x, x_group=group, groups=groups,
+  def call(ring, x, *bias):
+    ones = () if folded else (
+        jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1),)
+    return _kernel_call(ring, (*bias, *ones), x, layers=layers, x_group=group, groups=groups,
                         swish=swish, overlap=overlap, piecewise=piecewise,
                         interpret=interpret)
   return fold_vmap_into_members(call)
@@ -391,17 +473,21 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
     raise ValueError(f"kernel 'wgmma' takes block_rows 64 or 128, got {block_rows}")
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
-  i, h, layers, _ = _layout(packed)
+  i, h, layers, _, folded = _layout(packed)
   groups = block_rows // BLOCK_ROWS
-  _slots(i, h, layers, groups)        # fails early, with the sizes, if shared memory is short
+  _slots(i, h, layers, groups, folded)   # fails early, with the sizes, if shared memory is short
   s = packed.max_logvar.shape[-1]
   r = x.shape[-2]
-  x = _pad(x, x.shape[:-2] + (_round_up(r, block_rows), i)).astype(jnp.bfloat16)
+  x = _pad(x, x.shape[:-2] + (_round_up(r, block_rows), i))
+  if folded:                             # the inputs' last columns carry 1.0 into the biases
+    x = x.at[..., i - ONES:].set(1.0)
+  x = x.astype(jnp.bfloat16)
   k = packed.ring.shape[0]
   if swish not in SWISH:
     raise ValueError(f"kernel 'wgmma' computes swish as one of {sorted(SWISH)}, got {swish!r}")
-  call = _batchable(k if x.ndim == 2 else 1, groups, swish, bool(overlap), bool(piecewise),
-                    interpret)
-  out = call(packed.ring, packed.bias, packed.out_bias, x[None] if x.ndim == 2 else x)
+  call = _batchable(k if x.ndim == 2 else 1, groups, layers, folded, swish, bool(overlap),
+                    bool(piecewise), interpret)
+  biases = () if folded else (packed.bias, packed.out_bias)
+  out = call(packed.ring, x[None] if x.ndim == 2 else x, *biases)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
   return mean, bound_logvar(raw, packed.max_logvar, packed.min_logvar)

@@ -57,29 +57,16 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, SWISH,
-                                         _interpret_params, _round_up, _transforms,
-                                         fold_vmap_into_members, ring_products,
-                                         store_activations, swish_function)
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SWISH, UNIT,
+                                         _interpret_params, _round_up, _side_by_side,
+                                         _transforms, _with_bias, fold_vmap_into_members,
+                                         ring_products, store_activations, swish_function)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
-ONES = 2              # spare columns that carry 1.0 into the next layer (bias high, low)
 MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
 _BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
-
-
-def _unit_preactivation() -> float:
-  """c with swish(c) = c / (1 + exp(-c)) = 1 (Newton's method from 1.3)."""
-  c = 1.3
-  for _ in range(20):
-    s = 1.0 / (1.0 + math.exp(-c))
-    c -= (c * s - 1.0) / (s + c * s * (1.0 - s))
-  return c
-
-
-UNIT = _unit_preactivation()   # about 1.27846
 
 
 class RolloutPacked(NamedTuple):
@@ -92,32 +79,6 @@ class RolloutPacked(NamedTuple):
   consts: jax.Array         # [K, 3, 64] float32 per-column constants: max log-variance, min
                             # log-variance (0 past S), and keep: 1 where next = state + target
                             # (deltas and the ones columns), 0 where the target is the state
-
-
-def _hi_lo(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-  hi = x.astype(jnp.bfloat16).astype(jnp.float32)
-  return hi, (x - hi).astype(jnp.bfloat16).astype(jnp.float32)
-
-
-def _with_bias(w: jax.Array, b: jax.Array, rows: int, cols: int, bias_row: int,
-               unit: bool) -> jax.Array:
-  """[K, rows, cols] float32: w [K, I, O] at the top left, bias b [K, O] as its high and low
-  parts in rows bias_row, bias_row + 1; with ``unit`` the last two columns are made 1.0 after
-  swish (their pre-activation is UNIT, from the same two rows)."""
-  k, i, o = w.shape
-  hi, lo = _hi_lo(b)
-  m = jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
-  m = m.at[:, bias_row, :o].set(hi).at[:, bias_row + 1, :o].set(lo)
-  if unit:
-    u_hi, u_lo = _hi_lo(jnp.float32(UNIT))
-    m = m.at[:, bias_row, cols - ONES:].set(u_hi).at[:, bias_row + 1, cols - ONES:].set(u_lo)
-  return m
-
-
-def _side_by_side(m: jax.Array) -> jax.Array:
-  """[K, H', 64] -> [K, 1, 64, H']: piece j (rows 64j...) becomes columns 64j..."""
-  k, h, o = m.shape
-  return jnp.moveaxis(m.reshape(k, h // CHUNK, CHUNK, o), 1, 2).reshape(k, 1, CHUNK, h)
 
 
 def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
