@@ -285,6 +285,19 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
     np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
   with pytest.raises(ValueError, match="computes swish as one of"):
     fused_wgmma.forward(packed, x, swish="relu")
+  # The biases ride in the ring by default (ones columns; the bias arrays keep no rows); kept
+  # apart, each layer starts with a bias product instead: the same function.
+  assert packed.bias.shape == (3, 3, 0) and packed.out_bias.shape == (3, 0, 64)
+  apart = fused_wgmma.pack(params, state.normalizer, fold_biases=False)
+  assert apart.bias.shape == (3, 3 * 16, 128) and apart.ring.shape == packed.ring.shape
+  for g, r in zip(fused_wgmma.forward(apart, x, block_rows=64), model.apply(
+      params, state.normalizer, x)):
+    np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
+  full = DynamicsModel(EnsembleConfig(2, (64,), weight_decays=(0, 0)), 3, 1)   # no spare unit
+  s = full.init(jax.random.key(0))
+  assert fused_wgmma.pack(full.elite_params(s), s.normalizer).bias.shape == (2, 16, 64)
+  with pytest.raises(ValueError, match="spare input columns and hidden units"):
+    fused_wgmma.pack(full.elite_params(s), s.normalizer, fold_biases=True)
   shared = fused_wgmma.forward(packed, x[1])
   ref = model.apply(params, state.normalizer, jnp.broadcast_to(x[1], x.shape))
   np.testing.assert_allclose(shared[0], ref[0], rtol=0.02, atol=5e-3)
@@ -310,15 +323,17 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
 
 def test_wgmma_kernel_lowers_for_a_gpu():
   """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
-  (layouts, swizzles and copies checked; 212-220 KiB of shared memory, under the 227 KiB
-  limit), with one and two compute warp groups, vmapped over seeds as the planner calls it;
+  (layouts, swizzles and copies checked; 184-208 KiB of shared memory with the biases folded
+  into the ring, under the 227 KiB limit), with one and two compute warp groups, vmapped over seeds as the planner calls it;
   by default (swish through tanh, overlapping chunk MMAs) and with swish exact, serial MMAs
   and activations stored piecewise."""
   from dats_jax.models import fused_wgmma
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fused_wgmma.pack(model.elite_params(state), state.normalizer)
-  assert fused_wgmma._slots(*fused_wgmma._layout(packed)[:3], groups=2) >= 2
+  i, h, layers, _, folded = fused_wgmma._layout(packed)
+  assert folded and fused_wgmma._slots(i, h, layers, 2, folded) == 3   # 2 with bias products
+  assert fused_wgmma._slots(i, h, layers, 2, False) == 2
   for rows, plain in ((64, False), (128, False), (128, True)):
     call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, block_rows=rows, interpret=False,
                                                      **({} if not plain else dict(
