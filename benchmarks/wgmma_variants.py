@@ -12,9 +12,9 @@ are stored (whole | pieces: 64 columns at a time) and where the biases are (fold
 weight ring, the default, with a third ring slot at 128 rows | product: a bias product ahead
 of each layer, 2 slots); default: the eight of exact and tanh, then tanh-bf16 with
 overlapping MMAs and either store, all with folded biases. Each variant runs one ensemble
-forward (bf16 operands, 128 rows per instance) on the walker2d TSinf rows (2,000 per member,
-each member its own) and on the pendulum e2e rows (5,000 shared by every member: 10 seeds x
-500 candidates with one particle), against the flax ensemble in float32 at "highest"
+forward (bf16 operands, 128 rows per instance unless ``--block-rows`` says 64 or both) on the
+walker2d TSinf rows (2,000 per member, each member its own) and on the pendulum e2e rows
+(5,000 shared by every member: 10 seeds x 500 candidates with one particle), against the flax ensemble in float32 at "highest"
 precision; it reports compile time apart from the median run time and the largest mean and
 log-variance errors. With MOSAIC_GPU_DUMP_PTXAS=1 (and MOSAIC_GPU_DUMP_TO) the kernels' ptxas
 reports come out in variant order, for benchmarks/ptxas_report.py.
@@ -47,8 +47,9 @@ def _variant(text: str) -> tuple[str, str, str, str]:
   return parts
 
 
-def run(variants, hidden, rows_scale: float, repeats: int, block_rows: int) -> list[dict]:
-  """One row per (problem, variant): sizes, timing and errors (or the error message)."""
+def run(variants, hidden, rows_scale: float, repeats: int, block_rows) -> list[dict]:
+  """One row per (problem, rows per instance, variant): sizes, timing and errors (or the
+  error message)."""
   out = []
   for problem, rows, shared in PROBLEMS:
     spec = benchmarking.PLANNER_PROBLEMS[problem]
@@ -65,13 +66,13 @@ def run(variants, hidden, rows_scale: float, repeats: int, block_rows: int) -> l
           params, state.normalizer, np.broadcast_to(x, (k,) + x.shape) if shared else x)]
     packs = {b: fused_wgmma.pack(params, state.normalizer, fold_biases=b == "folded")
              for b in CHOICES[-1]}
-    for swish, mma, store, biases in variants:
+    for block, (swish, mma, store, biases) in itertools.product(block_rows, variants):
       packed = packs[biases]
       row = {"problem": problem, "rows": rows, "shared": shared, "members": k,
-             "hidden": list(hidden), "block_rows": block_rows, "swish": swish, "mma": mma,
+             "hidden": list(hidden), "block_rows": block, "swish": swish, "mma": mma,
              "store": store, "biases": biases}
       fn = lambda p, x, swish=swish, mma=mma, store=store: fused_wgmma.forward(  # noqa: E731
-          p, x, block_rows=block_rows, swish=swish, overlap=mma == "overlap",
+          p, x, block_rows=block, swish=swish, overlap=mma == "overlap",
           piecewise=store == "pieces")
       try:
         t = benchmarking.time_jitted(fn, packed, x, repeats=repeats)
@@ -88,14 +89,16 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--small", action="store_true", help="tiny sizes, for the CPU interpreter")
   ap.add_argument("--variant", action="append", default=[], type=_variant)
+  ap.add_argument("--block-rows", type=int, nargs="+", choices=(64, 128),
+                  help="rows per kernel instance (default 128; 64 with --small)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   variants = args.variant or DEFAULT
   hidden, scale, repeats, block = (((32, 32), 0.02, 2, 64) if args.small
                                    else ((200, 200, 200, 200), 1.0, 20, 128))
-  rows = run(variants, hidden, scale, repeats, block)
+  rows = run(variants, hidden, scale, repeats, args.block_rows or (block,))
   for r in rows:
-    print(f"{r['problem']} {r['rows']} rows, {r['swish']} swish, {r['mma']} MMAs, "
+    print(f"{r['problem']} {r['rows']} rows, {r['block_rows']} a block, {r['swish']} swish, {r['mma']} MMAs, "
           f"{r['store']} stores, {r['biases']} biases: " + (r.get("error") or
           f"{r['run_ms_median']:.4f} ms (compile {r['compile_s']:.1f} s), max error mean "
           f"{r['max_abs_err_mean']:.2e}, logvar {r['max_abs_err_logvar']:.2e}"), file=sys.stderr)

@@ -27,10 +27,13 @@
 #            faster; a TSinf case compiles in about 19 s); FASTPLAN_CASES picks some of
 #            W W_PLAIN W_BF W_HALF W_STAG E E_PLAIN E_BF (W: TSinf, E: E; the default: all)
 #   variants #7: the per-step kernel (the paper preset's E planner) in its eight variants (swish
-#            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time) at
-#            walker2d TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
+#            exact/tanh, MMAs serial/overlap, activations stored whole/64 columns at a time;
+#            biases folded into the ring, the default since 2026-12-21, or apart) at walker2d
+#            TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
 #            (benchmarks/wgmma_variants.py; ~100 s, a guess); VARIANTS (its --variant values,
-#            space-separated, e.g. "tanh,overlap,whole": the defaults alone) picks some
+#            space-separated, e.g. "tanh,overlap,whole,folded tanh,overlap,whole,product": the
+#            defaults with biases folded and apart) picks some, VARIANT_ROWS (default 128;
+#            "64 128": both) the rows per instance
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
@@ -116,7 +119,7 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
         timeout $(($(left) - 10)) python3 benchmarks/wgmma_variants.py \
-        $(for v in ${VARIANTS:-}; do echo --variant $v; done) \
+        $(for v in ${VARIANTS:-}; do echo --variant $v; done) --block-rows ${VARIANT_ROWS:-128} \
         --out "$OUT/wgmma_variants.json" > "$OUT/variants_log.txt" 2>&1
       python3 benchmarks/ptxas_report.py "$OUT/mosaic_variants" --out "$OUT/ptxas_variants.json" \
         2>&1 | grep -v "^ptxas\|SASS" | head -20
