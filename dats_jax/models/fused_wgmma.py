@@ -5,9 +5,12 @@ H100's ~800 (benchmarks/README.md). This one is written for Hopper's tensor-core
 directly: each kernel instance takes 64 or 128 rows of one member, keeps their activations in
 shared memory, and streams that member's weights from L2 through a ring of 64-row chunks with
 TMA copies, so the next chunk loads while ``wgmma`` multiplies the current one. Biases ride
-on the tensor cores too: every layer starts with a K = 16 product of a ones block with the
-bias split into a bf16 high and low part (about 16 bits of the float32 bias), then
-accumulates the layer's chunks in float32.
+on the tensor cores too, split into a bf16 high and low part (about 16 bits of the float32
+bias): where the padding to 64 leaves two spare input columns and two spare hidden units (the
+paper's 200 units, up to 62 inputs) they sit in the weight ring itself, in the rows that meet
+columns holding 1.0 (as :mod:`dats_jax.models.wgmma_rollout` does), which leaves room for a
+third ring slot at 128 rows; otherwise every layer starts with a K = 16 product of a ones
+block with them. Each layer then accumulates its chunks in float32.
 
 Each instance is warp-specialised: one or two compute warp groups of 64 rows each, and one
 more that only issues the copies. With two, both multiply every weight chunk the producer
