@@ -3,10 +3,11 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "profile fastplan variants": where the whole-horizon
-# kernel's time goes, with the half-chunk ring and the packed-bf16 swish beside it, then the
-# planner with and without the wgmma options, to be timed on an H100, the card the issue's
-# target names, then the per-step kernel's variants) picks and orders the pieces; the times
+# $OUT/pending.txt. GPU_PENDING (default "variants e2efast profile": whether folding the
+# biases into the ring, which buys the per-step kernel a third slot at 128 rows, pays at the
+# pendulum e2e rows and at 64 or 128 rows, then the paper's pendulum run with today's defaults
+# on an H100, the card the target names, then where the whole-horizon kernel's time goes)
+# picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
 #   rollout  #7: the activations-in-registers whole-horizon kernel (checked against a float32
@@ -31,9 +32,9 @@
 #            biases folded into the ring, the default since 2026-12-21, or apart) at walker2d
 #            TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
 #            (benchmarks/wgmma_variants.py; ~100 s, a guess); VARIANTS (its --variant values,
-#            space-separated, e.g. "tanh,overlap,whole,folded tanh,overlap,whole,product": the
-#            defaults with biases folded and apart) picks some, VARIANT_ROWS (default 128;
-#            "64 128": both) the rows per instance
+#            space-separated; default "tanh,overlap,whole,folded tanh,overlap,whole,product":
+#            the defaults with biases folded and apart; "": the script's ten) picks some,
+#            VARIANT_ROWS (default "64 128") the rows per instance
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
@@ -85,7 +86,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-profile fastplan variants}; do
+for p in ${GPU_PENDING:-variants e2efast profile}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -119,7 +120,8 @@ for p in ${GPU_PENDING:-profile fastplan variants}; do
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
         timeout $(($(left) - 10)) python3 benchmarks/wgmma_variants.py \
-        $(for v in ${VARIANTS:-}; do echo --variant $v; done) --block-rows ${VARIANT_ROWS:-128} \
+        $(for v in ${VARIANTS-tanh,overlap,whole,folded tanh,overlap,whole,product}; do
+          echo --variant $v; done) --block-rows ${VARIANT_ROWS:-64 128} \
         --out "$OUT/wgmma_variants.json" > "$OUT/variants_log.txt" 2>&1
       python3 benchmarks/ptxas_report.py "$OUT/mosaic_variants" --out "$OUT/ptxas_variants.json" \
         2>&1 | grep -v "^ptxas\|SASS" | head -20
