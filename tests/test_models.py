@@ -384,7 +384,8 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   step, so with 2, 3 or 4 slots the slot of a chunk changes from step to step. Biases ride on the ones columns: swish of
   the unit pre-activation is 1.0 in bf16."""
   from dats_jax.models import wgmma_rollout as wr
-  assert jnp.asarray(wr.UNIT / (1.0 + np.exp(-wr.UNIT)), jnp.bfloat16) == 1.0
+  from dats_jax.models.fused_wgmma import UNIT
+  assert jnp.asarray(UNIT / (1.0 + np.exp(-UNIT)), jnp.bfloat16) == 1.0
   model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (40, 80), 70)
   k, h, r = 2, 5, 70
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)

@@ -57,7 +57,7 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SWISH, UNIT,
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SWISH,
                                          _interpret_params, _round_up, _side_by_side,
                                          _transforms, _with_bias, fold_vmap_into_members,
                                          ring_products, store_activations, swish_function)
