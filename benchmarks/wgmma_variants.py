@@ -6,15 +6,17 @@
         --variant tanh,overlap,whole,product
     python benchmarks/wgmma_variants.py --small                              # CPU interpreter
 
-``--variant SWISH,MMA,STORE[,BIASES]`` picks the swish form (exact | tanh | tanh-bf16), whether
-a chunk's MMAs overlap the next chunk's wait (serial | overlap), how each layer's activations
-are stored (whole | pieces: 64 columns at a time) and where the biases are (folded: in the
-weight ring, the default, with a third ring slot at 128 rows | product: a bias product ahead
-of each layer, 2 slots); default: the eight of exact and tanh, then tanh-bf16 with
-overlapping MMAs and either store, all with folded biases. Each variant runs one ensemble
-forward (bf16 operands, 128 rows per instance unless ``--block-rows`` says 64 or both) on the
-walker2d TSinf rows (2,000 per member, each member its own) and on the pendulum e2e rows
-(5,000 shared by every member: 10 seeds x 500 candidates with one particle), against the flax ensemble in float32 at "highest"
+``--variant SWISH,MMA,STORE[,BIASES]`` picks the swish form (exact | tanh | tanh-bf16),
+whether a chunk's MMAs overlap the next chunk's wait (serial | overlap), how each layer's
+activations are stored (whole | pieces: 64 columns at a time) and where the biases are
+(folded: in the weight ring, the default | product: a bias product ahead of each layer);
+default: the eight of exact and tanh, then tanh-bf16 with overlapping MMAs and either store,
+all with folded biases. ``--slots`` gives the ring slots to time each with (default: the most
+that fit; at 128 rows 4 for the pendulum's 6 outputs and 3 for walker2d's 34 with folded
+biases, 3 and 2 without). Each variant runs one ensemble forward (bf16 operands, 128 rows per
+instance unless ``--block-rows`` says 64 or both) on the walker2d TSinf rows (2,000 per
+member, each member its own) and on the pendulum e2e rows (5,000 shared by every member: 10
+seeds x 500 candidates with one particle), against the flax ensemble in float32 at "highest"
 precision; it reports compile time apart from the median run time and the largest mean and
 log-variance errors. With MOSAIC_GPU_DUMP_PTXAS=1 (and MOSAIC_GPU_DUMP_TO) the kernels' ptxas
 reports come out in variant order, for benchmarks/ptxas_report.py.
@@ -47,8 +49,10 @@ def _variant(text: str) -> tuple[str, str, str, str]:
   return parts
 
 
-def run(variants, hidden, rows_scale: float, repeats: int, block_rows) -> list[dict]:
-  """One row per (problem, rows per instance, variant): sizes, timing and errors (or the
+def run(variants, hidden, rows_scale: float, repeats: int, block_rows,
+        slot_counts=(0,)) -> list[dict]:
+  """One row per (problem, rows per instance, variant, ring slots; 0: the kernel's default,
+  each count timed once, those that do not fit skipped): sizes, timing and errors (or the
   error message)."""
   out = []
   for problem, rows, shared in PROBLEMS:
@@ -66,23 +70,33 @@ def run(variants, hidden, rows_scale: float, repeats: int, block_rows) -> list[d
           params, state.normalizer, np.broadcast_to(x, (k,) + x.shape) if shared else x)]
     packs = {b: fused_wgmma.pack(params, state.normalizer, fold_biases=b == "folded")
              for b in CHOICES[-1]}
-    for block, (swish, mma, store, biases) in itertools.product(block_rows, variants):
+    for block, variant in itertools.product(block_rows, variants):
+      swish, mma, store, biases = variant
       packed = packs[biases]
-      row = {"problem": problem, "rows": rows, "shared": shared, "members": k,
-             "hidden": list(hidden), "block_rows": block, "swish": swish, "mma": mma,
-             "store": store, "biases": biases}
-      fn = lambda p, x, swish=swish, mma=mma, store=store: fused_wgmma.forward(  # noqa: E731
-          p, x, block_rows=block, swish=swish, overlap=mma == "overlap",
-          piecewise=store == "pieces")
-      try:
-        t = benchmarking.time_jitted(fn, packed, x, repeats=repeats)
-        got = [np.asarray(g) for g in t.pop("output")]
-        row.update(t, max_abs_err_mean=float(np.max(np.abs(got[0] - ref[0]))),
-                   max_abs_err_logvar=float(np.max(np.abs(got[1] - ref[1]))))
-      except Exception as e:  # noqa: BLE001 - a failing variant is a result
-        row["error"] = f"{type(e).__name__}: {str(e)[:600]}"
-      out.append(row)
+      most = fused_wgmma.ring_slots(packed, block)
+      for slots in sorted({n or most for n in slot_counts if n <= most}, reverse=True):
+        out.append(_case(problem, rows, shared, k, hidden, block, variant, slots, packed, x,
+                         ref, repeats))
   return out
+
+
+def _case(problem, rows, shared, k, hidden, block, variant, slots, packed, x, ref, repeats):
+  """One timed kernel, checked against ``ref``: its row."""
+  swish, mma, store, biases = variant
+  row = {"problem": problem, "rows": rows, "shared": shared, "members": k,
+         "hidden": list(hidden), "block_rows": block, "swish": swish, "mma": mma,
+         "store": store, "biases": biases, "slots": slots}
+  fn = lambda p, x: fused_wgmma.forward(  # noqa: E731
+      p, x, block_rows=block, swish=swish, overlap=mma == "overlap",
+      piecewise=store == "pieces", slots=slots)
+  try:
+    t = benchmarking.time_jitted(fn, packed, x, repeats=repeats)
+    got = [np.asarray(g) for g in t.pop("output")]
+    row.update(t, max_abs_err_mean=float(np.max(np.abs(got[0] - ref[0]))),
+               max_abs_err_logvar=float(np.max(np.abs(got[1] - ref[1]))))
+  except Exception as e:  # noqa: BLE001 - a failing variant is a result
+    row["error"] = f"{type(e).__name__}: {str(e)[:600]}"
+  return row
 
 
 def main(argv=None):
@@ -91,15 +105,19 @@ def main(argv=None):
   ap.add_argument("--variant", action="append", default=[], type=_variant)
   ap.add_argument("--block-rows", type=int, nargs="+", choices=(64, 128),
                   help="rows per kernel instance (default 128; 64 with --small)")
+  ap.add_argument("--slots", type=int, nargs="+", default=[0],
+                  help="ring slots to time each variant with (0: the kernel's default, the "
+                       "most that fit; counts that do not fit are skipped)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   variants = args.variant or DEFAULT
   hidden, scale, repeats, block = (((32, 32), 0.02, 2, 64) if args.small
                                    else ((200, 200, 200, 200), 1.0, 20, 128))
-  rows = run(variants, hidden, scale, repeats, args.block_rows or (block,))
+  rows = run(variants, hidden, scale, repeats, args.block_rows or (block,), args.slots)
   for r in rows:
-    print(f"{r['problem']} {r['rows']} rows, {r['block_rows']} a block, {r['swish']} swish, {r['mma']} MMAs, "
-          f"{r['store']} stores, {r['biases']} biases: " + (r.get("error") or
+    print(f"{r['problem']} {r['rows']} rows, {r['block_rows']} a block, {r['slots']} slots, "
+          f"{r['swish']} swish, {r['mma']} MMAs, {r['store']} stores, {r['biases']} biases: "
+          + (r.get("error") or
           f"{r['run_ms_median']:.4f} ms (compile {r['compile_s']:.1f} s), max error mean "
           f"{r['max_abs_err_mean']:.2e}, logvar {r['max_abs_err_logvar']:.2e}"), file=sys.stderr)
   print(benchmarking.write_record("wgmma_variants", args.out, cases=rows))

@@ -3,9 +3,10 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants e2efast profile": whether folding the
-# biases into the ring, which buys the per-step kernel a third slot at 128 rows, pays at the
-# pendulum e2e rows and at 64 or 128 rows, then the paper's pendulum run with today's defaults
+# $OUT/pending.txt. GPU_PENDING (default "variants e2efast profile": whether the ring slots
+# that folding the biases into the ring (and, for pendulum, staging 16 output columns) buys
+# the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and 128
+# rows, then the paper's pendulum run with today's defaults
 # on an H100, the card the target names, then where the whole-horizon kernel's time goes)
 # picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
@@ -32,9 +33,11 @@
 #            biases folded into the ring, the default since 2026-12-21, or apart) at walker2d
 #            TSinf and pendulum e2e rows, with each kernel's ptxas registers and spills
 #            (benchmarks/wgmma_variants.py; ~100 s, a guess); VARIANTS (its --variant values,
-#            space-separated; default "tanh,overlap,whole,folded tanh,overlap,whole,product":
-#            the defaults with biases folded and apart; "": the script's ten) picks some,
-#            VARIANT_ROWS (default "64 128") the rows per instance
+#            space-separated; default "tanh,overlap,whole,folded", the kernel's defaults; add
+#            "tanh,overlap,whole,product" for separate biases; "": the script's ten) picks
+#            some, VARIANT_ROWS (default "64 128") the rows per instance and VARIANT_SLOTS
+#            (default "0 2 3": the most that fit, 4 for pendulum at 128 rows, then 2 and 3)
+#            the ring slots
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
@@ -120,8 +123,8 @@ for p in ${GPU_PENDING:-variants e2efast profile}; do
     variants) piece variants 120 && { . benchmarks/gpu_setup.sh; mkdir -p "$OUT/mosaic_variants"
       MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_TO="$OUT/mosaic_variants" \
         timeout $(($(left) - 10)) python3 benchmarks/wgmma_variants.py \
-        $(for v in ${VARIANTS-tanh,overlap,whole,folded tanh,overlap,whole,product}; do
-          echo --variant $v; done) --block-rows ${VARIANT_ROWS:-64 128} \
+        $(for v in ${VARIANTS-tanh,overlap,whole,folded}; do echo --variant $v; done) \
+        --block-rows ${VARIANT_ROWS:-64 128} --slots ${VARIANT_SLOTS:-0 2 3} \
         --out "$OUT/wgmma_variants.json" > "$OUT/variants_log.txt" 2>&1
       python3 benchmarks/ptxas_report.py "$OUT/mosaic_variants" --out "$OUT/ptxas_variants.json" \
         2>&1 | grep -v "^ptxas\|SASS" | head -20

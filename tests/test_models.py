@@ -315,6 +315,13 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
     np.testing.assert_allclose(per_seed[1][i], ref[1], rtol=0.02, atol=5e-3)
   with pytest.raises(ValueError, match="64 or 128"):
     fused_wgmma.forward(packed, x, block_rows=32)
+  # 6 outputs stage in 16 columns; fewer ring slots than fit compute the same.
+  assert fused_wgmma.output_columns(3) == 16 and fused_wgmma.output_columns(17) == 64
+  for g, r in zip(fused_wgmma.forward(packed, x, block_rows=128, slots=2), model.apply(
+      params, state.normalizer, x)):
+    np.testing.assert_allclose(g, r, rtol=0.02, atol=5e-3)
+  with pytest.raises(ValueError, match="ring slots"):
+    fused_wgmma.forward(packed, x, slots=5)
   wide = DynamicsModel(EnsembleConfig(2, (300,), weight_decays=(0, 0)), 3, 1)
   with pytest.raises(ValueError, match="at most 256"):
     s = wide.init(jax.random.key(0))
@@ -324,24 +331,30 @@ def test_wgmma_kernel_matches_the_flax_ensemble():
 def test_wgmma_kernel_lowers_for_a_gpu():
   """The kernel at the paper's walker2d sizes lowers through Mosaic GPU for CUDA from this CPU
   (layouts, swizzles and copies checked; 184-208 KiB of shared memory with the biases folded
-  into the ring, under the 227 KiB limit), with one and two compute warp groups, vmapped over seeds as the planner calls it;
-  by default (swish through tanh, overlapping chunk MMAs) and with swish exact, serial MMAs
-  and activations stored piecewise."""
+  into the ring, under the 227 KiB limit), with one and two compute warp groups, vmapped over
+  seeds as the planner calls it; by default (swish through tanh, overlapping chunk MMAs) and
+  with swish exact, serial MMAs and activations stored piecewise; and at the pendulum's sizes,
+  whose 6 outputs stage in 16 columns, with the 4 ring slots that leaves room for at 128 rows
+  (216 KiB) and with 2."""
   from dats_jax.models import fused_wgmma
   model = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fused_wgmma.pack(model.elite_params(state), state.normalizer)
   i, h, layers, _, folded = fused_wgmma._layout(packed)
-  assert folded and fused_wgmma._slots(i, h, layers, 2, folded) == 3   # 2 with bias products
-  assert fused_wgmma._slots(i, h, layers, 2, False) == 2
-  for rows, plain in ((64, False), (128, False), (128, True)):
+  assert folded and fused_wgmma.ring_slots(packed, 128) == 3
+  assert fused_wgmma._slots(i, h, layers, 2, False) == 2               # with bias products
+  pendulum = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 3, 1)
+  p_state = pendulum.init(jax.random.key(0))
+  p_packed = fused_wgmma.pack(pendulum.elite_params(p_state), p_state.normalizer)
+  assert fused_wgmma.ring_slots(p_packed, 128) == 4
+  cases = [(packed, 23, 64, {}), (packed, 23, 128, {}),
+           (packed, 23, 128, dict(swish="exact", overlap=False, piecewise=True)),
+           (p_packed, 4, 128, {}), (p_packed, 4, 128, dict(slots=2))]
+  for pk, width, rows, options in cases:
     call = jax.vmap(lambda p, x: fused_wgmma.forward(p, x, block_rows=rows, interpret=False,
-                                                     **({} if not plain else dict(
-                                                         swish="exact", overlap=False,
-                                                         piecewise=True))),
-                    in_axes=(None, 0))
-    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(packed,
-                                                                    jnp.zeros((2, 500, 23)))
+                                                     **options), in_axes=(None, 0))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(pk,
+                                                                    jnp.zeros((2, 500, width)))
     assert "mosaic_gpu" in exported.mlir_module()
 
 

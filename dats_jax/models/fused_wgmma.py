@@ -283,25 +283,41 @@ def _layout(packed: WGMMAPacked):
   return i, h, layers, c, folded
 
 
+def output_columns(targets: int) -> int:
+  """Float32 output columns staged per row for ``targets`` S (mean and log-variance, 2S):
+  16 where they fit (pendulum, cartpole), which at 128 rows leaves room for a fourth ring slot
+  with folded biases, else all 64 of the output product."""
+  return 16 if 2 * targets <= 16 else CHUNK
+
+
 def _shared_bytes(i: int, h: int, layers: int, groups: int, slots: int,
-                  folded: bool = False) -> int:
-  """Shared memory of one instance: inputs, activations, ring, outputs; unless the biases are
-  folded, the biases and the two ones blocks of their products."""
+                  folded: bool = False, out_cols: int = CHUNK) -> int:
+  """Shared memory of one instance: inputs, activations, ring, outputs (``out_cols`` float32
+  columns); unless the biases are folded, the biases and the two ones blocks of their
+  products."""
   rows = groups * BLOCK_ROWS
   biases = 0 if folded else ((layers + 1) * BIAS_ROWS * h + BIAS_ROWS * CHUNK
                              + BLOCK_ROWS * BIAS_ROWS)
-  return 2 * (rows * (i + h) + slots * CHUNK * h + biases) + 4 * rows * CHUNK
+  return 2 * (rows * (i + h) + slots * CHUNK * h + biases) + 4 * rows * out_cols
 
 
-def _slots(i: int, h: int, layers: int, groups: int, folded: bool = False) -> int:
+def _slots(i: int, h: int, layers: int, groups: int, folded: bool = False,
+           out_cols: int = CHUNK) -> int:
   """The most ring slots (at most 4) that fit shared memory; ValueError if not even 2."""
   for slots in (4, 3, 2):
-    if _shared_bytes(i, h, layers, groups, slots, folded) <= _SHARED_MEMORY_BYTES:
+    if _shared_bytes(i, h, layers, groups, slots, folded, out_cols) <= _SHARED_MEMORY_BYTES:
       return slots
   raise ValueError(f"the packed ensemble needs "
-                   f"{_shared_bytes(i, h, layers, groups, 2, folded) // 1024} KiB of shared "
-                   f"memory at {groups * BLOCK_ROWS} rows per instance (at most "
+                   f"{_shared_bytes(i, h, layers, groups, 2, folded, out_cols) // 1024} KiB "
+                   f"of shared memory at {groups * BLOCK_ROWS} rows per instance (at most "
                    f"{_SHARED_MEMORY_BYTES // 1024}); use block_rows=64 or 'fused-split'")
+
+
+def ring_slots(packed: WGMMAPacked, block_rows: int = 128) -> int:
+  """The ring slots :func:`forward` uses by default for ``packed`` at ``block_rows``."""
+  i, h, layers, _, folded = _layout(packed)
+  return _slots(i, h, layers, block_rows // BLOCK_ROWS, folded,
+                output_columns(packed.max_logvar.shape[-1]))
 
 
 def _interpret_params():
@@ -311,9 +327,10 @@ def _interpret_params():
   return params()
 
 
-def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swish: str,
-                 overlap: bool, piecewise: bool, interpret: bool):
-  """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', 64] float32.
+def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, slots: int,
+                 out_cols: int, swish: str, overlap: bool, piecewise: bool, interpret: bool):
+  """The pallas kernel on K members: x [K / x_group, R', I'] bf16 -> [K, R', out_cols] float32
+  (the first ``out_cols`` columns of the output product), through ``slots`` ring slots.
 
   Warp-specialised: ``groups`` compute warp groups take 64 rows each; one more issues the TMA
   copies, refilling a ring slot once every compute group has arrived on its "consumed"
@@ -326,7 +343,6 @@ def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swi
   _, r, i = x.shape
   block = groups * BLOCK_ROWS
   folded = not biases
-  slots = _slots(i, h, layers, groups, folded)
   n0 = i // CHUNK
   owner = [0] * n0 + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [layers + 1]
   bf = jnp.bfloat16
@@ -384,8 +400,9 @@ def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swi
           plgpu.commit_smem()
           src = h_s.at[mine]
         # The output kernel is one ring chunk: W_out's 64-row pieces side by side.
-        out_s.at[mine][...] = product(layers + 1, CHUNK, lambda j, w: [
+        out = product(layers + 1, CHUNK, lambda j, w: [
             (src.at[:, cols(m)], w.at[:, cols(m)]) for m in range(h // CHUNK)])
+        out_s.at[mine][...] = out if out_cols == CHUNK else out[:, :out_cols]
         plgpu.commit_smem()
         plgpu.copy_smem_to_gmem(out_s.at[mine],
                                 out_g.at[member, pl.ds(row_block * block + wg * BLOCK_ROWS,
@@ -401,7 +418,7 @@ def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swi
         plgpu.SMEM((block, i), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((slots, CHUNK, h), bf, transforms=_transforms(CHUNK)),
-        plgpu.SMEM((block, CHUNK), jnp.float32),
+        plgpu.SMEM((block, out_cols), jnp.float32),
         plgpu.Barrier(num_arrivals=1 + len(bias_scratch), num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
@@ -410,7 +427,7 @@ def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swi
     )
 
   return plgpu.kernel(
-      body, out_type=jax.ShapeDtypeStruct((k, r, CHUNK), jnp.float32),
+      body, out_type=jax.ShapeDtypeStruct((k, r, out_cols), jnp.float32),
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
       compiler_params=plgpu.CompilerParams(approx_math=True),
       interpret=_interpret_params() if interpret else None,
@@ -418,8 +435,8 @@ def _kernel_call(ring, biases, x, *, layers: int, x_group: int, groups: int, swi
 
 
 @functools.lru_cache(maxsize=None)
-def _batchable(group: int, groups: int, layers: int, folded: bool, swish: str, overlap: bool,
-               piecewise: bool, interpret: bool):
+def _batchable(group: int, groups: int, layers: int, folded: bool, slots: int, out_cols: int,
+               swish: str, overlap: bool, piecewise: bool, interpret: bool):
   """The kernel on K members for x [K / group, R', I'] (member k reads x[k // group]), with a
   batching rule that folds vmapped axes (seeds) into the member axis: a vmapped planner still
   makes one kernel launch, and nested vmaps fold in turn. Its arguments: (ring, x) with the
@@ -429,8 +446,8 @@ def _batchable(group: int, groups: int, layers: int, folded: bool, swish: str, o
     ones = () if folded else (
         jnp.zeros((BLOCK_ROWS, BIAS_ROWS), jnp.bfloat16).at[:, :2].set(1),)
     return _kernel_call(ring, (*bias, *ones), x, layers=layers, x_group=group, groups=groups,
-                        swish=swish, overlap=overlap, piecewise=piecewise,
-                        interpret=interpret)
+                        slots=slots, out_cols=out_cols, swish=swish, overlap=overlap,
+                        piecewise=piecewise, interpret=interpret)
   return fold_vmap_into_members(call)
 
 
@@ -452,9 +469,10 @@ def fold_vmap_into_members(fn):
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "swish", "overlap", "piecewise",
-                                             "interpret"))
+                                             "slots", "interpret"))
 def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str = "tanh",
-            overlap: bool = True, piecewise: bool = False, interpret: bool | None = None):
+            overlap: bool = True, piecewise: bool = False, slots: int | None = None,
+            interpret: bool | None = None):
   """Every member's Gaussian for its rows: (mean, logvar), each [K, R, S].
 
   Args:
@@ -470,6 +488,8 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
       ring slot is then released one chunk later; the default) or wait for them.
     piecewise: compute and store each layer's activations 64 columns at a time instead of all
       at once (experimental).
+    slots: weight-ring slots, from 2 to :func:`ring_slots` (the default: the most that fit
+      shared memory, at most 4).
     interpret: run in the Mosaic GPU interpreter; default: when the backend is not a GPU.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -478,7 +498,9 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
     interpret = jax.default_backend() != "gpu"
   i, h, layers, _, folded = _layout(packed)
   groups = block_rows // BLOCK_ROWS
-  _slots(i, h, layers, groups, folded)   # fails early, with the sizes, if shared memory is short
+  most = ring_slots(packed, block_rows)   # fails early, with the sizes, if shared memory is short
+  if slots is not None and not 2 <= slots <= most:
+    raise ValueError(f"kernel 'wgmma' takes 2 to {most} ring slots here, got {slots}")
   s = packed.max_logvar.shape[-1]
   r = x.shape[-2]
   x = _pad(x, x.shape[:-2] + (_round_up(r, block_rows), i))
@@ -488,8 +510,8 @@ def forward(packed: WGMMAPacked, x: jax.Array, block_rows: int = 128, swish: str
   k = packed.ring.shape[0]
   if swish not in SWISH:
     raise ValueError(f"kernel 'wgmma' computes swish as one of {sorted(SWISH)}, got {swish!r}")
-  call = _batchable(k if x.ndim == 2 else 1, groups, layers, folded, swish, bool(overlap),
-                    bool(piecewise), interpret)
+  call = _batchable(k if x.ndim == 2 else 1, groups, layers, folded, slots or most,
+                    output_columns(s), swish, bool(overlap), bool(piecewise), interpret)
   biases = () if folded else (packed.bias, packed.out_bias)
   out = call(packed.ring, x[None] if x.ndim == 2 else x, *biases)
   mean, raw = out[:, :r, :s], out[:, :r, s:2 * s]
