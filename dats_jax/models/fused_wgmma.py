@@ -70,14 +70,6 @@ def _round_up(n: int, m: int) -> int:
   return -(-int(n) // m) * m
 
 
-def _split_bias(b: jax.Array) -> jax.Array:
-  """[K, N] float32 -> [K, 16, N] bf16 with rows 0 and 1 the high and low parts."""
-  hi = b.astype(jnp.bfloat16)
-  lo = (b - hi.astype(jnp.float32)).astype(jnp.bfloat16)
-  rest = jnp.zeros((b.shape[0], BIAS_ROWS - 2, b.shape[1]), jnp.bfloat16)
-  return jnp.concatenate([hi[:, None], lo[:, None], rest], axis=1)
-
-
 def _pad(x: jax.Array, sizes) -> jax.Array:
   return jnp.pad(x, [(0, s - d) for d, s in zip(x.shape, sizes)])
 
@@ -97,6 +89,13 @@ UNIT = _unit_preactivation()   # about 1.27846
 def _hi_lo(x: jax.Array) -> tuple[jax.Array, jax.Array]:
   hi = x.astype(jnp.bfloat16).astype(jnp.float32)
   return hi, (x - hi).astype(jnp.bfloat16).astype(jnp.float32)
+
+
+def _split_bias(b: jax.Array) -> jax.Array:
+  """[K, N] float32 -> [K, 16, N] bf16 with rows 0 and 1 the high and low parts."""
+  hi, lo = _hi_lo(b)
+  rest = jnp.zeros((b.shape[0], BIAS_ROWS - 2, b.shape[1]), jnp.float32)
+  return jnp.concatenate([hi[:, None], lo[:, None], rest], axis=1).astype(jnp.bfloat16)
 
 
 def _with_bias(w: jax.Array, b: jax.Array, rows: int, cols: int, bias_row: int,
