@@ -185,8 +185,12 @@ def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
 def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 5,
                    obs_size: int = 17, action_size: int = 6,
                    hidden: tuple[int, ...] = (200, 200, 200, 200), ensemble_size: int = 5,
-                   repeats: int = 3) -> dict:
-  """Gradient steps and samples per second of one training call over ``data_size`` rows."""
+                   repeats: int = 3, seeds: int = 1) -> dict:
+  """Gradient steps and samples per second of one training call over ``data_size`` rows.
+
+  ``seeds`` > 1 trains that many models at once, vmapped as the trainer does (each with its
+  own initial parameters and its own copy of the buffer); the rates are then per seed.
+  """
   cfg = EnsembleConfig(ensemble_size, hidden, batch_size=batch_size, epochs=epochs,
                        weight_decays=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
                        if len(hidden) == 4 else (1e-5,) * (len(hidden) + 1))
@@ -196,13 +200,19 @@ def model_training(batch_size: int = 32, data_size: int = 10_000, epochs: int = 
   act = jax.random.uniform(k2, (data_size, action_size), minval=-1, maxval=1)
   nxt = obs + 0.1 * jnp.tanh(obs + jnp.sum(act, -1, keepdims=True))
   buf, _ = replay_add(replay_init(data_size, obs_size, action_size), obs, act, nxt)
-  state = model.init(k3)
-  res = time_jitted(lambda k, st, b: model._train(k, st, b)[1]["model/train_nll"],
-                    jax.random.key(4), state, buf, repeats=repeats)
+  if seeds == 1:
+    state = model.init(k3)
+    train = lambda k, st, b: model._train(k, st, b)[1]["model/train_nll"]
+  else:
+    state = jax.lax.map(model.init, jax.random.split(k3, seeds))
+    buf = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), buf)
+    train = lambda k, st, b: jax.vmap(model._train)(jax.random.split(k, seeds), st, b)[1][
+        "model/train_nll"]
+  res = time_jitted(train, jax.random.key(4), state, buf, repeats=repeats)
   res.pop("output")
   steps = epochs * math.ceil(data_size / batch_size)
   sec = res["run_ms_median"] / 1e3
-  return {"batch_size": batch_size, "data_size": data_size, "epochs": epochs,
+  return {"seeds": seeds, "batch_size": batch_size, "data_size": data_size, "epochs": epochs,
           "obs_size": obs_size, "action_size": action_size,
           "ensemble": [ensemble_size, *hidden], **res, "grad_steps": steps,
           "grad_steps_per_s": steps / sec, "samples_per_s": steps * batch_size / sec,

@@ -3,10 +3,11 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants e2efast profile": whether the ring slots
-# that folding the biases into the ring (and, for pendulum, staging 16 output columns) buys
-# the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and 128
-# rows, then the paper's pendulum run with today's defaults
+# $OUT/pending.txt. GPU_PENDING (default "variants pendprof e2efast profile": whether the ring
+# slots that folding the biases into the ring (and, for pendulum, staging 16 output columns)
+# buys the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and
+# 128 rows; then what share of the e2e planner's step that kernel is; then the paper's
+# pendulum run with today's defaults
 # on an H100, the card the target names, then where the whole-horizon kernel's time goes)
 # picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
@@ -38,6 +39,16 @@
 #            some, VARIANT_ROWS (default "64 128") the rows per instance and VARIANT_SLOTS
 #            (default "0 2 3": the most that fit, 4 for pendulum at 128 rows, then 2 and 3)
 #            the ring slots
+#   train    #7: is the ensemble's training step launch-bound? benchmarks/model_training.py at
+#            batch 32 for 1 and the e2e's 10 vmapped seeds, with XLA's default command buffers
+#            and with the while loops captured too (--xla_gpu_enable_command_buffer=+WHILE,
+#            +CONDITIONAL), one process each (~60 s, a guess); the H200 e2e at daf089a spent
+#            0.19 ms a step at 10 seeds
+#   pendprof #7: the pendulum e2e's planner (E, P 1, H 50, n = 1, 10 vmapped seeds, wgmma
+#            bf16 with the kernel's defaults) traced with jax.profiler at 128 and 64 rows
+#            (PENDPROF_ROWS): kernels per plan, GPU busy and idle time, the top kernels, so
+#            that the per-step kernel's share of a planning step is measured, not reckoned
+#            (benchmarks/profile_planner.py --profile-case; ~50 s, a guess)
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
@@ -89,7 +100,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-variants e2efast profile}; do
+for p in ${GPU_PENDING:-variants pendprof e2efast profile}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -136,6 +147,19 @@ for p in ${GPU_PENDING:-variants e2efast profile}; do
         --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
+    pendprof) piece pendprof 60 && { . benchmarks/gpu_setup.sh
+      P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
+      P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
+      args=(); for r in ${PENDPROF_ROWS:-128 64}; do
+        args+=(--profile-case "{$P, \"block_rows\": $r}"); done
+      timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
+        --out "$OUT/pendulum_planner_profile.jsonl" "${args[@]}" 2>&1 | grep "^profile" \
+        | cut -c1-300; } ;;
+    train) piece train 70 && { . benchmarks/gpu_setup.sh
+      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
+        XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/model_training.py \
+          --seeds 1 10 --batch 32 --out "$OUT/model_training${flags:+_while}.json" 2>&1 \
+          | grep "^seeds" | sed "s/^/${flags:-default flags}: /"; done; } ;;
     ahead) piece ahead 150 && for mode in off on off on; do   # ~35 s a run (a guess)
       GPU_TRAIN_LIMIT=$(( ($(left) - 10) / 2 )) bash experiments/gpu_train.sh \
         "pendulum-ahead-$mode-$SECONDS" --algo dats --env pendulum-mbbl --delay 1 --preset paper \
@@ -168,7 +192,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, train, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"
