@@ -3,12 +3,13 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants pendprof e2efast profile": whether the ring
+# $OUT/pending.txt. GPU_PENDING (default "variants pendprof e2efast profile train": whether the ring
 # slots that folding the biases into the ring (and, for pendulum, staging 16 output columns)
 # buys the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and
 # 128 rows; then what share of the e2e planner's step that kernel is; then the paper's
 # pendulum run with today's defaults
-# on an H100, the card the target names, then where the whole-horizon kernel's time goes)
+# on an H100, the card the target names, then where the whole-horizon kernel's time goes, then
+# whether training is launch-bound)
 # picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
@@ -100,7 +101,7 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-variants pendprof e2efast profile}; do
+for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
