@@ -196,3 +196,15 @@ def test_kernel_trace_longer_than_the_spare_shared_memory_is_refused():
     wr.rollout_sampled(packed, jnp.zeros((5, 128, 17)), jnp.zeros((5, 3, 128, 6)),
                        jnp.zeros((5, 3, 128, 17)), block_rows=128, slots=3, interpret=False,
                        trace_dir="unused")
+
+
+def test_model_training_times_vmapped_seeds_as_the_trainer_trains_them():
+  """``seeds`` > 1 trains that many ensembles in one vmapped call (each its own parameters and
+  buffer copy); the steps counted are one seed's, so the rates are per seed."""
+  from dats_jax import benchmarking
+  kw = dict(batch_size=16, data_size=64, epochs=2, obs_size=3, action_size=1, hidden=(8,),
+            ensemble_size=5, repeats=1)
+  one, two = benchmarking.model_training(**kw), benchmarking.model_training(seeds=2, **kw)
+  assert (one["seeds"], two["seeds"]) == (1, 2)
+  assert one["grad_steps"] == two["grad_steps"] == 2 * 4
+  assert two["samples_per_s"] == pytest.approx(two["grad_steps_per_s"] * 16)
