@@ -45,8 +45,10 @@
 #            and with the while loops captured too (--xla_gpu_enable_command_buffer=+WHILE,
 #            +CONDITIONAL), one process each (~60 s, a guess); the H200 e2e at daf089a spent
 #            0.19 ms a step at 10 seeds
-#   pendprof #7: the pendulum e2e's planner (E, P 1, H 50, n = 1, 10 vmapped seeds, wgmma
-#            bf16 with the kernel's defaults) traced with jax.profiler at 128 and 64 rows
+#   pendprof #7: the pendulum e2e's planner (E, P 1, 10 vmapped seeds, wgmma bf16 with the
+#            kernel's defaults; H 50 after the n = 1 prefix, as benchmarks/README's earlier
+#            "pendulum x10" rows, where the e2e plans 49 steps after it: 51 model steps a CEM
+#            iteration against 50) traced with jax.profiler at 128 and 64 rows
 #            (PENDPROF_ROWS): kernels per plan, GPU busy and idle time, the top kernels, so
 #            that the per-step kernel's share of a planning step is measured, not reckoned
 #            (benchmarks/profile_planner.py --profile-case; ~50 s, a guess)
