@@ -49,9 +49,11 @@
 #            kernel's defaults; H 50 after the n = 1 prefix, as benchmarks/README's earlier
 #            "pendulum x10" rows, where the e2e plans 49 steps after it: 51 model steps a CEM
 #            iteration against 50) traced with jax.profiler at 128 and 64 rows
-#            (PENDPROF_ROWS): kernels per plan, GPU busy and idle time, the top kernels, so
-#            that the per-step kernel's share of a planning step is measured, not reckoned
-#            (benchmarks/profile_planner.py --profile-case; ~50 s, a guess)
+#            (PENDPROF_ROWS), and at 128 rows with the horizon loop unrolled 2 steps
+#            (PENDPROF_UNROLL; "" skips it: does one step's output fusion then merge with the
+#            next step's input pad/cast?): kernels per plan, GPU busy and idle time, the top
+#            kernels, so that the per-step kernel's share of a planning step is measured, not
+#            reckoned (benchmarks/profile_planner.py --profile-case; ~70 s, a guess)
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
@@ -150,11 +152,13 @@ for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
         --out "$OUT/kernel_profile.json" --trace-dir "$OUT/traces" 2>&1 \
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
-    pendprof) piece pendprof 60 && { . benchmarks/gpu_setup.sh
+    pendprof) piece pendprof 80 && { . benchmarks/gpu_setup.sh
       P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
       P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
       args=(); for r in ${PENDPROF_ROWS:-128 64}; do
         args+=(--profile-case "{$P, \"block_rows\": $r}"); done
+      for u in ${PENDPROF_UNROLL-2}; do   # two or more horizon steps a loop iteration: can XLA
+        args+=(--profile-case "{$P, \"block_rows\": 128, \"unroll\": $u}"); done  # fuse across?
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/pendulum_planner_profile.jsonl" "${args[@]}" 2>&1 | grep "^profile" \
         | cut -c1-300; } ;;
