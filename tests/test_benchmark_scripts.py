@@ -1,9 +1,12 @@
 """The benchmark scripts' own logic: benchmarks/ptxas_report.py's reading of a ptxas report and
 a SASS listing (hand-written here in the tools' formats), and the kernel options that
-benchmarks/profile_planner.py's cases pass to the benchmark problem."""
+benchmarks/profile_planner.py's cases pass to the benchmark problem; that every shell script
+parses, and experiments/gpu_pending.sh's bookkeeping of what fits its time."""
 
 import importlib.util
 import json
+import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -208,3 +211,34 @@ def test_model_training_times_vmapped_seeds_as_the_trainer_trains_them():
   assert (one["seeds"], two["seeds"]) == (1, 2)
   assert one["grad_steps"] == two["grad_steps"] == 2 * 4
   assert two["samples_per_s"] == pytest.approx(two["grad_steps_per_s"] * 16)
+
+
+ROOT = Path(__file__).parent.parent
+SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("benchmarks", "experiments", ".ci")
+                 for p in (ROOT / d).iterdir() if p.suffix == ".sh" or p.name == "run")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_shell_scripts_parse(script):
+  """Every shell script parses (``bash -n``): a GPU call lost to a typo costs a session's
+  device time."""
+  proc = subprocess.run(["bash", "-n", str(ROOT / script)], capture_output=True, text=True)
+  assert proc.returncode == 0, proc.stderr
+
+
+def test_gpu_pending_skips_what_does_not_fit_and_refuses_unknown_pieces(tmp_path):
+  """experiments/gpu_pending.sh with no time left runs nothing and says so piece by piece, in
+  the order asked; an unknown piece stops it with status 2 and the list of known ones."""
+  env = {**os.environ, "OUT": str(tmp_path), "GPU_PENDING_LIMIT": "0",
+         "GPU_PENDING": "pendprof variants e2efast"}
+  script = str(ROOT / "experiments" / "gpu_pending.sh")
+  proc = subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, timeout=60)
+  assert proc.returncode == 0
+  *lines, done = (tmp_path / "pending.txt").read_text().splitlines()
+  assert [x.split(":")[0] for x in lines] == ["pendprof", "variants", "e2efast"]
+  assert all("skipped" in x and "s left" in x for x in lines) and done.startswith("done"), lines
+  assert sorted(os.listdir(tmp_path)) == ["pending.txt"]
+  env["GPU_PENDING"] = "pendprof nosuchpiece"
+  proc = subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, text=True,
+                        timeout=60)
+  assert proc.returncode == 2 and "unknown piece nosuchpiece" in proc.stderr
