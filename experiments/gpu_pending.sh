@@ -53,7 +53,7 @@
 #            (PENDPROF_UNROLL; "" skips it: does one step's output fusion then merge with the
 #            next step's input pad/cast?): kernels per plan, GPU busy and idle time, the top
 #            kernels, so that the per-step kernel's share of a planning step is measured, not
-#            reckoned (benchmarks/profile_planner.py --profile-case; ~70 s, a guess)
+#            reckoned (benchmarks/profile_planner.py --profile-case; ~80 s, a guess)
 #   profile  #7: where the whole-horizon kernel's time goes, from its own clock: Mosaic GPU's
 #            profiler records each warp group's named regions (chunk_wait, mma_wait, swish,
 #            slot_wait, ...) at 128 rows with 3 slots (2 steps fit), 64 rows with 3 (30 steps)
