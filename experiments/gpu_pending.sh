@@ -157,8 +157,8 @@ for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
       P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
       args=(); for r in ${PENDPROF_ROWS:-128 64}; do
         args+=(--profile-case "{$P, \"block_rows\": $r}"); done
-      for u in ${PENDPROF_UNROLL-2}; do   # two or more horizon steps a loop iteration: can XLA
-        args+=(--profile-case "{$P, \"block_rows\": 128, \"unroll\": $u}"); done  # fuse across?
+      for u in ${PENDPROF_UNROLL-2}; do   # u horizon steps a loop iteration: fused across?
+        args+=(--profile-case "{$P, \"block_rows\": 128, \"unroll\": $u}"); done
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/pendulum_planner_profile.jsonl" "${args[@]}" 2>&1 | grep "^profile" \
         | cut -c1-300; } ;;

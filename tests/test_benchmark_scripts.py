@@ -11,9 +11,11 @@ from pathlib import Path
 
 import pytest
 
+ROOT = Path(__file__).parent.parent
+
 
 def _module(name="ptxas_report"):
-  path = Path(__file__).parent.parent / "benchmarks" / f"{name}.py"
+  path = ROOT / "benchmarks" / f"{name}.py"
   spec = importlib.util.spec_from_file_location(name, path)
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
@@ -213,7 +215,6 @@ def test_model_training_times_vmapped_seeds_as_the_trainer_trains_them():
   assert two["samples_per_s"] == pytest.approx(two["grad_steps_per_s"] * 16)
 
 
-ROOT = Path(__file__).parent.parent
 SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("benchmarks", "experiments", ".ci")
                  for p in (ROOT / d).iterdir() if p.suffix == ".sh" or p.name == "run")
 
