@@ -3,11 +3,11 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants pendprof e2efast profile train": whether the ring
+# $OUT/pending.txt. GPU_PENDING (default "variants pendprof graphs e2efast profile train": whether the ring
 # slots that folding the biases into the ring (and, for pendulum, staging 16 output columns)
 # buys the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and
-# 128 rows; then what share of the e2e planner's step that kernel is; then the paper's
-# pendulum run with today's defaults
+# 128 rows; then what share of the e2e planner's step that kernel is, and whether CUDA graphs
+# around its loops take out the launch gaps; then the paper's pendulum run with today's defaults
 # on an H100, the card the target names, then where the whole-horizon kernel's time goes, then
 # whether training is launch-bound)
 # picks and orders the pieces; the times
@@ -62,6 +62,13 @@
 #            region and chunk (benchmarks/wgmma_rollout_profile.py; raw traces
 #            under $OUT/traces; ~120 s, a guess; two compiles a case); PROFILE_CASES (its
 #            --case values, space-separated) picks others
+#   graphs   #7: do XLA's command buffers around the planner's while loops (CUDA graphs with
+#            conditional nodes: --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL) take the
+#            launch gaps out of the pendulum e2e's planner (the one pendprof traces, 128 rows)?
+#            ms per call with XLA's default flags and with the loops captured, one process
+#            each (flags are read once a process; ~80 s, a guess). If the captured loops are 5%
+#            or more faster, the e2efast and e2e pieces after it run with those XLA_FLAGS (the
+#            run's config records them; pending.txt says so)
 #   ahead    #7: what compiling ahead saves (--compile-ahead on: trial 1's training step and
 #            planner compile on background threads from the start, beside trial 0 and each
 #            other): the paper's pendulum run cut to 2 learning trials, off, on, off, on, each
@@ -105,7 +112,9 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
   if [ "$(left)" -ge "$2" ]; then echo "$1: start at $SECONDS s" >> "$OUT/pending.txt"; return 0; fi
   echo "$1: skipped at $SECONDS s (needs $2 s, $(left) s left)" >> "$OUT/pending.txt"; return 1
 }
-for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
+WHILE_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+E2E_FLAGS=${XLA_FLAGS:-}   # what the e2e pieces run with; graphs may change it
+for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -162,6 +171,17 @@ for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/pendulum_planner_profile.jsonl" "${args[@]}" 2>&1 | grep "^profile" \
         | cut -c1-300; } ;;
+    graphs) piece graphs 80 && { . benchmarks/gpu_setup.sh
+      P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
+      P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16", "block_rows": 128'
+      for tag in default while; do flags=; [ $tag = while ] && flags=$WHILE_FLAGS
+        XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/profile_planner.py \
+          --out "$OUT/graphs_$tag.jsonl" --case "{$P}" 2>&1 | grep "^sweep" \
+          | sed "s/^/$tag: /" | cut -c1-300; done
+      if python3 benchmarks/faster_flags.py "$OUT/graphs_default.jsonl" "$OUT/graphs_while.jsonl" \
+          --gain 0.05 >> "$OUT/pending.txt"; then
+        E2E_FLAGS=$WHILE_FLAGS; echo "graphs: the e2e pieces run with $WHILE_FLAGS" >> "$OUT/pending.txt"
+      fi; } ;;
     train) piece train 70 && { . benchmarks/gpu_setup.sh
       for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
         XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/model_training.py \
@@ -173,7 +193,7 @@ for p in ${GPU_PENDING:-variants pendprof e2efast profile train}; do
         --seeds 10 --trials 2 "${PLANNER[@]}" --compile-ahead $mode; done ;;
     e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
       [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap)
-      GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
+      XLA_FLAGS="$E2E_FLAGS" GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
         --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" "${opts[@]}"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
@@ -199,7 +219,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, train, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -243,3 +243,34 @@ def test_gpu_pending_skips_what_does_not_fit_and_refuses_unknown_pieces(tmp_path
   proc = subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, text=True,
                         timeout=60)
   assert proc.returncode == 2 and "unknown piece nosuchpiece" in proc.stderr
+  env.pop("GPU_PENDING")                                   # the default pieces, in their order
+  (tmp_path / "pending.txt").unlink()
+  subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, timeout=60, check=True)
+  *lines, _ = (tmp_path / "pending.txt").read_text().splitlines()
+  assert [x.split(":")[0] for x in lines] == ["variants", "pendprof", "graphs", "e2efast",
+                                              "profile", "train"]
+
+
+def test_faster_flags_compares_the_first_timed_rows_and_says_so(tmp_path, capsys):
+  """benchmarks/faster_flags.py (which decides whether gpu_pending.sh's e2e pieces take the
+  graph flags): exit 0 only when the other file's first error-free row is at least the gain
+  faster; rows with errors are passed over; a missing timing is 'not faster'."""
+  mod = _module("faster_flags")
+
+  def rows(name, *values):
+    path = tmp_path / name
+    path.write_text("".join(json.dumps(v) + "\n" for v in values))
+    return str(path)
+
+  base = rows("base.jsonl", {"error": "boom"}, {"ms_per_action": 10.0}, {"ms_per_action": 1.0})
+  assert mod.first_timing(base) == 10.0
+  fast = rows("fast.jsonl", {"ms_per_action": 9.4})
+  slow = rows("slow.jsonl", {"ms_per_action": 9.6})
+  assert mod.main([base, fast]) == 0 and "faster by 5%" in capsys.readouterr().out
+  assert mod.main([base, slow]) == 1 and "not by 5%" in capsys.readouterr().out
+  assert mod.main([base, slow, "--gain", "0.03"]) == 0
+  broken = rows("broken.jsonl", {"error": "lowering failed"})
+  assert mod.main([base, broken]) == 1 and "no timing" in capsys.readouterr().out
+  assert mod.main([base, str(tmp_path / "absent.jsonl")]) == 1
+  with pytest.raises(SystemExit):
+    mod.main([base, fast, "--gain", "1.5"])
