@@ -48,7 +48,8 @@
 #   pendprof #7: the pendulum e2e's planner (E, P 1, 10 vmapped seeds, wgmma bf16 with the
 #            kernel's defaults; H 50 after the n = 1 prefix, as benchmarks/README's earlier
 #            "pendulum x10" rows, where the e2e plans 49 steps after it: 51 model steps a CEM
-#            iteration against 50) traced with jax.profiler at 128 and 64 rows
+#            iteration against 50; the prefix's buffer holds 1 action, as in the e2e, where the
+#            benchmark's default of 16 adds 15 discarded model steps a plan) traced with jax.profiler at 128 and 64 rows
 #            (PENDPROF_ROWS), and at 128 rows with the horizon loop unrolled 2 steps
 #            (PENDPROF_UNROLL; "" skips it: does one step's output fusion then merge with the
 #            next step's input pad/cast?): kernels per plan, GPU busy and idle time, the top
@@ -163,7 +164,7 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
     pendprof) piece pendprof 80 && { . benchmarks/gpu_setup.sh
       P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
-      P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
+      P="$P"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
       args=(); for r in ${PENDPROF_ROWS:-128 64}; do
         args+=(--profile-case "{$P, \"block_rows\": $r}"); done
       for u in ${PENDPROF_UNROLL-2}; do   # u horizon steps a loop iteration: fused across?
@@ -173,7 +174,8 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
         | cut -c1-300; } ;;
     graphs) piece graphs 80 && { . benchmarks/gpu_setup.sh
       P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
-      P="$P"', "delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16", "block_rows": 128'
+      P="$P"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
+      P="$P"', "block_rows": 128'
       for tag in default while; do flags=; [ $tag = while ] && flags=$WHILE_FLAGS
         XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/profile_planner.py \
           --out "$OUT/graphs_$tag.jsonl" --case "{$P}" 2>&1 | grep "^sweep" \
