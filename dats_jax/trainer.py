@@ -24,6 +24,7 @@ No printing and no files other than the checkpoints that are asked for.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -122,16 +123,34 @@ class Experiment:
       fns = self.task.reward_fn, self.task.termination_fn
     self.plan_reward_fn, self.plan_termination_fn = fns   # what the planner scores with
     pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
-    self.planner = make_model_planner(pcfg, self.model, *fns, a)
+    self.planner = make_model_planner(pcfg, self.model, *fns, a)   # any delay (evaluate)
+    # The config's own trials plan at delays of at least min(run_delays) (+ the observation
+    # delay); with a horizon that counts the pending steps, no candidate's score counts its
+    # last that many steps, and their planner leaves them out (None: nothing to leave out).
+    low = min(min(config.run_delays) + config.obs_delay, pcfg.horizon - 1)
+    skips = (pcfg.delay_aware and pcfg.horizon_includes_delay and low > 0
+             and self.variant.observe != "augmented")
+    self._run_planner = make_model_planner(dataclasses.replace(pcfg, min_delay=low),
+                                           self.model, *fns, a) if skips else None
     self.capacity = (config.trials + 1) * self.T
-    self._rollout = jax.jit(jax.vmap(self._rollout_one, in_axes=(0, 0, 0, None)),
-                            static_argnums=3)
+    self._rollout = jax.jit(self._rollout_runs, static_argnums=(3, 4))
     self._train = jax.jit(jax.vmap(self.model._train))
     self._add = jax.jit(jax.vmap(replay_add))
 
+  def _rollout_runs(self, keys, model_states, delays, random_actions: bool,
+                    own_delays: bool = False):
+    """:meth:`_rollout_one` of every run ([runs] keys, models and delays)."""
+    one = functools.partial(self._rollout_one, random_actions=random_actions,
+                            own_delays=own_delays)
+    return jax.vmap(one)(keys, model_states, delays)
+
   # ------------------------------------------------------------------ one seed, pure
-  def _rollout_one(self, key, model_state, delay, random_actions: bool):
+  def _rollout_one(self, key, model_state, delay, random_actions: bool,
+                   own_delays: bool = False):
     """One trial of T steps. Returns (Trajectory, plan metrics averaged over steps).
+
+    ``own_delays``: ``delay`` is one of the config's run delays, so the planner that skips
+    the steps no such delay scores may plan (the same plans, fewer model steps).
 
     With an observation delay k the planner gets what the agent has at t: s_{t-k}, the k
     actions executed since then followed by the pending buffer, and the delay k + n. DATS
@@ -139,7 +158,8 @@ class Experiment:
     the observations have arrived (all of them have by the end of the trial, when the model
     is trained); the delay-blind agent records what it saw at t and t + 1 with its choice.
     """
-    env, planner, a_size = self.env, self.planner, self.task.action_size
+    env, a_size = self.env, self.task.action_size
+    planner = self._run_planner if own_delays and self._run_planner is not None else self.planner
     key_reset, key_steps = jax.random.split(key)
     s0 = env.reset(key_reset, delay=delay)
     aug = self.variant.observe == "augmented"
@@ -203,7 +223,8 @@ class Experiment:
     key_train, key_roll = self._trial_keys(state, max(state.trial, 1))
     delays = self._delays(None)
     return {"train": lambda: self._train.lower(key_train, state.model, state.buffer).compile(),
-            "plan": lambda: self._rollout.lower(key_roll, state.model, delays, False).compile()}
+            "plan": lambda: self._rollout.lower(key_roll, state.model, delays, False,
+                                                True).compile()}
 
   def compile_ahead(self, state: RunState) -> dict[str, Future]:
     """Starts compiling the next learning trial's programs on background threads, each on
@@ -263,7 +284,7 @@ class Experiment:
     t1 = time.perf_counter()
     if trial > 0:
       self._await_ahead("plan")
-    traj, pm = self._rollout(key_roll, model, delays, trial == 0)
+    traj, pm = self._rollout(key_roll, model, delays, trial == 0, delay is None)
     returns = gather(jnp.sum(traj.reward, axis=1))
     t2 = time.perf_counter()
     # T rows per seed; the buffer holds (trials + 1) * T, so no row is ever overwritten.
@@ -280,7 +301,7 @@ class Experiment:
   def evaluate(self, state: RunState, delay: int, trial_tag: int = 10**6):
     """Planning returns [runs] at ``delay`` with the current models, no training, no data."""
     key_roll = self._trial_keys(state, trial_tag + int(delay))[1]
-    traj, _ = self._rollout(key_roll, state.model, self._delays(delay), False)
+    traj, _ = self._rollout(key_roll, state.model, self._delays(delay), False, False)
     return gather(jnp.sum(traj.reward, axis=1))
 
   # ------------------------------------------------------------------ checkpoints

@@ -503,8 +503,39 @@ def test_planner_vmaps_over_seeds():
   assert m["plan/predicted_return"].shape == (3,)
 
 
+@pytest.mark.parametrize("propagation", ["ts1", "expectation"])
+def test_min_delay_skips_only_the_steps_no_delay_above_it_scores(propagation):
+  """With horizon_includes_delay a candidate's last n steps are never scored; min_delay m
+  leaves the last m unrolled. The plan (action, warm start, predicted return) is then the
+  same, bitwise, as the full horizon's for every delay >= m; below m it is not (steps that
+  count are skipped), which is why the trainer sets m only to delays it runs."""
+  task = envs.make("pendulum")
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(16,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  base = dict(horizon=6, population=16, elites=4, iterations=2, propagation=propagation,
+              particles=5 if propagation == "ts1" else 1, horizon_includes_delay=True)
+
+  def plan(min_delay, delay, **extra):
+    planner = make_model_planner(PlannerConfig(**base, min_delay=min_delay, **extra), model,
+                                 task.reward_fn, task.termination_fn, 1)
+    a, ps, m = jax.jit(planner.act)(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                                    jnp.linspace(-1, 1, 4)[:, None], delay)
+    return np.asarray(a), np.asarray(ps.mean), float(m["plan/predicted_return"])
+
+  for delay in (2, 3, 4):
+    full, cut = plan(0, delay), plan(2, delay)
+    for x, y in zip(full, cut):
+      np.testing.assert_array_equal(x, y)
+  assert plan(2, 1)[2] != plan(0, 1)[2]                  # delay 1 scores step 5: skipped
+  # a delay-blind planner plans at delay 0 whatever it is given: nothing is skipped
+  for x, y in zip(plan(0, 3, delay_aware=False), plan(2, 3, delay_aware=False)):
+    np.testing.assert_array_equal(x, y)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(horizon=0), "horizon must be >= 1"),
+    (dict(horizon=4, min_delay=4), "min_delay must be in"),
+    (dict(min_delay=-1), "min_delay must be in"),
     (dict(kernel="cuda"), "kernel must be"),
     (dict(unroll=0), "unroll must be"),
     (dict(population=10, elites=20), "elites"),

@@ -177,6 +177,30 @@ def test_a_delay_sweep_is_the_batched_run_at_each_runs_delay():
     metrics_at_delay(last, sweep.config, 3)
 
 
+def test_trials_at_the_configs_delays_skip_the_unscored_steps_and_plan_the_same():
+  """With a horizon that counts the pending steps, a run at delay n leaves out the last n
+  steps of every candidate, which no score counts (PlannerConfig.min_delay): the returns,
+  the trained models and the predicted returns equal, bit for bit, those of the same trials
+  planned over the whole horizon (run_trial at an explicit delay plans with the planner that
+  takes any delay, as evaluate does). Delay-blind and undelayed runs skip nothing."""
+  planner = dataclasses.replace(TINY["planner"], horizon_includes_delay=True)
+  cfg = TrainConfig(algo="dats", env="pendulum", delay=2, trials=2, **{**TINY, "planner": planner})
+  own, whole = Experiment(cfg), Experiment(cfg)
+  assert own._run_planner.config.min_delay == 2 and own.planner.config.min_delay == 0
+  a, b = own.init(), whole.init()
+  for _ in range(3):
+    a, _ = own.run_trial(a)
+    b, _ = whole.run_trial(b, delay=2)
+  for x, y in zip(a.history, b.history):
+    for key in ("eval/returns", "plan/predicted_return", "model/train_nll"):
+      assert x.get(key, "absent") == y.get(key, "absent"), key
+  for x, y in zip(jax.tree_util.tree_leaves(a.model), jax.tree_util.tree_leaves(b.model)):
+    np.testing.assert_array_equal(x, y)
+  for algo, delay in (("pets-blind", 2), ("pets", 0), ("wpets", 2)):
+    other = Experiment(dataclasses.replace(cfg, algo=algo, delay=delay))
+    assert other._run_planner is None, algo
+
+
 def test_planning_at_another_delay_compiles_nothing(compile_count):
   exp = Experiment(TrainConfig(algo="dats", env="pendulum", delay=1, max_delay=4, trials=1,
                                **TINY))

@@ -47,6 +47,10 @@ class PlannerConfig:
   propagation: str = "ts1"
   delay_aware: bool = True
   horizon_includes_delay: bool = False
+  min_delay: int = 0       # the smallest delay act is given (static); with delay_aware and
+                           # horizon_includes_delay a candidate's last min_delay steps are
+                           # never scored, so they are not rolled out either (the plan is the
+                           # same for every delay >= min_delay; a smaller one plans wrongly)
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
   kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "wgmma":
                            # the same on Hopper's warp-group MMA (bf16); "rollout": the whole
@@ -119,6 +123,9 @@ class PlannerConfig:
                        f"got {self.propagation!r}")
     if self.unroll < 1:
       raise ValueError(f"unroll must be >= 1, got {self.unroll}")
+    if not 0 <= self.min_delay < self.horizon:
+      raise ValueError(f"min_delay must be in [0, horizon={self.horizon}), got "
+                       f"{self.min_delay}")
     if self.block_rows < 16 or self.block_rows & (self.block_rows - 1):
       raise ValueError(f"block_rows must be a power of two >= 16, got {self.block_rows}")
     if self.num_warps not in (1, 2, 4, 8, 16, 32):
@@ -224,6 +231,8 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
     action_size: A; actions live in [-1, 1]^A.
   """
   h, p = config.horizon, config.particles
+  # steps rolled out: a delay >= min_delay leaves the last min_delay ones unscored
+  rolled = h - (config.min_delay if config.delay_aware and config.horizon_includes_delay else 0)
   prepare = getattr(propagate, "prepare", None)
   lower, upper = -jnp.ones(action_size), jnp.ones(action_size)
   init_var = jnp.full((h, action_size), (2.0) ** 2 / 16.0)  # (ub - lb)^2 / 16
@@ -240,7 +249,7 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
       state: warm start.
       obs: [S] current observation s_t.
       pending: [D_max, A] pending actions (first ``delay`` rows valid).
-      delay: int scalar n in [0, D_max] (traced).
+      delay: int scalar n in [0, D_max] (traced; at least ``config.min_delay``).
 
     Returns:
       (action [A], new state, metrics dict with plan/... keys).
@@ -259,7 +268,7 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
 
     def objective(k, seqs):
       ret = rollout_candidates(k, propagate, reward_fn, termination_fn, params, x, alive,
-                               seqs, weights, config.unroll)
+                               seqs[:, :rolled], weights[:rolled], config.unroll)
       return rank_returns(jnp.mean(pre_ret[None] + ret, axis=1))
 
     res = cem_optimize(key_cem, objective, state.mean, init_var, lower, upper, config.cem)
