@@ -47,10 +47,11 @@
 #            0.19 ms a step at 10 seeds
 #   pendprof #7: the pendulum e2e's planner (E, P 1, 10 vmapped seeds, wgmma bf16 with the
 #            kernel's defaults; H 50 after the n = 1 prefix, as benchmarks/README's earlier
-#            "pendulum x10" rows, where the e2e plans 49 steps after it: 51 model steps a CEM
-#            iteration against 50; the prefix's buffer holds 1 action, as in the e2e, where the
-#            benchmark's default of 16 adds 15 discarded model steps a plan) traced with jax.profiler at 128 and 64 rows
-#            (PENDPROF_ROWS), and at 128 rows with the horizon loop unrolled 2 steps
+#            "pendulum x10" rows, where the e2e rolls 49 steps after it since 2026-12-21
+#            (min_delay: the 50th is scored by no candidate), so 51 model steps a CEM
+#            iteration against 50; the prefix's buffer holds 1 action, as in the e2e, where
+#            the benchmark's default of 16 adds 15 discarded model steps a plan) traced with
+#            jax.profiler at 128 and 64 rows (PENDPROF_ROWS), and at 128 rows with the horizon loop unrolled 2 steps
 #            (PENDPROF_UNROLL; "" skips it: does one step's output fusion then merge with the
 #            next step's input pad/cast?): kernels per plan, GPU busy and idle time, the top
 #            kernels, so that the per-step kernel's share of a planning step is measured, not
