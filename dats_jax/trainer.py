@@ -159,7 +159,7 @@ class Experiment:
     is trained); the delay-blind agent records what it saw at t and t + 1 with its choice.
     """
     env, a_size = self.env, self.task.action_size
-    planner = self._run_planner if own_delays and self._run_planner is not None else self.planner
+    planner = self._run_planner if own_delays else self.planner
     key_reset, key_steps = jax.random.split(key)
     s0 = env.reset(key_reset, delay=delay)
     aug = self.variant.observe == "augmented"
@@ -224,7 +224,7 @@ class Experiment:
     delays = self._delays(None)
     return {"train": lambda: self._train.lower(key_train, state.model, state.buffer).compile(),
             "plan": lambda: self._rollout.lower(key_roll, state.model, delays, False,
-                                                True).compile()}
+                                                self._run_planner is not None).compile()}
 
   def compile_ahead(self, state: RunState) -> dict[str, Future]:
     """Starts compiling the next learning trial's programs on background threads, each on
@@ -284,7 +284,10 @@ class Experiment:
     t1 = time.perf_counter()
     if trial > 0:
       self._await_ahead("plan")
-    traj, pm = self._rollout(key_roll, model, delays, trial == 0, delay is None)
+    # the config's delays plan with the planner that skips what they leave unscored, if any
+    # (otherwise the same program as evaluate's)
+    own = delay is None and self._run_planner is not None
+    traj, pm = self._rollout(key_roll, model, delays, trial == 0, own)
     returns = gather(jnp.sum(traj.reward, axis=1))
     t2 = time.perf_counter()
     # T rows per seed; the buffer holds (trials + 1) * T, so no row is ever overwritten.
