@@ -106,6 +106,9 @@ set -uo pipefail
 limit=${GPU_PENDING_LIMIT:-560}
 export DATS_COMMIT=${DATS_COMMIT:-unknown}
 PLANNER=(--planner-kernel wgmma --planner-dtype bfloat16 --planner-block-rows 128)
+# the e2e's planner as a profile_planner.py case (rows per instance added by each piece)
+E2E_CASE='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
+E2E_CASE="$E2E_CASE"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
 left() { echo $((limit - SECONDS)); }
 resume_oracle() {  # an earlier call's oracle files, carried in .oracle/, continue there
   if [ -d .oracle ]; then cp .oracle/oracle* "$OUT"/ 2>/dev/null; fi; return 0
@@ -164,9 +167,7 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
         | tee "$OUT/profile_log.txt" | grep -v Warning | cut -c1-200
       gzip -q -r "$OUT/traces" 2>/dev/null; } ;;
     pendprof) piece pendprof 80 && { . benchmarks/gpu_setup.sh
-      P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
-      P="$P"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
-      args=(); for r in ${PENDPROF_ROWS:-128 64}; do
+      P=$E2E_CASE; args=(); for r in ${PENDPROF_ROWS:-128 64}; do
         args+=(--profile-case "{$P, \"block_rows\": $r}"); done
       for u in ${PENDPROF_UNROLL-2}; do   # u horizon steps a loop iteration: fused across?
         args+=(--profile-case "{$P, \"block_rows\": 128, \"unroll\": $u}"); done
@@ -174,9 +175,7 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
         --out "$OUT/pendulum_planner_profile.jsonl" "${args[@]}" 2>&1 | grep "^profile" \
         | cut -c1-300; } ;;
     graphs) piece graphs 80 && { . benchmarks/gpu_setup.sh
-      P='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
-      P="$P"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
-      P="$P"', "block_rows": 128'
+      P="$E2E_CASE"', "block_rows": 128'
       for tag in default while; do flags=; [ $tag = while ] && flags=$WHILE_FLAGS
         XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/profile_planner.py \
           --out "$OUT/graphs_$tag.jsonl" --case "{$P}" 2>&1 | grep "^sweep" \
@@ -186,7 +185,7 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
         E2E_FLAGS=$WHILE_FLAGS; echo "graphs: the e2e pieces run with $WHILE_FLAGS" >> "$OUT/pending.txt"
       fi; } ;;
     train) piece train 70 && { . benchmarks/gpu_setup.sh
-      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
+      for flags in "" "$WHILE_FLAGS"; do
         XLA_FLAGS="$flags" timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/model_training.py \
           --seeds 1 10 --batch 32 --out "$OUT/model_training${flags:+_while}.json" 2>&1 \
           | grep "^seeds" | sed "s/^/${flags:-default flags}: /"; done; } ;;
