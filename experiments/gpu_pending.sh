@@ -3,13 +3,9 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "variants pendprof graphs e2efast profile train": whether the ring
-# slots that folding the biases into the ring (and, for pendulum, staging 16 output columns)
-# buys the per-step kernel at 128 rows pay, at the pendulum e2e and walker2d rows, at 64 and
-# 128 rows; then what share of the e2e planner's step that kernel is, and whether CUDA graphs
-# around its loops take out the launch gaps; then the paper's pendulum run with today's defaults
-# on an H100, the card the target names, then where the whole-horizon kernel's time goes, then
-# whether training is launch-bound)
+# $OUT/pending.txt. GPU_PENDING (default "unroll startup e2efast": how many horizon steps a
+# device-loop iteration of the e2e's planner should take, where the e2e's seconds before its
+# first learning trial go, then the paper's pendulum run on an H100 with that unroll)
 # picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
@@ -71,6 +67,16 @@
 #            each (flags are read once a process; ~80 s, a guess). If the captured loops are 5%
 #            or more faster, the e2efast and e2e pieces after it run with those XLA_FLAGS (the
 #            run's config records them; pending.txt says so)
+#   unroll   #7: the pendulum e2e's planner (pendprof's, 128 rows, untraced) with the horizon
+#            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
+#            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
+#            calls (the e2e's plans), and the e2efast and e2e pieces after it plan with it
+#            (pendprof's trace at 8a2231c, H100: unroll 2 took 11.25 ms a call against 12.33,
+#            the kernel's own time unchanged; ~80 s, a guess)
+#   startup  #7: the e2e's stages before its first learning trial, one after the other
+#            (benchmarks/startup.py: import, backend, experiment, init, the training step's and
+#            the planner's compiles, trial 0; the 8a2231c e2e spent 10.7 s of its 130 before
+#            trial 0 and 9.2 s in trial 1; ~60 s, a guess)
 #   ahead    #7: what compiling ahead saves (--compile-ahead on: trial 1's training step and
 #            planner compile on background threads from the start, beside trial 0 and each
 #            other): the paper's pendulum run cut to 2 learning trials, off, on, off, on, each
@@ -119,7 +125,8 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
 }
 WHILE_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 E2E_FLAGS=${XLA_FLAGS:-}   # what the e2e pieces run with; graphs may change it
-for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
+E2E_UNROLL=${E2E_UNROLL:-1}   # the e2e planner's horizon steps a loop iteration; unroll may change it
+for p in ${GPU_PENDING:-unroll startup e2efast}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -193,8 +200,22 @@ for p in ${GPU_PENDING:-variants pendprof graphs e2efast profile train}; do
       GPU_TRAIN_LIMIT=$(( ($(left) - 10) / 2 )) bash experiments/gpu_train.sh \
         "pendulum-ahead-$mode-$SECONDS" --algo dats --env pendulum-mbbl --delay 1 --preset paper \
         --seeds 10 --trials 2 "${PLANNER[@]}" --compile-ahead $mode; done ;;
-    e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
-      [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap)
+    unroll) piece unroll 80 && { . benchmarks/gpu_setup.sh
+      args=(); for u in ${UNROLLS:-1 2 5 10}; do
+        args+=(--case "{$E2E_CASE, \"block_rows\": 128, \"unroll\": $u}"); done
+      timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py --out "$OUT/unroll.jsonl" \
+        "${args[@]}" 2>&1 | grep "^sweep" | cut -c1-300
+      if u=$(python3 benchmarks/pick_case.py "$OUT/unroll.jsonl" --key unroll --calls 10000 \
+          2>> "$OUT/pending.txt"); then
+        E2E_UNROLL=$u; echo "unroll: the e2e pieces plan with --planner-unroll $u" >> "$OUT/pending.txt"
+      fi; } ;;
+    startup) piece startup 60 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/startup.py --out "$OUT/startup.json" -- \
+        --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" \
+        --planner-swish tanh --planner-mma overlap --planner-unroll "$E2E_UNROLL" 2>&1 \
+        | grep "^startup"; } ;;
+    e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial --planner-unroll "$E2E_UNROLL")
+      [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap --planner-unroll "$E2E_UNROLL")
       XLA_FLAGS="$E2E_FLAGS" GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
         --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" "${opts[@]}"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
@@ -221,9 +242,17 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"
 cat "$OUT/pending.txt"
+# A call brings back at most 8 files: past that, everything but the archives goes into
+# results.tgz (and traces/ into traces.tgz), unpacked here with tar xzf.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  [ -d "$OUT/traces" ] && tar czf "$OUT/traces.tgz" -C "$OUT" traces && rm -rf "$OUT/traces"
+  (cd "$OUT" && find . -type f ! -name '*.tgz' -printf '%P\n' > /tmp/pending_files \
+    && tar czf results.tgz -T /tmp/pending_files && xargs -d '\n' rm -f < /tmp/pending_files \
+    && find . -mindepth 1 -type d -empty -delete)
+fi
 exit 0

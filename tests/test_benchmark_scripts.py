@@ -247,8 +247,55 @@ def test_gpu_pending_skips_what_does_not_fit_and_refuses_unknown_pieces(tmp_path
   (tmp_path / "pending.txt").unlink()
   subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, timeout=60, check=True)
   *lines, _ = (tmp_path / "pending.txt").read_text().splitlines()
-  assert [x.split(":")[0] for x in lines] == ["variants", "pendprof", "graphs", "e2efast",
-                                              "profile", "train"]
+  assert [x.split(":")[0] for x in lines] == ["unroll", "startup", "e2efast"]
+
+
+def test_gpu_pending_packs_its_outputs_into_the_eight_files_a_call_returns(tmp_path):
+  """Past 8 files under $OUT (what a device call brings back), gpu_pending.sh packs all but
+  the archives into results.tgz and traces/ into traces.tgz, losing none."""
+  for i in range(9):
+    (tmp_path / f"row{i}.json").write_text(str(i))
+  (tmp_path / "traces" / "case").mkdir(parents=True)
+  (tmp_path / "traces" / "case" / "t.json.gz").write_text("t")
+  (tmp_path / "run.tgz").write_text("archive")
+  env = {**os.environ, "OUT": str(tmp_path), "GPU_PENDING_LIMIT": "0", "GPU_PENDING": "unroll"}
+  subprocess.run(["bash", str(ROOT / "experiments" / "gpu_pending.sh")], env=env, cwd=ROOT,
+                 capture_output=True, timeout=60, check=True)
+  assert sorted(os.listdir(tmp_path)) == ["results.tgz", "run.tgz", "traces.tgz"]
+  import tarfile
+  with tarfile.open(tmp_path / "results.tgz") as t:
+    names = sorted(t.getnames())
+    assert names == ["pending.txt"] + [f"row{i}.json" for i in range(9)]
+    assert t.extractfile("row4.json").read() == b"4"
+  with tarfile.open(tmp_path / "traces.tgz") as t:
+    assert "traces/case/t.json.gz" in t.getnames()
+
+
+def test_pick_case_takes_the_least_compile_plus_run_time(tmp_path, capsys):
+  """benchmarks/pick_case.py (which sets the e2e's unroll in gpu_pending.sh): the row of least
+  compile_s + calls x ms_per_call wins, so a faster program that compiles too long for the
+  run loses; rows with errors or missing timings are passed over; none timed: exit 1."""
+  mod = _module("pick_case")
+  path = tmp_path / "rows.jsonl"
+  path.write_text("".join(json.dumps(r) + "\n" for r in (
+      {"unroll": 1, "compile_s": 7.0, "ms_per_call": 10.7},
+      {"unroll": 2, "compile_s": 9.0, "ms_per_call": 10.0},
+      {"unroll": 5, "error": "too many registers"},
+      {"unroll": 8, "ms_per_call": 1.0},
+      {"unroll": 10, "compile_s": 60.0, "ms_per_call": 9.0})))
+  assert mod.main([str(path), "--key", "unroll", "--calls", "10000"]) == 0
+  out, err = capsys.readouterr()
+  assert out == "2\n" and "unroll 10: compile 60.0 s + 10000 x 9.000 ms = 150.0 s" in err
+  assert mod.main([str(path), "--key", "unroll", "--calls", "100000"]) == 0
+  assert capsys.readouterr().out == "10\n"          # a long enough run pays the compile
+  assert mod.main([str(path), "--key", "unroll", "--calls", "0"]) == 0
+  assert capsys.readouterr().out == "1\n"
+  (tmp_path / "bad.jsonl").write_text(json.dumps({"unroll": 3, "error": "x"}) + "\n")
+  assert mod.main([str(tmp_path / "bad.jsonl"), "--key", "unroll", "--calls", "1"]) == 1
+  assert capsys.readouterr().out == ""
+  assert mod.main([str(tmp_path / "absent.jsonl"), "--key", "unroll", "--calls", "1"]) == 1
+  with pytest.raises(SystemExit):
+    mod.main([str(path), "--key", "unroll", "--calls", "-1"])
 
 
 def test_faster_flags_compares_the_first_timed_rows_and_says_so(tmp_path, capsys):
