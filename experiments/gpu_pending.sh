@@ -71,12 +71,13 @@
 #            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
 #            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
 #            calls (the e2e's plans), and the e2efast and e2e pieces after it plan with it
-#            (pendprof's trace at 8a2231c, H100: unroll 2 took 11.25 ms a call against 12.33,
-#            the kernel's own time unchanged; ~80 s, a guess)
+#            (ran: H100, bc8a04a, 41 s for 1 2 5 10: 10.96 / 10.39 / 10.13 / 9.96 ms a call,
+#            each compiled in about 6 s; 25 and 50 in another process: 10.17 / 9.72 ms, 6.9 /
+#            12.0 s; benchmarks/results/e2e_pendulum_unroll_h100_bc8a04a/)
 #   startup  #7: the e2e's stages before its first learning trial, one after the other
 #            (benchmarks/startup.py: import, backend, experiment, init, the training step's and
-#            the planner's compiles, trial 0; the 8a2231c e2e spent 10.7 s of its 130 before
-#            trial 0 and 9.2 s in trial 1; ~60 s, a guess)
+#            the planner's compiles, trial 0; ran: H100, bc8a04a, 23 s: 3.8 / 0.4 / 0.9 / 1.8 /
+#            4.2 / 8.1 / 1.0 s)
 #   ahead    #7: what compiling ahead saves (--compile-ahead on: trial 1's training step and
 #            planner compile on background threads from the start, beside trial 0 and each
 #            other): the paper's pendulum run cut to 2 learning trials, off, on, off, on, each
@@ -125,7 +126,8 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
 }
 WHILE_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 E2E_FLAGS=${XLA_FLAGS:-}   # what the e2e pieces run with; graphs may change it
-E2E_UNROLL=${E2E_UNROLL:-1}   # the e2e planner's horizon steps a loop iteration; unroll may change it
+E2E_UNROLL=${E2E_UNROLL:-10}  # the e2e planner's horizon steps a loop iteration (unroll may change it):
+# 10 since bc8a04a, where it took the H100 e2e from 127 to 117 s on one machine
 for p in ${GPU_PENDING:-unroll startup e2efast}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
