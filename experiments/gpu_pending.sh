@@ -3,9 +3,8 @@
 #   DATS_COMMIT=$(git rev-parse --short HEAD) bash experiments/gpu_pending.sh
 # Each piece starts only if the time left (GPU_PENDING_LIMIT seconds in all, default 560) covers
 # its estimate, and runs bounded by what is left; what ran and what was skipped goes to
-# $OUT/pending.txt. GPU_PENDING (default "unroll startup e2efast": how many horizon steps a
-# device-loop iteration of the e2e's planner should take, where the e2e's seconds before its
-# first learning trial go, then the paper's pendulum run on an H100 with that unroll)
+# $OUT/pending.txt. GPU_PENDING (default "target": the walker2d planner target's figures with
+# the prefix looped over the delay's steps only, on an H100)
 # picks and orders the pieces; the times
 # are what each took on an H200 on 2026-12-19 (commit e586499) unless dated, wheel install and
 # compiles included, or a guess:
@@ -67,6 +66,12 @@
 #            each (flags are read once a process; ~80 s, a guess). If the captured loops are 5%
 #            or more faster, the e2efast and e2e pieces after it run with those XLA_FLAGS (the
 #            run's config records them; pending.txt says so)
+#   target   #7: the planner target's problem (walker2d, TSinf, P 20, n = 4, wgmma-rollout bf16,
+#            128 rows): benchmarks/prefix_loop.py (the prefix over the delay's 4 steps only,
+#            against the masked scan over the whole buffer, for buffers of 4 and 16 rows), then
+#            1 / 10 / 100 vmapped seeds at a 4-row buffer, then benchmarks/peer_mbrl_lib.py
+#            beside mbrl-lib (carry .whl-peer too; TSinf with wgmma-rollout, E with the
+#            per-step wgmma kernel at unroll 30) (~200 s, a guess)
 #   unroll   #7: the pendulum e2e's planner (pendprof's, 128 rows, untraced) with the horizon
 #            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
 #            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
@@ -128,7 +133,7 @@ WHILE_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 E2E_FLAGS=${XLA_FLAGS:-}   # what the e2e pieces run with; graphs may change it
 E2E_UNROLL=${E2E_UNROLL:-10}  # the e2e planner's horizon steps a loop iteration (unroll may change it):
 # 10 since bc8a04a, where it took the H100 e2e from 127 to 117 s on one machine
-for p in ${GPU_PENDING:-unroll startup e2efast}; do
+for p in ${GPU_PENDING:-target}; do
   case $p in
     rollout) piece rollout 130 && ROLLOUT_CASES="128,0,2000,registers" ROLLOUT_PEER=0 \
       ROLLOUT_CHECK_LIMIT=50 ROLLOUT_PLANNER_LIMIT=60 bash benchmarks/gpu_rollout.sh 2>&1 \
@@ -202,6 +207,18 @@ for p in ${GPU_PENDING:-unroll startup e2efast}; do
       GPU_TRAIN_LIMIT=$(( ($(left) - 10) / 2 )) bash experiments/gpu_train.sh \
         "pendulum-ahead-$mode-$SECONDS" --algo dats --env pendulum-mbbl --delay 1 --preset paper \
         --seeds 10 --trials 2 "${PLANNER[@]}" --compile-ahead $mode; done ;;
+    target) piece target 200 && { . benchmarks/gpu_setup.sh
+      timeout $(( ($(left) - 5) / 3 )) python3 benchmarks/prefix_loop.py \
+        --out "$OUT/prefix_loop.jsonl" 2>&1 | grep "^prefix_loop" | cut -c1-300
+      W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
+      W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
+      timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/profile_planner.py --out "$OUT/seeds.jsonl" \
+        --case "{$W, \"seeds\": 10}" --case "{$W, \"seeds\": 100}" 2>&1 | grep "^sweep" | cut -c1-300
+      python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+        --target /tmp/site .whl-peer/*.whl
+      timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
+        --ours wgmma-rollout,bfloat16,1,128,8 wgmma,bfloat16,30,128,8 --out "$OUT/peer.json" 2>&1 \
+        | grep -v -i warn | tail -n 8 | cut -c1-300; } ;;
     unroll) piece unroll 80 && { . benchmarks/gpu_setup.sh
       args=(); for u in ${UNROLLS:-1 2 5 10}; do
         args+=(--case "{$E2E_CASE, \"block_rows\": 128, \"unroll\": $u}"); done
@@ -244,7 +261,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

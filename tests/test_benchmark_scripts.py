@@ -247,7 +247,7 @@ def test_gpu_pending_skips_what_does_not_fit_and_refuses_unknown_pieces(tmp_path
   (tmp_path / "pending.txt").unlink()
   subprocess.run(["bash", script], env=env, cwd=ROOT, capture_output=True, timeout=60, check=True)
   *lines, _ = (tmp_path / "pending.txt").read_text().splitlines()
-  assert [x.split(":")[0] for x in lines] == ["unroll", "startup", "e2efast"]
+  assert [x.split(":")[0] for x in lines] == ["target"]
 
 
 def test_gpu_pending_packs_its_outputs_into_the_eight_files_a_call_returns(tmp_path):

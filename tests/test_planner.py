@@ -175,6 +175,45 @@ def test_prefix_shares_random_numbers_across_candidates():
   np.testing.assert_array_equal(x, x2)
 
 
+def test_prefix_runs_only_the_delays_steps_with_the_masked_scans_numbers():
+  """rollout_prefix loops over the first ``delay`` rows of the buffer only: a propagator that
+  counts its calls at run time is called ``delay`` times, not D_max; the result (a sampling
+  ensemble, so the keys matter) equals the masked full-length scan that interpreted kernels
+  keep, for every delay and vmapped over runs of different delays."""
+  model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  ts1 = make_model_propagator(model, "ts1")
+  task = envs.make("pendulum")
+  pending = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (6, 1)), jnp.float32)
+  obs = jnp.asarray([0.3, -0.2, 0.5])
+  calls = []
+
+  def counted(key, params, x, act):
+    jax.debug.callback(lambda: calls.append(1))
+    return ts1(key, params, x, act)
+
+  def masked(key, params, x, act):
+    return ts1(key, params, x, act)
+  masked.static_loops_only = True
+
+  run = jax.jit(lambda prop, n: rollout_prefix(jax.random.key(3), prop, task.reward_fn,
+                                               task.termination_fn, state, obs, pending, n, 5),
+                static_argnums=0)
+  for n in (0, 2, 6):
+    calls.clear()
+    got = jax.block_until_ready(run(counted, n))
+    assert len(calls) == n
+    want = run(masked, n)
+    for g, w in zip(got, want):
+      np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-6)
+  delays = jnp.asarray([0, 1, 4, 6])
+  batched = jax.vmap(lambda n: run(counted, n))(delays)
+  for i, n in enumerate(delays.tolist()):
+    for b, w in zip(batched, run(masked, n)):
+      np.testing.assert_allclose(np.asarray(b[i]), np.asarray(w), rtol=1e-6, atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(batched[0][0]), np.broadcast_to(obs, (5, 3)))
+
+
 def _noiseless_model():
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
   state = model.init(jax.random.key(0))

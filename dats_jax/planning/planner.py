@@ -151,6 +151,13 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
                    particles: int, unroll: int = 1):
   """Rolls P particles from ``obs`` [S] through the first ``delay`` rows of ``pending`` [D, A].
 
+  Only those ``delay`` steps run, in a device loop of traced length, so a buffer sized for a
+  sweep's largest delay costs a smaller delay nothing (vmapped over runs of several delays,
+  the loop runs the largest one's). Step i draws its noise from the i-th key of
+  ``split(key, D)``, whatever D and the delay. A propagator marked ``static_loops_only`` (the
+  Mosaic GPU interpreter's kernels, whose callbacks a traced-length loop cannot vmap) rolls
+  all D steps, ``unroll`` at a time, and keeps the first ``delay`` ones: the same result.
+
   Returns (states [P, S], summed rewards [P], alive [P] as 0/1).
   """
   d, a = pending.shape
@@ -159,21 +166,25 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
   alive = jnp.ones((1, particles))
   if d == 0:
     return x[0], ret[0], alive[0]
+  keys = jax.random.split(key, d)
 
-  def body(carry, inp):
-    x, ret, alive = carry
-    i, act, k = inp
-    act = jnp.broadcast_to(act, (1, particles, a))
-    nxt = propagate(k, params, x, act)
-    on = i < delay
+  def step(i, x, ret, alive):
+    act = jnp.broadcast_to(pending[i], (1, particles, a))
+    nxt = propagate(keys[i], params, x, act)
     r = jnp.where(alive > 0, reward_fn(x, act, nxt), 0.0)
-    ret = jnp.where(on, ret + r, ret)
-    alive = jnp.where(on, alive * (1.0 - termination_fn(nxt)), alive)
-    return (jnp.where(on, nxt, x), ret, alive), None
+    return nxt, ret + r, alive * (1.0 - termination_fn(nxt))
 
-  (x, ret, alive), _ = jax.lax.scan(
-      body, (x, ret, alive), (jnp.arange(d), pending, jax.random.split(key, d)),
-      unroll=min(unroll, d))
+  if not getattr(propagate, "static_loops_only", False):
+    n = jnp.clip(jnp.asarray(delay, jnp.int32), 0, d)
+    x, ret, alive = jax.lax.fori_loop(0, n, lambda i, c: step(i, *c), (x, ret, alive))
+    return x[0], ret[0], alive[0]
+
+  def masked(carry, i):
+    new = step(i, *carry)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(i < delay, n, o), new, carry), None
+
+  (x, ret, alive), _ = jax.lax.scan(masked, (x, ret, alive), jnp.arange(d),
+                                    unroll=min(unroll, d))
   return x[0], ret[0], alive[0]
 
 

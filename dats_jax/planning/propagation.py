@@ -204,6 +204,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
 
   propagate.prepare = prepare
   propagate.forward = forward        # (prepared, x) -> (mean, logvar) [K', B, S]
+  # Off a GPU the Mosaic GPU kernels run in an interpreter made of ordered callbacks, which a
+  # loop of traced length cannot vmap (planner.rollout_prefix then masks a fixed-length scan).
+  propagate.static_loops_only = (kernel in ("wgmma", "wgmma-rollout")
+                                 and jax.default_backend() != "gpu")
   if kernel in ("rollout", "wgmma-rollout"):
     propagate.rollout = rollout
   return propagate
