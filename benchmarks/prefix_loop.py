@@ -1,15 +1,16 @@
-"""What the DATS prefix's traced-length loop saves: planner ms per action with the prefix
-rolled over the delay's steps only (``planner.rollout_prefix`` since 2026-12-21) and with the
-masked scan over the whole buffer (what it did before, and what the Mosaic GPU interpreter's
-kernels still do), in one process.
+"""What the DATS prefix's loops cost: planner ms per action with the prefix rolled over the
+delay's steps only (``planner.rollout_prefix`` since 2026-12-21), in a traced-length loop
+("traced") or, where ``min_delay`` bounds the delay, a fixed-length scan ("static"), and with
+the masked scan over the whole buffer ("masked": what it did before, and what the Mosaic GPU
+interpreter's kernels still do), in one process.
 
     python benchmarks/prefix_loop.py --out prefix.jsonl                # walker2d TSinf, GPU
     python benchmarks/prefix_loop.py --small --out prefix.jsonl        # CPU smoke run
 
 Each ``--case`` (JSON, ``benchmarking.planner_case`` keys; default: walker2d TSinf with
 ``wgmma-rollout`` bf16 at 128 rows, n = 4) is timed for each ``--max-delay`` (the buffer's
-rows D; default 4 and 16, the benchmarks' default) with both loops: one JSON line each, with
-``prefix_loop`` "traced" or "masked". The plans are the same either way
+rows D; default 4 and 16, the benchmarks' default) with each loop: one JSON line each, with
+``prefix_loop`` "traced", "static" (``min_delay`` = the case's delay) or "masked". The plans are the same either way
 (``tests/test_planner.py``).
 """
 
@@ -52,11 +53,12 @@ def main(argv=None):
   env = benchmarking.environment()
   for case in cases:
     for d in args.max_delay:
-      for loop in ("traced", "masked"):
+      for loop in ("traced", "static", "masked"):
         undo = masked_propagators(loop == "masked")
+        bound = {"min_delay": case.get("delay", 4)} if loop == "static" else {}
         try:
           row = benchmarking.planner_throughput(repeats=3 if args.small else 20,
-                                                **{**size, **case, "max_delay": d})
+                                                **{**size, **case, **bound, "max_delay": d})
           row.pop("output", None)
         except Exception as e:  # noqa: BLE001 - a failing case is a result
           row = {**case, "max_delay": d, "error": f"{type(e).__name__}: {str(e)[:400]}"}

@@ -125,11 +125,12 @@ class Experiment:
     pcfg = dataclasses.replace(config.planner, delay_aware=self.variant.delay_aware)
     self.planner = make_model_planner(pcfg, self.model, *fns, a)   # any delay (evaluate)
     # The config's own trials plan at delays of at least min(run_delays) (+ the observation
-    # delay); with a horizon that counts the pending steps, no candidate's score counts its
-    # last that many steps, and their planner leaves them out (None: nothing to leave out).
+    # delay): their planner rolls that many prefix steps in a fixed-length scan (the rest, if
+    # any, in a traced-length loop), and with a horizon that counts the pending steps, no
+    # candidate's score counts its last that many steps, so it leaves them out (None: no
+    # such bound; the trials then plan with evaluate's program).
     low = min(min(config.run_delays) + config.obs_delay, pcfg.horizon - 1)
-    skips = (pcfg.delay_aware and pcfg.horizon_includes_delay and low > 0
-             and self.variant.observe != "augmented")
+    skips = pcfg.delay_aware and low > 0 and self.variant.observe != "augmented"
     self._run_planner = make_model_planner(dataclasses.replace(pcfg, min_delay=low),
                                            self.model, *fns, a) if skips else None
     self.capacity = (config.trials + 1) * self.T

@@ -196,22 +196,29 @@ def test_prefix_runs_only_the_delays_steps_with_the_masked_scans_numbers():
     return ts1(key, params, x, act)
   masked.static_loops_only = True
 
-  run = jax.jit(lambda prop, n: rollout_prefix(jax.random.key(3), prop, task.reward_fn,
-                                               task.termination_fn, state, obs, pending, n, 5),
-                static_argnums=0)
-  for n in (0, 2, 6):
-    calls.clear()
-    got = jax.block_until_ready(run(counted, n))
-    assert len(calls) == n
-    want = run(masked, n)
-    for g, w in zip(got, want):
-      np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-6)
+  def prefix(prop, n, static=0):
+    return rollout_prefix(jax.random.key(3), prop, task.reward_fn, task.termination_fn, state,
+                          obs, pending, n, 5, static_steps=static)
+  run = jax.jit(prefix, static_argnums=(0, 2))
+  for static, delays in ((0, (0, 2, 6)), (2, (2, 3, 6)), (6, (6,))):
+    for n in delays:
+      calls.clear()
+      got = jax.block_until_ready(run(counted, n, static))
+      assert len(calls) == n, (static, n)
+      want = run(masked, n)
+      for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-6)
   delays = jnp.asarray([0, 1, 4, 6])
   batched = jax.vmap(lambda n: run(counted, n))(delays)
   for i, n in enumerate(delays.tolist()):
     for b, w in zip(batched, run(masked, n)):
       np.testing.assert_allclose(np.asarray(b[i]), np.asarray(w), rtol=1e-6, atol=1e-6)
   np.testing.assert_array_equal(np.asarray(batched[0][0]), np.broadcast_to(obs, (5, 3)))
+  # A lower bound that covers the buffer leaves no traced-length loop (one 'while' fewer: on
+  # a GPU such a loop reads its predicate back every step; the fixed-length scan stays).
+  whiles = lambda static: str(jax.make_jaxpr(lambda n: prefix(ts1, n, static))(3)).count(
+      "while[")
+  assert whiles(6) == whiles(0) - 1 and whiles(2) == whiles(0)
 
 
 def _noiseless_model():

@@ -47,10 +47,12 @@ class PlannerConfig:
   propagation: str = "ts1"
   delay_aware: bool = True
   horizon_includes_delay: bool = False
-  min_delay: int = 0       # the smallest delay act is given (static); with delay_aware and
-                           # horizon_includes_delay a candidate's last min_delay steps are
-                           # never scored, so they are not rolled out either (the plan is the
-                           # same for every delay >= min_delay; a smaller one plans wrongly)
+  min_delay: int = 0       # the smallest delay act is given (static): the prefix's first
+                           # min_delay steps run in a fixed-length scan, the rest in a loop of
+                           # traced length; with delay_aware and horizon_includes_delay a
+                           # candidate's last min_delay steps are never scored, so they are not
+                           # rolled out either (the plan is the same for every delay >=
+                           # min_delay; a smaller one plans wrongly)
   compute_dtype: str = "float32"   # "bfloat16": the model's matmuls on bf16 operands
   kernel: str = "xla"      # "fused" / "fused-split": the layers in one Pallas kernel; "wgmma":
                            # the same on Hopper's warp-group MMA (bf16); "rollout": the whole
@@ -148,24 +150,25 @@ class Planner(NamedTuple):
 
 
 def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
-                   particles: int, unroll: int = 1):
+                   particles: int, unroll: int = 1, static_steps: int = 0):
   """Rolls P particles from ``obs`` [S] through the first ``delay`` rows of ``pending`` [D, A].
 
-  Only those ``delay`` steps run, in a device loop of traced length, so a buffer sized for a
-  sweep's largest delay costs a smaller delay nothing (vmapped over runs of several delays,
-  the loop runs the largest one's). Step i draws its noise from the i-th key of
-  ``split(key, D)``, whatever D and the delay. A propagator marked ``static_loops_only`` (the
-  Mosaic GPU interpreter's kernels, whose callbacks a traced-length loop cannot vmap) rolls
-  all D steps, ``unroll`` at a time, and keeps the first ``delay`` ones: the same result.
+  Only those ``delay`` steps run: the first ``static_steps`` (a static lower bound on the
+  delay, e.g. ``PlannerConfig.min_delay``; at most D) in a scan of fixed length, the rest in a
+  device loop of traced length, so a buffer sized for a sweep's largest delay costs a smaller
+  delay nothing (vmapped over runs of several delays, the loop runs the largest one's). Step
+  i draws its noise from the i-th key of ``split(key, D)``, whatever D and the delay. A
+  propagator marked ``static_loops_only`` (the Mosaic GPU interpreter's kernels, whose
+  callbacks a traced-length loop cannot vmap) rolls all D steps and keeps the first
+  ``delay``: the same result. ``unroll``: steps per iteration of the fixed-length scans.
 
   Returns (states [P, S], summed rewards [P], alive [P] as 0/1).
   """
   d, a = pending.shape
-  x = jnp.broadcast_to(obs, (1, particles) + obs.shape)
-  ret = jnp.zeros((1, particles))
-  alive = jnp.ones((1, particles))
+  carry = (jnp.broadcast_to(obs, (1, particles) + obs.shape), jnp.zeros((1, particles)),
+           jnp.ones((1, particles)))
   if d == 0:
-    return x[0], ret[0], alive[0]
+    return tuple(c[0] for c in carry)
   keys = jax.random.split(key, d)
 
   def step(i, x, ret, alive):
@@ -174,18 +177,23 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
     r = jnp.where(alive > 0, reward_fn(x, act, nxt), 0.0)
     return nxt, ret + r, alive * (1.0 - termination_fn(nxt))
 
-  if not getattr(propagate, "static_loops_only", False):
-    n = jnp.clip(jnp.asarray(delay, jnp.int32), 0, d)
-    x, ret, alive = jax.lax.fori_loop(0, n, lambda i, c: step(i, *c), (x, ret, alive))
-    return x[0], ret[0], alive[0]
+  def scan(body, carry, steps):
+    if len(steps) == 0:
+      return carry
+    return jax.lax.scan(body, carry, steps, unroll=min(unroll, len(steps)))[0]
 
-  def masked(carry, i):
-    new = step(i, *carry)
-    return jax.tree_util.tree_map(lambda n, o: jnp.where(i < delay, n, o), new, carry), None
-
-  (x, ret, alive), _ = jax.lax.scan(masked, (x, ret, alive), jnp.arange(d),
-                                    unroll=min(unroll, d))
-  return x[0], ret[0], alive[0]
+  if getattr(propagate, "static_loops_only", False):
+    def masked(carry, i):
+      new = step(i, *carry)
+      return jax.tree_util.tree_map(lambda n, o: jnp.where(i < delay, n, o), new, carry), None
+    carry = scan(masked, carry, jnp.arange(d))
+  else:
+    m = min(max(int(static_steps), 0), d)
+    carry = scan(lambda c, i: (step(i, *c), None), carry, jnp.arange(m))
+    if m < d:
+      n = jnp.clip(jnp.asarray(delay, jnp.int32), m, d)
+      carry = jax.lax.fori_loop(m, n, lambda i, c: step(i, *c), carry)
+  return tuple(c[0] for c in carry)
 
 
 def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, alive, seqs,
@@ -272,7 +280,8 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
       delay = jnp.zeros((), jnp.int32)
       pending = pending[:0]
     x, pre_ret, alive = rollout_prefix(key_prefix, propagate, reward_fn, termination_fn,
-                                       params, obs, pending, delay, p, config.unroll)
+                                       params, obs, pending, delay, p, config.unroll,
+                                       config.min_delay)
     weights = jnp.ones(h)
     if config.horizon_includes_delay:
       weights = (jnp.arange(h) < h - delay).astype(jnp.float32)
