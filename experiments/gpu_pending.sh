@@ -67,11 +67,13 @@
 #            or more faster, the e2efast and e2e pieces after it run with those XLA_FLAGS (the
 #            run's config records them; pending.txt says so)
 #   target   #7: the planner target's problem (walker2d, TSinf, P 20, n = 4, wgmma-rollout bf16,
-#            128 rows): benchmarks/prefix_loop.py (the prefix over the delay's 4 steps only,
-#            against the masked scan over the whole buffer, for buffers of 4 and 16 rows), then
-#            1 / 10 / 100 vmapped seeds at a 4-row buffer, then benchmarks/peer_mbrl_lib.py
-#            beside mbrl-lib (carry .whl-peer too; TSinf with wgmma-rollout, E with the
-#            per-step wgmma kernel at unroll 30) (~200 s, a guess)
+#            128 rows): benchmarks/prefix_loop.py (the prefix over the delay's 4 steps in a
+#            traced-length loop, in a fixed-length scan under min_delay 4 since dfb0e49, and the
+#            masked scan over the whole buffer, for buffers of 4 and 16 rows), then 10 / 100
+#            vmapped seeds at a 4-row buffer, then benchmarks/peer_mbrl_lib.py beside mbrl-lib
+#            (carry .whl-peer too; TSinf with wgmma-rollout, E with the per-step wgmma kernel at
+#            unroll 30) (ran at 8388ee5 without the fixed-length case: 160 s on an H100,
+#            benchmarks/results/target_h100_8388ee5/; the static case adds ~25 s)
 #   unroll   #7: the pendulum e2e's planner (pendprof's, 128 rows, untraced) with the horizon
 #            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
 #            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
@@ -90,7 +92,8 @@
 #   e2efast  #7: the paper's pendulum run (pendulum-mbbl, DATS n = 1, paper preset, 10 seeds) with
 #            the wgmma planner at 128 rows and --planner-swish tanh --planner-mma overlap: wall
 #            time (target 120 s) and returns (ran: 157 s on an H200, 2026-12-20, commit
-#            daf089a; the two need GPU_PENDING_LIMIT=470 or more)
+#            daf089a; 130 s on an H100 at 8a2231c, and 117 s with --planner-unroll 10, now
+#            E2E_UNROLL's default; the two need GPU_PENDING_LIMIT=470 or more)
 #   e2e      #7: the same with swish exact and serial MMAs, the baseline on the same card (ran:
 #            174 s, same returns: benchmarks/results/e2e_pendulum_wgmma_tanh_overlap_h200_daf089a)
 #   table1   #8: Table 1's DATS matrix at the paper's sizes (the RTAC row ran on the CPU), 174 s
