@@ -130,9 +130,9 @@ class Experiment:
     # candidate's score counts its last that many steps, so it leaves them out (None: no
     # such bound; the trials then plan with evaluate's program).
     low = min(min(config.run_delays) + config.obs_delay, pcfg.horizon - 1)
-    skips = pcfg.delay_aware and low > 0 and self.variant.observe != "augmented"
+    bounded = pcfg.delay_aware and low > 0 and self.variant.observe != "augmented"
     self._run_planner = make_model_planner(dataclasses.replace(pcfg, min_delay=low),
-                                           self.model, *fns, a) if skips else None
+                                           self.model, *fns, a) if bounded else None
     self.capacity = (config.trials + 1) * self.T
     self._rollout = jax.jit(self._rollout_runs, static_argnums=(3, 4))
     self._train = jax.jit(jax.vmap(self.model._train))
