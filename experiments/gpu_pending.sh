@@ -67,7 +67,10 @@
 #            or more faster, the e2efast and e2e pieces after it run with those XLA_FLAGS (the
 #            run's config records them; pending.txt says so)
 #   target   #7: the planner target's problem (walker2d, TSinf, P 20, n = 4, wgmma-rollout bf16,
-#            128 rows): benchmarks/prefix_loop.py (the prefix over the delay's 4 steps in a
+#            128 rows): first benchmarks/wgmma_rollout_check.py (the kernel's states against a
+#            float32 step loop, and its time alone: since 2026-12-21 it bounds the log-variance
+#            and adds noise on the state's 32 columns only, not yet run on a card), then
+#            benchmarks/prefix_loop.py (the prefix over the delay's 4 steps in a
 #            traced-length loop, in a fixed-length scan under min_delay 4 since dfb0e49, and the
 #            masked scan over the whole buffer, for buffers of 4 and 16 rows), then 10 / 100
 #            vmapped seeds at a 4-row buffer, then benchmarks/peer_mbrl_lib.py beside mbrl-lib
@@ -210,7 +213,9 @@ for p in ${GPU_PENDING:-target}; do
       GPU_TRAIN_LIMIT=$(( ($(left) - 10) / 2 )) bash experiments/gpu_train.sh \
         "pendulum-ahead-$mode-$SECONDS" --algo dats --env pendulum-mbbl --delay 1 --preset paper \
         --seeds 10 --trials 2 "${PLANNER[@]}" --compile-ahead $mode; done ;;
-    target) piece target 200 && { . benchmarks/gpu_setup.sh
+    target) piece target 230 && { . benchmarks/gpu_setup.sh
+      timeout 60 python3 benchmarks/wgmma_rollout_check.py --case 128,0,2000,smem \
+        --out "$OUT/wgmma_rollout_check.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-300
       timeout $(( ($(left) - 5) / 3 )) python3 benchmarks/prefix_loop.py \
         --out "$OUT/prefix_loop.jsonl" 2>&1 | grep "^prefix_loop" | cut -c1-300
       W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'

@@ -179,8 +179,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
-                 stagger: bool = False):
+                 stagger: bool = False, sampled: int = STATES):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+
+  ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
+  and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
+  value, so their exp and log are not computed.
 
   Warp-specialised like :mod:`fused_wgmma`: ``groups`` compute warp groups take 64 rows each
   and carry their states in registers; one more issues the TMA copies: per step the actions,
@@ -299,10 +303,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.commit_smem()
           return tail if stagger else None
 
-        def column(n):
-          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, 64]."""
+        def column(n, width=STATES):
+          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, width]."""
           v = load(consts_s, n, wgmma_layout.reduce(0))
-          return lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
+          v = lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
+          return v if width == STATES else v[:, :width]
 
         carried = state_in == "registers"
         start = load(out_s, mine, wgmma_layout) if carried else None   # float32 start states
@@ -364,23 +369,31 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
           mean, raw = head(c - 2), head(c - 1)
+          narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
           with jax.named_scope("logvar"):
-            hi = column(0)
-            logvar = hi - _softplus(hi - raw)
-            lo = column(1)
+            hi = column(0, sampled)
+            logvar = hi - _softplus(hi - narrow(raw))
+            lo = column(1, sampled)
             logvar = lo + _softplus(logvar - lo)
           with jax.named_scope("noise_wait"):
             plgpu.barrier_wait(n_ready.at[0])
           with jax.named_scope("sample"):
-            eps = load(n_s, mine, wgmma_layout).astype(f32)
+            eps = narrow(load(n_s, mine, wgmma_layout).astype(f32))
             plgpu.barrier_arrive(n_free.at[0])
             if state is None:
               state = load(out_s, mine, wgmma_layout)
-            nxt = state * column(2) + mean + jnp.exp(0.5 * logvar) * eps
+            nxt = state * column(2) + mean
+            noisy = narrow(nxt) + jnp.exp(0.5 * logvar) * eps
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)          # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
-            out_s.at[mine][...] = nxt
+            if sampled == STATES:
+              out_s.at[mine][...] = nxt = noisy
+            else:                # the mean's columns, then the sampled ones over them
+              out_s.at[mine][...] = nxt
+              out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
+              if carried:
+                nxt = load(out_s, mine, wgmma_layout)
             plgpu.commit_smem()
           plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
               member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
@@ -434,13 +447,13 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
-               stagger: bool = False):
+               stagger: bool = False, sampled: int = STATES):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
                                  piecewise=piecewise, interpret=interpret, trace=trace,
-                                 halves=halves, stagger=stagger))
+                                 halves=halves, stagger=stagger, sampled=sampled))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
@@ -554,8 +567,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                        f"{space} fit in the spare shared memory at {block_rows} rows and {slots} "
                        f"slots: trace at most {(space - 4) // per_step} steps")
     trace = (trace_dir, space)
+  sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace, halves, bool(stagger))(
+                   interpret, trace, halves, bool(stagger), sampled)(
       _halve(packed.ring, stagger) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
       x, acts, eps)
   return out[:, :, :r, :s]
