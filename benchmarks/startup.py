@@ -46,13 +46,11 @@ def main(argv=None):
 
   from dats_jax import benchmarking
   from dats_jax.cli import build_parser
-  from dats_jax.cli.train import resolve_config
+  from dats_jax.cli.train import default_delay, resolve_config
   from dats_jax.trainer import make_experiment
   stage("backend", jax.devices)
   parsed = build_parser().parse_args(["train", *train])
-  delay = parsed.delay if parsed.delay is not None else (0 if parsed.algo in ("pets", "sac")
-                                                         else 1)
-  config = resolve_config(parsed, parsed.algo, delay)
+  config = resolve_config(parsed, parsed.algo, default_delay(parsed))
   exp = stage("make_experiment", lambda: make_experiment(config))
   state = stage("init", lambda: jax.block_until_ready(exp.init()))
   thunks = exp._ahead_thunks(state)

@@ -150,8 +150,9 @@ class Experiment:
                    own_delays: bool = False):
     """One trial of T steps. Returns (Trajectory, plan metrics averaged over steps).
 
-    ``own_delays``: ``delay`` is one of the config's run delays, so the planner that skips
-    the steps no such delay scores may plan (the same plans, fewer model steps).
+    ``own_delays``: ``delay`` is one of the config's run delays, so the planner bounded by
+    their smallest (``PlannerConfig.min_delay``) may plan: the same plans, a fixed-length
+    prefix loop and none of the steps no such delay scores.
 
     With an observation delay k the planner gets what the agent has at t: s_{t-k}, the k
     actions executed since then followed by the pending buffer, and the delay k + n. DATS
@@ -285,8 +286,8 @@ class Experiment:
     t1 = time.perf_counter()
     if trial > 0:
       self._await_ahead("plan")
-    # the config's delays plan with the planner that skips what they leave unscored, if any
-    # (otherwise the same program as evaluate's)
+    # the config's delays plan with the planner bounded by their smallest, if any (otherwise
+    # the same program as evaluate's)
     own = delay is None and self._run_planner is not None
     traj, pm = self._rollout(key_roll, model, delays, trial == 0, own)
     returns = gather(jnp.sum(traj.reward, axis=1))

@@ -137,6 +137,9 @@ piece() {  # NAME ESTIMATE: true when the piece fits in the time left
 }
 WHILE_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 E2E_FLAGS=${XLA_FLAGS:-}   # what the e2e pieces run with; graphs may change it
+# the e2e's `dats-jax train` options (e2efast's kernel options added), also startup's
+E2E_RUN=(--algo dats --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}")
+FAST=(--planner-swish tanh --planner-mma overlap)
 E2E_UNROLL=${E2E_UNROLL:-10}  # the e2e planner's horizon steps a loop iteration (unroll may change it):
 # 10 since bc8a04a, where it took the H100 e2e from 127 to 117 s on one machine
 for p in ${GPU_PENDING:-target}; do
@@ -238,13 +241,11 @@ for p in ${GPU_PENDING:-target}; do
       fi; } ;;
     startup) piece startup 60 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/startup.py --out "$OUT/startup.json" -- \
-        --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" \
-        --planner-swish tanh --planner-mma overlap --planner-unroll "$E2E_UNROLL" 2>&1 \
-        | grep "^startup"; } ;;
-    e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial --planner-unroll "$E2E_UNROLL")
-      [ $p = e2efast ] && opts=(--planner-swish tanh --planner-mma overlap --planner-unroll "$E2E_UNROLL")
-      XLA_FLAGS="$E2E_FLAGS" GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh "pendulum-$p" --algo dats \
-        --env pendulum-mbbl --delay 1 --preset paper --seeds 10 "${PLANNER[@]}" "${opts[@]}"; } ;;
+        "${E2E_RUN[@]}" "${FAST[@]}" --planner-unroll "$E2E_UNROLL" 2>&1 | grep "^startup"; } ;;
+    e2efast|e2e) piece $p 200 && { opts=(--planner-swish exact --planner-mma serial)
+      [ $p = e2efast ] && opts=("${FAST[@]}")
+      XLA_FLAGS="$E2E_FLAGS" GPU_TRAIN_LIMIT=$(($(left) - 15)) bash experiments/gpu_train.sh \
+        "pendulum-$p" "${E2E_RUN[@]}" "${opts[@]}" --planner-unroll "$E2E_UNROLL"; } ;;
     table1) piece table1 190 && GPU_TRAIN_CMD=transfer GPU_TRAIN_LIMIT=$(($(left) - 15)) \
       bash experiments/gpu_train.sh table1 --env pendulum-mbbl --preset paper --trials 9 \
       --seeds 10 --train-delays 1 2 4 8 --test-delays 1 2 4 8 16 "${PLANNER[@]}" ;;

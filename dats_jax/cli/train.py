@@ -139,6 +139,16 @@ def _set(d: dict, path: str, value):
   d[keys[-1]] = value
 
 
+def default_delay(args) -> int:
+  """The run's (first) delay from `train`'s options: --delays' first, --delay, or the algorithm's
+  default (0 for pets and sac, 1 otherwise)."""
+  if getattr(args, "delays", None):
+    return args.delays[0]
+  if args.delay is not None:
+    return args.delay
+  return 0 if args.algo in ("pets", "sac") else 1
+
+
 def resolve_config(args, algo: str, delay: int):
   """The TrainConfig from preset + overrides (raises UsageError on bad values)."""
   from dats_jax import envs
@@ -411,9 +421,7 @@ def cmd_train(args) -> int:
   else:
     if args.delays is not None and args.delay is not None:
       raise UsageError("give --delay N or --delays N [N ...], not both")
-    delay = args.delays[0] if args.delays else args.delay if args.delay is not None else (
-        0 if args.algo in ("pets", "sac") else 1)
-    config = resolve_config(args, args.algo, delay)
+    config = resolve_config(args, args.algo, default_delay(args))
     lag = f"-k{config.obs_delay}" if config.obs_delay else ""
     ns = "-".join(map(str, config.delays)) if config.delays else config.delay
     out = Path(args.out or f"runs/{config.env}-{config.algo}-d{ns}{lag}-"
