@@ -9,7 +9,9 @@ Both plan the same problem: a 5-member ensemble of 4 x 200 swish MLPs over S = 1
 (random weights: speed does not depend on them), N 500 candidates, 50 elites, 5 iterations,
 alpha 0.1, P 20 particles, H 30, a quadratic reward. mbrl-lib (PyTorch, float32 matmuls as torch
 defaults them, i.e. no TF32) has no delay prefix; ours includes the DATS prefix of n = 4 pending
-actions. Each agent is warmed up (compile, CUDA context) before timing. Needs mbrl-lib 0.2
+actions, by default as a training run at delay 4 plans it (a 4-action buffer, ``min_delay`` 4: the
+prefix in a fixed-length scan); ``--max-delay 16 --min-delay 0`` gives a 16-action buffer rolled
+over a traced-length loop, as a run that may be asked for any delay up to 16. Each agent is warmed up (compile, CUDA context) before timing. Needs mbrl-lib 0.2
 (``../shared/gpu/stage-wheels.sh --peer``); the JSON says which precision each figure used.
 """
 
@@ -105,6 +107,9 @@ def main(argv=None):
                   help="our planner settings to time, each kernel,compute_dtype,unroll"
                        "[,block_rows,num_warps[,activations]] (activations: wgmma-rollout's "
                        "smem or registers)")
+  ap.add_argument("--max-delay", type=int, default=4, help="actions the prefix's buffer holds")
+  ap.add_argument("--min-delay", type=int, default=4,
+                  help="the prefix's steps in a fixed-length scan (the rest: a traced loop)")
   ap.add_argument("--propagations", nargs="*", default=["ts1", "tsinf", "expectation"])
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -128,7 +133,8 @@ def main(argv=None):
         ours = benchmarking.planner_throughput(
             problem="walker2d", propagation=prop, particles=p, population=size["population"],
             elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
-            hidden=(size["hidden"],) * size["layers"], delay=4, compute_dtype=dtype,
+            hidden=(size["hidden"],) * size["layers"], delay=4, max_delay=args.max_delay,
+            min_delay=args.min_delay, compute_dtype=dtype,
             kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20, **tile)
       except Exception as e:  # noqa: BLE001 - a failing variant is a result; time the rest
         ours = {"spec": spec, "error": f"{type(e).__name__}: {str(e)[:600]}"}

@@ -6,7 +6,9 @@
 
 Reads ptxas's verbose report (``Used N registers``, ``N bytes spill stores``) and the SASS
 (counts of local loads and stores, ``LDL``/``STL``, which is where spilled registers go; and of
-the ``WARPGROUP``/``HGMMA`` and ``SETMAXNREG`` instructions) from every file given or found
+the ``WARPGROUP``/``HGMMA`` and ``SETMAXNREG`` instructions, and of ``WARPGROUP.DEPBAR``, the
+waits for outstanding MMAs), and ptxas's "Potential Performance Loss" lines (where it
+serialises wgmma instructions, i.e. waits for each before the next), from every file given or found
 under a directory given, in the order they appear, one row per compiled entry function. Mosaic
 GPU writes the report to a file under MOSAIC_GPU_DUMP_TO (or to stdout without it), so both the
 directory and the captured log are accepted.
@@ -22,9 +24,11 @@ _ENTRY = re.compile(r"Compiling entry function '([^']+)' for '([^']+)'")
 _FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
 _USED = re.compile(r"Used (\d+) registers")
 _SMEM = re.compile(r"(\d+) bytes smem")
+_LOSS = re.compile(r"Potential Performance Loss:\s*(.*\S)")
 _SASS_FN = re.compile(r"^\s*Function : (\S+)", re.M)
 _SASS_COUNTS = {"local_loads": r"\bLDL(?:\.\S+)?\s", "local_stores": r"\bSTL(?:\.\S+)?\s",
-                "wgmma": r"\bHGMMA\.", "setmaxnreg": r"\bUSETMAXREG\b|\bSETMAXNREG\b",
+                "wgmma": r"\bHGMMA\.", "wgmma_waits": r"\bWARPGROUP\.DEPBAR\b",
+                "setmaxnreg": r"\bUSETMAXREG\b|\bSETMAXNREG\b",
                 "instructions": r"/\*[0-9a-f]{4,}\*/"}
 
 
@@ -65,6 +69,11 @@ def parse_sass(text: str) -> list[dict]:
   return rows
 
 
+def parse_warnings(text: str) -> list[str]:
+  """ptxas's "Potential Performance Loss" messages (e.g. wgmma serialised, and why)."""
+  return [m.group(1) for m in _LOSS.finditer(text)]
+
+
 def _files(paths):
   for p in paths:
     if os.path.isdir(p):
@@ -76,14 +85,16 @@ def _files(paths):
 
 
 def report(paths) -> dict:
-  """``{"ptxas": [...], "sass": [...]}`` over every file (or directory's files), each row with
-  the file it came from."""
-  out = {"ptxas": [], "sass": []}
+  """``{"ptxas": [...], "sass": [...], "warnings": [...]}`` over every file (or directory's
+  files), each row with the file it came from."""
+  out = {"ptxas": [], "sass": [], "warnings": []}
   for f in _files(paths):
     with open(f, errors="replace") as fh:
       text = fh.read()
     for key, parse in (("ptxas", parse_ptxas), ("sass", parse_sass)):
       out[key] += [{"file": os.path.basename(f), **r} for r in parse(text)]
+    out["warnings"] += [{"file": os.path.basename(f), "message": m}
+                        for m in parse_warnings(text)]
   return out
 
 
@@ -102,8 +113,10 @@ def main(argv=None):
           f"stack {r.get('stack_frame_bytes')} B", file=sys.stderr)
   for r in rep["sass"]:
     print(f"{r['file']}: {r['function']}: {r['instructions']} instructions, LDL {r['local_loads']},"
-          f" STL {r['local_stores']}, HGMMA {r['wgmma']}, SETMAXNREG {r['setmaxnreg']}",
-          file=sys.stderr)
+          f" STL {r['local_stores']}, HGMMA {r['wgmma']}, DEPBAR {r['wgmma_waits']}, SETMAXNREG "
+          f"{r['setmaxnreg']}", file=sys.stderr)
+  for w in rep["warnings"]:
+    print(f"{w['file']}: Potential Performance Loss: {w['message']}", file=sys.stderr)
 
 
 if __name__ == "__main__":

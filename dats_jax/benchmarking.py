@@ -107,7 +107,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,
-          "max_delay": max_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
+          "max_delay": max_delay, "min_delay": cfg.min_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
              if cfg.kernel != "xla" else {}),

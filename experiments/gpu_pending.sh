@@ -77,6 +77,10 @@
 #            (carry .whl-peer too; TSinf with wgmma-rollout, E with the per-step wgmma kernel at
 #            unroll 30) (ran at 8388ee5 without the fixed-length case: 160 s on an H100,
 #            benchmarks/results/target_h100_8388ee5/; the static case adds ~25 s)
+#   peer     #7: target's last part alone: benchmarks/peer_mbrl_lib.py beside mbrl-lib (carry
+#            .whl-peer), ours with the prefix as a run at delay 4 plans it since 2026-12-21 (a
+#            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
+#            traced loop) (~100 s, a guess)
 #   unroll   #7: the pendulum e2e's planner (pendprof's, 128 rows, untraced) with the horizon
 #            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
 #            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
@@ -128,6 +132,13 @@ PLANNER=(--planner-kernel wgmma --planner-dtype bfloat16 --planner-block-rows 12
 E2E_CASE='"problem": "pendulum", "propagation": "expectation", "particles": 1, "seeds": 10'
 E2E_CASE="$E2E_CASE"', "delay": 1, "max_delay": 1, "kernel": "wgmma", "compute_dtype": "bfloat16"'
 left() { echo $((limit - SECONDS)); }
+peer() {  # benchmarks/peer_mbrl_lib.py beside mbrl-lib (.whl-peer carried), in the time left
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target /tmp/site .whl-peer/*.whl
+  timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
+    --ours wgmma-rollout,bfloat16,1,128,8 wgmma,bfloat16,30,128,8 --out "$OUT/peer.json" 2>&1 \
+    | grep -v -i warn | tail -n 8 | cut -c1-300
+}
 resume_oracle() {  # an earlier call's oracle files, carried in .oracle/, continue there
   if [ -d .oracle ]; then cp .oracle/oracle* "$OUT"/ 2>/dev/null; fi; return 0
 }
@@ -225,11 +236,8 @@ for p in ${GPU_PENDING:-target}; do
       W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
       timeout $(( ($(left) - 5) / 2 )) python3 benchmarks/profile_planner.py --out "$OUT/seeds.jsonl" \
         --case "{$W, \"seeds\": 10}" --case "{$W, \"seeds\": 100}" 2>&1 | grep "^sweep" | cut -c1-300
-      python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-        --target /tmp/site .whl-peer/*.whl
-      timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
-        --ours wgmma-rollout,bfloat16,1,128,8 wgmma,bfloat16,30,128,8 --out "$OUT/peer.json" 2>&1 \
-        | grep -v -i warn | tail -n 8 | cut -c1-300; } ;;
+      peer; } ;;
+    peer) piece peer 100 && { . benchmarks/gpu_setup.sh; peer; } ;;
     unroll) piece unroll 80 && { . benchmarks/gpu_setup.sh
       args=(); for u in ${UNROLLS:-1 2 5 10}; do
         args+=(--case "{$E2E_CASE, \"block_rows\": 128, \"unroll\": $u}"); done
@@ -270,7 +278,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

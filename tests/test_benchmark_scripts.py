@@ -32,6 +32,8 @@ ptxas info    : Compiling entry function 'kernel_b' for 'sm_90a'
 ptxas info    : Function properties for kernel_b
     96 bytes stack frame, 120 bytes spill stores, 88 bytes spill loads
 ptxas info    : Used 255 registers, 1024 bytes smem, 384 bytes cmem[0]
+ptxas info    : (C7515) Potential Performance Loss: wgmma.mma_async instructions are serialized \
+due to the presence of Extern calls in the function 'kernel_b'.
 """
 
 SASS = """\
@@ -41,6 +43,7 @@ SASS = """\
         /*0010*/                   USETMAXREG.DEALLOC.CTAPOOL 0x18 ;
         /*0020*/                   STL.64 [R1+0x8], R4 ;
         /*0030*/                   HGMMA.64x128x16.F32.BF16 R24, gdesc[UR4], R24 ;
+        /*0038*/                   WARPGROUP.DEPBAR.LE gsb0, 0x0 ;
         /*0040*/                   LDL.64 R4, [R1+0x8] ;
         /*0050*/                   LDL R6, [R1+0x10] ;
 		Function : kernel_a
@@ -59,7 +62,10 @@ def test_ptxas_and_sass_counts(tmp_path):
   assert (rows[1]["spill_store_bytes"], rows[1]["spill_load_bytes"]) == (120, 88)
   sass = mod.parse_sass(SASS)
   assert sass[0] == {"function": "kernel_b", "local_loads": 2, "local_stores": 1, "wgmma": 1,
-                     "setmaxnreg": 1, "instructions": 6}
+                     "wgmma_waits": 1, "setmaxnreg": 1, "instructions": 7}
+  assert mod.parse_warnings(PTXAS) == [
+      "wgmma.mma_async instructions are serialized due to the presence of Extern calls in the "
+      "function 'kernel_b'."]
   assert sass[1]["local_loads"] == sass[1]["local_stores"] == 0 and sass[1]["instructions"] == 2
   # A dump directory and a log file together; each row names its file.
   (tmp_path / "dump").mkdir()
@@ -71,6 +77,7 @@ def test_ptxas_and_sass_counts(tmp_path):
   rep = json.loads(out.read_text())
   assert [r["file"] for r in rep["ptxas"]] == ["k.ptxas"] * 2 + ["log.txt"] * 2
   assert [r["file"] for r in rep["sass"]] == ["k.sass"] * 2
+  assert [w["file"] for w in rep["warnings"]] == ["k.ptxas", "log.txt"]
 
 
 def test_planner_case_takes_and_records_the_wgmma_kernel_options():
