@@ -67,6 +67,47 @@ def time_jitted(fn, *args, repeats: int = 10, warmup_s: float = 0.25) -> dict:
           "run_ms_min": min(times), "warmup_runs": warm, "output": out}
 
 
+def time_interleaved(programs, rounds: int = 5, repeats: int = 20,
+                     warmup_s: float = 0.25) -> list[dict]:
+  """Times several jitted programs in turn, so that a drift of the card's clocks or of its
+  neighbours' load falls on all of them alike.
+
+  ``programs``: (fn, args) pairs. Each is compiled (timed apart) and warmed up as in
+  :func:`time_jitted`; then each of ``rounds`` rounds runs every program ``repeats`` times,
+  the programs in an order rotated by one each round. One dict per program: compile_s,
+  run_ms_median and run_ms_min over all its runs, round_ms_medians (one per round, in round
+  order), and the output of its last run. On an H100 the medians of one kernel timed in
+  separate calls of :func:`time_jitted` differed by up to 15% (benchmarks/README.md).
+  """
+  compiled, out = [], []
+  for fn, args in programs:
+    t0 = time.perf_counter()
+    c = jax.jit(fn).lower(*args).compile()
+    compiled.append((c, args, time.perf_counter() - t0))
+  for c, args, _ in compiled:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < warmup_s:
+      jax.block_until_ready(c(*args))
+  times = [[[] for _ in range(rounds)] for _ in programs]
+  outputs = [None] * len(programs)
+  n = len(programs)
+  for r in range(rounds):
+    for i in [(r + j) % n for j in range(n)]:
+      c, args, _ = compiled[i]
+      for _ in range(repeats):
+        t = time.perf_counter()
+        outputs[i] = c(*args)
+        jax.block_until_ready(outputs[i])
+        times[i][r].append(1e3 * (time.perf_counter() - t))
+  for i, (_, _, compile_s) in enumerate(compiled):
+    flat = [t for per in times[i] for t in per]
+    out.append({"compile_s": compile_s, "run_ms_median": statistics.median(flat),
+                "run_ms_min": min(flat),
+                "round_ms_medians": [statistics.median(per) for per in times[i]],
+                "output": outputs[i]})
+  return out
+
+
 def _bench_reward(obs, action, next_obs):
   # A quadratic reward keeps the benchmark independent of any task; the cost is the model's.
   return -jnp.sum(jnp.square(next_obs), -1) - 0.1 * jnp.sum(jnp.square(action), -1)

@@ -81,6 +81,16 @@
 #            .whl-peer), ours with the prefix as a run at delay 4 plans it since 2026-12-21 (a
 #            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
 #            traced loop) (~100 s, a guess)
+#   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default), half
+#            chunks and staggered half chunks, timed in turn in one process
+#            (benchmarks/ab_planner.py, 10 rounds of 30 calls; the prefix as a delay-4 run
+#            plans it); separate timings at 2cdec52 on one H100 ranked them differently: kernel
+#            alone 0.795 / 0.689 / 0.720 ms (medians; least 0.686 / 0.668 / 0.664), planner
+#            4.25 / 4.23 / 3.68 ms (~60 s, a guess)
+#   walker   #7: walker2d-mbbl wall per 1,000 env steps for 1 and 10 seeds (benchmarks/gpu_e2e.sh's
+#            walker part: paper preset, n = 1, 2 trials of 1,000 steps) with the e2e's planner
+#            (the per-step wgmma kernel, tanh swish, overlapping MMAs, E2E_UNROLL) (last
+#            measured at 7ae2bf7 with fused-split: 15.0-17.7 s / 23.1 s; ~300 s, a guess)
 #   unroll   #7: the pendulum e2e's planner (pendprof's, 128 rows, untraced) with the horizon
 #            loop unrolled UNROLLS steps an iteration (default "1 2 5 10"), one process: compile
 #            s and ms per call each; benchmarks/pick_case.py picks the least compile + 10,000
@@ -238,6 +248,15 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$W, \"seeds\": 10}" --case "{$W, \"seeds\": 100}" 2>&1 | grep "^sweep" | cut -c1-300
       peer; } ;;
     peer) piece peer 100 && { . benchmarks/gpu_setup.sh; peer; } ;;
+    ab) piece ab 90 && { . benchmarks/gpu_setup.sh; args=()
+      for c in '{}' '{"half_chunks": true}' '{"half_chunks": true, "stagger": true}'; do
+        args+=(--case "$c"); done
+      timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
+        --repeats 30 --same-actions 0 --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
+        | cut -c1-300; } ;;
+    walker) piece walker 330 && E2E_PARTS=walker E2E_WALKER_LIMIT=$(( ($(left) - 10) / 2 )) \
+      bash benchmarks/gpu_e2e.sh "${PLANNER[@]}" "${FAST[@]}" --planner-unroll "$E2E_UNROLL" \
+      2>&1 | tail -n 12 ;;
     unroll) piece unroll 80 && { . benchmarks/gpu_setup.sh
       args=(); for u in ${UNROLLS:-1 2 5 10}; do
         args+=(--case "{$E2E_CASE, \"block_rows\": 128, \"unroll\": $u}"); done
@@ -278,7 +297,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, ab, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -328,3 +328,43 @@ def test_faster_flags_compares_the_first_timed_rows_and_says_so(tmp_path, capsys
   assert mod.main([base, str(tmp_path / "absent.jsonl")]) == 1
   with pytest.raises(SystemExit):
     mod.main([base, fast, "--gain", "1.5"])
+
+
+def test_time_interleaved_rotates_the_programs_each_round():
+  """benchmarking.time_interleaved runs every program ``repeats`` times a round, in an order
+  rotated by one each round, and reports each program's rounds apart."""
+  import jax
+  import jax.numpy as jnp
+  from dats_jax import benchmarking
+  calls = []
+
+  def program(i):
+    def fn(x):
+      jax.debug.callback(lambda: calls.append(i), ordered=True)
+      return x * (i + 1)
+    return fn, (jnp.ones(3),)
+
+  rows = benchmarking.time_interleaved([program(0), program(1), program(2)], rounds=3,
+                                       repeats=2, warmup_s=0.0)
+  jax.effects_barrier()
+  assert calls == [0, 0, 1, 1, 2, 2] + [1, 1, 2, 2, 0, 0] + [2, 2, 0, 0, 1, 1]
+  assert [len(r["round_ms_medians"]) for r in rows] == [3, 3, 3]
+  assert all(r["run_ms_min"] <= r["run_ms_median"] for r in rows)
+  assert [float(r["output"][0]) for r in rows] == [1.0, 2.0, 3.0]
+
+
+def test_ab_planner_compares_cases_in_one_process_and_checks_their_actions(tmp_path):
+  """benchmarks/ab_planner.py: one row per case with its ratio to the first; --same-actions
+  passes plans that agree (the horizon loop unrolled or not) and fails one that differs
+  (fewer CEM iterations), with exit status 1."""
+  mod = _module("ab_planner")
+  out = tmp_path / "ab.jsonl"
+  rc = mod.main(["--small", "--rounds", "2", "--repeats", "1", "--case", '{"unroll": 1}',
+                 "--case", '{"unroll": 2}', "--case", '{"iterations": 1}',
+                 "--same-actions", "1e-6", "--out", str(out)])
+  rows = [json.loads(line) for line in out.read_text().splitlines()]
+  assert rc == 1
+  assert [r["case"] for r in rows] == [{"unroll": 1}, {"unroll": 2}, {"iterations": 1}]
+  assert rows[0]["ratio_to_first"] == 1.0 and len(rows[0]["round_ms_medians"]) == 2
+  assert rows[1]["max_action_diff_from_first"] <= 1e-6 < rows[2]["max_action_diff_from_first"]
+  assert rows[0]["min_delay"] == 2 and rows[2]["iterations"] == 1
