@@ -105,8 +105,9 @@ def main(argv=None):
   ap.add_argument("--small", action="store_true", help="CPU-sized problem")
   ap.add_argument("--ours", nargs="*", default=["xla,float32,1"],
                   help="our planner settings to time, each kernel,compute_dtype,unroll"
-                       "[,block_rows,num_warps[,activations]] (activations: wgmma-rollout's "
-                       "smem or registers)")
+                       "[,block_rows,num_warps[,activations[,chunks]]] (activations: "
+                       "wgmma-rollout's smem or registers; chunks: its whole, halves, "
+                       "staggered or pipelined, as --planner-chunks)")
   ap.add_argument("--max-delay", type=int, default=4, help="actions the prefix's buffer holds")
   ap.add_argument("--min-delay", type=int, default=4,
                   help="the prefix's steps in a fixed-length scan (the rest: a traced loop)")
@@ -128,7 +129,12 @@ def main(argv=None):
     for spec in args.ours:
       kernel, dtype, unroll, *tile = spec.split(",")
       tile = {name: cast(v) for (name, cast), v in zip(
-          (("block_rows", int), ("num_warps", int), ("activations", str)), tile)}
+          (("block_rows", int), ("num_warps", int), ("activations", str), ("chunks", str)),
+          tile)}
+      if "chunks" in tile:
+        chunks = tile.pop("chunks")
+        tile.update(half_chunks=chunks != "whole",
+                    stagger={"staggered": True, "pipelined": "across"}.get(chunks, False))
       try:
         ours = benchmarking.planner_throughput(
             problem="walker2d", propagation=prop, particles=p, population=size["population"],

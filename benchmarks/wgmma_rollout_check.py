@@ -20,7 +20,7 @@ wait (overlap, the default, or serial); two more where each step's state waits d
 stored (whole, the default, or pieces: 64 columns at a time), and one more whether the ring
 streams whole 64-row chunks (full, the default) or each as two of half the columns (halves:
 twice the slots; staggered: also each layer's left half's swish during its right half's last
-MMAs); ROWS sets how many instances run
+MMAs; pipelined: and its right half's during the next layer's first MMAs); ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -39,7 +39,7 @@ from dats_jax.models.dynamics import Normalizer
 
 CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
            ("registers", "smem"), ("whole", "pieces"),
-           ("full", "halves", "staggered"))   # first: default
+           ("full", "halves", "staggered", "pipelined"))   # first: default
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 
 
@@ -100,7 +100,8 @@ def main(argv=None):
   for block, slots, rows, where, swish, overlap, state_in, store, width in cases:
     opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
                 overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces",
-                half_chunks=width != "full", stagger=width == "staggered")
+                half_chunks=width != "full",
+                stagger={"staggered": True, "pipelined": "across"}.get(width, False))
     fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
         p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)

@@ -80,13 +80,16 @@
 #   peer     #7: target's last part alone: benchmarks/peer_mbrl_lib.py beside mbrl-lib (carry
 #            .whl-peer), ours with the prefix as a run at delay 4 plans it since 2026-12-21 (a
 #            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
-#            traced loop) (~100 s, a guess)
-#   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default), half
-#            chunks and staggered half chunks, timed in turn in one process
-#            (benchmarks/ab_planner.py, 10 rounds of 30 calls; the prefix as a delay-4 run
-#            plans it); separate timings at 2cdec52 on one H100 ranked them differently: kernel
-#            alone 0.795 / 0.689 / 0.720 ms (medians; least 0.686 / 0.668 / 0.664), planner
-#            4.25 / 4.23 / 3.68 ms (~60 s, a guess)
+#            traced loop); PEER_OURS adds --ours specs, e.g.
+#            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined" (~100 s, a guess)
+#   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default),
+#            staggered half chunks and pipelined ones (stagger "across": each layer's right
+#            half's swish also during the next layer's first MMAs; written 2026-12-21), first
+#            checked against float32 on the card (wgmma_rollout_check.py), then timed in turn
+#            in one process (benchmarks/ab_planner.py, 10 rounds of 30 calls; the prefix as a
+#            delay-4 run plans it; --same-actions 0). Ran at 8472f81 (H200) with half chunks
+#            in place of pipelined: x1.023 for half chunks, x0.965 staggered (faster in 10/10
+#            rounds), actions identical (~150 s, a guess)
 #   walker   #7: walker2d-mbbl wall per 1,000 env steps for 1 and 10 seeds (benchmarks/gpu_e2e.sh's
 #            walker part: paper preset, n = 1, 2 trials of 1,000 steps) with the e2e's planner
 #            (the per-step wgmma kernel, tanh swish, overlapping MMAs, E2E_UNROLL) (last
@@ -146,7 +149,8 @@ peer() {  # benchmarks/peer_mbrl_lib.py beside mbrl-lib (.whl-peer carried), in 
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
     --target /tmp/site .whl-peer/*.whl
   timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
-    --ours wgmma-rollout,bfloat16,1,128,8 wgmma,bfloat16,30,128,8 --out "$OUT/peer.json" 2>&1 \
+    --ours wgmma-rollout,bfloat16,1,128,8 ${PEER_OURS:-} wgmma,bfloat16,30,128,8 \
+    --out "$OUT/peer.json" 2>&1 \
     | grep -v -i warn | tail -n 8 | cut -c1-300
 }
 resume_oracle() {  # an earlier call's oracle files, carried in .oracle/, continue there
@@ -248,8 +252,12 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$W, \"seeds\": 10}" --case "{$W, \"seeds\": 100}" 2>&1 | grep "^sweep" | cut -c1-300
       peer; } ;;
     peer) piece peer 100 && { . benchmarks/gpu_setup.sh; peer; } ;;
-    ab) piece ab 90 && { . benchmarks/gpu_setup.sh; args=()
-      for c in '{}' '{"half_chunks": true}' '{"half_chunks": true, "stagger": true}'; do
+    ab) piece ab 150 && { . benchmarks/gpu_setup.sh; args=()
+      timeout 90 python3 benchmarks/wgmma_rollout_check.py \
+        $(for w in full staggered pipelined; do echo --case 128,0,2000,smem,tanh,overlap,registers,whole,$w; done) \
+        --out "$OUT/ab_check.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-300
+      for c in '{}' '{"half_chunks": true, "stagger": true}' \
+          '{"half_chunks": true, "stagger": "across"}'; do
         args+=(--case "$c"); done
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
         --repeats 30 --same-actions 0 --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \

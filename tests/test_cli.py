@@ -236,10 +236,12 @@ def test_planner_chunks_flag_reaches_the_planner_config():
   halves = resolve_config(parse(["--planner-chunks", "halves"]), "dats", 1).planner
   assert halves.half_chunks and not halves.stagger
   staggered = resolve_config(parse(["--planner-chunks", "staggered"]), "dats", 1).planner
-  assert staggered.half_chunks and staggered.stagger
+  assert staggered.half_chunks and staggered.stagger is True
+  piped = resolve_config(parse(["--planner-chunks", "pipelined"]), "dats", 1).planner
+  assert piped.half_chunks and piped.stagger == "across"
   assert not resolve_config(parse(["--planner-chunks", "whole"]), "dats", 1).planner.half_chunks
   assert not resolve_config(parse([]), "dats", 1).planner.half_chunks
-  with pytest.raises(UsageError, match="--planner-chunks takes whole, halves or staggered"):
+  with pytest.raises(UsageError, match="--planner-chunks takes whole, halves, staggered or pipelined"):
     resolve_config(parse(["--planner-chunks", "half"]), "dats", 1)
   with pytest.raises(UsageError, match="half_chunks is an option"):
     resolve_config(parse(["--planner-chunks", "halves", "--planner-activations", "registers"]),

@@ -487,6 +487,24 @@ def test_wgmma_rollout_staggered_halves_match_a_python_loop():
     got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=4, half_chunks=True,
                              stagger=True)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)
+  # stagger="across": each layer's right half's swish during the next layer's first two
+  # chunks, so with two hidden-to-hidden layers both the layer-0 and the hidden-to-hidden
+  # boundaries are crossed; the same products in the same order as plain stagger, so the same
+  # states, bit for bit.
+  deep, dparams, dnorm, dx0, dacts, deps = _sampled_rollout_case(2, (100, 250, 250), 60,
+                                                                 horizon=3)
+  dpacked = wr.pack_rollout(dparams, dnorm, 3, deep.absolute_targets)
+  dref, _ = _sampled_rollout_reference(deep, dparams, dnorm, dx0, dacts,
+                                       deps.astype(jnp.bfloat16).astype(jnp.float32))
+  with jax.disable_jit():
+    across = wr.rollout_sampled(dpacked, dx0, dacts, deps, block_rows=64, slots=4,
+                                half_chunks=True, stagger="across")
+    plain_stagger = wr.rollout_sampled(dpacked, dx0, dacts, deps, block_rows=64, slots=4,
+                                       half_chunks=True, stagger=True)
+  np.testing.assert_allclose(across, dref, rtol=0.02, atol=0.02)
+  np.testing.assert_array_equal(across, plain_stagger)
+  with pytest.raises(ValueError, match="stagger False, True or 'across'"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, half_chunks=True, stagger="both")
   for options in (dict(), dict(half_chunks=True, overlap=False)):
     with pytest.raises(ValueError, match="staggers a layer's swish"):
       wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, stagger=True, **options)
@@ -523,11 +541,13 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
                                            (128, "smem", True, False),
                                            (128, "registers", True, False),
                                            (128, "smem", False, True),
-                                           (128, "smem", False, "staggered")):
+                                           (128, "smem", False, "staggered"),
+                                           (128, "smem", False, "across")):
     # "plain": swish exact, serial MMAs, the state from shared memory, piecewise stores.
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(
         packed, x, a, e, block_rows=rows, activations=activations, interpret=False,
-        half_chunks=bool(halves), stagger=halves == "staggered",
+        half_chunks=bool(halves),
+        stagger={"staggered": True, "across": "across"}.get(halves, False),
         **({} if not plain else dict(swish="exact", overlap=False, state_in="smem",
                                      piecewise=True))))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(

@@ -62,7 +62,8 @@ OVERRIDES = [
     ("planner-chunks", "planner.half_chunks", str,
      "wgmma-rollout with smem activations: each weight chunk streamed whole (default) or as "
      "two halves of the columns (halves: twice the ring slots; staggered: also each layer's "
-     "left half's swish during its right half's last MMAs; experimental)"),
+     "left half's swish during its right half's last MMAs; pipelined: and its right half's "
+     "during the next layer's first MMAs; experimental)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),
@@ -177,9 +178,10 @@ def resolve_config(args, algo: str, delay: int):
         _set(d, "ensemble.weight_decays",
              (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
     if path == "planner.half_chunks":
-      if value not in ("whole", "halves", "staggered"):
-        raise UsageError(f"--{flag} takes whole, halves or staggered, got {value!r}")
-      _set(d, "planner.stagger", value == "staggered")
+      stagger = {"whole": False, "halves": False, "staggered": True, "pipelined": "across"}
+      if value not in stagger:
+        raise UsageError(f"--{flag} takes whole, halves, staggered or pipelined, got {value!r}")
+      _set(d, "planner.stagger", stagger[value])
       value = value != "whole"
     _set(d, path, value)
   if args.initial_action is not None:

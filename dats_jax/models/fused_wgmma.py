@@ -234,7 +234,8 @@ def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = F
         out[:, j * CHUNK:(j + 1) * CHUNK]).astype(jnp.bfloat16)
 
 
-def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None):
+def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None, *,
+                  after=None, pending=None, drain: bool = True):
   """Multiply-accumulates weight-ring chunks into ``acc`` (inside a compute warp group).
 
   ``chunks`` lists (slot, pieces): pieces(ring_s.at[slot]) gives the (A, B) operand pairs of
@@ -245,32 +246,48 @@ def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None
   just issued still run), so one chunk's MMAs overlap the next chunk's wait. ``tail()``, if
   given, runs once the last chunk's MMAs are issued, before they are awaited: with ``overlap``
   the last two chunks' MMAs may still run then (one group each), so it may work on
-  accumulators and shared memory that those two do not touch.
+  accumulators and shared memory that those two do not touch. ``after`` maps a chunk's index
+  to a function run right after that chunk's MMAs are issued, before they are awaited (so
+  with ``overlap`` that chunk's and the one before's may still run).
+
+  ``pending``: slots of an earlier call whose MMAs may still run (released here, once the
+  first chunk's wait has seen them finish). With ``drain=False`` the last MMAs are not
+  awaited: the slots whose MMAs may still run are returned, for the next call's ``pending``.
   """
-  pending = []                            # slots whose MMAs may still run, oldest first
+  pending = list(pending or [])           # slots whose MMAs may still run, oldest first
   for n, (s, pieces) in enumerate(chunks):
     with jax.named_scope("chunk_wait"):   # the kernel trace's regions (see trace_dir)
       plgpu.barrier_wait(ready.at[s])
     ops = pieces(ring_s.at[s])
     for op in ops:
       plgpu.wgmma(*(op if len(op) == 3 else (acc, *op)))
+    if after and n in after:
+      after[n]()
     if not overlap:
       with jax.named_scope("mma_wait"):
         plgpu.wgmma_wait(0)
+      for p in pending:
+        plgpu.barrier_arrive(consumed.at[p])
+      pending = []
       plgpu.barrier_arrive(consumed.at[s])
       continue
     if pending and not (tail is not None and n == len(chunks) - 1):
       with jax.named_scope("mma_wait"):
         plgpu.wgmma_wait(len(ops))
-      plgpu.barrier_arrive(consumed.at[pending.pop()])
+      for p in pending:                   # all but this chunk's MMAs have finished
+        plgpu.barrier_arrive(consumed.at[p])
+      pending = []
     pending.append(s)
   if tail is not None:
     tail()
+  if not drain:
+    return pending
   if pending:
     with jax.named_scope("mma_drain"):
       plgpu.wgmma_wait(0)
     for s in pending:
       plgpu.barrier_arrive(consumed.at[s])
+  return []
 
 
 def _layout(packed: WGMMAPacked):

@@ -179,7 +179,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
-                 stagger: bool = False, sampled: int = STATES):
+                 stagger: bool | str = False, sampled: int = STATES):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
@@ -204,7 +204,10 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   the slots in the same shared memory, each layer's product in two accumulators of H'/2
   columns; with ``stagger`` as well, each layer multiplies its left half's chunks first, and
   the left half's swish runs while the right half's last two chunks are multiplied (those read
-  only the right half of the layer's input, so the left half of the buffer is free).
+  only the right half of the layer's input, so the left half of the buffer is free); with
+  ``stagger="across"`` the right half's swish then runs while the next layer's first two
+  chunks (which read only the left half) are multiplied, and a layer's right accumulator is
+  allocated only once the layer before's right half is stored (``across_layers`` below).
   """
   k, cs, _, w = ring.shape          # cs ring chunks of w columns
   h, c = w * halves, cs // halves   # H' and C: the chunks of 64 rows by H' columns
@@ -217,6 +220,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   wgmma_layout = plgpu.Layout.WGMMA
   keep_h = activations == "smem" or interpret
   swish_fn = swish_function(swish, interpret)
+  across = stagger == "across"
 
   def load(ref, idx, layout):
     """ref[idx] into registers with ``layout``; the interpreter knows only plain reads."""
@@ -283,10 +287,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
 
-        def chunks(phase, items, acc, tail=None):
-          """The (j, pieces) chunks of one product of step phase ``phase`` into acc."""
-          ring_products(acc, [(slot(phase, j), pieces) for j, pieces in items], ring_s, ready,
-                        consumed, overlap, tail)
+        def chunks(phase, items, acc, tail=None, **options):
+          """The (j, pieces) chunks of one product of step phase ``phase`` into acc
+          (``options``: ring_products' after, pending and drain)."""
+          return ring_products(acc, [(slot(phase, j), pieces) for j, pieces in items], ring_s,
+                               ready, consumed, overlap, tail, **options)
 
         def ring_index(j, q):       # ring chunk of half q of chunk j (j with whole chunks)
           return j if halves == 1 else _half_index(j, q, c, h, stagger)
@@ -327,10 +332,50 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             for q, acc in enumerate(accs):
               plgpu.wgmma(acc, a_s.at[mine],
                           ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
-            chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
-                           for q, acc in enumerate(accs)], None, left_swish(accs[0], 1))
-            plgpu.barrier_arrive(a_free.at[0])
+            held = chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
+                                  for q, acc in enumerate(accs)], None, left_swish(accs[0], 1),
+                          drain=not across)
+            plgpu.barrier_arrive(a_free.at[0])   # the action products have finished
+            if across:
+              return across_layers(1, accs[1], held)
             return [acc[...] for acc in accs[stagger:]]
+
+          def right_swish(acc, running):
+            """Stores swish(acc), the right half of a layer, once at most ``running`` MMA
+            groups still run (none on acc or on the right half of the activations)."""
+            with jax.named_scope("swish"):
+              out = plgpu.wgmma_accumulator_load(acc, wait_n=running)
+              store_activations(h_s.at[mine].at[:, pl.ds(w, w)], out, swish, piecewise,
+                                interpret)
+              plgpu.commit_smem()
+
+          def across_layers(n, last_right, held):
+            """With stagger "across", hidden layers n..L: each multiplies its left half's first
+            two chunks (columns 0-127 of its input) while the layer before's right half's
+            swish runs, then its left half's other chunks, then its right half's (whose
+            accumulator is allocated only then) with its left half's swish during the last
+            two, as plain stagger does. ``last_right``: the layer before's right accumulator,
+            its MMAs possibly still running in ``held`` slots. Returns None; the last layer's
+            right half is stored before it returns."""
+            layer = [j for j in range(c) if owner[j] == n]
+            def left(acc):
+              items = [(ring_index(j, 0), lambda wr, i=i: [(acc, h_s.at[mine].at[:, cols(i)],
+                                                            wr)])
+                       for i, j in enumerate(layer)]
+              kept = chunks(phase, items, None, after={1: lambda: right_swish(last_right, 2)},
+                            pending=held, drain=False)
+              def right(racc):
+                items = [(ring_index(j, 1), lambda wr, i=i: [(racc, h_s.at[mine].at[:, cols(i)],
+                                                              wr)])
+                         for i, j in enumerate(layer)]
+                if n < layers:
+                  kept2 = chunks(phase, items, None, left_swish(acc, 2), pending=kept,
+                                 drain=False)
+                  return across_layers(n + 1, racc, kept2)
+                chunks(phase, items, None, left_swish(acc, 2), pending=kept)
+                right_swish(racc, 0)
+              return pl.run_scoped(right, plgpu.ACC((BLOCK_ROWS, w), f32))
+            return pl.run_scoped(left, plgpu.ACC((BLOCK_ROWS, w), f32))
 
           def activate(outs):
             """swish(outs) in bf16 (outs: the layer's column blocks, with ``stagger`` the right
@@ -347,8 +392,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             return lambda i: h_s.at[mine].at[:, cols(i)]
 
           accs = [plgpu.ACC((BLOCK_ROWS, w), f32)] * halves
-          piece = activate(pl.run_scoped(first, *accs))
-          for n in range(1, layers + 1):
+          if across:
+            pl.run_scoped(first, *accs)
+            piece = lambda i: h_s.at[mine].at[:, cols(i)]  # noqa: E731
+          else:
+            piece = activate(pl.run_scoped(first, *accs))
+          for n in range(1 if not across else layers + 1, layers + 1):
             def hidden(*accs, n=n, piece=piece):
               items = [(ring_index(j, q), lambda wr, i=i, acc=acc: [(acc, piece(i), wr)])
                        for i, j in enumerate(j for j in range(c) if owner[j] == n)
@@ -447,7 +496,7 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
-               stagger: bool = False, sampled: int = STATES):
+               stagger: bool | str = False, sampled: int = STATES):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
@@ -472,7 +521,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None, trace_dir: str | None = None,
-                    half_chunks: bool = False, stagger: bool = False) -> jax.Array:
+                    half_chunks: bool = False, stagger: bool | str = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -515,8 +564,14 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       128 output columns' chunks first, then its right ones, and computes the left half's
       swish while the right half's last two chunks (which read only the right half of the
       layer's input) are multiplied, so a layer's swish overlaps its MMAs by half
-      (experimental; ``--planner-chunks staggered``).
+      (experimental; ``--planner-chunks staggered``). ``stagger="across"`` also overlaps the
+      other half: a layer's right half's swish runs while the next layer's first two chunks
+      (which read only the left half of their input) are multiplied (experimental;
+      ``--planner-chunks pipelined``).
   """
+  if stagger not in (False, True, "across"):
+    raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
+                     f"got {stagger!r}")
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"kernel 'wgmma-rollout' takes block_rows 64 or 128, got {block_rows}")
   if interpret is None:
@@ -560,7 +615,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if trace_dir is not None and not interpret:
     space = trace_events(h, groups, slots, activations, halves)
     layers = (c - 3) // (h // CHUNK)
-    per_step = 2 * halves * c + (1 + stagger) * (layers + 1) + 8   # a compute warp group's regions
+    per_step = 2 * halves * c + (1 + bool(stagger)) * (layers + 1) + 8   # a compute warp group's regions
     needed = horizon * per_step + 4
     if needed > space:
       raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
@@ -569,7 +624,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     trace = (trace_dir, space)
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace, halves, bool(stagger), sampled)(
+                   interpret, trace, halves, stagger, sampled)(
       _halve(packed.ring, stagger) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
       x, acts, eps)
   return out[:, :, :r, :s]
