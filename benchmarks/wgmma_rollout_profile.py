@@ -6,7 +6,7 @@
     python benchmarks/wgmma_rollout_profile.py --case 128,5,4,tanh,halves
 
 Each ``--case BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]]`` (CHUNKS: full, halves for
-``half_chunks``, staggered for ``half_chunks`` and ``stagger``) rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
+``half_chunks``, staggered for ``half_chunks`` and ``stagger``, pipelined for stagger "across") rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
 hidden units, bf16) through STEPS steps of ``wgmma_rollout.rollout_sampled`` with
 ``trace_dir``: every warp group records the SM clock at the entry and exit of the kernel's
 named regions (Mosaic GPU's profiler, into the shared memory the kernel leaves spare, which
@@ -36,7 +36,7 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 
 
 SWISH = ("tanh", "exact", "tanh-bf16")   # the first of each is the kernel's default
-CHUNKS = ("full", "halves", "staggered")
+CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
 def _case(text: str) -> tuple[int, int, int, str, str]:
@@ -171,7 +171,7 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
   acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
   eps = jax.random.normal(keys[2], (k, steps, r, s))
   kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width != "full",
-            stagger=width == "staggered")
+            stagger={"staggered": True, "pipelined": "across"}.get(width, False))
   plain = benchmarking.time_jitted(
       jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
       x0, acts, eps)
