@@ -145,15 +145,21 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   act = jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None))
   fn = lambda k, st, ps, o, p, n: act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
   args = (jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay))
+  chunking = {}
+  if cfg.kernel == "wgmma-rollout":   # the chunk options the kernel resolves (None: its choice)
+    from dats_jax.models import wgmma_rollout
+    chunking = dict(zip(("half_chunks", "stagger"), wgmma_rollout.chunk_options(
+        wgmma_rollout.padded_hidden(hidden), cfg.activations, cfg.mma == "overlap",
+        cfg.half_chunks, cfg.stagger)))
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,
-          "max_delay": max_delay, "min_delay": cfg.min_delay, "seeds": seeds, "ensemble": [ensemble_size, *hidden],
+          "max_delay": max_delay, "min_delay": cfg.min_delay, "seeds": seeds,
+          "ensemble": [ensemble_size, *hidden],
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
              if cfg.kernel != "xla" else {}),
-          **({"activations": cfg.activations, "half_chunks": cfg.half_chunks,
-              "stagger": cfg.stagger}
+          **({"activations": cfg.activations, **chunking}
              if cfg.kernel == "wgmma-rollout" else {}),
           **({"swish": cfg.swish, "mma": cfg.mma} if cfg.kernel.startswith("wgmma") else {}),
           "model_evaluations": seeds * particles * (population * h * iterations + delay)}

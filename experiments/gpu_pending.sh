@@ -82,7 +82,8 @@
 #            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
 #            traced loop); PEER_OURS adds --ours specs, e.g.
 #            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined" (~100 s, a guess)
-#   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default),
+#   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default until
+#            2026-12-21; staggered half chunks since),
 #            staggered half chunks and pipelined ones (stagger "across": each layer's right
 #            half's swish also during the next layer's first MMAs; written 2026-12-21), first
 #            checked against float32 on the card (wgmma_rollout_check.py), then timed in turn
@@ -189,8 +190,9 @@ for p in ${GPU_PENDING:-target}; do
       E+='"particles": 1, "kernel": "wgmma", "block_rows": 128'
       PLAIN='"swish": "exact", "mma": "serial"'   # the defaults are tanh and overlap
       BF='"swish": "tanh-bf16"'                    # experimental: swish on packed bf16 pairs
-      HALF='"half_chunks": true'                   # experimental: chunks as halves, 6 slots
+      HALF='"half_chunks": true'                   # chunks as halves, 6 slots, not staggered
       STAG="$HALF"', "stagger": true'              # and each layer's left swish staggered
+      # (since 2026-12-21 the default at walker2d sizes: W and W_STAG are the same program)
       declare -A CASE=([W]="{$W}" [W_PLAIN]="{$W, $PLAIN}" [W_BF]="{$W, $BF}"
         [W_HALF]="{$W, $HALF}" [W_STAG]="{$W, $STAG}" [E]="{$E}" [E_PLAIN]="{$E, $PLAIN}"
         [E_BF]="{$E, $BF}")
@@ -256,7 +258,7 @@ for p in ${GPU_PENDING:-target}; do
       timeout 90 python3 benchmarks/wgmma_rollout_check.py \
         $(for w in full staggered pipelined; do echo --case 128,0,2000,smem,tanh,overlap,registers,whole,$w; done) \
         --out "$OUT/ab_check.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-300
-      for c in '{}' '{"half_chunks": true, "stagger": true}' \
+      for c in '{"half_chunks": false}' '{"half_chunks": true, "stagger": true}' \
           '{"half_chunks": true, "stagger": "across"}'; do
         args+=(--case "$c"); done
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \

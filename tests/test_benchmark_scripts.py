@@ -207,7 +207,7 @@ def test_kernel_trace_longer_than_the_spare_shared_memory_is_refused():
   with pytest.raises(ValueError, match="trace at most 2 steps"):
     wr.rollout_sampled(packed, jnp.zeros((5, 128, 17)), jnp.zeros((5, 3, 128, 6)),
                        jnp.zeros((5, 3, 128, 17)), block_rows=128, slots=3, interpret=False,
-                       trace_dir="unused")
+                       trace_dir="unused", half_chunks=False)
 
 
 def test_model_training_times_vmapped_seeds_as_the_trainer_trains_them():

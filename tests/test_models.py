@@ -505,9 +505,19 @@ def test_wgmma_rollout_staggered_halves_match_a_python_loop():
   np.testing.assert_array_equal(across, plain_stagger)
   with pytest.raises(ValueError, match="stagger False, True or 'across'"):
     wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, half_chunks=True, stagger="both")
-  for options in (dict(), dict(half_chunks=True, overlap=False)):
+  for options in (dict(half_chunks=False), dict(half_chunks=True, overlap=False)):
     with pytest.raises(ValueError, match="staggers a layer's swish"):
       wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, stagger=True, **options)
+  # By default (both None) the kernel staggers half chunks where that applies, H' = 256 with
+  # smem activations and overlapping MMAs, and streams whole chunks elsewhere.
+  assert wr.chunk_options(256) == (True, True)
+  assert wr.chunk_options(128) == wr.chunk_options(256, overlap=False) == (False, False)
+  assert wr.chunk_options(256, "registers") == (False, False)
+  assert wr.chunk_options(256, stagger="across") == (True, "across")
+  assert wr.chunk_options(256, half_chunks=True) == (True, False)
+  with jax.disable_jit():
+    default = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=4)
+  np.testing.assert_array_equal(default, got)
   narrow = wr.pack_rollout(*_sampled_rollout_case(2, (40, 80), 60)[1:3], 3,
                            model.absolute_targets)
   with pytest.raises(ValueError, match=r"padded to 256 \(here 128\)"):

@@ -504,9 +504,9 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     assert ps.mean.shape == (3, 1)
   rollouts = [kw for name, kw in seen if name == "rollout"]
   assert [(kw["activations"], kw["swish"], kw["overlap"], kw["half_chunks"], kw["stagger"])
-          for kw in rollouts] == [("smem", "tanh", True, False, False),
-                                  ("registers", "exact", False, False, False),
-                                  ("smem", "tanh", True, True, False),
+          for kw in rollouts] == [("smem", "tanh", True, None, None),     # the kernel's choice
+                                  ("registers", "exact", False, None, None),
+                                  ("smem", "tanh", True, True, None),
                                   ("smem", "tanh", True, True, True)]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
@@ -530,7 +530,8 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
     with pytest.raises(ValueError, match="half_chunks is an option of kernel 'wgmma-rollout'"):
       PlannerConfig(**base, kernel=kernel, propagation="tsinf", particles=2,
                     activations=activations, half_chunks=True)
-  for options in (dict(stagger=True), dict(half_chunks=True, stagger=True, mma="serial")):
+  for options in (dict(half_chunks=False, stagger=True),
+                  dict(half_chunks=True, stagger=True, mma="serial")):
     with pytest.raises(ValueError, match="stagger needs half_chunks and mma 'overlap'"):
       PlannerConfig(**base, kernel="wgmma-rollout", propagation="tsinf", particles=2, **options)
 

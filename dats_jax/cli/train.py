@@ -60,10 +60,11 @@ OVERRIDES = [
      "wgmma kernels: each weight chunk's MMAs overlapping the previous chunk's wait "
      "(overlap, their default) or serial"),
     ("planner-chunks", "planner.half_chunks", str,
-     "wgmma-rollout with smem activations: each weight chunk streamed whole (default) or as "
-     "two halves of the columns (halves: twice the ring slots; staggered: also each layer's "
-     "left half's swish during its right half's last MMAs; pipelined: and its right half's "
-     "during the next layer's first MMAs; experimental)"),
+     "wgmma-rollout with smem activations: each weight chunk streamed whole or as two halves "
+     "of the columns (halves: twice the ring slots; staggered: also each layer's left half's "
+     "swish during its right half's last MMAs; pipelined: and its right half's during the "
+     "next layer's first MMAs, experimental); default: staggered for hidden layers padded to "
+     "256 (e.g. 200 units) with overlapping MMAs, else whole"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

@@ -81,6 +81,12 @@ class RolloutPacked(NamedTuple):
                             # (deltas and the ones columns), 0 where the target is the state
 
 
+def padded_hidden(hidden_sizes) -> int:
+  """H': the hidden units the kernel multiplies for these hidden widths (the widest and the
+  two ones units, rounded up to a multiple of 64)."""
+  return _round_up(max(hidden_sizes) + ONES, CHUNK)
+
+
 def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser.
 
@@ -101,7 +107,7 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
   if a > ACTIONS:
     raise ValueError(f"kernel 'wgmma-rollout' takes at most {ACTIONS} action dimensions, got {a}")
   widest = max(w.shape[2] for w in kernels[:-1])
-  h = _round_up(widest + ONES, CHUNK)
+  h = padded_hidden([widest])
   if h > MAX_HIDDEN:
     raise ValueError(f"kernel 'wgmma-rollout' takes hidden layers of at most "
                      f"{MAX_HIDDEN - ONES} units, got {widest}; use 'fused-split'")
@@ -158,6 +164,26 @@ def _halve(ring: jax.Array, stagger: bool = False) -> jax.Array:
     for q in range(2):
       order[_half_index(j, q, c, h, True)] = 2 * j + q
   return halved[:, jnp.asarray(order)]
+
+
+def chunk_options(h: int, activations: str = "smem", overlap: bool = True,
+                  half_chunks: bool | None = None,
+                  stagger: bool | str | None = None) -> tuple[bool, bool | str]:
+  """(half_chunks, stagger) as :func:`rollout_sampled` runs them at H' padded hidden units.
+
+  Left both None, staggered half chunks where they apply (activations in shared memory,
+  overlapping MMAs, H' = 256), else whole chunks: in turn with whole chunks in one process
+  (benchmarks/ab_planner.py, walker2d TSinf planner) they took 0.954x the time on an H100 and
+  0.965x on an H200, faster in each of 10 rounds on both, with the same actions
+  (benchmarks/README.md). ``stagger`` given alone brings half chunks; ``half_chunks`` given
+  alone, no stagger.
+  """
+  if half_chunks is None and stagger is None:
+    on = activations == "smem" and bool(overlap) and h == 4 * CHUNK
+    return on, on
+  if half_chunks is None:
+    return bool(stagger), stagger
+  return bool(half_chunks), (False if stagger is None else stagger)
 
 
 def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int = 1) -> int:
@@ -521,7 +547,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None, trace_dir: str | None = None,
-                    half_chunks: bool = False, stagger: bool | str = False) -> jax.Array:
+                    half_chunks: bool | None = None,
+                    stagger: bool | str | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -558,18 +585,21 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     half_chunks: stream each 64-row weight chunk as two of half the columns (16 KiB at H' 256),
       so that twice the slots fit the same shared memory (6 at walker2d sizes, 128 rows) and
       more of the ring is in flight while a chunk is multiplied; activations="smem" and H' of
-      at least 128 only (experimental: the weights are re-laid out on every call, a copy of
-      the ring; the planner passes PlannerConfig.half_chunks, ``--planner-chunks halves``).
+      at least 128 only (the weights are re-laid out on every call, a copy of the ring; the
+      planner passes PlannerConfig.half_chunks, ``--planner-chunks halves``). With both
+      ``half_chunks`` and ``stagger`` None (the default), :func:`chunk_options` picks:
+      staggered half chunks at H' = 256 with smem activations and overlapping MMAs (walker2d's
+      200 units), whole chunks otherwise.
     stagger: with ``half_chunks`` and ``overlap``, at H' = 256: each layer multiplies its left
       128 output columns' chunks first, then its right ones, and computes the left half's
       swish while the right half's last two chunks (which read only the right half of the
       layer's input) are multiplied, so a layer's swish overlaps its MMAs by half
-      (experimental; ``--planner-chunks staggered``). ``stagger="across"`` also overlaps the
+      (``--planner-chunks staggered``; the default where it applies, see half_chunks). ``stagger="across"`` also overlaps the
       other half: a layer's right half's swish runs while the next layer's first two chunks
       (which read only the left half of their input) are multiplied (experimental;
       ``--planner-chunks pipelined``).
   """
-  if stagger not in (False, True, "across"):
+  if stagger not in (None, False, True, "across"):
     raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
                      f"got {stagger!r}")
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -581,6 +611,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if activations not in ("smem", "registers"):
     raise ValueError(f"kernel 'wgmma-rollout' keeps activations in 'smem' or 'registers', "
                      f"got {activations!r}")
+  half_chunks, stagger = chunk_options(h, activations, overlap, half_chunks, stagger)
   halves = 2 if half_chunks else 1
   if half_chunks and (activations != "smem" or h < 2 * CHUNK):
     raise ValueError(f"kernel 'wgmma-rollout' streams half chunks with activations='smem' "

@@ -70,12 +70,14 @@ class PlannerConfig:
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other
                            # kernels: "serial" only; None: the kernel's default
-  half_chunks: bool = False  # wgmma-rollout, activations smem: each weight chunk streamed as
-                           # two of half the columns, twice the ring slots (experimental)
-  stagger: bool | str = False  # with half_chunks and mma overlap: each layer's left half's
-                           # swish runs while its right half's last chunks are multiplied;
-                           # "across": its right half's also runs while the next layer's
-                           # first chunks are (experimental; hidden layers padded to 256)
+  half_chunks: bool | None = None  # wgmma-rollout, activations smem: each weight chunk
+                           # streamed as two of half the columns, twice the ring slots
+  stagger: bool | str | None = None  # with half_chunks and mma overlap: each layer's left
+                           # half's swish runs while its right half's last chunks are
+                           # multiplied; "across" (experimental): its right half's also runs
+                           # while the next layer's first chunks are (hidden layers padded to
+                           # 256). Both None: the kernel's choice, staggered half chunks where
+                           # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
 
@@ -112,9 +114,9 @@ class PlannerConfig:
         object.__setattr__(self, name, fast if wgmma else plain)
     if self.swish not in ("exact", "tanh", "tanh-bf16"):
       raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
-    if self.stagger not in (False, True, "across"):
+    if self.stagger not in (None, False, True, "across"):
       raise ValueError(f"stagger must be False, True or 'across', got {self.stagger!r}")
-    if self.stagger and not (self.half_chunks and self.mma == "overlap"):
+    if self.stagger and not (self.half_chunks is not False and self.mma == "overlap"):
       raise ValueError(f"stagger needs half_chunks and mma 'overlap', not half_chunks "
                        f"{self.half_chunks} with mma {self.mma!r}")
     if self.mma not in ("serial", "overlap"):

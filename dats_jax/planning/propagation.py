@@ -65,8 +65,8 @@ def _from_members(y: jax.Array, n: int, p: int) -> jax.Array:
 def make_model_propagator(model, propagation: str, compute_dtype: str = "float32",
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
                           activations: str = "smem", swish: str = "tanh",
-                          overlap: bool = True, half_chunks: bool = False,
-                          stagger: bool | str = False):
+                          overlap: bool = True, half_chunks: bool | None = None,
+                          stagger: bool | str | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -96,7 +96,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     half_chunks: "wgmma-rollout" streams each weight chunk as two of half the columns
       (:func:`wgmma_rollout.rollout_sampled`; experimental), with ``stagger`` computing each
       layer's left half's swish during its right half's last MMAs (and with "across" its right
-      half's during the next layer's first MMAs); other kernels ignore both.
+      half's during the next layer's first MMAs); both None: the kernel's choice
+      (:func:`wgmma_rollout.chunk_options`); other kernels ignore both.
   """
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
