@@ -39,7 +39,8 @@ from dats_jax.models.dynamics import Normalizer
 
 CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
            ("registers", "smem"), ("whole", "pieces"),
-           ("full", "halves", "staggered", "pipelined"))   # first: default
+           ("full", "halves", "staggered", "pipelined"))   # first: a case's default (the
+# kernel's own default chunk layout is staggered at these sizes since 2026-12-21)
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 
 
@@ -55,12 +56,51 @@ def _case(text: str) -> tuple:
   return (*(int(v) for v in parts[:3]), *named)
 
 
+PLAN_CHUNKS = {"default": {}, "whole": dict(half_chunks=False, stagger=False),
+               "halves": dict(half_chunks=True, stagger=False),
+               "staggered": dict(half_chunks=True, stagger=True),
+               "pipelined": dict(half_chunks=True, stagger="across")}
+
+
+def _plans(width: str, small: bool) -> dict:
+  """The kernel's plans against full-float32 plans (``benchmarking.precision_check``) with chunk
+  layout ``width``: the first actions' largest difference and the mean return gap, each beside
+  the same between two float32 plans from different keys (CEM's own spread)."""
+  if width not in PLAN_CHUNKS:
+    raise SystemExit(f"--plans takes {', '.join(PLAN_CHUNKS)}, got {width!r}")
+  if jax.default_backend() != "gpu":   # the interpreter stalls inside the enclosing jit here
+    row = {"chunks": width, "skipped": "plans need a GPU: in the CPU interpreter the kernel's "
+           "warp groups wait on each other inside precision_check's jit"}
+    print(f"plans ({width} chunks): {row['skipped']}", file=sys.stderr, flush=True)
+    return row
+  size = (dict(problem="pendulum", particles=5, cases=2, population=16, elites=4, iterations=2,
+               hidden=(40, 40), block_rows=64) if small else
+          dict(particles=20, cases=8, block_rows=128))
+  try:
+    row = benchmarking.precision_check(propagation="tsinf", kernel="wgmma-rollout",
+                                       **size, **PLAN_CHUNKS[width])
+  except Exception as e:  # noqa: BLE001 - a failing layout is a result
+    row = {"error": f"{type(e).__name__}: {str(e)[:600]}"}
+  row = {"chunks": width, **row}
+  print(row.get("error") or
+        f"plans ({width} chunks): first-action difference {row['max_action_diff']:.3f} "
+        f"(float32 vs float32 {row['max_action_diff_float32_vs_float32']:.3f}), return gap "
+        f"{row['mean_return_rel_gap']:.4f} (float32 vs float32 "
+        f"{row['mean_return_rel_gap_float32_vs_float32']:.4f})", file=sys.stderr, flush=True)
+  return row
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--small", action="store_true")
   ap.add_argument("--out")
   ap.add_argument("--case", action="append", default=[],
                   help=f"{USAGE} (repeatable; SLOTS 0 = the most that fit)")
+  ap.add_argument("--plans", nargs="*", metavar="CHUNKS", default=None,
+                  help="also plan with the kernel against full-float32 plans "
+                       "(benchmarking.precision_check: TSinf, P 20, 8 random states at walker2d "
+                       "sizes), once per chunk layout given (default, whole, halves, staggered, "
+                       "pipelined; none given: default)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]
@@ -130,6 +170,8 @@ def main(argv=None):
           f"{swish} swish, {overlap} MMAs, state in {state_in}, {store} stores, {width} chunks, "
           f"{rows} rows per member "
           f"({instances} instances): {msg}", file=sys.stderr, flush=True)
+  if args.plans is not None:
+    out["plans"] = [_plans(width, args.small) for width in args.plans or ["default"]]
   if args.out:
     with open(args.out, "w") as f:
       json.dump(out, f, indent=1)

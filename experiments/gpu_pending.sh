@@ -91,6 +91,10 @@
 #            delay-4 run plans it; --same-actions 0). Ran at 8472f81 (H200) with half chunks
 #            in place of pipelined: x1.023 for half chunks, x0.965 staggered (faster in 10/10
 #            rounds), actions identical (~150 s, a guess)
+#   plans    #7: the whole-horizon kernel's plans against full-float32 plans (walker2d TSinf,
+#            P 20, 8 random states; benchmarking.precision_check via wgmma_rollout_check.py
+#            --plans), for the chunk layouts PLAN_CHUNKS (default "default whole pipelined"):
+#            first-action difference and return gap beside two float32 plans' (~120 s, a guess)
 #   walker   #7: walker2d-mbbl wall per 1,000 env steps for 1 and 10 seeds (benchmarks/gpu_e2e.sh's
 #            walker part: paper preset, n = 1, 2 trials of 1,000 steps) with the e2e's planner
 #            (the per-step wgmma kernel, tanh swish, overlapping MMAs, E2E_UNROLL) (last
@@ -264,6 +268,11 @@ for p in ${GPU_PENDING:-target}; do
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
         --repeats 30 --same-actions 0 --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
         | cut -c1-300; } ;;
+    plans) piece plans 150 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
+        --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
+        --plans ${PLAN_CHUNKS:-default whole pipelined} --out "$OUT/plans.json" 2>&1 \
+        | grep -E "^plans|wgmma-rollout|Error" | cut -c1-300; } ;;
     walker) piece walker 330 && E2E_PARTS=walker E2E_WALKER_LIMIT=$(( ($(left) - 10) / 2 )) \
       bash benchmarks/gpu_e2e.sh "${PLANNER[@]}" "${FAST[@]}" --planner-unroll "$E2E_UNROLL" \
       2>&1 | tail -n 12 ;;
@@ -307,7 +316,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, ab, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, ab, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -368,3 +368,30 @@ def test_ab_planner_compares_cases_in_one_process_and_checks_their_actions(tmp_p
   assert rows[0]["ratio_to_first"] == 1.0 and len(rows[0]["round_ms_medians"]) == 2
   assert rows[1]["max_action_diff_from_first"] <= 1e-6 < rows[2]["max_action_diff_from_first"]
   assert rows[0]["min_delay"] == 2 and rows[2]["iterations"] == 1
+
+
+def test_wgmma_rollout_check_plans_each_chunk_layout_against_float32(monkeypatch):
+  """wgmma_rollout_check.py --plans: precision_check runs the whole-horizon kernel with each
+  chunk layout named (the kernel's default passes no chunk options), at walker2d sizes; an
+  unknown layout is refused, and off a GPU the plans are skipped with the reason recorded."""
+  mod = _module("wgmma_rollout_check")
+  seen = []
+
+  def fake_check(**kw):
+    seen.append(kw)
+    return {"max_action_diff": 0.01, "max_action_diff_float32_vs_float32": 0.3,
+            "mean_return_rel_gap": 0.001, "mean_return_rel_gap_float32_vs_float32": 0.02}
+
+  monkeypatch.setattr(mod.benchmarking, "precision_check", fake_check)
+  monkeypatch.setattr(mod.jax, "default_backend", lambda: "gpu")
+  rows = [mod._plans(w, False) for w in ("default", "whole", "pipelined")]
+  assert [r["chunks"] for r in rows] == ["default", "whole", "pipelined"]
+  assert all(kw["kernel"] == "wgmma-rollout" and kw["propagation"] == "tsinf"
+             and kw["particles"] == 20 and kw["block_rows"] == 128 for kw in seen)
+  assert "half_chunks" not in seen[0] and "stagger" not in seen[0]
+  assert (seen[1]["half_chunks"], seen[1]["stagger"]) == (False, False)
+  assert (seen[2]["half_chunks"], seen[2]["stagger"]) == (True, "across")
+  with pytest.raises(SystemExit):
+    mod._plans("quarters", False)
+  monkeypatch.setattr(mod.jax, "default_backend", lambda: "cpu")
+  assert "skipped" in mod._plans("default", False) and len(seen) == 3
