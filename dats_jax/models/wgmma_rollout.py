@@ -27,10 +27,13 @@ awaited; :func:`fused_wgmma.ring_products`). Together they took the kernel from 
 ms for 30 walker2d steps on an H200, states as accurate (2.57e-3 against 2.58e-3 after 30
 steps), and the paper's pendulum run from 174 to 157 s with the same returns (last 10 trials
 169.3 either way, 10 seeds; benchmarks/README.md); ``swish="exact"``, ``overlap=False`` give
-the earlier kernel. Two experimental options for the chunk time (about 1.9 us against 0.56 us of
-MMAs): ``half_chunks`` streams each chunk as two of half the columns, twice the slots in the
-same shared memory (with ``stagger`` each layer's left half's swish also runs during its right
-half's last MMAs), and ``swish="tanh-bf16"`` computes swish on packed bf16 pairs; and
+the earlier kernel. For the chunk time (about 1.9 us against 0.56 us of MMAs): ``half_chunks``
+streams each chunk as two of half the columns, twice the slots in the same shared memory, and
+with ``stagger`` each layer's left half's swish runs during its right half's last MMAs; at
+H' = 256 both are the default since 2026-12-21 (4.6% off the walker2d TSinf planner on an H100,
+3.5% on an H200, timed in turn with whole chunks; :func:`chunk_options`). Experimental:
+``stagger="across"`` (the right half's swish during the next layer's first MMAs) and
+``swish="tanh-bf16"`` (swish on packed bf16 pairs); and
 ``trace_dir`` records each warp group's named regions with Mosaic GPU's profiler
 (benchmarks/wgmma_rollout_profile.py sums them).
 
@@ -594,9 +597,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       128 output columns' chunks first, then its right ones, and computes the left half's
       swish while the right half's last two chunks (which read only the right half of the
       layer's input) are multiplied, so a layer's swish overlaps its MMAs by half
-      (``--planner-chunks staggered``; the default where it applies, see half_chunks). ``stagger="across"`` also overlaps the
-      other half: a layer's right half's swish runs while the next layer's first two chunks
-      (which read only the left half of their input) are multiplied (experimental;
+      (``--planner-chunks staggered``; the default where it applies, see half_chunks).
+      ``stagger="across"`` also overlaps the other half: a layer's right half's swish runs
+      while the next layer's first two chunks (which read only the left half of their input)
+      are multiplied (experimental; as fast as plain stagger when timed in turn on an H100;
       ``--planner-chunks pipelined``).
   """
   if stagger not in (None, False, True, "across"):
