@@ -8,8 +8,8 @@ Each case is a set of :func:`dats_jax.benchmarking.planner_case` keys (PlannerCo
 kernel options included) over ``--base`` (default: the walker2d target problem, TSinf, P 20,
 the n = 4 prefix as a run at delay 4 plans it: a 4-action buffer, min_delay 4). All cases are
 compiled first, then each round times every case ``--repeats`` times, in an order rotated by
-one each round (:func:`dats_jax.benchmarking.time_interleaved`). Separate timings of one case
-differed by up to 15% on an H100, more than the options differ; interleaved, a drift falls on
+one each round (:func:`dats_jax.benchmarking.time_interleaved`). On H100s a kernel's median
+sat up to 23% above its least run, more than the options differ; interleaved, a drift falls on
 all cases alike. One JSON line per case: its config, compile s, median and least ms per call
 over all rounds, each round's median, and its ratio to the first case (median, and how many
 rounds it was faster in). Cases whose plans should agree can be checked with

@@ -76,8 +76,9 @@ def time_interleaved(programs, rounds: int = 5, repeats: int = 20,
   :func:`time_jitted`; then each of ``rounds`` rounds runs every program ``repeats`` times,
   the programs in an order rotated by one each round. One dict per program: compile_s,
   run_ms_median and run_ms_min over all its runs, round_ms_medians (one per round, in round
-  order), and the output of its last run. On an H100 the medians of one kernel timed in
-  separate calls of :func:`time_jitted` differed by up to 15% (benchmarks/README.md).
+  order), and the output of its last run. On H100s a kernel's median over 20 runs of
+  :func:`time_jitted` sat up to 23% above its least run (benchmarks/README.md), more than the
+  options being compared differ.
   """
   compiled, out = [], []
   for fn, args in programs:
