@@ -26,6 +26,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave memory 
 import numpy as np  # noqa: E402
 
 from dats_jax import benchmarking  # noqa: E402
+from dats_jax.planning import CHUNK_LAYOUTS  # noqa: E402
 
 MBRL_PROPAGATION = {"ts1": "random_model", "tsinf": "fixed_model", "expectation": "expectation"}
 
@@ -132,9 +133,7 @@ def main(argv=None):
           (("block_rows", int), ("num_warps", int), ("activations", str), ("chunks", str)),
           tile)}
       if "chunks" in tile:
-        chunks = tile.pop("chunks")
-        tile.update(half_chunks=chunks != "whole",
-                    stagger={"staggered": True, "pipelined": "across"}.get(chunks, False))
+        tile.update(CHUNK_LAYOUTS[tile.pop("chunks")])
       try:
         ours = benchmarking.planner_throughput(
             problem="walker2d", propagation=prop, particles=p, population=size["population"],

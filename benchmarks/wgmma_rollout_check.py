@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
+from dats_jax.planning import CHUNK_LAYOUTS
 
 
 CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
@@ -56,10 +57,7 @@ def _case(text: str) -> tuple:
   return (*(int(v) for v in parts[:3]), *named)
 
 
-PLAN_CHUNKS = {"default": {}, "whole": dict(half_chunks=False, stagger=False),
-               "halves": dict(half_chunks=True, stagger=False),
-               "staggered": dict(half_chunks=True, stagger=True),
-               "pipelined": dict(half_chunks=True, stagger="across")}
+PLAN_CHUNKS = {"default": {}, **CHUNK_LAYOUTS}
 
 
 def _plans(width: str, small: bool) -> dict:
@@ -140,8 +138,7 @@ def main(argv=None):
   for block, slots, rows, where, swish, overlap, state_in, store, width in cases:
     opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
                 overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces",
-                half_chunks=width != "full",
-                stagger={"staggered": True, "pipelined": "across"}.get(width, False))
+                **CHUNK_LAYOUTS["whole" if width == "full" else width])
     fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
         p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)

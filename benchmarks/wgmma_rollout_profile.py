@@ -33,6 +33,7 @@ import jax
 
 from dats_jax import benchmarking
 from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
+from dats_jax.planning import CHUNK_LAYOUTS
 
 
 SWISH = ("tanh", "exact", "tanh-bf16")   # the first of each is the kernel's default
@@ -170,8 +171,8 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
   x0 = jax.random.normal(keys[0], (k, r, s))
   acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
   eps = jax.random.normal(keys[2], (k, steps, r, s))
-  kw = dict(block_rows=block, slots=slots, swish=swish, half_chunks=width != "full",
-            stagger={"staggered": True, "pipelined": "across"}.get(width, False))
+  kw = dict(block_rows=block, slots=slots, swish=swish,
+            **CHUNK_LAYOUTS["whole" if width == "full" else width])
   plain = benchmarking.time_jitted(
       jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
       x0, acts, eps)

@@ -179,11 +179,12 @@ def resolve_config(args, algo: str, delay: int):
         _set(d, "ensemble.weight_decays",
              (d["ensemble"]["weight_decays"][0],) * (len(value) + 1))
     if path == "planner.half_chunks":
-      stagger = {"whole": False, "halves": False, "staggered": True, "pipelined": "across"}
-      if value not in stagger:
-        raise UsageError(f"--{flag} takes whole, halves, staggered or pipelined, got {value!r}")
-      _set(d, "planner.stagger", stagger[value])
-      value = value != "whole"
+      from dats_jax.planning import CHUNK_LAYOUTS
+      if value not in CHUNK_LAYOUTS:
+        *names, last = CHUNK_LAYOUTS
+        raise UsageError(f"--{flag} takes {', '.join(names)} or {last}, got {value!r}")
+      _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
+      value = CHUNK_LAYOUTS[value]["half_chunks"]
     _set(d, path, value)
   if args.initial_action is not None:
     try:

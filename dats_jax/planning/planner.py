@@ -34,6 +34,14 @@ from dats_jax.planning.propagation import (COMPUTE_DTYPES, KERNELS, ROLLOUT_PROP
                                            canonical_propagation, make_model_propagator)
 
 
+# ``--planner-chunks`` names for wgmma-rollout's chunk layouts: PlannerConfig (and
+# wgmma_rollout.rollout_sampled) half_chunks and stagger; leaving both None is the kernel's choice
+CHUNK_LAYOUTS = {"whole": {"half_chunks": False, "stagger": False},
+                 "halves": {"half_chunks": True, "stagger": False},
+                 "staggered": {"half_chunks": True, "stagger": True},
+                 "pipelined": {"half_chunks": True, "stagger": "across"}}
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
   """Static planner sizes (defaults: the paper's code for walker2d; pendulum uses H = 50)."""
