@@ -62,10 +62,14 @@ PLAN_CHUNKS = {"default": {}, **CHUNK_LAYOUTS}
 
 def _plans(width: str, small: bool) -> dict:
   """The kernel's plans against full-float32 plans (``benchmarking.precision_check``) with chunk
-  layout ``width``: the first actions' largest difference and the mean return gap, each beside
-  the same between two float32 plans from different keys (CEM's own spread)."""
-  if width not in PLAN_CHUNKS:
-    raise SystemExit(f"--plans takes {', '.join(PLAN_CHUNKS)}, got {width!r}")
+  layout ``width`` ("LAYOUT" or "LAYOUT,SWISH", e.g. "default,tanh-bf16"): the first actions'
+  largest difference and the mean return gap, each beside the same between two float32 plans
+  from different keys (CEM's own spread)."""
+  layout, _, swish = width.partition(",")
+  if layout not in PLAN_CHUNKS or (swish and swish not in CHOICES[1]):
+    raise SystemExit(f"--plans takes LAYOUT[,SWISH] with LAYOUT one of {', '.join(PLAN_CHUNKS)}"
+                     f" and SWISH one of {', '.join(CHOICES[1])}, got {width!r}")
+  options = {**PLAN_CHUNKS[layout], **({"swish": swish} if swish else {})}
   if jax.default_backend() != "gpu":   # the interpreter stalls inside the enclosing jit here
     row = {"chunks": width, "skipped": "plans need a GPU: in the CPU interpreter the kernel's "
            "warp groups wait on each other inside precision_check's jit"}
@@ -76,7 +80,7 @@ def _plans(width: str, small: bool) -> dict:
           dict(particles=20, cases=8, block_rows=128))
   try:
     row = benchmarking.precision_check(propagation="tsinf", kernel="wgmma-rollout",
-                                       **size, **PLAN_CHUNKS[width])
+                                       **size, **options)
   except Exception as e:  # noqa: BLE001 - a failing layout is a result
     row = {"error": f"{type(e).__name__}: {str(e)[:600]}"}
   row = {"chunks": width, **row}
@@ -98,7 +102,8 @@ def main(argv=None):
                   help="also plan with the kernel against full-float32 plans "
                        "(benchmarking.precision_check: TSinf, P 20, 8 random states at walker2d "
                        "sizes), once per chunk layout given (default, whole, halves, staggered, "
-                       "pipelined; none given: default)")
+                       "pipelined; none given: default), each optionally with a swish form "
+                       "after a comma (default,tanh-bf16)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]

@@ -90,10 +90,16 @@
 #            in one process (benchmarks/ab_planner.py, 10 rounds of 30 calls; the prefix as a
 #            delay-4 run plans it; --same-actions 0). Ran at 8472f81 (H200) with half chunks
 #            in place of pipelined: x1.023 for half chunks, x0.965 staggered (faster in 10/10
-#            rounds), actions identical (~150 s, a guess)
+#            rounds), actions identical (~150 s, a guess). AB_CASES ("|"-separated JSON
+#            ab_planner cases), AB_CHECK (wgmma_rollout_check.py case fields after
+#            128,0,2000,smem) and AB_TOL (--same-actions; "" checks none) pick others
+#   planprof #7: the target planner (as ab times it) traced with jax.profiler: kernels per
+#            plan, GPU busy and idle time, the top kernels, so that the work outside the
+#            whole-horizon kernel is measured, not reckoned (~60 s, a guess)
 #   plans    #7: the whole-horizon kernel's plans against full-float32 plans (walker2d TSinf,
 #            P 20, 8 random states; benchmarking.precision_check via wgmma_rollout_check.py
-#            --plans), for the chunk layouts PLAN_CHUNKS (default "default whole pipelined"):
+#            --plans), for the chunk layouts PLAN_CHUNKS (default "default whole pipelined";
+#            an entry LAYOUT,SWISH also picks the swish, e.g. "default,tanh-bf16"):
 #            first-action difference and return gap beside two float32 plans' (~120 s, a guess)
 #   walker   #7: walker2d-mbbl wall per 1,000 env steps for 1 and 10 seeds (benchmarks/gpu_e2e.sh's
 #            walker part: paper preset, n = 1, 2 trials of 1,000 steps) with the e2e's planner
@@ -258,15 +264,24 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$W, \"seeds\": 10}" --case "{$W, \"seeds\": 100}" 2>&1 | grep "^sweep" | cut -c1-300
       peer; } ;;
     peer) piece peer 100 && { . benchmarks/gpu_setup.sh; peer; } ;;
+    planprof) piece planprof 70 && { . benchmarks/gpu_setup.sh
+      W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
+      W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
+      timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
+        --out "$OUT/target_planner_profile.jsonl" --profile-case "{$W, \"min_delay\": 4}" 2>&1 \
+        | grep "^profile" | cut -c1-300; } ;;
     ab) piece ab 150 && { . benchmarks/gpu_setup.sh; args=()
       timeout 90 python3 benchmarks/wgmma_rollout_check.py \
-        $(for w in full staggered pipelined; do echo --case 128,0,2000,smem,tanh,overlap,registers,whole,$w; done) \
+        $(for w in ${AB_CHECK:-tanh,overlap,registers,whole,full tanh,overlap,registers,whole,staggered \
+          tanh,overlap,registers,whole,pipelined}; do echo --case 128,0,2000,smem,$w; done) \
         --out "$OUT/ab_check.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-300
-      for c in '{"half_chunks": false}' '{"half_chunks": true, "stagger": true}' \
-          '{"half_chunks": true, "stagger": "across"}'; do
-        args+=(--case "$c"); done
+      ab='{"half_chunks": false}|{"half_chunks": true, "stagger": true}'
+      ab+='|{"half_chunks": true, "stagger": "across"}'   # AB_CASES: |-separated JSON cases
+      IFS='|' read -r -a cases <<< "${AB_CASES:-$ab}"
+      for c in "${cases[@]}"; do args+=(--case "$c"); done
+      tol=(); [ -n "${AB_TOL-0}" ] && tol=(--same-actions "${AB_TOL-0}")
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
-        --repeats 30 --same-actions 0 --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
+        --repeats 30 "${tol[@]}" --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
         | cut -c1-300; } ;;
     plans) piece plans 150 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
