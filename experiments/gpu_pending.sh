@@ -93,6 +93,11 @@
 #            rounds), actions identical (~150 s, a guess). AB_CASES ("|"-separated JSON
 #            ab_planner cases), AB_CHECK (wgmma_rollout_check.py case fields after
 #            128,0,2000,smem) and AB_TOL (--same-actions; "" checks none) pick others
+#   outside  #7: the target planner's work outside the whole-horizon kernel: the noise draws
+#            timed in turn (benchmarks/noise_draws.py), the planner traced with the top 60
+#            kernels at CEM_UNROLLS (default "1 5": CEM iterations per device-loop step) with
+#            XLA's optimised HLO (the 4 largest modules in hlo.tgz), and the unrolled CEM timed
+#            in turn against the loop, same actions (~150 s, a guess)
 #   planprof #7: the target planner (as ab times it) traced with jax.profiler: kernels per
 #            plan, GPU busy and idle time, the top kernels, so that the work outside the
 #            whole-horizon kernel is measured, not reckoned (~60 s, a guess)
@@ -270,6 +275,22 @@ for p in ${GPU_PENDING:-target}; do
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
         --out "$OUT/target_planner_profile.jsonl" --profile-case "{$W, \"min_delay\": 4}" 2>&1 \
         | grep "^profile" | cut -c1-300; } ;;
+    outside) piece outside 150 && { . benchmarks/gpu_setup.sh
+      W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
+      W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
+      W="$W"', "min_delay": 4'
+      timeout 60 python3 benchmarks/noise_draws.py --out "$OUT/noise_draws.jsonl" 2>&1 \
+        | grep "^noise" | cut -c1-300
+      prof=(); ab=(--case '{}')
+      for u in ${CEM_UNROLLS:-1 5}; do prof+=(--profile-case "{$W, \"top\": 60, \"cem_unroll\": $u}")
+        [ "$u" = 1 ] || ab+=(--case "{\"cem_unroll\": $u}"); done
+      XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" timeout $(( ($(left) - 5) / 2 )) \
+        python3 benchmarks/profile_planner.py --out "$OUT/outside_profile.jsonl" "${prof[@]}" \
+        2>&1 | grep "^profile" | cut -c1-300
+      (cd /tmp/hlo && tar czf "$OUT/hlo.tgz" $(ls -S *after_optimizations.txt | head -4))
+      timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${ab[@]}" --rounds 10 \
+        --repeats 30 --same-actions 0 --out "$OUT/ab_cem_unroll.jsonl" 2>&1 \
+        | grep "^ab\|differ" | cut -c1-300; } ;;
     ab) piece ab 150 && { . benchmarks/gpu_setup.sh; args=()
       timeout 90 python3 benchmarks/wgmma_rollout_check.py \
         $(for w in ${AB_CHECK:-tanh,overlap,registers,whole,full tanh,overlap,registers,whole,staggered \

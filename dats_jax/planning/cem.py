@@ -23,10 +23,14 @@ class CEMConfig:
   elites: int = 50        # K
   iterations: int = 5
   alpha: float = 0.1
+  unroll: int = 1         # iterations per device-loop step (``iterations``: no loop); the
+                          # result does not depend on it
 
   def __post_init__(self):
     if self.population < 1 or self.iterations < 1:
       raise ValueError("population and iterations must be >= 1")
+    if self.unroll < 1:
+      raise ValueError(f"unroll must be >= 1, got {self.unroll}")
     if not 1 <= self.elites <= self.population:
       raise ValueError(f"elites ({self.elites}) must be in [1, population ({self.population})]")
     if not 0.0 <= self.alpha < 1.0:
@@ -87,5 +91,7 @@ def cem_optimize(key: jax.Array, objective: Callable[[jax.Array, jax.Array], jax
 
   init = (mean, var, mean, jnp.zeros(()), jnp.zeros(()))
   keys = jax.random.split(key, config.iterations)
-  (mean, var, elite_mean, best, elite_ret), _ = jax.lax.scan(iteration, init, keys)
+  (mean, var, elite_mean, best, elite_ret), _ = jax.lax.scan(iteration, init, keys,
+                                                          unroll=min(config.unroll,
+                                                                     config.iterations))
   return CEMResult(elite_mean, mean, var, best, elite_ret)

@@ -88,6 +88,7 @@ class PlannerConfig:
                            # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
+  cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -149,7 +150,8 @@ class PlannerConfig:
 
   @property
   def cem(self) -> CEMConfig:
-    return CEMConfig(self.population, self.elites, self.iterations, self.alpha)
+    return CEMConfig(self.population, self.elites, self.iterations, self.alpha,
+                     self.cem_unroll)
 
 
 class PlannerState(NamedTuple):
