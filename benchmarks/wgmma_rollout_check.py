@@ -62,14 +62,22 @@ PLAN_CHUNKS = {"default": {}, **CHUNK_LAYOUTS}
 
 def _plans(width: str, small: bool) -> dict:
   """The kernel's plans against full-float32 plans (``benchmarking.precision_check``) with chunk
-  layout ``width`` ("LAYOUT" or "LAYOUT,SWISH", e.g. "default,tanh-bf16"): the first actions'
-  largest difference and the mean return gap, each beside the same between two float32 plans
+  layout ``width`` ("LAYOUT", optionally followed by a swish form and "draws=kernel", e.g.
+  "default,tanh-bf16" or "default,draws=kernel"): the first actions' largest difference and the mean return gap, each beside the same between two float32 plans
   from different keys (CEM's own spread)."""
-  layout, _, swish = width.partition(",")
-  if layout not in PLAN_CHUNKS or (swish and swish not in CHOICES[1]):
-    raise SystemExit(f"--plans takes LAYOUT[,SWISH] with LAYOUT one of {', '.join(PLAN_CHUNKS)}"
-                     f" and SWISH one of {', '.join(CHOICES[1])}, got {width!r}")
-  options = {**PLAN_CHUNKS[layout], **({"swish": swish} if swish else {})}
+  layout, *more = width.split(",")
+  options = dict(PLAN_CHUNKS.get(layout, {}))
+  for m in more:
+    if m in CHOICES[1]:
+      options["swish"] = m
+    elif m in ("draws=kernel", "draws=xla"):
+      options["draws"] = m.split("=")[1]
+    else:
+      layout = None
+  if layout not in PLAN_CHUNKS:
+    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla] with LAYOUT one of "
+                     f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])}, "
+                     f"got {width!r}")
   if jax.default_backend() != "gpu":   # the interpreter stalls inside the enclosing jit here
     row = {"chunks": width, "skipped": "plans need a GPU: in the CPU interpreter the kernel's "
            "warp groups wait on each other inside precision_check's jit"}
@@ -103,7 +111,8 @@ def main(argv=None):
                        "(benchmarking.precision_check: TSinf, P 20, 8 random states at walker2d "
                        "sizes), once per chunk layout given (default, whole, halves, staggered, "
                        "pipelined; none given: default), each optionally with a swish form "
-                       "after a comma (default,tanh-bf16)")
+                       "and where the noise is drawn after commas (default,tanh-bf16; "
+                       "default,draws=kernel)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]

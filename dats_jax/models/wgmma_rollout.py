@@ -90,6 +90,53 @@ def padded_hidden(hidden_sizes) -> int:
   return _round_up(max(hidden_sizes) + ONES, CHUNK)
 
 
+def _lowbias32(x: jax.Array) -> jax.Array:
+  """A 32-bit integer hash (uint32 -> uint32, a bijection; C. Wellons' "lowbias32")."""
+  x = x ^ (x >> 16)
+  x = x * jnp.uint32(0x7FEB352D)
+  x = x ^ (x >> 15)
+  x = x * jnp.uint32(0x846CA68B)
+  return x ^ (x >> 16)
+
+
+def hashed_normal(counter: jax.Array, w0: jax.Array, w1: jax.Array) -> jax.Array:
+  """Standard normal draws (float32) from uint32 counters and two uint32 seed words.
+
+  h = lowbias32(lowbias32(counter + w0) ^ w1); Box-Muller on its halves: a radius from the
+  high 16 bits ((u + 1/2) / 2^16, so the tails end at 4.9 sigma) and an angle from the low 16.
+  Integer, log, reciprocal square root and cosine operations only, so the kernel computes the
+  same values from the same counters (on the GPU through approximate log and cosine).
+  """
+  x = _lowbias32(_lowbias32(counter + w0) ^ w1)
+  u1 = ((x >> 16).astype(jnp.int32).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)
+  u2 = (x & jnp.uint32(0xFFFF)).astype(jnp.int32).astype(jnp.float32) * (1.0 / 65536.0) - 0.5
+  v = -2.0 * jnp.log(u1)
+  return v * lax.rsqrt(v) * jnp.cos((2.0 * math.pi) * u2)
+
+
+def noise_seeds(key: jax.Array, members: int) -> jax.Array:
+  """Seed words [K, 2] uint32 for :func:`rollout_sampled`'s in-kernel draws, from a key."""
+  return jax.random.bits(key, (members, 2), jnp.uint32)
+
+
+def _counters(t, rows: int, row, col):
+  """The counter of draw (step t, row, column) of a member's ``rows`` rows (int32 arithmetic,
+  wrapping, then uint32)."""
+  return ((t * rows + row) * STATES + col).astype(jnp.uint32)
+
+
+def kernel_noise(seeds: jax.Array, horizon: int, rows: int, s: int) -> jax.Array:
+  """The draws [K, H, R, S] that :func:`rollout_sampled` makes in the kernel when given
+  ``seeds`` [K, 2] (from :func:`noise_seeds`) for R rows a member: draw (k, t, r, j) is
+  hashed_normal(counter(t, r, j), seeds[k, 0], seeds[k, 1]); it depends on neither the rows
+  per kernel instance nor the other members or seeds of a batch."""
+  t = jnp.arange(horizon, dtype=jnp.int32)[:, None, None]
+  row = jnp.arange(rows, dtype=jnp.int32)[None, :, None]
+  col = jnp.arange(s, dtype=jnp.int32)[None, None, :]
+  counter = _counters(t, rows, row, col)
+  return jax.vmap(lambda w: hashed_normal(counter, w[0], w[1]))(seeds)
+
+
 def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser.
 
@@ -132,14 +179,16 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
 
 
 def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem",
-                  halves: int = 1) -> int:
-  """Shared memory of one instance: actions, noise, activations (unless they stay in
-  registers), ring (slots of H' / halves columns), action kernel (bf16); constants and the
-  states (float32: the starting states in, each step's out); the barriers."""
+                  halves: int = 1, drawn: bool = False) -> int:
+  """Shared memory of one instance: actions, noise (``drawn``: only the two seed words a
+  column, the draws made in the kernel), activations (unless they stay in registers), ring
+  (slots of H' / halves columns), action kernel (bf16); constants and the states (float32: the
+  starting states in, each step's out); the barriers."""
   rows = groups * BLOCK_ROWS
   hidden = h if activations == "smem" else 0
-  return (2 * (rows * (ACTIONS + STATES + hidden) + slots * CHUNK * h // halves + ACTIONS * h)
-          + 4 * (3 * STATES + rows * STATES) + _BARRIER_BYTES)
+  noise = 0 if drawn else STATES
+  return (2 * (rows * (ACTIONS + noise + hidden) + slots * CHUNK * h // halves + ACTIONS * h)
+          + 4 * (3 * STATES + rows * STATES + (2 * STATES if drawn else 0)) + _BARRIER_BYTES)
 
 
 def _half_index(j: int, q: int, c: int, h: int, stagger: bool) -> int:
@@ -189,7 +238,8 @@ def chunk_options(h: int, activations: str = "smem", overlap: bool = True,
   return bool(half_chunks), (False if stagger is None else stagger)
 
 
-def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int = 1) -> int:
+def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int = 1,
+           drawn: bool = False) -> int:
   """Ring slots by default: the most (at most MAX_SLOTS and C, times ``halves``) that fit
   shared memory and divide the ring chunks of a step, C times ``halves``, else the most that
   fit, at least 2.
@@ -200,7 +250,8 @@ def _slots(h: int, groups: int, c: int, activations: str = "smem", halves: int =
   and 4 slots (four steps a loop body) 2.36 (benchmarks/README.md).
   """
   fits = [n for n in range(2, halves * min(MAX_SLOTS, c) + 1)
-          if _shared_bytes(h, groups, n, activations, halves) <= _SHARED_MEMORY_BYTES] or [2]
+          if _shared_bytes(h, groups, n, activations, halves, drawn)
+          <= _SHARED_MEMORY_BYTES] or [2]
   return max(fits, key=lambda n: (halves * c % n == 0, n))
 
 
@@ -208,8 +259,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
-                 stagger: bool | str = False, sampled: int = STATES):
+                 stagger: bool | str = False, sampled: int = STATES, drawn: int = 0):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+
+  ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
+  words [K, 2, 64] uint32 (each word on every column), from which each step draws its noise in
+  the kernel (:func:`kernel_noise`), so that no draws are made or read from global memory.
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
   and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
@@ -241,7 +296,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   k, cs, _, w = ring.shape          # cs ring chunks of w columns
   h, c = w * halves, cs // halves   # H' and C: the chunks of 64 rows by H' columns
   layers = (c - 3) // (h // CHUNK)
-  _, horizon, r, _ = noise.shape
+  _, horizon, r, _ = actions.shape
   block = groups * BLOCK_ROWS
   owner = [0] + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [-1, -2]
   bf, f32 = jnp.bfloat16, jnp.float32
@@ -275,7 +330,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         if groups > 1:
           plgpu.set_max_registers(40, action="decrease")
         for src, dst in ((x0_g.at[member, rows], out_s), (ak_g.at[member], ak_s),
-                         (consts_g.at[member], consts_s)):
+                         (consts_g.at[member], consts_s),
+                         *([(noise_g.at[member], n_s)] if drawn else [])):
           plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
 
         def step(t, phase, carry):
@@ -295,7 +351,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               with jax.named_scope("slot_wait"):
                 plgpu.barrier_wait(consumed.at[s])
             plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
-            if j == 1:              # step t - 1's noise is used
+            if j == 1 and not drawn:   # step t - 1's noise is used
               @pl.when(t > 0)
               def _():
                 with jax.named_scope("noise_free_wait"):
@@ -306,7 +362,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         _steps(step, horizon, cs, slots)
         for f in range(horizon * cs, horizon * cs + slots):   # every phase observed
           plgpu.barrier_wait(consumed.at[f % slots])
-        plgpu.barrier_wait(n_free.at[0])
+        if not drawn:
+          plgpu.barrier_wait(n_free.at[0])
         plgpu.barrier_wait(a_free.at[0])
 
       @pl.when(wg < groups)
@@ -337,11 +394,21 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.commit_smem()
           return tail if stagger else None
 
-        def column(n, width=STATES):
-          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, width]."""
-          v = load(consts_s, n, wgmma_layout.reduce(0))
+        def column(n, width=STATES, ref=None):
+          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, width]; with
+          ``ref``, row n of that buffer."""
+          v = load(consts_s if ref is None else ref, n, wgmma_layout.reduce(0))
           v = lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
           return v if width == STATES else v[:, :width]
+
+        def draws(t):
+          """Step t's noise [64, sampled] of this warp group's rows (:func:`kernel_noise`)."""
+          def iota(dim):
+            v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
+            return v if interpret else plgpu.layout_cast(v, wgmma_layout)
+          row = iota(0) + (row_block * block + wg * BLOCK_ROWS)
+          return hashed_normal(_counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
+                               column(1, sampled, n_s))
 
         carried = state_in == "registers"
         start = load(out_s, mine, wgmma_layout) if carried else None   # float32 start states
@@ -453,11 +520,16 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             logvar = hi - _softplus(hi - narrow(raw))
             lo = column(1, sampled)
             logvar = lo + _softplus(logvar - lo)
-          with jax.named_scope("noise_wait"):
-            plgpu.barrier_wait(n_ready.at[0])
+          if drawn:
+            with jax.named_scope("draws"):
+              eps = draws(t)
+          else:
+            with jax.named_scope("noise_wait"):
+              plgpu.barrier_wait(n_ready.at[0])
           with jax.named_scope("sample"):
-            eps = narrow(load(n_s, mine, wgmma_layout).astype(f32))
-            plgpu.barrier_arrive(n_free.at[0])
+            if not drawn:
+              eps = narrow(load(n_s, mine, wgmma_layout).astype(f32))
+              plgpu.barrier_arrive(n_free.at[0])
             if state is None:
               state = load(out_s, mine, wgmma_layout)
             nxt = state * column(2) + mean
@@ -483,12 +555,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
-        plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES)),
+        (plgpu.SMEM((2, STATES), jnp.uint32) if drawn else
+         plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))),
         plgpu.SMEM((slots, CHUNK, w), bf, transforms=_transforms(CHUNK)),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((3, STATES), f32),
         plgpu.SMEM((block, STATES), f32),
-        plgpu.Barrier(num_arrivals=3, num_barriers=1),
+        plgpu.Barrier(num_arrivals=3 + bool(drawn), num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
@@ -525,20 +598,22 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
-               stagger: bool | str = False, sampled: int = STATES):
+               stagger: bool | str = False, sampled: int = STATES, drawn: int = 0):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
                                  piecewise=piecewise, interpret=interpret, trace=trace,
-                                 halves=halves, stagger=stagger, sampled=sampled))
+                                 halves=halves, stagger=stagger, sampled=sampled,
+                                 drawn=drawn))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
-                 halves: int = 1) -> int:
+                 halves: int = 1, drawn: bool = False) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
   (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
-  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations, halves) - 1024
+  spare = (_SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations, halves, drawn)
+           - 1024)
   return max(0, (spare // (groups + 1) - 12) // 16)
 
 
@@ -555,13 +630,16 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
-  by step, with the noise rounded to bf16; one kernel launch for the horizon.
+  by step; one kernel launch for the horizon. Given draws, the noise is rounded to bf16 and
+  read from global memory each step; given seed words, each step draws its own in the kernel
+  (float32, :func:`kernel_noise`), and no draws are made or stored outside it.
 
   Args:
     packed: from :func:`pack_rollout`.
     x0: [K, R, S] start states of each member's rows.
     actions: [K, H, R, A].
-    noise: [K, H, R, S] standard normal draws.
+    noise: [K, H, R, S] standard normal draws, or seed words [K, 2] uint32
+      (:func:`noise_seeds`) for the kernel's own draws (:func:`kernel_noise` gives them).
     block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
     slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory and
       divide C, else the most that fit (walker2d sizes: 3 at 64 and at 128 rows; with
@@ -623,11 +701,16 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if stagger and not (half_chunks and overlap and h == 4 * CHUNK):
     raise ValueError(f"kernel 'wgmma-rollout' staggers a layer's swish with half_chunks, "
                      f"overlap and hidden layers padded to {4 * CHUNK} (here {h})")
-  slots = _slots(h, groups, c, activations, halves) if slots is None else slots
+  drawn = noise.ndim == 2
+  if drawn and (noise.shape[-1] != 2 or noise.dtype != jnp.uint32):
+    raise ValueError(f"kernel 'wgmma-rollout' draws its noise from seed words [K, 2] uint32 "
+                     f"(noise_seeds) or takes draws [K, H, R, S]; got {noise.dtype}"
+                     f"{list(noise.shape)}")
+  slots = _slots(h, groups, c, activations, halves, drawn) if slots is None else slots
   most = halves * min(MAX_SLOTS, c)
   if not 2 <= slots <= most:
     raise ValueError(f"kernel 'wgmma-rollout' takes 2 to {most} ring slots here, got {slots}")
-  need = _shared_bytes(h, groups, slots, activations, halves)
+  need = _shared_bytes(h, groups, slots, activations, halves, drawn)
   if need > _SHARED_MEMORY_BYTES:
     raise ValueError(f"kernel 'wgmma-rollout' needs {need // 1024} KiB of shared memory at "
                      f"{block_rows} rows and {slots} ring slots (at most "
@@ -638,8 +721,11 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
   acts = jnp.zeros((k, horizon, rp, ACTIONS), jnp.bfloat16).at[:, :, :r, :a].set(
       actions.astype(jnp.bfloat16))
-  eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
-      noise.astype(jnp.bfloat16))
+  if drawn:                                  # each seed word on every column
+    eps = jnp.broadcast_to(noise[:, :, None], (k, 2, STATES))
+  else:
+    eps = jnp.zeros((k, horizon, rp, STATES), jnp.bfloat16).at[:, :, :r, :s].set(
+        noise.astype(jnp.bfloat16))
   if swish not in SWISH:
     raise ValueError(f"kernel 'wgmma-rollout' computes swish as one of {sorted(SWISH)}, "
                      f"got {swish!r}")
@@ -648,7 +734,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                      f"got {state_in!r}")
   trace = None
   if trace_dir is not None and not interpret:
-    space = trace_events(h, groups, slots, activations, halves)
+    space = trace_events(h, groups, slots, activations, halves, drawn)
     layers = (c - 3) // (h // CHUNK)
     per_step = 2 * halves * c + (1 + bool(stagger)) * (layers + 1) + 8   # a compute warp group's regions
     needed = horizon * per_step + 4
@@ -659,7 +745,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     trace = (trace_dir, space)
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace, halves, stagger, sampled)(
+                   interpret, trace, halves, stagger, sampled, r if drawn else 0)(
       _halve(packed.ring, stagger) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
       x, acts, eps)
   return out[:, :, :r, :s]

@@ -86,6 +86,8 @@ class PlannerConfig:
                            # while the next layer's first chunks are (hidden layers padded to
                            # 256). Both None: the kernel's choice, staggered half chunks where
                            # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
+  draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel") or
+                           # by XLA before it ("xla"); None: the propagator's default
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
@@ -123,6 +125,8 @@ class PlannerConfig:
         object.__setattr__(self, name, fast if wgmma else plain)
     if self.swish not in ("exact", "tanh", "tanh-bf16"):
       raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
+    if self.draws not in (None, "kernel", "xla"):
+      raise ValueError(f"draws must be 'kernel' or 'xla', got {self.draws!r}")
     if self.stagger not in (None, False, True, "across"):
       raise ValueError(f"stagger must be False, True or 'across', got {self.stagger!r}")
     if self.stagger and not (self.half_chunks is not False and self.mma == "overlap"):
@@ -320,11 +324,11 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
   (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
-  half_chunks, stagger);
+  half_chunks, stagger, draws);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
                                     config.mma == "overlap", config.half_chunks,
-                                    config.stagger)
+                                    config.stagger, config.draws)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -66,7 +66,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
                           activations: str = "smem", swish: str = "tanh",
                           overlap: bool = True, half_chunks: bool | None = None,
-                          stagger: bool | str | None = None):
+                          stagger: bool | str | None = None, draws: str | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -98,7 +98,14 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       layer's left half's swish during its right half's last MMAs (and with "across" its right
       half's during the next layer's first MMAs); both None: the kernel's choice
       (:func:`wgmma_rollout.chunk_options`); other kernels ignore both.
+    draws: where "wgmma-rollout" draws TSinf's noise: "kernel" (each step in the kernel, from
+      two seed words a member: :func:`wgmma_rollout.kernel_noise`) or "xla"
+      (``jax.random.normal`` before the kernel, which reads it each step); None: "xla" (for
+      now); other kernels draw with XLA.
   """
+  if draws not in (None, "kernel", "xla"):
+    raise ValueError(f"draws must be 'kernel' or 'xla', got {draws!r}")
+  in_kernel = draws == "kernel" and kernel == "wgmma-rollout"
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
@@ -192,7 +199,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                        num_warps=num_warps)
       return traj.reshape(h, n, p, s)
     check_particles(p)
-    noise = jax.random.normal(key, (k, h, n * p // k, s))
+    noise = (wgmma_rollout.noise_seeds(key, k) if in_kernel else
+             jax.random.normal(key, (k, h, n * p // k, s)))
     if kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
