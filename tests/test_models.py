@@ -616,6 +616,14 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
     assert "mosaic_gpu" in exported.mlir_module()
+  # The noise drawn in the kernel from seed words (iota, integer hashing, log, cos in the
+  # WGMMA layout), with the default staggered halves and with whole chunks.
+  for chunks in ({}, {"half_chunks": False}):
+    call = jax.vmap(lambda x, a, w: wr.rollout_sampled(packed, x, a, w, block_rows=128,
+                                                       interpret=False, **chunks))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
+        jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 2), jnp.uint32))
+    assert "mosaic_gpu" in exported.mlir_module()
 
 
 def test_rollout_kernel_matches_a_python_loop_of_the_ensemble_mean():
