@@ -97,7 +97,8 @@
 #            timed in turn (benchmarks/noise_draws.py), the planner traced with the top 60
 #            kernels at CEM_UNROLLS (default "1 5": CEM iterations per device-loop step) with
 #            XLA's optimised HLO (the 4 largest modules in hlo.tgz), and the unrolled CEM timed
-#            in turn against the loop, same actions (~150 s, a guess)
+#            in turn against the loop, same actions (~150 s, a guess); OUTSIDE_KEYS adds
+#            planner keys to the traced cases
 #   planprof #7: the target planner (as ab times it) traced with jax.profiler: kernels per
 #            plan, GPU busy and idle time, the top kernels, so that the work outside the
 #            whole-horizon kernel is measured, not reckoned (~60 s, a guess)
@@ -278,7 +279,7 @@ for p in ${GPU_PENDING:-target}; do
     outside) piece outside 150 && { . benchmarks/gpu_setup.sh
       W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
       W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
-      W="$W"', "min_delay": 4'
+      W="$W"', "min_delay": 4'"${OUTSIDE_KEYS:-}"   # e.g. ', "draws": "kernel"'
       timeout 60 python3 benchmarks/noise_draws.py --out "$OUT/noise_draws.jsonl" 2>&1 \
         | grep "^noise" | cut -c1-300
       prof=(); ab=(--case '{}')
