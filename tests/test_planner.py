@@ -221,6 +221,45 @@ def test_prefix_runs_only_the_delays_steps_with_the_masked_scans_numbers():
   assert whiles(6) == whiles(0) - 1 and whiles(2) == whiles(0)
 
 
+def test_prefix_rolls_its_fixed_steps_through_a_whole_horizon_rollout():
+  """With a ``rollout`` attribute (the whole-horizon kernels) the prefix's first static_steps
+  run in one call of it, the rest step by step: on cart-pole's true dynamics, from states
+  that terminate inside the prefix, the particles, returns and alive flags equal the step
+  loop's, for delays at and past the static steps."""
+  task = envs.make("cartpole")
+  step = true_propagator(task.true_dynamics)
+  used = []
+
+  def with_rollout(key, params, x, act):
+    return step(key, params, x, act)
+
+  def whole(key, params, obs, actions):           # [H, N, P, A] -> [H, N, P, S]
+    used.append(actions.shape)
+    def body(x, act):
+      nxt = step(key, params, x, act)
+      return nxt, nxt
+    return jax.lax.scan(body, obs, actions)[1]
+  with_rollout.rollout = whole
+  pending = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (6, 1)), jnp.float32)
+  for obs in (jnp.asarray([0.0, 0.5, 0.14, 1.0]), jnp.asarray([0.1, 0.0, 0.02, -0.1])):
+    for static, delay in ((4, 4), (3, 5), (6, 6)):
+      got = rollout_prefix(jax.random.key(0), with_rollout, task.reward_fn, task.termination_fn,
+                           None, obs, pending, delay, 3, static_steps=static)
+      want = rollout_prefix(jax.random.key(0), step, task.reward_fn, task.termination_fn, None,
+                            obs, pending, delay, 3, static_steps=static)
+      for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-5)
+  assert used and all(shape[0] in (3, 4, 6) and shape[1:] == (1, 3, 1) for shape in used)
+  # The first state terminates at the prefix's 4th step (its pole passes 12 degrees): alive
+  # is 0 after 4 steps, 1 after 3.
+  first = rollout_prefix(jax.random.key(0), with_rollout, task.reward_fn, task.termination_fn,
+                         None, jnp.asarray([0.0, 0.5, 0.14, 1.0]), pending, 4, 3, static_steps=4)
+  three = rollout_prefix(jax.random.key(0), with_rollout, task.reward_fn, task.termination_fn,
+                         None, jnp.asarray([0.0, 0.5, 0.14, 1.0]), pending, 3, 3, static_steps=3)
+  assert float(three[2].min()) == 1.0
+  assert float(first[2].max()) == 0.0
+
+
 def _noiseless_model():
   model = DynamicsModel(EnsembleConfig(hidden_sizes=(8,), weight_decays=(0, 0)), 3, 1)
   state = model.init(jax.random.key(0))

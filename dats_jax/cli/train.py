@@ -65,6 +65,11 @@ OVERRIDES = [
      "swish during its right half's last MMAs; pipelined: and its right half's during the "
      "next layer's first MMAs, experimental); default: staggered for hidden layers padded to "
      "256 (e.g. 200 units) with overlapping MMAs, else whole"),
+    ("planner-draws", "planner.draws", str,
+     "wgmma-rollout: TSinf's noise drawn in the kernel from two seed words a member (kernel, "
+     "the default) or by XLA before it and read by the kernel each step (xla)"),
+    ("planner-cem-unroll", "planner.cem_unroll", int,
+     "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
     ("hidden", "ensemble.hidden_sizes", str, "hidden widths, comma-separated (e.g. 200,200)"),
     ("epochs", "ensemble.epochs", int, "training epochs per trial"),

@@ -86,8 +86,8 @@ class PlannerConfig:
                            # while the next layer's first chunks are (hidden layers padded to
                            # 256). Both None: the kernel's choice, staggered half chunks where
                            # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
-  draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel") or
-                           # by XLA before it ("xla"); None: the propagator's default
+  draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel", the
+                           # default) or by XLA before it ("xla")
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
@@ -177,6 +177,9 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
   device loop of traced length, so a buffer sized for a sweep's largest delay costs a smaller
   delay nothing (vmapped over runs of several delays, the loop runs the largest one's). Step
   i draws its noise from the i-th key of ``split(key, D)``, whatever D and the delay. A
+  propagator with a ``rollout`` attribute (the whole-horizon kernels) rolls the first
+  ``static_steps`` in one call of it instead, from the first key (one kernel launch in place of
+  a few small ones a step). A
   propagator marked ``static_loops_only`` (the Mosaic GPU interpreter's kernels, whose
   callbacks a traced-length loop cannot vmap) rolls all D steps and keeps the first
   ``delay``: the same result. ``unroll``: steps per iteration of the fixed-length scans.
@@ -208,11 +211,31 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
     carry = scan(masked, carry, jnp.arange(d))
   else:
     m = min(max(int(static_steps), 0), d)
-    carry = scan(lambda c, i: (step(i, *c), None), carry, jnp.arange(m))
+    whole = getattr(propagate, "rollout", None)
+    if whole is not None and m > 0:
+      x, ret, alive = carry
+      acts = jnp.broadcast_to(pending[:m, None, None, :], (m, 1, particles, a))
+      traj = whole(keys[0], params, x, acts)                        # [m, 1, P, S]
+      r, alive_t, alive = _scored(reward_fn, termination_fn, x, acts, traj, alive)
+      carry = (traj[-1], ret + jnp.sum(jnp.where(alive_t > 0, r, 0.0), axis=0), alive)
+    else:
+      carry = scan(lambda c, i: (step(i, *c), None), carry, jnp.arange(m))
     if m < d:
       n = jnp.clip(jnp.asarray(delay, jnp.int32), m, d)
       carry = jax.lax.fori_loop(m, n, lambda i, c: step(i, *c), carry)
   return tuple(c[0] for c in carry)
+
+
+def _scored(reward_fn, termination_fn, x, acts, traj, alive):
+  """Rewards [H, ...] of a trajectory ``traj`` [H, ..., S] rolled from ``x`` [..., S] through
+  ``acts`` [H, ..., A], with ``alive`` [...] (0/1) before each step ([H, ...]: a step counts
+  while every earlier state survived) and after the last."""
+  prev = jnp.concatenate([x[None], traj[:-1]], axis=0)
+  r = reward_fn(prev, acts, traj)
+  survive = 1.0 - termination_fn(traj)
+  ones = jnp.ones((1,) + survive.shape[1:])
+  alive_t = alive[None] * jnp.cumprod(jnp.concatenate([ones, survive[:-1]], axis=0), axis=0)
+  return r, alive_t, alive_t[-1] * survive[-1]
 
 
 def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, alive, seqs,
@@ -232,11 +255,7 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
   if whole is not None:
     acts = jnp.broadcast_to(jnp.swapaxes(seqs, 0, 1)[:, :, None, :], (h, n, p, a))
     traj = whole(key, params, xs, acts)                             # [H, N, P, S]
-    prev = jnp.concatenate([xs[None], traj[:-1]], axis=0)
-    r = reward_fn(prev, acts, traj)                                 # [H, N, P]
-    survive = 1.0 - termination_fn(traj)
-    alive_t = alive[None] * jnp.cumprod(
-        jnp.concatenate([jnp.ones((1, n, p)), survive[:-1]], axis=0), axis=0)
+    r, alive_t, _ = _scored(reward_fn, termination_fn, xs, acts, traj, alive)   # [H, N, P]
     counted = (alive_t > 0) & (weights[:, None, None] > 0)
     return jnp.sum(jnp.where(counted, r, 0.0), axis=0)
 

@@ -99,13 +99,14 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       half's during the next layer's first MMAs); both None: the kernel's choice
       (:func:`wgmma_rollout.chunk_options`); other kernels ignore both.
     draws: where "wgmma-rollout" draws TSinf's noise: "kernel" (each step in the kernel, from
-      two seed words a member: :func:`wgmma_rollout.kernel_noise`) or "xla"
-      (``jax.random.normal`` before the kernel, which reads it each step); None: "xla" (for
-      now); other kernels draw with XLA.
+      two seed words a member: :func:`wgmma_rollout.kernel_noise`; the default) or "xla"
+      (``jax.random.normal`` before the kernel, which reads it each step: 0.13 ms of each
+      CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
+      TSinf planner took 1.15x the time, benchmarks/README.md); other kernels draw with XLA.
   """
   if draws not in (None, "kernel", "xla"):
     raise ValueError(f"draws must be 'kernel' or 'xla', got {draws!r}")
-  in_kernel = draws == "kernel" and kernel == "wgmma-rollout"
+  in_kernel = draws in (None, "kernel") and kernel == "wgmma-rollout"
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
