@@ -250,6 +250,10 @@ def test_prefix_rolls_its_fixed_steps_through_a_whole_horizon_rollout():
       for g, w in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-5)
   assert used and all(shape[0] in (3, 4, 6) and shape[1:] == (1, 3, 1) for shape in used)
+  used.clear()                                    # whole_steps=False: a step at a time
+  rollout_prefix(jax.random.key(0), with_rollout, task.reward_fn, task.termination_fn, None,
+                 obs, pending, 4, 3, static_steps=4, whole_steps=False)
+  assert not used
   # The first state terminates at the prefix's 4th step (its pole passes 12 degrees): alive
   # is 0 after 4 steps, 1 after 3.
   first = rollout_prefix(jax.random.key(0), with_rollout, task.reward_fn, task.termination_fn,

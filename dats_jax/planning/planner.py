@@ -91,6 +91,9 @@ class PlannerConfig:
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
+  prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
+                           # whole-horizon rollout in one call, where it has one (else a step
+                           # at a time)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -169,7 +172,8 @@ class Planner(NamedTuple):
 
 
 def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
-                   particles: int, unroll: int = 1, static_steps: int = 0):
+                   particles: int, unroll: int = 1, static_steps: int = 0,
+                   whole_steps: bool = True):
   """Rolls P particles from ``obs`` [S] through the first ``delay`` rows of ``pending`` [D, A].
 
   Only those ``delay`` steps run: the first ``static_steps`` (a static lower bound on the
@@ -179,7 +183,7 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
   i draws its noise from the i-th key of ``split(key, D)``, whatever D and the delay. A
   propagator with a ``rollout`` attribute (the whole-horizon kernels) rolls the first
   ``static_steps`` in one call of it instead, from the first key (one kernel launch in place of
-  a few small ones a step). A
+  a few small ones a step), unless ``whole_steps`` is False. A
   propagator marked ``static_loops_only`` (the Mosaic GPU interpreter's kernels, whose
   callbacks a traced-length loop cannot vmap) rolls all D steps and keeps the first
   ``delay``: the same result. ``unroll``: steps per iteration of the fixed-length scans.
@@ -211,7 +215,7 @@ def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pendi
     carry = scan(masked, carry, jnp.arange(d))
   else:
     m = min(max(int(static_steps), 0), d)
-    whole = getattr(propagate, "rollout", None)
+    whole = getattr(propagate, "rollout", None) if whole_steps else None
     if whole is not None and m > 0:
       x, ret, alive = carry
       acts = jnp.broadcast_to(pending[:m, None, None, :], (m, 1, particles, a))
@@ -319,7 +323,7 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
       pending = pending[:0]
     x, pre_ret, alive = rollout_prefix(key_prefix, propagate, reward_fn, termination_fn,
                                        params, obs, pending, delay, p, config.unroll,
-                                       config.min_delay)
+                                       config.min_delay, config.prefix_rollout)
     weights = jnp.ones(h)
     if config.horizon_includes_delay:
       weights = (jnp.arange(h) < h - delay).astype(jnp.float32)
