@@ -395,3 +395,22 @@ def test_wgmma_rollout_check_plans_each_chunk_layout_against_float32(monkeypatch
     mod._plans("quarters", False)
   monkeypatch.setattr(mod.jax, "default_backend", lambda: "cpu")
   assert "skipped" in mod._plans("default", False) and len(seen) == 3
+
+
+def test_noise_draws_times_each_way_and_the_unrolled_cem_plans_the_same(tmp_path):
+  """benchmarks/noise_draws.py: one row per way of drawing the kernel's noise, each a standard
+  normal sample (moments of its draws); an unknown way is refused. And the CEM iterations
+  unrolled (PlannerConfig.cem_unroll) plan the same actions as the loop."""
+  mod = _module("noise_draws")
+  out = tmp_path / "noise.jsonl"
+  assert mod.main(["--small", "--rounds", "1", "--repeats", "1", "--out", str(out)]) == 0
+  rows = [json.loads(line) for line in out.read_text().splitlines()]
+  assert [r["draw"] for r in rows] == list(mod.DRAWS)
+  for r in rows:
+    assert abs(r["mean"]) < 0.1 and abs(r["std"] - 1.0) < 0.1 and r["run_ms_median"] > 0
+  with pytest.raises(SystemExit, match="--draws takes"):
+    mod.main(["--small", "--draws", "philox"])
+  ab = _module("ab_planner")
+  rc = ab.main(["--small", "--rounds", "1", "--repeats", "1", "--case", "{}",
+                "--case", '{"cem_unroll": 2}', "--same-actions", "1e-6"])
+  assert rc == 0

@@ -6,8 +6,8 @@ member transposes, about 8 more launches) costs as much again (benchmarks/README
 TSinf every particle keeps its member for the whole horizon, so one kernel instance can roll
 its rows of one member through all H steps without leaving the chip: states stay in registers
 (float32), each step streams the member's weights from L2 through the same TMA ring as the
-per-step kernel, and only the actions, the noise and the states of the trajectory cross
-global memory. A CEM iteration is then one launch.
+per-step kernel, and only the actions, the noise (unless drawn in the kernel) and the states of
+the trajectory cross global memory. A CEM iteration is then one launch.
 
 Shared memory is the constraint (227 KiB at 128 rows per instance): the more of it the weight
 ring gets, the more chunks are in flight, and on an H100 the ring is latency-bound (a 32 KiB
@@ -37,8 +37,11 @@ H' = 256 both are the default since 2026-12-21 (4.6% off the walker2d TSinf plan
 ``trace_dir`` records each warp group's named regions with Mosaic GPU's profiler
 (benchmarks/wgmma_rollout_profile.py sums them).
 
-Operands are bf16 with float32 accumulation; the noise is rounded to bf16 (the sampled offset
-std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
+Operands are bf16 with float32 accumulation. Given seed words instead of draws (the planner's
+default since 2026-12-22), each step draws its noise in the kernel (float32, a counter hash and
+Box-Muller: :func:`kernel_noise`), so no noise array crosses global memory: on an H200 that took
+the walker2d TSinf planner from 4.02 to 3.50 ms an action (benchmarks/README.md). Given draws,
+they are rounded to bf16 (the sampled offset std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
 actions to 16, hidden layers to one multiple of 64 (at most 256, with two units to spare).
 
 Letters: K members, R rows, S states, A actions, H horizon steps, H' padded hidden units,
