@@ -149,9 +149,12 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   chunking = {}
   if cfg.kernel == "wgmma-rollout":   # the chunk options the kernel resolves (None: its choice)
     from dats_jax.models import wgmma_rollout
+    multiple = cfg.hidden_multiple or wgmma_rollout.CHUNK
     chunking = dict(zip(("half_chunks", "stagger"), wgmma_rollout.chunk_options(
-        wgmma_rollout.padded_hidden(hidden), cfg.activations, cfg.mma == "overlap",
+        wgmma_rollout.padded_hidden(hidden, multiple), cfg.activations, cfg.mma == "overlap",
         cfg.half_chunks, cfg.stagger)))
+    chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
+                    cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,

@@ -254,6 +254,13 @@ def test_planner_chunks_flag_reaches_the_planner_config():
     resolve_config(parse(["--planner-draws", "numpy"]), "dats", 1)
   with pytest.raises(UsageError, match="unroll must be >= 1"):
     resolve_config(parse(["--planner-cem-unroll", "0"]), "dats", 1)
+  narrow = resolve_config(parse(["--planner-hidden-multiple", "16"]), "dats", 1).planner
+  assert narrow.hidden_multiple == 16 and narrow.half_chunks is None
+  with pytest.raises(UsageError, match="hidden_multiple must be 64 or 16"):
+    resolve_config(parse(["--planner-hidden-multiple", "32"]), "dats", 1)
+  with pytest.raises(UsageError, match="hidden_multiple=16 is an option"):
+    resolve_config(parse(["--planner-hidden-multiple", "16", "--planner-chunks", "staggered"]),
+                   "dats", 1)
 
 
 def test_plot_and_version(tmp_path, capsys, monkeypatch):

@@ -515,6 +515,53 @@ def test_wgmma_rollout_draws_its_noise_in_the_kernel_from_seed_words():
                   draws="numpy")
 
 
+def test_wgmma_rollout_narrow_padding_matches_a_python_loop():
+  """pack_rollout(hidden_multiple=16) pads hidden layers to a multiple of 16 (144 for 130
+  units, not 192): each layer's last ring chunk holds 16 rows and is copied and multiplied as
+  such, the two heads share one product (64 columns each), operands sit in the 32-byte
+  swizzle. Interpreted, its states match the Python loop, with the defaults and with swish
+  exact, serial MMAs and piecewise stores (whose last piece is 16 columns); at walker2d sizes
+  it pads 200 units to 208 and lowers for CUDA (4 ring slots of 17 chunks, drawn noise or
+  given). Half chunks, register activations and a narrow H' under 128 are refused."""
+  from dats_jax.models import wgmma_rollout as wr
+  model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (40, 130), 40)
+  packed = wr.pack_rollout(params, norm, 3, model.absolute_targets, hidden_multiple=16)
+  # 1 state chunk, 3 chunks for the 144 x 144 layer (64, 64, 16 rows), 3 for both heads.
+  assert packed.ring.shape == (2, 7, 64, 144) and wr._step_layout(7, 144)[0] == 1
+  ref, _ = _sampled_rollout_reference(model, params, norm, x0, acts,
+                                      eps.astype(jnp.bfloat16).astype(jnp.float32))
+  with jax.disable_jit():
+    got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=2)
+    plain = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=3, swish="exact",
+                               overlap=False, piecewise=True)
+  for variant in (got, plain):
+    np.testing.assert_allclose(variant, ref, rtol=0.02, atol=0.02)
+  with pytest.raises(ValueError, match="whole chunks with activations='smem'"):
+    wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, half_chunks=True)
+  with pytest.raises(ValueError, match="only from 128"):
+    small = dict(model.elite_params(model.init(jax.random.key(0))))
+    m2 = DynamicsModel(EnsembleConfig(2, (40, 70), weight_decays=(0, 0, 0)), 3, 2)  # H' 80
+    wr.pack_rollout(m2.elite_params(m2.init(jax.random.key(0))), norm, 3, m2.absolute_targets,
+                    hidden_multiple=16)
+  with pytest.raises(ValueError, match="hidden_multiple must be"):
+    wr.pack_rollout(small, norm, 3, model.absolute_targets, hidden_multiple=32)
+  walker = DynamicsModel(EnsembleConfig(5, (200, 200, 200, 200)), 17, 6)
+  state = walker.init(jax.random.key(0))
+  wide = wr.pack_rollout(walker.elite_params(state), state.normalizer, 17,
+                         walker.absolute_targets, hidden_multiple=16)
+  assert wide.ring.shape == (5, 1 + 3 * 4 + 4, 64, 208)
+  from dats_jax.planning import make_model_propagator   # the planner's option reaches the pack
+  prop = make_model_propagator(walker, "tsinf", "bfloat16", "wgmma-rollout", hidden_multiple=16)
+  assert prop.prepare(state)[2].ring.shape == wide.ring.shape
+  assert wr._slots(208, 2, 17, drawn=True) == 4
+  for noise in (jnp.zeros((2, 5, 2), jnp.uint32), jnp.zeros((2, 5, 30, 400, 17))):
+    call = jax.vmap(lambda x, a, e: wr.rollout_sampled(wide, x, a, e, block_rows=128,
+                                                       interpret=False))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
+        jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), noise)
+    assert "mosaic_gpu" in exported.mlir_module()
+
+
 def test_wgmma_rollout_staggered_halves_match_a_python_loop():
   """rollout_sampled(half_chunks=True, stagger=True) at H' = 256 (one hidden-to-hidden
   layer, 7 chunks, 14 ring halves; 3 steps): the halved ring holds each hidden layer's left halves

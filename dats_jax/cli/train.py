@@ -68,6 +68,9 @@ OVERRIDES = [
     ("planner-draws", "planner.draws", str,
      "wgmma-rollout: TSinf's noise drawn in the kernel from two seed words a member (kernel, "
      "the default) or by XLA before it and read by the kernel each step (xla)"),
+    ("planner-hidden-multiple", "planner.hidden_multiple", int,
+     "wgmma-rollout: hidden layers padded to a multiple of 64 (default) or 16 (experimental: "
+     "208 for 200 units, 0.69x the multiply-adds; whole chunks)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),

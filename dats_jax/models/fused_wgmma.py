@@ -229,9 +229,9 @@ def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = F
   if not piecewise:
     dst[...] = fn(out).astype(jnp.bfloat16)
     return
-  for j in range(out.shape[1] // CHUNK):
-    dst.at[:, pl.ds(j * CHUNK, CHUNK)][...] = fn(
-        out[:, j * CHUNK:(j + 1) * CHUNK]).astype(jnp.bfloat16)
+  for j in range(0, out.shape[1], CHUNK):      # the last piece shorter at a narrow H'
+    width = min(CHUNK, out.shape[1] - j)
+    dst.at[:, pl.ds(j, width)][...] = fn(out[:, j:j + width]).astype(jnp.bfloat16)
 
 
 def ring_products(acc, chunks, ring_s, ready, consumed, overlap: bool, tail=None, *,

@@ -72,7 +72,8 @@ ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
 MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
-_BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
+_BARRIER_BYTES = 2048  # room for the mbarriers (8 bytes each) and the buffers' alignment (5
+                      # slots of the narrow layout took 888 bytes more than the rest here)
 
 
 class RolloutPacked(NamedTuple):
@@ -87,10 +88,31 @@ class RolloutPacked(NamedTuple):
                             # (deltas and the ones columns), 0 where the target is the state
 
 
-def padded_hidden(hidden_sizes) -> int:
+NARROW = 16           # pack_rollout's hidden_multiple for the narrow layout (32-byte swizzle)
+
+
+def padded_hidden(hidden_sizes, multiple: int = CHUNK) -> int:
   """H': the hidden units the kernel multiplies for these hidden widths (the widest and the
-  two ones units, rounded up to a multiple of 64)."""
-  return _round_up(max(hidden_sizes) + ONES, CHUNK)
+  two ones units, rounded up to a multiple of ``multiple``: 64, or 16 for the narrow layout)."""
+  return _round_up(max(hidden_sizes) + ONES, multiple)
+
+
+def _pieces(h: int) -> list[int]:
+  """Rows of each 64-row ring chunk of a layer with H' inputs (the last one shorter at an H'
+  that is no multiple of 64)."""
+  return [min(CHUNK, h - i) for i in range(0, h, CHUNK)]
+
+
+def _step_layout(c: int, h: int) -> tuple[int, list[int]]:
+  """(L, owner) of a step's C ring chunks at H': owner[j] is 0 for layer 0's state chunk, n for
+  hidden layer n's chunks, -1 and -2 for the mean and log-variance heads (one chunk each, their
+  64-row pieces side by side), or, in the narrow layout (H' no multiple of 64), -3 for the two
+  heads together (64 columns each, side by side) in 64-row chunks like a hidden layer's."""
+  per = len(_pieces(h))
+  heads = 2 if h % CHUNK == 0 else per
+  layers = (c - 1 - heads) // per
+  tail = [-1, -2] if h % CHUNK == 0 else [-3] * per
+  return layers, [0] + [n for n in range(1, layers + 1) for _ in range(per)] + tail
 
 
 def _lowbias32(x: jax.Array) -> jax.Array:
@@ -140,13 +162,20 @@ def kernel_noise(seeds: jax.Array, horizon: int, rows: int, s: int) -> jax.Array
   return jax.vmap(lambda w: hashed_normal(counter, w[0], w[1]))(seeds)
 
 
-def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
+def pack_rollout(params, normalizer, obs_size: int, absolute,
+                 hidden_multiple: int = CHUNK) -> RolloutPacked:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser.
 
   ``absolute`` [S] marks the target dimensions predicted outright (the rest are deltas). The
-  network's inputs must be the raw [obs, action]. Raises ValueError when S > 62, A > 16, or a
-  hidden layer is wider than 254 units.
+  network's inputs must be the raw [obs, action]. ``hidden_multiple``: H' is the widest hidden
+  layer and its two ones units rounded up to a multiple of 64 (the default: operands in the
+  128-byte swizzle) or of 16 (:data:`NARROW`, experimental: 208 against 256 for 200 units,
+  0.69x the multiply-adds of a walker2d step; operands in the 32-byte swizzle, each layer's last
+  ring chunk shorter, the two heads in one product; whole chunks only). Raises ValueError when
+  S > 62, A > 16, a hidden layer is wider than 254 units, or the narrow H' is under 128.
   """
+  if hidden_multiple not in (CHUNK, NARROW):
+    raise ValueError(f"hidden_multiple must be {CHUNK} or {NARROW}, got {hidden_multiple}")
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
@@ -160,18 +189,29 @@ def pack_rollout(params, normalizer, obs_size: int, absolute) -> RolloutPacked:
   if a > ACTIONS:
     raise ValueError(f"kernel 'wgmma-rollout' takes at most {ACTIONS} action dimensions, got {a}")
   widest = max(w.shape[2] for w in kernels[:-1])
-  h = padded_hidden([widest])
+  h = padded_hidden([widest], hidden_multiple)
   if h > MAX_HIDDEN:
     raise ValueError(f"kernel 'wgmma-rollout' takes hidden layers of at most "
                      f"{MAX_HIDDEN - ONES} units, got {widest}; use 'fused-split'")
+  if h % CHUNK and h < 2 * CHUNK:
+    raise ValueError(f"kernel 'wgmma-rollout' pads hidden layers to a multiple of 16 only from "
+                     f"{2 * CHUNK} units (here {h}: the two heads share a chunk's columns); "
+                     f"use hidden_multiple={CHUNK}")
+  rows = _round_up(h, CHUNK)                # a layer's ring rows (the last chunk's tail zero)
+  per = rows // CHUNK
   w0 = kernels[0]
   chunks = [_with_bias(w0[:, :s], biases[0], STATES, h, STATES - ONES, True)[:, None]]
   for w, b in zip(kernels[1:-1], biases[1:-1]):
-    chunks.append(_with_bias(w, b, h, h, h - ONES, True).reshape(k, h // CHUNK, CHUNK, h))
+    chunks.append(_with_bias(w, b, rows, h, h - ONES, True).reshape(k, per, CHUNK, h))
   w_out, b_out = kernels[-1], biases[-1]
-  for cols in (slice(0, s), slice(s, 2 * s)):
-    chunks.append(_side_by_side(_with_bias(w_out[:, :, cols], b_out[:, cols], h, CHUNK,
-                                           h - ONES, False)))
+  heads = [_with_bias(w_out[:, :, cols], b_out[:, cols], rows, CHUNK, h - ONES, False)
+           for cols in (slice(0, s), slice(s, 2 * s))]         # [K, rows, 64] each
+  if h % CHUNK == 0:
+    chunks += [_side_by_side(m) for m in heads]
+  else:                           # both heads side by side in the columns, chunked as a layer
+    both = jnp.zeros((k, rows, h), jnp.float32).at[:, :, :2 * CHUNK].set(
+        jnp.concatenate(heads, axis=-1))
+    chunks.append(both.reshape(k, per, CHUNK, h))
   action = jnp.zeros((k, ACTIONS, h), jnp.float32).at[:, :a, :w0.shape[2]].set(w0[:, s:])
   keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
   consts = jnp.stack([jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x)
@@ -298,12 +338,18 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   """
   k, cs, _, w = ring.shape          # cs ring chunks of w columns
   h, c = w * halves, cs // halves   # H' and C: the chunks of 64 rows by H' columns
-  layers = (c - 3) // (h // CHUNK)
+  layers, owner = _step_layout(c, h)
   _, horizon, r, _ = actions.shape
   block = groups * BLOCK_ROWS
-  owner = [0] + [n for n in range(1, layers + 1) for _ in range(h // CHUNK)] + [-1, -2]
+  pieces = _pieces(h)             # rows of a layer's chunks (the last one short if narrow)
+  narrow_h = h % CHUNK != 0       # the narrow layout: 32-byte swizzle, the heads in one product
+  # rows of each ring chunk of a step: layer 0's state chunk and the aligned heads' 64; a layer's
+  # chunk i (heads too, if narrow) pieces[i]
+  chunk_rows = [CHUNK if o in (0, -1, -2) else pieces[owner[:j].count(o)]
+                for j, o in enumerate(owner)]
   bf, f32 = jnp.bfloat16, jnp.float32
-  cols = lambda j: pl.ds(j * CHUNK, CHUNK)  # noqa: E731
+  cols = lambda j: pl.ds(j * CHUNK, pieces[j])  # noqa: E731
+  swizzled = _transforms(NARROW if narrow_h else CHUNK)   # the ring's and activations' tiles
   wgmma_layout = plgpu.Layout.WGMMA
   keep_h = activations == "smem" or interpret
   swish_fn = swish_function(swish, interpret)
@@ -353,7 +399,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             else:
               with jax.named_scope("slot_wait"):
                 plgpu.barrier_wait(consumed.at[s])
-            plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
+            if halves == 1 and chunk_rows[j] < CHUNK:    # only the rows it holds
+              plgpu.copy_gmem_to_smem(ring_g.at[member, j].at[pl.ds(0, chunk_rows[j])],
+                                      ring_s.at[s].at[pl.ds(0, chunk_rows[j])], ready.at[s])
+            else:
+              plgpu.copy_gmem_to_smem(ring_g.at[member, j], ring_s.at[s], ready.at[s])
             if j == 1 and not drawn:   # step t - 1's noise is used
               @pl.when(t > 0)
               def _():
@@ -381,6 +431,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           (``options``: ring_products' after, pending and drain)."""
           return ring_products(acc, [(slot(phase, j), pieces) for j, pieces in items], ring_s,
                                ready, consumed, overlap, tail, **options)
+
+        def short(wr, i):           # the rows of a ring slot that a layer's piece i multiplies
+          return wr if pieces[i] == CHUNK else wr.at[pl.ds(0, pieces[i])]
 
         def ring_index(j, q):       # ring chunk of half q of chunk j (j with whole chunks)
           return j if halves == 1 else _half_index(j, q, c, h, stagger)
@@ -498,7 +551,8 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             piece = activate(pl.run_scoped(first, *accs))
           for n in range(1 if not across else layers + 1, layers + 1):
             def hidden(*accs, n=n, piece=piece):
-              items = [(ring_index(j, q), lambda wr, i=i, acc=acc: [(acc, piece(i), wr)])
+              items = [(ring_index(j, q), lambda wr, i=i, acc=acc: [(acc, piece(i),
+                                                                     short(wr, i))])
                        for i, j in enumerate(j for j in range(c) if owner[j] == n)
                        for q, acc in enumerate(accs)]
               # the order of the ring: with stagger the left half's chunks first
@@ -506,6 +560,15 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                      left_swish(accs[0], 2))
               return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
+
+          def heads():            # narrow layout: both heads in one product, 64 columns each
+            def run(acc):
+              chunks(phase, [(j, lambda wr, i=i: [(piece(i),
+                                                   short(wr, i).at[:, pl.ds(0, 2 * CHUNK)])])
+                             for i, j in enumerate(j for j in range(c) if owner[j] == -3)], acc)
+              return acc[...]
+            both = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, 2 * CHUNK), f32))
+            return both[:, :CHUNK], both[:, CHUNK:]
 
           def head(j):
             per = h // CHUNK // halves    # 64-row pieces of the head in each ring chunk
@@ -516,7 +579,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                              for q in range(halves)], acc)
               return acc[...]
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
-          mean, raw = head(c - 2), head(c - 1)
+          mean, raw = heads() if narrow_h else (head(c - 2), head(c - 1))
           narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
           with jax.named_scope("logvar"):
             hi = column(0, sampled)
@@ -560,7 +623,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.SMEM((block, ACTIONS), bf, transforms=_transforms(ACTIONS)),
         (plgpu.SMEM((2, STATES), jnp.uint32) if drawn else
          plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))),
-        plgpu.SMEM((slots, CHUNK, w), bf, transforms=_transforms(CHUNK)),
+        plgpu.SMEM((slots, CHUNK, w), bf, transforms=swizzled),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((3, STATES), f32),
         plgpu.SMEM((block, STATES), f32),
@@ -571,7 +634,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
-        *([plgpu.SMEM((block, h), bf, transforms=_transforms(CHUNK))] if keep_h else []),
+        *([plgpu.SMEM((block, h), bf, transforms=swizzled)] if keep_h else []),
         *([plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))] if interpret else []),
         collective_axes="wg",
     )
@@ -698,6 +761,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                      f"got {activations!r}")
   half_chunks, stagger = chunk_options(h, activations, overlap, half_chunks, stagger)
   halves = 2 if half_chunks else 1
+  if h % CHUNK and (half_chunks or activations != "smem"):
+    raise ValueError(f"kernel 'wgmma-rollout' streams whole chunks with activations='smem' at "
+                     f"hidden layers padded to no multiple of {CHUNK} (here {h})")
   if half_chunks and (activations != "smem" or h < 2 * CHUNK):
     raise ValueError(f"kernel 'wgmma-rollout' streams half chunks with activations='smem' "
                      f"and hidden layers padded to at least {2 * CHUNK} (here {h})")
@@ -738,7 +804,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   trace = None
   if trace_dir is not None and not interpret:
     space = trace_events(h, groups, slots, activations, halves, drawn)
-    layers = (c - 3) // (h // CHUNK)
+    layers = _step_layout(c, h)[0]
     per_step = 2 * halves * c + (1 + bool(stagger)) * (layers + 1) + 8   # a compute warp group's regions
     needed = horizon * per_step + 4
     if needed > space:

@@ -91,6 +91,8 @@ class PlannerConfig:
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
+  hidden_multiple: int | None = None  # wgmma-rollout: hidden layers padded to a multiple of
+                           # 64 (None) or 16 (experimental: 208 for 200 units, whole chunks)
   prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
                            # whole-horizon rollout in one call, where it has one (else a step
                            # at a time)
@@ -128,6 +130,12 @@ class PlannerConfig:
         object.__setattr__(self, name, fast if wgmma else plain)
     if self.swish not in ("exact", "tanh", "tanh-bf16"):
       raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
+    if self.hidden_multiple not in (None, 16, 64):
+      raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
+    if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
+                                       or self.activations != "smem"):
+      raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
+                       "chunks (half_chunks False or None) and activations 'smem'")
     if self.draws not in (None, "kernel", "xla"):
       raise ValueError(f"draws must be 'kernel' or 'xla', got {self.draws!r}")
     if self.stagger not in (None, False, True, "across"):
@@ -353,5 +361,5 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
                                     config.mma == "overlap", config.half_chunks,
-                                    config.stagger, config.draws)
+                                    config.stagger, config.draws, config.hidden_multiple)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

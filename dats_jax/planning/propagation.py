@@ -66,7 +66,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           kernel: str = "xla", block_rows: int = 128, num_warps: int = 8,
                           activations: str = "smem", swish: str = "tanh",
                           overlap: bool = True, half_chunks: bool | None = None,
-                          stagger: bool | str | None = None, draws: str | None = None):
+                          stagger: bool | str | None = None, draws: str | None = None,
+                          hidden_multiple: int | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -103,7 +104,12 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       (``jax.random.normal`` before the kernel, which reads it each step: 0.13 ms of each
       CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
       TSinf planner took 1.15x the time, benchmarks/README.md); other kernels draw with XLA.
+    hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
+      default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
+      swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`); other kernels ignore it.
   """
+  if hidden_multiple not in (None, 16, 64):
+    raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
   if draws not in (None, "kernel", "xla"):
     raise ValueError(f"draws must be 'kernel' or 'xla', got {draws!r}")
   in_kernel = draws in (None, "kernel") and kernel == "wgmma-rollout"
@@ -142,7 +148,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       return fused_wgmma.pack(params, state.normalizer)
     if kernel == "wgmma-rollout":
       return params, state.normalizer, wgmma_rollout.pack_rollout(
-          params, state.normalizer, model.obs_size, model.absolute_targets)
+          params, state.normalizer, model.obs_size, model.absolute_targets,
+          hidden_multiple or wgmma_rollout.CHUNK)
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
                         split_hidden=kernel == "fused-split")
