@@ -72,10 +72,13 @@ def _plans(width: str, small: bool) -> dict:
       options["swish"] = m
     elif m in ("draws=kernel", "draws=xla"):
       options["draws"] = m.split("=")[1]
+    elif m in ("hidden_multiple=16", "hidden_multiple=64"):
+      options["hidden_multiple"] = int(m.split("=")[1])
     else:
       layout = None
   if layout not in PLAN_CHUNKS:
-    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla] with LAYOUT one of "
+    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla][,hidden_multiple=16|64]"
+                     f" with LAYOUT one of "
                      f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])}, "
                      f"got {width!r}")
   if jax.default_backend() != "gpu":   # the interpreter stalls inside the enclosing jit here
@@ -111,8 +114,8 @@ def main(argv=None):
                        "(benchmarking.precision_check: TSinf, P 20, 8 random states at walker2d "
                        "sizes), once per chunk layout given (default, whole, halves, staggered, "
                        "pipelined; none given: default), each optionally with a swish form "
-                       "and where the noise is drawn after commas (default,tanh-bf16; "
-                       "default,draws=kernel)")
+                       "where the noise is drawn and the hidden padding after commas "
+                       "(default,tanh-bf16; default,draws=kernel; whole,hidden_multiple=16)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]

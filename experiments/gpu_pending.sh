@@ -92,7 +92,10 @@
 #            in place of pipelined: x1.023 for half chunks, x0.965 staggered (faster in 10/10
 #            rounds), actions identical (~150 s, a guess). AB_CASES ("|"-separated JSON
 #            ab_planner cases), AB_CHECK (wgmma_rollout_check.py case fields after
-#            128,0,2000,smem) and AB_TOL (--same-actions; "" checks none) pick others
+#            128,0,2000,smem) and AB_TOL (--same-actions; "" checks none) pick others; e.g.
+#            the narrow padding (written 2026-12-22, not yet run on a card):
+#            AB_CASES='{}|{"hidden_multiple": 16}' AB_TOL="" and, for its plans,
+#            PLAN_CHUNKS="whole,hidden_multiple=16" GPU_PENDING="ab plans"
 #   outside  #7: the target planner's work outside the whole-horizon kernel: the noise draws
 #            timed in turn (benchmarks/noise_draws.py), the planner traced with the top 60
 #            kernels at CEM_UNROLLS (default "1 5": CEM iterations per device-loop step) with
