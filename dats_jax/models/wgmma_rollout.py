@@ -41,8 +41,9 @@ Operands are bf16 with float32 accumulation. Given seed words instead of draws (
 default since 2026-12-22), each step draws its noise in the kernel (float32, a counter hash and
 Box-Muller: :func:`kernel_noise`), so no noise array crosses global memory: on an H200 that took
 the walker2d TSinf planner from 4.02 to 3.50 ms an action (benchmarks/README.md). Given draws,
-they are rounded to bf16 (the sampled offset std * noise to about 3 significant digits). States are padded to 64 columns (at most 62 used),
-actions to 16, hidden layers to one multiple of 64 (at most 256, with two units to spare).
+they are rounded to bf16 (the sampled offset std * noise to about 3 significant digits).
+States are padded to 64 columns (at most 62 used), actions to 16, hidden layers to one
+multiple of 64 (at most 256, with two units to spare; of 16 with ``hidden_multiple=16``).
 
 Letters: K members, R rows, S states, A actions, H horizon steps, H' padded hidden units,
 L hidden-to-hidden layers, C weight chunks of 64 rows per step.
