@@ -203,7 +203,7 @@ def test_kernel_trace_longer_than_the_spare_shared_memory_is_refused():
   state = model.init(jax.random.key(0))
   packed = wr.pack_rollout(model.elite_params(state), state.normalizer, 17,
                            model.absolute_targets)
-  assert wr.trace_events(256, 2, 3) == 100 and wr.trace_events(256, 1, 3) > 1900
+  assert wr.trace_events(256, 2, 3) == 95 and wr.trace_events(256, 1, 3) > 1900
   with pytest.raises(ValueError, match="trace at most 2 steps"):
     wr.rollout_sampled(packed, jnp.zeros((5, 128, 17)), jnp.zeros((5, 3, 128, 6)),
                        jnp.zeros((5, 3, 128, 17)), block_rows=128, slots=3, interpret=False,

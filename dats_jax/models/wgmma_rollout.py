@@ -73,8 +73,8 @@ ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
 MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
-_BARRIER_BYTES = 2048  # room for the mbarriers (8 bytes each) and the buffers' alignment (5
-                      # slots of the narrow layout took 888 bytes more than the rest here)
+_BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
+_ALIGN = 1024         # each shared-memory buffer's alignment (the 128-byte swizzle's)
 
 
 class RolloutPacked(NamedTuple):
@@ -227,12 +227,13 @@ def _shared_bytes(h: int, groups: int, slots: int = 3, activations: str = "smem"
   """Shared memory of one instance: actions, noise (``drawn``: only the two seed words a
   column, the draws made in the kernel), activations (unless they stay in registers), ring
   (slots of H' / halves columns), action kernel (bf16); constants and the states (float32: the
-  starting states in, each step's out); the barriers."""
+  starting states in, each step's out); each buffer starts on a 1 KiB boundary (the narrow
+  layout's odd sizes took 888 bytes more than their sum); the barriers."""
   rows = groups * BLOCK_ROWS
-  hidden = h if activations == "smem" else 0
-  noise = 0 if drawn else STATES
-  return (2 * (rows * (ACTIONS + noise + hidden) + slots * CHUNK * h // halves + ACTIONS * h)
-          + 4 * (3 * STATES + rows * STATES + (2 * STATES if drawn else 0)) + _BARRIER_BYTES)
+  buffers = [2 * rows * ACTIONS, 4 * 2 * STATES if drawn else 2 * rows * STATES,
+             2 * slots * CHUNK * h // halves, 2 * ACTIONS * h, 4 * 3 * STATES, 4 * rows * STATES,
+             2 * rows * h if activations == "smem" else 0]
+  return sum(_round_up(b, _ALIGN) for b in buffers) + _BARRIER_BYTES
 
 
 def _half_index(j: int, q: int, c: int, h: int, stagger: bool) -> int:
