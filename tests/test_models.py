@@ -463,15 +463,15 @@ def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
 
 
 def test_kernel_noise_is_standard_normal_and_independent_of_the_batch():
-  """wgmma_rollout.kernel_noise (the draws the kernel makes from seed words): moments and
+  """hashed_noise.kernel_noise (the draws the whole-horizon kernel makes from seed words): moments and
   tails of a standard normal, uncorrelated across neighbouring rows, columns and steps, a
   different stream per seed word pair, and each member's draws the same alone as in a batch
   (they depend on its two words, the step, row and column only)."""
   from scipy import stats
-  from dats_jax.models import wgmma_rollout as wr
-  seeds = wr.noise_seeds(jax.random.key(0), 3)
+  from dats_jax.models import hashed_noise as hn
+  seeds = hn.noise_seeds(jax.random.key(0), 3)
   assert seeds.shape == (3, 2) and seeds.dtype == jnp.uint32
-  z = np.asarray(wr.kernel_noise(seeds, 30, 2000, 17))          # 3.06 M draws
+  z = np.asarray(hn.kernel_noise(seeds, 30, 2000, 17))          # 3.06 M draws
   assert z.shape == (3, 30, 2000, 17)
   flat = z.ravel()
   assert abs(flat.mean()) < 3e-3 and abs(flat.std() - 1.0) < 3e-3
@@ -483,7 +483,7 @@ def test_kernel_noise_is_standard_normal_and_independent_of_the_batch():
     a, b = np.moveaxis(z, axis, 0)[:-1].ravel(), np.moveaxis(z, axis, 0)[1:].ravel()
     assert abs(np.corrcoef(a, b)[0, 1]) < 5e-3
   assert abs(np.corrcoef(z[0].ravel(), z[1].ravel())[0, 1]) < 5e-3
-  alone = wr.kernel_noise(seeds[1:2], 30, 2000, 17)
+  alone = hn.kernel_noise(seeds[1:2], 30, 2000, 17)
   np.testing.assert_array_equal(alone[0], z[1])
 
 
@@ -492,18 +492,18 @@ def test_wgmma_rollout_draws_its_noise_in_the_kernel_from_seed_words():
   kernel: its states match the Python loop of TSinf steps on kernel_noise's draws (float32,
   not rounded to bf16), for ragged rows and vmapped seeds, whose draws do not depend on the
   batch; wrong seed shapes and unknown draws are refused."""
-  from dats_jax.models import wgmma_rollout as wr
+  from dats_jax.models import hashed_noise, wgmma_rollout as wr
   from dats_jax.planning import PlannerConfig
   model, params, norm, x0, acts, _ = _sampled_rollout_case(2, (40, 80), 40)
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
-  seeds = wr.noise_seeds(jax.random.key(5), 2)
-  other = wr.noise_seeds(jax.random.key(6), 2)
+  seeds = hashed_noise.noise_seeds(jax.random.key(5), 2)
+  other = hashed_noise.noise_seeds(jax.random.key(6), 2)
   with jax.disable_jit():
     got = wr.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2)
     both = jax.vmap(lambda w: wr.rollout_sampled(packed, x0, acts, w, block_rows=64, slots=2))(
         jnp.stack([other, seeds]))
   ref, _ = _sampled_rollout_reference(model, params, norm, x0, acts,
-                                      wr.kernel_noise(seeds, 5, 40, 3))
+                                      hashed_noise.kernel_noise(seeds, 5, 40, 3))
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)
   # Other seed words draw other noise (the first seed of the batch).
   assert float(jnp.max(jnp.abs(got - both[0]))) > 0.05

@@ -39,7 +39,7 @@ H' = 256 both are the default since 2026-12-21 (4.6% off the walker2d TSinf plan
 
 Operands are bf16 with float32 accumulation. Given seed words instead of draws (the planner's
 default since 2026-12-22), each step draws its noise in the kernel (float32, a counter hash and
-Box-Muller: :func:`kernel_noise`), so no noise array crosses global memory: on an H200 that took
+Box-Muller: :func:`hashed_noise.kernel_noise`), so no noise array crosses global memory: on an H200 that took
 the walker2d TSinf planner from 4.02 to 3.50 ms an action (benchmarks/README.md). Given draws,
 they are rounded to bf16 (the sampled offset std * noise to about 3 significant digits).
 States are padded to 64 columns (at most 62 used), actions to 16, hidden layers to one
@@ -62,6 +62,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names
+from dats_jax.models.hashed_noise import STATE_COLUMNS, counters, hashed_normal
 from dats_jax.models.fused import fold_normalizer
 from dats_jax.models.fused_rollout import _softplus
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SWISH,
@@ -70,7 +71,7 @@ from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SW
                                          ring_products, store_activations, swish_function)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
-STATES = 64           # padded state columns; the last two hold 1.0 (the bias inputs)
+STATES = STATE_COLUMNS  # padded state columns (64); the last two hold 1.0 (the bias inputs)
 MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
 _BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
@@ -114,53 +115,6 @@ def _step_layout(c: int, h: int) -> tuple[int, list[int]]:
   layers = (c - 1 - heads) // per
   tail = [-1, -2] if h % CHUNK == 0 else [-3] * per
   return layers, [0] + [n for n in range(1, layers + 1) for _ in range(per)] + tail
-
-
-def _lowbias32(x: jax.Array) -> jax.Array:
-  """A 32-bit integer hash (uint32 -> uint32, a bijection; C. Wellons' "lowbias32")."""
-  x = x ^ (x >> 16)
-  x = x * jnp.uint32(0x7FEB352D)
-  x = x ^ (x >> 15)
-  x = x * jnp.uint32(0x846CA68B)
-  return x ^ (x >> 16)
-
-
-def hashed_normal(counter: jax.Array, w0: jax.Array, w1: jax.Array) -> jax.Array:
-  """Standard normal draws (float32) from uint32 counters and two uint32 seed words.
-
-  h = lowbias32(lowbias32(counter + w0) ^ w1); Box-Muller on its halves: a radius from the
-  high 16 bits ((u + 1/2) / 2^16, so the tails end at 4.9 sigma) and an angle from the low 16.
-  Integer, log, reciprocal square root and cosine operations only, so the kernel computes the
-  same values from the same counters (on the GPU through approximate log and cosine).
-  """
-  x = _lowbias32(_lowbias32(counter + w0) ^ w1)
-  u1 = ((x >> 16).astype(jnp.int32).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)
-  u2 = (x & jnp.uint32(0xFFFF)).astype(jnp.int32).astype(jnp.float32) * (1.0 / 65536.0) - 0.5
-  v = -2.0 * jnp.log(u1)
-  return v * lax.rsqrt(v) * jnp.cos((2.0 * math.pi) * u2)
-
-
-def noise_seeds(key: jax.Array, members: int) -> jax.Array:
-  """Seed words [K, 2] uint32 for :func:`rollout_sampled`'s in-kernel draws, from a key."""
-  return jax.random.bits(key, (members, 2), jnp.uint32)
-
-
-def _counters(t, rows: int, row, col):
-  """The counter of draw (step t, row, column) of a member's ``rows`` rows (int32 arithmetic,
-  wrapping, then uint32)."""
-  return ((t * rows + row) * STATES + col).astype(jnp.uint32)
-
-
-def kernel_noise(seeds: jax.Array, horizon: int, rows: int, s: int) -> jax.Array:
-  """The draws [K, H, R, S] that :func:`rollout_sampled` makes in the kernel when given
-  ``seeds`` [K, 2] (from :func:`noise_seeds`) for R rows a member: draw (k, t, r, j) is
-  hashed_normal(counter(t, r, j), seeds[k, 0], seeds[k, 1]); it depends on neither the rows
-  per kernel instance nor the other members or seeds of a batch."""
-  t = jnp.arange(horizon, dtype=jnp.int32)[:, None, None]
-  row = jnp.arange(rows, dtype=jnp.int32)[None, :, None]
-  col = jnp.arange(s, dtype=jnp.int32)[None, None, :]
-  counter = _counters(t, rows, row, col)
-  return jax.vmap(lambda w: hashed_normal(counter, w[0], w[1]))(seeds)
 
 
 def pack_rollout(params, normalizer, obs_size: int, absolute,
@@ -309,7 +263,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
   ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
   words [K, 2, 64] uint32 (each word on every column), from which each step draws its noise in
-  the kernel (:func:`kernel_noise`), so that no draws are made or read from global memory.
+  the kernel (:func:`hashed_noise.kernel_noise`), so that no draws are made or read from global memory.
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
   and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
@@ -460,12 +414,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           return v if width == STATES else v[:, :width]
 
         def draws(t):
-          """Step t's noise [64, sampled] of this warp group's rows (:func:`kernel_noise`)."""
+          """Step t's noise [64, sampled] of this warp group's rows (hashed_noise.kernel_noise)."""
           def iota(dim):
             v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
             return v if interpret else plgpu.layout_cast(v, wgmma_layout)
           row = iota(0) + (row_block * block + wg * BLOCK_ROWS)
-          return hashed_normal(_counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
+          return hashed_normal(counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
                                column(1, sampled, n_s))
 
         carried = state_in == "registers"
@@ -700,14 +654,15 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
   by step; one kernel launch for the horizon. Given draws, the noise is rounded to bf16 and
   read from global memory each step; given seed words, each step draws its own in the kernel
-  (float32, :func:`kernel_noise`), and no draws are made or stored outside it.
+  (float32, :func:`hashed_noise.kernel_noise`), and no draws are made or stored outside it.
 
   Args:
     packed: from :func:`pack_rollout`.
     x0: [K, R, S] start states of each member's rows.
     actions: [K, H, R, A].
     noise: [K, H, R, S] standard normal draws, or seed words [K, 2] uint32
-      (:func:`noise_seeds`) for the kernel's own draws (:func:`kernel_noise` gives them).
+      (:func:`hashed_noise.noise_seeds`) for the kernel's own draws
+      (:func:`hashed_noise.kernel_noise` gives them).
     block_rows: rows per kernel instance, 64 or 128 (one or two compute warp groups).
     slots: weight-ring slots, 2 to min(4, C); default: the most that fit shared memory and
       divide C, else the most that fit (walker2d sizes: 3 at 64 and at 128 rows; with
@@ -775,7 +730,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   drawn = noise.ndim == 2
   if drawn and (noise.shape[-1] != 2 or noise.dtype != jnp.uint32):
     raise ValueError(f"kernel 'wgmma-rollout' draws its noise from seed words [K, 2] uint32 "
-                     f"(noise_seeds) or takes draws [K, H, R, S]; got {noise.dtype}"
+                     f"(hashed_noise.noise_seeds) or takes draws [K, H, R, S]; got {noise.dtype}"
                      f"{list(noise.shape)}")
   slots = _slots(h, groups, c, activations, halves, drawn) if slots is None else slots
   most = halves * min(MAX_SLOTS, c)

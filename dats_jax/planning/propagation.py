@@ -27,7 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dats_jax.models import fused, fused_rollout, fused_wgmma, wgmma_rollout
+from dats_jax.models import fused, fused_rollout, fused_wgmma, hashed_noise, wgmma_rollout
 from dats_jax.models.dynamics import ModelState
 
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
@@ -100,7 +100,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       half's during the next layer's first MMAs); both None: the kernel's choice
       (:func:`wgmma_rollout.chunk_options`); other kernels ignore both.
     draws: where "wgmma-rollout" draws TSinf's noise: "kernel" (each step in the kernel, from
-      two seed words a member: :func:`wgmma_rollout.kernel_noise`; the default) or "xla"
+      two seed words a member: :func:`hashed_noise.kernel_noise`; the default) or "xla"
       (``jax.random.normal`` before the kernel, which reads it each step: 0.13 ms of each
       CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
       TSinf planner took 1.15x the time, benchmarks/README.md); other kernels draw with XLA.
@@ -207,7 +207,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                        num_warps=num_warps)
       return traj.reshape(h, n, p, s)
     check_particles(p)
-    noise = (wgmma_rollout.noise_seeds(key, k) if in_kernel else
+    noise = (hashed_noise.noise_seeds(key, k) if in_kernel else
              jax.random.normal(key, (k, h, n * p // k, s)))
     if kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
