@@ -133,9 +133,9 @@ class PlannerConfig:
     if self.hidden_multiple not in (None, 16, 64):
       raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
-                                       or self.activations != "smem"):
+                                       or self.stagger or self.activations != "smem"):
       raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
-                       "chunks (half_chunks False or None) and activations 'smem'")
+                       "chunks (half_chunks and stagger False or None) and activations 'smem'")
     if self.draws not in (None, "kernel", "xla"):
       raise ValueError(f"draws must be 'kernel' or 'xla', got {self.draws!r}")
     if self.stagger not in (None, False, True, "across"):
