@@ -122,12 +122,16 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
                  population: int = 500, elites: int = 50, iterations: int = 5,
                  horizon: int | None = None, delay: int = 4, max_delay: int = 16,
                  seeds: int = 1, hidden: tuple[int, ...] = (200, 200, 200, 200),
-                 ensemble_size: int = 5, compute_dtype: str = "float32", **planner_options):
+                 ensemble_size: int = 5, compute_dtype: str = "float32",
+                 prepared: bool = False, **planner_options):
   """A planning problem with random weights: (fn, args, description).
 
   ``fn(*args)`` plans one action for each of ``seeds`` vmapped seeds (DATS prefix of ``delay``
   steps included); ``compute_dtype`` and ``planner_options`` (kernel, unroll, block_rows,
   num_warps, activations, swish, mma, half_chunks, stagger) are PlannerConfig fields.
+  ``prepared``: the model's weights go to ``fn`` already prepared (``Planner.prepare``: elites
+  picked and packed for the kernel once, as the trainer does once a trial) instead of being
+  prepared in every plan.
   """
   spec = PLANNER_PROBLEMS[problem]
   s, a = spec["obs_size"], spec["action_size"]
@@ -145,6 +149,8 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   pending = jax.random.uniform(jax.random.key(2), (seeds, max_delay, a), minval=-1, maxval=1)
   act = jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None))
   fn = lambda k, st, ps, o, p, n: act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
+  if prepared:
+    states = jax.jit(jax.vmap(planner.prepare))(states)
   args = (jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay))
   chunking = {}
   if cfg.kernel == "wgmma-rollout":   # the chunk options the kernel resolves (None: its choice)
@@ -159,6 +165,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,
           "max_delay": max_delay, "min_delay": cfg.min_delay, "seeds": seeds,
+          "prepared": prepared,
           "ensemble": [ensemble_size, *hidden],
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}

@@ -166,6 +166,9 @@ class Experiment:
     s0 = env.reset(key_reset, delay=delay)
     aug = self.variant.observe == "augmented"
     realign = self.variant.delay_aware and not aug   # record the plant's transitions
+    # the model is fixed for the trial: its weights are packed for the planner's kernel once
+    # here, not in every step's plan
+    params = None if random_actions else planner.prepare(model_state)
 
     def body(carry, k):
       s, ps, alive = carry
@@ -177,7 +180,7 @@ class Experiment:
           obs, pending, n = s.obs, jnp.zeros((0, a_size)), jnp.zeros((), jnp.int32)
         else:
           obs, pending, n = env.plan_inputs(s)
-        a, ps, metrics = planner.act(k, model_state, ps, obs, pending, n)
+        a, ps, metrics = planner.act(k, params, ps, obs, pending, n)
         metrics = {"plan/predicted_return": metrics["plan/predicted_return"]}
       nxt = env.step(s, a)
       rec_act = nxt.info["executed_action"] if self.variant.record_executed else a

@@ -578,7 +578,7 @@ def test_wgmma_rollout_staggered_halves_match_a_python_loop():
   # their right halves, then the two heads' halves.
   order = [wr._half_index(j, q, 7, 256, True) for j in range(7) for q in range(2)]
   assert order == [0, 1, 2, 6, 3, 7, 4, 8, 5, 9, 10, 11, 12, 13]
-  plain, staggered = wr._halve(packed.ring), wr._halve(packed.ring, stagger=True)
+  plain, staggered = wr.halve_ring(packed.ring), wr.halve_ring(packed.ring, stagger=True)
   np.testing.assert_array_equal(staggered[:, order], plain)
   assert not np.array_equal(staggered, plain)
   ref, _ = _sampled_rollout_reference(model, params, norm, x0, acts,
@@ -587,6 +587,15 @@ def test_wgmma_rollout_staggered_halves_match_a_python_loop():
     got = wr.rollout_sampled(packed, x0, acts, eps, block_rows=64, slots=4, half_chunks=True,
                              stagger=True)
   np.testing.assert_allclose(got, ref, rtol=0.02, atol=0.02)
+  # A ring halved beforehand (once per model update, as the propagator's prepare does) rolls
+  # the same; one halved for options that stream whole chunks is refused.
+  with jax.disable_jit():
+    pre = wr.rollout_sampled(packed._replace(ring=staggered), x0, acts, eps, block_rows=64,
+                             slots=4, half_chunks=True, stagger=True, halved=True)
+  np.testing.assert_array_equal(pre, got)
+  with pytest.raises(ValueError, match="halved ring"):
+    wr.rollout_sampled(packed._replace(ring=staggered), x0, acts, eps, block_rows=64,
+                       half_chunks=False, halved=True)
   # stagger="across": each layer's right half's swish during the next layer's first two
   # chunks, so with two hidden-to-hidden layers both the layer-0 and the hidden-to-hidden
   # boundaries are crossed; the same products in the same order as plain stagger, so the same

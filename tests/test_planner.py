@@ -551,6 +551,8 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
                                   ("registers", "exact", False, None, None),
                                   ("smem", "tanh", True, True, None),
                                   ("smem", "tanh", True, True, True)]
+  # the propagator's prepare lays the ring out in halves once, where the options stream them
+  assert [kw["halved"] for kw in rollouts] == [False, False, True, True]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
   plain = PlannerConfig(**base, kernel="fused", propagation="expectation")

@@ -355,3 +355,41 @@ def test_task_options_are_recorded_and_build_the_task():
   old_pendulum = TrainConfig(env="pendulum").to_dict()
   del old_pendulum["env_options"]
   assert TrainConfig.from_dict(old_pendulum) == TrainConfig(env="pendulum")
+
+
+def test_a_trial_prepares_the_model_once_and_plans_from_what_prepare_returned():
+  """The model is fixed within a trial, so the trainer calls Planner.prepare (the elites'
+  weights packed for the planner's kernel) once before the trial's step loop and hands its
+  result to every act: a stand-in prepare counts its calls (one a trial, none for a random
+  one) and the stand-in act refuses the raw ModelState. The real planner plans the same from prepared
+  params as from the ModelState."""
+  T = 5
+  exp = Experiment(TrainConfig(algo="dats", env="pendulum", delay=1, trials=1,
+                               **dict(TINY, episode_length=T, seeds=1)))
+  real = exp.planner
+  calls = []
+
+  def prepare(state):
+    calls.append(1)
+    return {"prepared": jax.tree_util.tree_leaves(state)[0]}
+
+  def act(key, params, ps, obs, pending, delay):
+    assert isinstance(params, dict) and set(params) == {"prepared"}, type(params)
+    return _policy(jnp, obs, pending, delay), ps, {"plan/predicted_return": jnp.zeros(())}
+
+  exp.planner = Planner(real.config, real.init, act, prepare)
+  state = exp.init()
+  traj, _ = exp._rollout(jax.random.split(jax.random.key(4), 1), state.model,
+                         jnp.array([1], jnp.int32), False)
+  assert traj.obs.shape[1] == T and len(calls) == 1
+  # a random trial prepares nothing
+  exp._rollout(jax.random.split(jax.random.key(5), 1), state.model, jnp.array([1], jnp.int32),
+               True)
+  assert len(calls) == 1
+  model = jax.tree_util.tree_map(lambda x: x[0], state.model)
+  obs, pending = jnp.ones(3), jnp.full((1, 1), 0.5)
+  a_raw, ps_raw, _ = real.act(jax.random.key(1), model, real.init(), obs, pending, 1)
+  a_pre, ps_pre, _ = real.act(jax.random.key(1), real.prepare(model), real.init(), obs,
+                              pending, 1)
+  np.testing.assert_array_equal(a_pre, a_raw)
+  np.testing.assert_array_equal(ps_pre.mean, ps_raw.mean)

@@ -201,7 +201,7 @@ def _half_index(j: int, q: int, c: int, h: int, stagger: bool) -> int:
   return 2 * first + q * per + j - first
 
 
-def _halve(ring: jax.Array, stagger: bool = False) -> jax.Array:
+def halve_ring(ring: jax.Array, stagger: bool | str = False) -> jax.Array:
   """[K, C, 64, H'] -> [K, 2C, 64, H'/2]: each chunk as its left and its right columns (a
   hidden layer's first and last H'/2 outputs; a head's first and last pieces), in the order of
   :func:`_half_index`."""
@@ -283,7 +283,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   of the named regions (``jax.named_scope``: chunk_wait, mma_wait, swish, slot_wait, ...), at
   most ``events`` of them, and each call writes them to the directory as a Chrome trace
   (Mosaic GPU's profiler; the buffer takes the spare shared memory). With ``halves`` = 2 the
-  ring holds each chunk as two of half the columns ([K, 2C, 64, H'/2], :func:`_halve`): twice
+  ring holds each chunk as two of half the columns ([K, 2C, 64, H'/2], :func:`halve_ring`): twice
   the slots in the same shared memory, each layer's product in two accumulators of H'/2
   columns; with ``stagger`` as well, each layer multiplies its left half's chunks first, and
   the left half's swish runs while the right half's last two chunks are multiplied (those read
@@ -641,14 +641,14 @@ def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
-                                             "trace_dir", "half_chunks", "stagger"))
+                                             "trace_dir", "half_chunks", "stagger", "halved"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None, trace_dir: str | None = None,
                     half_chunks: bool | None = None,
-                    stagger: bool | str | None = None) -> jax.Array:
+                    stagger: bool | str | None = None, halved: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -703,6 +703,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       while the next layer's first two chunks (which read only the left half of their input)
       are multiplied (experimental; as fast as plain stagger when timed in turn on an H100;
       ``--planner-chunks pipelined``).
+    halved: ``packed.ring`` is already in the half-chunk layout these options stream
+      (:func:`halve_ring` with the same ``stagger``, e.g. once per model update as the
+      propagator's ``prepare`` does), so it is not re-laid out on this call; a ring halved
+      for options that stream whole chunks is refused (ValueError).
   """
   if stagger not in (None, False, True, "across"):
     raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
@@ -712,11 +716,16 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
   c, h = packed.ring.shape[1], packed.ring.shape[-1]
+  if halved:
+    c, h = c // 2, 2 * h
   groups = block_rows // BLOCK_ROWS
   if activations not in ("smem", "registers"):
     raise ValueError(f"kernel 'wgmma-rollout' keeps activations in 'smem' or 'registers', "
                      f"got {activations!r}")
   half_chunks, stagger = chunk_options(h, activations, overlap, half_chunks, stagger)
+  if halved and not half_chunks:
+    raise ValueError("kernel 'wgmma-rollout' got a halved ring (halved=True) for options that "
+                     "stream whole chunks")
   halves = 2 if half_chunks else 1
   if h % CHUNK and (half_chunks or activations != "smem"):
     raise ValueError(f"kernel 'wgmma-rollout' streams whole chunks with activations='smem' at "
@@ -772,6 +781,6 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
                    interpret, trace, halves, stagger, sampled, r if drawn else 0)(
-      _halve(packed.ring, stagger) if half_chunks else packed.ring, packed.action_kernel, packed.consts,
-      x, acts, eps)
+      halve_ring(packed.ring, stagger) if half_chunks and not halved else packed.ring,
+      packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]

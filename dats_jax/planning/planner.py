@@ -177,6 +177,10 @@ class Planner(NamedTuple):
   config: PlannerConfig
   init: Callable[[], PlannerState]
   act: Callable
+  # params -> what ``act`` takes in their place without preparing them again (the
+  # propagator's ``prepare``: e.g. the elites' weights packed for a kernel); calling it once
+  # per model update instead of once per action takes the packing out of every plan
+  prepare: Callable = lambda params: params
 
 
 def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
@@ -295,7 +299,8 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
     config: static sizes.
     propagate: ``(key, params, obs [N, P, S], action [N, P, A]) -> [N, P, S]`` (see
       :mod:`dats_jax.planning.propagation`); its ``prepare`` attribute, if any, maps ``params``
-      once per plan.
+      once per plan (``Planner.prepare``: call it once per model update and pass what it
+      returns as ``params`` to skip that).
     reward_fn, termination_fn: the task's pure functions over batched observations.
     action_size: A; actions live in [-1, 1]^A.
   """
@@ -348,7 +353,7 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
                "plan/prefix_return": jnp.mean(pre_ret)}
     return plan[0], new_state, metrics
 
-  return Planner(config, init, act)
+  return Planner(config, init, act, prepare or (lambda params: params))
 
 
 def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,

@@ -129,6 +129,12 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
   if kernel in ("rollout", "wgmma-rollout") and model.obs_preproc is not None:
     raise ValueError(f"kernel {kernel!r} needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
+  halved = False     # wgmma-rollout: prepare halves the ring where the options stream halves
+  if kernel == "wgmma-rollout":
+    widest = max(model.config.hidden_sizes)
+    halved = wgmma_rollout.chunk_options(
+        wgmma_rollout.padded_hidden([widest], hidden_multiple or wgmma_rollout.CHUNK),
+        activations, overlap, half_chunks, stagger)[0]
 
   def check_particles(p):
     if p % k:
@@ -147,9 +153,14 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel == "wgmma":
       return fused_wgmma.pack(params, state.normalizer)
     if kernel == "wgmma-rollout":
-      return params, state.normalizer, wgmma_rollout.pack_rollout(
-          params, state.normalizer, model.obs_size, model.absolute_targets,
-          hidden_multiple or wgmma_rollout.CHUNK)
+      packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
+                                          model.absolute_targets,
+                                          hidden_multiple or wgmma_rollout.CHUNK)
+      halves, stag = wgmma_rollout.chunk_options(packed.ring.shape[-1], activations, overlap,
+                                                 half_chunks, stagger)
+      if halves:         # laid out once here, not in each CEM iteration's call
+        packed = packed._replace(ring=wgmma_rollout.halve_ring(packed.ring, stag))
+      return params, state.normalizer, packed
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
                         split_hidden=kernel == "fused-split")
@@ -214,7 +225,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                            noise, block_rows=block_rows,
                                            activations=activations, swish=swish,
                                            overlap=overlap, half_chunks=half_chunks,
-                                           stagger=stagger)
+                                           stagger=stagger, halved=halved)
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
