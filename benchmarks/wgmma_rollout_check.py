@@ -70,14 +70,14 @@ def _plans(width: str, small: bool) -> dict:
   for m in more:
     if m in CHOICES[1]:
       options["swish"] = m
-    elif m in ("draws=kernel", "draws=xla"):
+    elif m in ("draws=kernel", "draws=xla", "draws=kernel-early"):
       options["draws"] = m.split("=")[1]
     elif m in ("hidden_multiple=16", "hidden_multiple=64"):
       options["hidden_multiple"] = int(m.split("=")[1])
     else:
       layout = None
   if layout not in PLAN_CHUNKS:
-    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla][,hidden_multiple=16|64]"
+    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla|kernel-early][,hidden_multiple=16|64]"
                      f" with LAYOUT one of "
                      f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])}, "
                      f"got {width!r}")

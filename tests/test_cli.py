@@ -249,8 +249,10 @@ def test_planner_chunks_flag_reaches_the_planner_config():
   # Where the noise is drawn, and CEM iterations per device-loop step.
   assert resolve_config(parse([]), "dats", 1).planner.draws is None          # the kernel's
   assert resolve_config(parse(["--planner-draws", "xla"]), "dats", 1).planner.draws == "xla"
+  assert resolve_config(parse(["--planner-draws", "kernel-early"]), "dats",
+                        1).planner.draws == "kernel-early"
   assert resolve_config(parse(["--planner-cem-unroll", "5"]), "dats", 1).planner.cem_unroll == 5
-  with pytest.raises(UsageError, match="draws must be 'kernel' or 'xla'"):
+  with pytest.raises(UsageError, match="draws must be one of kernel, xla, kernel-early"):
     resolve_config(parse(["--planner-draws", "numpy"]), "dats", 1)
   with pytest.raises(UsageError, match="unroll must be >= 1"):
     resolve_config(parse(["--planner-cem-unroll", "0"]), "dats", 1)

@@ -508,6 +508,11 @@ def test_wgmma_rollout_draws_its_noise_in_the_kernel_from_seed_words():
   # Other seed words draw other noise (the first seed of the batch).
   assert float(jnp.max(jnp.abs(got - both[0]))) > 0.05
   np.testing.assert_allclose(both[1], got, rtol=1e-6, atol=1e-6)
+  # Drawn while the heads' last product runs (early_draws): the same numbers, bit for bit.
+  with jax.disable_jit():
+    early = wr.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
+                               early_draws=True)
+  np.testing.assert_array_equal(early, got)
   with pytest.raises(ValueError, match=r"seed words \[K, 2\] uint32"):
     wr.rollout_sampled(packed, x0, acts, seeds.astype(jnp.int32), block_rows=64)
   with pytest.raises(ValueError, match="draws must be"):
@@ -521,8 +526,8 @@ def test_wgmma_rollout_narrow_padding_matches_a_python_loop():
   such, the two heads share one product (64 columns each), operands sit in the 32-byte
   swizzle. Interpreted, its states match the Python loop, with the defaults and with swish
   exact, serial MMAs and piecewise stores (whose last piece is 16 columns); at walker2d sizes
-  it pads 200 units to 208 and lowers for CUDA (4 ring slots of 17 chunks, drawn noise or
-  given). Half chunks, register activations and a narrow H' under 128 are refused."""
+  it pads 200 units to 208 and lowers for CUDA (4 ring slots of 17 chunks, noise drawn after
+  the heads or during them, or given). Half chunks, register activations and a narrow H' under 128 are refused."""
   from dats_jax.models import wgmma_rollout as wr
   model, params, norm, x0, acts, eps = _sampled_rollout_case(2, (40, 130), 40)
   packed = wr.pack_rollout(params, norm, 3, model.absolute_targets, hidden_multiple=16)
@@ -554,9 +559,11 @@ def test_wgmma_rollout_narrow_padding_matches_a_python_loop():
   prop = make_model_propagator(walker, "tsinf", "bfloat16", "wgmma-rollout", hidden_multiple=16)
   assert prop.prepare(state)[2].ring.shape == wide.ring.shape
   assert wr._slots(208, 2, 17, drawn=True) == 4
-  for noise in (jnp.zeros((2, 5, 2), jnp.uint32), jnp.zeros((2, 5, 30, 400, 17))):
+  for noise, early in ((jnp.zeros((2, 5, 2), jnp.uint32), False),
+                      (jnp.zeros((2, 5, 2), jnp.uint32), True),    # drawn during the heads
+                      (jnp.zeros((2, 5, 30, 400, 17)), False)):
     call = jax.vmap(lambda x, a, e: wr.rollout_sampled(wide, x, a, e, block_rows=128,
-                                                       interpret=False))
+                                                       interpret=False, early_draws=early))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), noise)
     assert "mosaic_gpu" in exported.mlir_module()
@@ -673,8 +680,10 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
         jnp.zeros((2, 5, 400, 17)), jnp.zeros((2, 5, 30, 400, 6)), jnp.zeros((2, 5, 30, 400, 17)))
     assert "mosaic_gpu" in exported.mlir_module()
   # The noise drawn in the kernel from seed words (iota, integer hashing, log, cos in the
-  # WGMMA layout), with the default staggered halves and with whole chunks.
-  for chunks in ({}, {"half_chunks": False}):
+  # WGMMA layout), with the default staggered halves and with whole chunks, after the heads'
+  # products or while the last one runs (early_draws).
+  for chunks in ({}, {"half_chunks": False}, {"early_draws": True},
+                 {"half_chunks": False, "early_draws": True}):
     call = jax.vmap(lambda x, a, w: wr.rollout_sampled(packed, x, a, w, block_rows=128,
                                                        interpret=False, **chunks))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(

@@ -535,6 +535,7 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
                                              mma="serial")),
               ("wgmma-rollout", "tsinf", dict(half_chunks=True)),
               ("wgmma-rollout", "tsinf", dict(half_chunks=True, stagger=True)),
+              ("wgmma-rollout", "tsinf", dict(draws="kernel-early")),
               ("wgmma", "expectation", dict(mma="serial")),
               ("wgmma", "expectation", dict(swish="exact"))]
   for kernel, prop, options in settings:
@@ -550,9 +551,11 @@ def test_planner_passes_its_kernel_options_to_the_wgmma_kernels(monkeypatch):
           for kw in rollouts] == [("smem", "tanh", True, None, None),     # the kernel's choice
                                   ("registers", "exact", False, None, None),
                                   ("smem", "tanh", True, True, None),
-                                  ("smem", "tanh", True, True, True)]
+                                  ("smem", "tanh", True, True, True),
+                                  ("smem", "tanh", True, None, None)]
   # the propagator's prepare lays the ring out in halves once, where the options stream them
-  assert [kw["halved"] for kw in rollouts] == [False, False, True, True]
+  assert [kw["halved"] for kw in rollouts] == [False, False, True, True, False]
+  assert [kw["early_draws"] for kw in rollouts] == [False] * 4 + [True]
   steps = {(kw["swish"], kw["overlap"]) for name, kw in seen if name == "wgmma"}
   assert steps == {("tanh", False), ("exact", True)}
   plain = PlannerConfig(**base, kernel="fused", propagation="expectation")

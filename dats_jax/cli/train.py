@@ -67,7 +67,8 @@ OVERRIDES = [
      "256 (e.g. 200 units) with overlapping MMAs, else whole"),
     ("planner-draws", "planner.draws", str,
      "wgmma-rollout: TSinf's noise drawn in the kernel from two seed words a member (kernel, "
-     "the default) or by XLA before it and read by the kernel each step (xla)"),
+     "the default), by XLA before it and read by the kernel each step (xla), or in the kernel "
+     "while the heads' last product runs (kernel-early, experimental)"),
     ("planner-hidden-multiple", "planner.hidden_multiple", int,
      "wgmma-rollout: hidden layers padded to a multiple of 64 (default) or 16 (experimental: "
      "208 for 200 units, 0.69x the multiply-adds; whole chunks)"),

@@ -258,12 +258,16 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  groups: int, slots: int, activations: str, swish: str, overlap: bool,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
-                 stagger: bool | str = False, sampled: int = STATES, drawn: int = 0):
+                 stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
+                 early_draws: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
   words [K, 2, 64] uint32 (each word on every column), from which each step draws its noise in
   the kernel (:func:`hashed_noise.kernel_noise`), so that no draws are made or read from global memory.
+  With ``early_draws`` as well, a step's draws are computed while the heads' last product runs
+  (ring_products' tail: after its MMAs are issued, before they are awaited) instead of after
+  it; the same numbers.
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
   and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
@@ -517,32 +521,54 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
 
-          def heads():            # narrow layout: both heads in one product, 64 columns each
+          drawn_early = []        # with early_draws: step t's noise, drawn by the tail below
+          early = drawn and early_draws
+
+          def with_draws(product):
+            """Runs product(tail) in a scope: with ``early``, its tail draws step t's noise while
+            its MMAs run, and the draws leave the scope with its result (values may leave a
+            run_scoped body only as what it returns)."""
+            box = []
+            def tail():
+              with jax.named_scope("draws"):
+                box.append(draws(t))
+            out, got = product(tail if early else None, box)
+            drawn_early.extend(got)
+            return out
+
+          def heads(tail, box):   # narrow layout: both heads in one product, 64 columns each
             def run(acc):
               chunks(phase, [(j, lambda wr, i=i: [(piece(i),
                                                    short(wr, i).at[:, pl.ds(0, 2 * CHUNK)])])
-                             for i, j in enumerate(j for j in range(c) if owner[j] == -3)], acc)
-              return acc[...]
-            both = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, 2 * CHUNK), f32))
-            return both[:, :CHUNK], both[:, CHUNK:]
+                             for i, j in enumerate(j for j in range(c) if owner[j] == -3)], acc,
+                     tail)
+              return acc[...], tuple(box)
+            both, got = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, 2 * CHUNK), f32))
+            return (both[:, :CHUNK], both[:, CHUNK:]), got
 
-          def head(j):
+          def head(j, tail=None, box=()):
             per = h // CHUNK // halves    # 64-row pieces of the head in each ring chunk
             def run(acc):
               chunks(phase, [(ring_index(j, q), lambda wr, q=q: [(piece(q * per + m),
                                                                  wr.at[:, cols(m)])
                                                                 for m in range(per)])
-                             for q in range(halves)], acc)
-              return acc[...]
+                             for q in range(halves)], acc, tail)
+              return acc[...], tuple(box)
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
-          mean, raw = heads() if narrow_h else (head(c - 2), head(c - 1))
+          if narrow_h:
+            mean, raw = with_draws(heads)
+          else:
+            mean = head(c - 2)[0]
+            raw = with_draws(lambda tail, box: head(c - 1, tail, box))
           narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
           with jax.named_scope("logvar"):
             hi = column(0, sampled)
             logvar = hi - _softplus(hi - narrow(raw))
             lo = column(1, sampled)
             logvar = lo + _softplus(logvar - lo)
-          if drawn:
+          if drawn_early:
+            eps = drawn_early[0]
+          elif drawn:
             with jax.named_scope("draws"):
               eps = draws(t)
           else:
@@ -620,14 +646,15 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
-               stagger: bool | str = False, sampled: int = STATES, drawn: int = 0):
+               stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
+               early_draws: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
                                  piecewise=piecewise, interpret=interpret, trace=trace,
                                  halves=halves, stagger=stagger, sampled=sampled,
-                                 drawn=drawn))
+                                 drawn=drawn, early_draws=early_draws))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
@@ -641,14 +668,16 @@ def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
-                                             "trace_dir", "half_chunks", "stagger", "halved"))
+                                             "trace_dir", "half_chunks", "stagger", "halved",
+                                             "early_draws"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
                     state_in: str = "registers", piecewise: bool = False,
                     interpret: bool | None = None, trace_dir: str | None = None,
                     half_chunks: bool | None = None,
-                    stagger: bool | str | None = None, halved: bool = False) -> jax.Array:
+                    stagger: bool | str | None = None, halved: bool = False,
+                    early_draws: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -707,6 +736,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       (:func:`halve_ring` with the same ``stagger``, e.g. once per model update as the
       propagator's ``prepare`` does), so it is not re-laid out on this call; a ring halved
       for options that stream whole chunks is refused (ValueError).
+    early_draws: with seed words, each step's draws are computed while the heads' last
+      product runs, not after it (the same numbers; experimental; ``draws="kernel-early"``
+      in the planner). Ignored given draws.
   """
   if stagger not in (None, False, True, "across"):
     raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
@@ -780,7 +812,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     trace = (trace_dir, space)
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
-                   interpret, trace, halves, stagger, sampled, r if drawn else 0)(
+                   interpret, trace, halves, stagger, sampled, r if drawn else 0,
+                   bool(early_draws) and drawn)(
       halve_ring(packed.ring, stagger) if half_chunks and not halved else packed.ring,
       packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
-from dats_jax.planning.propagation import (COMPUTE_DTYPES, KERNELS, ROLLOUT_PROPAGATIONS,
+from dats_jax.planning.propagation import (COMPUTE_DTYPES, DRAWS, KERNELS, ROLLOUT_PROPAGATIONS,
                                            canonical_propagation, make_model_propagator)
 
 
@@ -87,7 +87,8 @@ class PlannerConfig:
                            # 256). Both None: the kernel's choice, staggered half chunks where
                            # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
   draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel", the
-                           # default) or by XLA before it ("xla")
+                           # default), by XLA before it ("xla"), or in the kernel while the
+                           # heads' last product runs ("kernel-early", experimental)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
@@ -136,8 +137,8 @@ class PlannerConfig:
                                        or self.stagger or self.activations != "smem"):
       raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
                        "chunks (half_chunks and stagger False or None) and activations 'smem'")
-    if self.draws not in (None, "kernel", "xla"):
-      raise ValueError(f"draws must be 'kernel' or 'xla', got {self.draws!r}")
+    if self.draws not in DRAWS + (None,):
+      raise ValueError(f"draws must be one of {', '.join(DRAWS)}, got {self.draws!r}")
     if self.stagger not in (None, False, True, "across"):
       raise ValueError(f"stagger must be False, True or 'across', got {self.stagger!r}")
     if self.stagger and not (self.half_chunks is not False and self.mma == "overlap"):

@@ -35,6 +35,9 @@ ALIASES = {"TS1": "ts1", "TSinf": "tsinf", "TS-inf": "tsinf", "E": "expectation"
            "DS": "single"}
 
 
+# where wgmma-rollout draws TSinf's noise (make_model_propagator's ``draws``)
+DRAWS = ("kernel", "xla", "kernel-early")
+
 def canonical_propagation(name: str) -> str:
   name = ALIASES.get(name, name)
   if name not in PROPAGATIONS:
@@ -103,16 +106,18 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       two seed words a member: :func:`hashed_noise.kernel_noise`; the default) or "xla"
       (``jax.random.normal`` before the kernel, which reads it each step: 0.13 ms of each
       CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
-      TSinf planner took 1.15x the time, benchmarks/README.md); other kernels draw with XLA.
+      TSinf planner took 1.15x the time, benchmarks/README.md), or "kernel-early" (in the
+      kernel, each step's draws computed while the heads' last product runs instead of after
+      it: the same numbers; experimental); other kernels draw with XLA.
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64):
     raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
-  if draws not in (None, "kernel", "xla"):
-    raise ValueError(f"draws must be 'kernel' or 'xla', got {draws!r}")
-  in_kernel = draws in (None, "kernel") and kernel == "wgmma-rollout"
+  if draws not in DRAWS + (None,):
+    raise ValueError(f"draws must be one of {', '.join(DRAWS)}, got {draws!r}")
+  in_kernel = draws != "xla" and kernel == "wgmma-rollout"
   mode = canonical_propagation(propagation)
   if compute_dtype not in COMPUTE_DTYPES:
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
@@ -225,7 +230,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                            noise, block_rows=block_rows,
                                            activations=activations, swish=swish,
                                            overlap=overlap, half_chunks=half_chunks,
-                                           stagger=stagger, halved=halved)
+                                           stagger=stagger, halved=halved,
+                                           early_draws=draws == "kernel-early")
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
