@@ -82,8 +82,9 @@ class RolloutPacked(NamedTuple):
   """Weights of K members for :func:`rollout_sampled` (padded sizes primed)."""
 
   ring: jax.Array           # [K, C, 64, H'] bf16: layer 0's state rows (bias rows 62, 63), each
-                            # hidden layer's 64-row chunks (bias rows H'-2, H'-1), then the mean
-                            # and the log-variance heads, each as its 64-row pieces side by side
+                            # hidden layer's 64-row chunks (bias rows H'-2, H'-1), then the
+                            # log-variance and the mean heads, each as its 64-row pieces side by
+                            # side (narrow layout: both heads side by side, chunked as a layer)
   action_kernel: jax.Array  # [K, 16, H'] bf16: layer 0's action rows
   consts: jax.Array         # [K, 3, 64] float32 per-column constants: max log-variance, min
                             # log-variance (0 past S), and keep: 1 where next = state + target
@@ -107,13 +108,14 @@ def _pieces(h: int) -> list[int]:
 
 def _step_layout(c: int, h: int) -> tuple[int, list[int]]:
   """(L, owner) of a step's C ring chunks at H': owner[j] is 0 for layer 0's state chunk, n for
-  hidden layer n's chunks, -1 and -2 for the mean and log-variance heads (one chunk each, their
-  64-row pieces side by side), or, in the narrow layout (H' no multiple of 64), -3 for the two
+  hidden layer n's chunks, -2 and -1 for the log-variance and the mean heads, in that order (one
+  chunk each, their 64-row pieces side by side; the log-variance first, so that its softplus
+  bounds can run while the mean's product does), or, in the narrow layout (H' no multiple of 64), -3 for the two
   heads together (64 columns each, side by side) in 64-row chunks like a hidden layer's."""
   per = len(_pieces(h))
   heads = 2 if h % CHUNK == 0 else per
   layers = (c - 1 - heads) // per
-  tail = [-1, -2] if h % CHUNK == 0 else [-3] * per
+  tail = [-2, -1] if h % CHUNK == 0 else [-3] * per
   return layers, [0] + [n for n in range(1, layers + 1) for _ in range(per)] + tail
 
 
@@ -161,8 +163,8 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
   w_out, b_out = kernels[-1], biases[-1]
   heads = [_with_bias(w_out[:, :, cols], b_out[:, cols], rows, CHUNK, h - ONES, False)
            for cols in (slice(0, s), slice(s, 2 * s))]         # [K, rows, 64] each
-  if h % CHUNK == 0:
-    chunks += [_side_by_side(m) for m in heads]
+  if h % CHUNK == 0:             # the log-variance head first (see _step_layout)
+    chunks += [_side_by_side(m) for m in heads[::-1]]
   else:                           # both heads side by side in the columns, chunked as a layer
     both = jnp.zeros((k, rows, h), jnp.float32).at[:, :, :2 * CHUNK].set(
         jnp.concatenate(heads, axis=-1))
@@ -265,9 +267,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
   words [K, 2, 64] uint32 (each word on every column), from which each step draws its noise in
   the kernel (:func:`hashed_noise.kernel_noise`), so that no draws are made or read from global memory.
-  With ``early_draws`` as well, a step's draws are computed while the heads' last product runs
-  (ring_products' tail: after its MMAs are issued, before they are awaited) instead of after
-  it; the same numbers.
+  With ``early_draws`` as well, work that needs no head output is done while a head's
+  product runs (ring_products' tail: after its MMAs are issued, before they are awaited)
+  instead of after both: at H' a multiple of 64 a step's draws during the log-variance head's
+  product and that head's softplus bounds during the mean head's; in the narrow layout the
+  draws during the one product of both heads. The same numbers.
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
   and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
@@ -521,22 +525,30 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
 
-          drawn_early = []        # with early_draws: step t's noise, drawn by the tail below
-          early = drawn and early_draws
+          early = drawn and early_draws   # draws (and logvar) while the heads' MMAs run
+          narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
 
-          def with_draws(product):
-            """Runs product(tail) in a scope: with ``early``, its tail draws step t's noise while
-            its MMAs run, and the draws leave the scope with its result (values may leave a
-            run_scoped body only as what it returns)."""
+          def bounded(raw):
+            """The log-variance [64, sampled] from the head's raw output, softly bounded."""
+            with jax.named_scope("logvar"):
+              hi = column(0, sampled)
+              logvar = hi - _softplus(hi - narrow(raw))
+              lo = column(1, sampled)
+              return lo + _softplus(logvar - lo)
+
+          def while_running(product, work):
+            """product(tail, box) in a scope, whose tail (run while its MMAs do) puts work()'s
+            value in box; returns (the product's result, that value). Values leave a
+            run_scoped body only as what it returns, hence the box."""
             box = []
-            def tail():
-              with jax.named_scope("draws"):
-                box.append(draws(t))
-            out, got = product(tail if early else None, box)
-            drawn_early.extend(got)
-            return out
+            out, got = product(lambda: box.append(work()), box)
+            return out, got[0]
 
-          def heads(tail, box):   # narrow layout: both heads in one product, 64 columns each
+          def draw():
+            with jax.named_scope("draws"):
+              return draws(t)
+
+          def heads(tail=None, box=()):  # narrow layout: both heads in one product, 64 columns each
             def run(acc):
               chunks(phase, [(j, lambda wr, i=i: [(piece(i),
                                                    short(wr, i).at[:, pl.ds(0, 2 * CHUNK)])])
@@ -555,23 +567,22 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                              for q in range(halves)], acc, tail)
               return acc[...], tuple(box)
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
-          if narrow_h:
-            mean, raw = with_draws(heads)
+          eps = logvar = None
+          if narrow_h and early:
+            (mean, raw), eps = while_running(heads, draw)
+          elif narrow_h:
+            mean, raw = heads()[0]
+          elif early:             # the log-variance head first, with the draws as it runs,
+            raw, eps = while_running(lambda tail, box: head(c - 2, tail, box), draw)
+            mean, logvar = while_running(        # then the mean's with its bounds
+                lambda tail, box: head(c - 1, tail, box), lambda: bounded(raw))
           else:
-            mean = head(c - 2)[0]
-            raw = with_draws(lambda tail, box: head(c - 1, tail, box))
-          narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
-          with jax.named_scope("logvar"):
-            hi = column(0, sampled)
-            logvar = hi - _softplus(hi - narrow(raw))
-            lo = column(1, sampled)
-            logvar = lo + _softplus(logvar - lo)
-          if drawn_early:
-            eps = drawn_early[0]
-          elif drawn:
-            with jax.named_scope("draws"):
-              eps = draws(t)
-          else:
+            raw, mean = head(c - 2)[0], head(c - 1)[0]
+          if logvar is None:
+            logvar = bounded(raw)
+          if eps is None and drawn:
+            eps = draw()
+          elif eps is None:
             with jax.named_scope("noise_wait"):
               plgpu.barrier_wait(n_ready.at[0])
           with jax.named_scope("sample"):
@@ -580,15 +591,17 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.barrier_arrive(n_free.at[0])
             if state is None:
               state = load(out_s, mine, wgmma_layout)
-            nxt = state * column(2) + mean
-            noisy = narrow(nxt) + jnp.exp(0.5 * logvar) * eps
+            # Columns from ``sampled`` on hold no state (padding and the two ones): the mean
+            # head's are 0 there and keep 1, so they keep their start values in out_s, and
+            # only the sampled ones are computed and stored.
+            noisy = (narrow(state) * column(2, sampled) + narrow(mean)
+                     + jnp.exp(0.5 * logvar) * eps)
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)          # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
             if sampled == STATES:
               out_s.at[mine][...] = nxt = noisy
-            else:                # the mean's columns, then the sampled ones over them
-              out_s.at[mine][...] = nxt
+            else:
               out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
               if carried:
                 nxt = load(out_s, mine, wgmma_layout)
@@ -736,9 +749,10 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       (:func:`halve_ring` with the same ``stagger``, e.g. once per model update as the
       propagator's ``prepare`` does), so it is not re-laid out on this call; a ring halved
       for options that stream whole chunks is refused (ValueError).
-    early_draws: with seed words, each step's draws are computed while the heads' last
-      product runs, not after it (the same numbers; experimental; ``draws="kernel-early"``
-      in the planner). Ignored given draws.
+    early_draws: with seed words, each step's draws (and at H' a multiple of 64 the
+      log-variance's bounds) are computed while the heads' products run, not after them (the
+      same numbers; experimental; ``draws="kernel-early"`` in the planner). Ignored given
+      draws.
   """
   if stagger not in (None, False, True, "across"):
     raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
