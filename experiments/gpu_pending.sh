@@ -92,10 +92,12 @@
 #            in place of pipelined: x1.023 for half chunks, x0.965 staggered (faster in 10/10
 #            rounds), actions identical (~150 s, a guess). AB_CASES ("|"-separated JSON
 #            ab_planner cases), AB_CHECK (wgmma_rollout_check.py case fields after
-#            128,0,2000,smem) and AB_TOL (--same-actions; "" checks none) pick others; e.g.
-#            the narrow padding (written 2026-12-22, not yet run on a card):
-#            AB_CASES='{}|{"hidden_multiple": 16}' AB_TOL="" and, for its plans,
-#            PLAN_CHUNKS="whole,hidden_multiple=16" GPU_PENDING="ab plans"
+#            128,0,2000,smem; "none" skips the check) and AB_TOL (--same-actions; "" checks
+#            none) pick others; e.g. what the second session of 2026-12-22 wrote and could
+#            not run (no card came): packing once a trial, draws during the heads, the narrow
+#            padding, and the narrow padding's plans against float32 (~300 s, a guess):
+#            AB_CHECK=none AB_CASES='{}|{"prepared": true}|{"draws": "kernel-early"}|{"hidden_multiple": 16}|{"hidden_multiple": 16, "draws": "kernel-early"}'
+#            AB_TOL="" PLAN_CHUNKS="whole,hidden_multiple=16" GPU_PENDING="ab plans"
 #   outside  #7: the target planner's work outside the whole-horizon kernel: the noise draws
 #            timed in turn (benchmarks/noise_draws.py), the planner traced with the top 60
 #            kernels at CEM_UNROLLS (default "1 5": CEM iterations per device-loop step) with
@@ -296,7 +298,7 @@ for p in ${GPU_PENDING:-target}; do
         --repeats 30 --same-actions 0 --out "$OUT/ab_cem_unroll.jsonl" 2>&1 \
         | grep "^ab\|differ" | cut -c1-300; } ;;
     ab) piece ab 150 && { . benchmarks/gpu_setup.sh; args=()
-      timeout 90 python3 benchmarks/wgmma_rollout_check.py \
+      [ "${AB_CHECK:-}" = none ] || timeout 90 python3 benchmarks/wgmma_rollout_check.py \
         $(for w in ${AB_CHECK:-tanh,overlap,registers,whole,full tanh,overlap,registers,whole,staggered \
           tanh,overlap,registers,whole,pipelined}; do echo --case 128,0,2000,smem,$w; done) \
         --out "$OUT/ab_check.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-300
