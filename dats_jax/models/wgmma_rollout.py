@@ -110,8 +110,9 @@ def _step_layout(c: int, h: int) -> tuple[int, list[int]]:
   """(L, owner) of a step's C ring chunks at H': owner[j] is 0 for layer 0's state chunk, n for
   hidden layer n's chunks, -2 and -1 for the log-variance and the mean heads, in that order (one
   chunk each, their 64-row pieces side by side; the log-variance first, so that its softplus
-  bounds can run while the mean's product does), or, in the narrow layout (H' no multiple of 64), -3 for the two
-  heads together (64 columns each, side by side) in 64-row chunks like a hidden layer's."""
+  bounds can run while the mean's product does), or, in the narrow layout (H' no multiple of
+  64), -3 for the two heads together (64 columns each, side by side) in 64-row chunks like a
+  hidden layer's."""
   per = len(_pieces(h))
   heads = 2 if h % CHUNK == 0 else per
   layers = (c - 1 - heads) // per
@@ -536,48 +537,41 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               lo = column(1, sampled)
               return lo + _softplus(logvar - lo)
 
-          def while_running(product, work):
-            """product(tail, box) in a scope, whose tail (run while its MMAs do) puts work()'s
-            value in box; returns (the product's result, that value). Values leave a
-            run_scoped body only as what it returns, hence the box."""
-            box = []
-            out, got = product(lambda: box.append(work()), box)
-            return out, got[0]
-
           def draw():
             with jax.named_scope("draws"):
               return draws(t)
 
-          def heads(tail=None, box=()):  # narrow layout: both heads in one product, 64 columns each
+          def product(items, width, work):
+            """The chunks ``items`` into a fresh [64, width] accumulator -> (its value, work()'s
+            value or None); work, if any, runs as the product's tail, while its MMAs do (values
+            leave a run_scoped body only as what it returns)."""
             def run(acc):
-              chunks(phase, [(j, lambda wr, i=i: [(piece(i),
-                                                   short(wr, i).at[:, pl.ds(0, 2 * CHUNK)])])
-                             for i, j in enumerate(j for j in range(c) if owner[j] == -3)], acc,
-                     tail)
-              return acc[...], tuple(box)
-            both, got = pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, 2 * CHUNK), f32))
-            return (both[:, :CHUNK], both[:, CHUNK:]), got
+              got = []
+              chunks(phase, items, acc, (lambda: got.append(work())) if work else None)
+              return acc[...], (got[0] if got else None)
+            return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, width), f32))
 
-          def head(j, tail=None, box=()):
+          def heads(work=None):   # narrow layout: both heads in one product, 64 columns each
+            both, got = product([(j, lambda wr, i=i: [(piece(i),
+                                                       short(wr, i).at[:, pl.ds(0, 2 * CHUNK)])])
+                                 for i, j in enumerate(j for j in range(c) if owner[j] == -3)],
+                                2 * CHUNK, work)
+            return both[:, :CHUNK], both[:, CHUNK:], got
+
+          def head(j, work=None):
             per = h // CHUNK // halves    # 64-row pieces of the head in each ring chunk
-            def run(acc):
-              chunks(phase, [(ring_index(j, q), lambda wr, q=q: [(piece(q * per + m),
-                                                                 wr.at[:, cols(m)])
-                                                                for m in range(per)])
-                             for q in range(halves)], acc, tail)
-              return acc[...], tuple(box)
-            return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, STATES), f32))
-          eps = logvar = None
-          if narrow_h and early:
-            (mean, raw), eps = while_running(heads, draw)
-          elif narrow_h:
-            mean, raw = heads()[0]
+            return product([(ring_index(j, q), lambda wr, q=q: [(piece(q * per + m),
+                                                                wr.at[:, cols(m)])
+                                                               for m in range(per)])
+                            for q in range(halves)], STATES, work)
+          logvar = None
+          if narrow_h:            # with early, the draws while both heads' product runs
+            mean, raw, eps = heads(draw if early else None)
           elif early:             # the log-variance head first, with the draws as it runs,
-            raw, eps = while_running(lambda tail, box: head(c - 2, tail, box), draw)
-            mean, logvar = while_running(        # then the mean's with its bounds
-                lambda tail, box: head(c - 1, tail, box), lambda: bounded(raw))
+            raw, eps = head(c - 2, draw)
+            mean, logvar = head(c - 1, lambda: bounded(raw))   # then the mean's, its bounds
           else:
-            raw, mean = head(c - 2)[0], head(c - 1)[0]
+            (raw, eps), (mean, _) = head(c - 2), head(c - 1)
           if logvar is None:
             logvar = bounded(raw)
           if eps is None and drawn:

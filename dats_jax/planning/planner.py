@@ -174,6 +174,10 @@ class PlannerState(NamedTuple):
   mean: jax.Array  # [H, A] warm start: the last plan shifted by one step
 
 
+def _as_given(params):
+  return params
+
+
 class Planner(NamedTuple):
   config: PlannerConfig
   init: Callable[[], PlannerState]
@@ -181,7 +185,7 @@ class Planner(NamedTuple):
   # params -> what ``act`` takes in their place without preparing them again (the
   # propagator's ``prepare``: e.g. the elites' weights packed for a kernel); calling it once
   # per model update instead of once per action takes the packing out of every plan
-  prepare: Callable = lambda params: params
+  prepare: Callable = _as_given
 
 
 def rollout_prefix(key, propagate, reward_fn, termination_fn, params, obs, pending, delay,
@@ -354,7 +358,7 @@ def make_planner(config: PlannerConfig, propagate, reward_fn, termination_fn,
                "plan/prefix_return": jnp.mean(pre_ret)}
     return plan[0], new_state, metrics
 
-  return Planner(config, init, act, prepare or (lambda params: params))
+  return Planner(config, init, act, prepare or _as_given)
 
 
 def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,

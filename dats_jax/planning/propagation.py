@@ -134,12 +134,14 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
   if kernel in ("rollout", "wgmma-rollout") and model.obs_preproc is not None:
     raise ValueError(f"kernel {kernel!r} needs raw [obs, action] inputs (no obs_preproc)")
   k = model.config.elites
-  halved = False     # wgmma-rollout: prepare halves the ring where the options stream halves
+  # wgmma-rollout: the chunk layout its options resolve to at the packed H'; where it streams
+  # half chunks, prepare lays the ring out in halves once (not each CEM iteration's call)
+  halved, halved_stagger = False, False
   if kernel == "wgmma-rollout":
-    widest = max(model.config.hidden_sizes)
-    halved = wgmma_rollout.chunk_options(
-        wgmma_rollout.padded_hidden([widest], hidden_multiple or wgmma_rollout.CHUNK),
-        activations, overlap, half_chunks, stagger)[0]
+    halved, halved_stagger = wgmma_rollout.chunk_options(
+        wgmma_rollout.padded_hidden(model.config.hidden_sizes,
+                                    hidden_multiple or wgmma_rollout.CHUNK),
+        activations, overlap, half_chunks, stagger)
 
   def check_particles(p):
     if p % k:
@@ -161,10 +163,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
                                           hidden_multiple or wgmma_rollout.CHUNK)
-      halves, stag = wgmma_rollout.chunk_options(packed.ring.shape[-1], activations, overlap,
-                                                 half_chunks, stagger)
-      if halves:         # laid out once here, not in each CEM iteration's call
-        packed = packed._replace(ring=wgmma_rollout.halve_ring(packed.ring, stag))
+      if halved:
+        packed = packed._replace(ring=wgmma_rollout.halve_ring(packed.ring, halved_stagger))
       return params, state.normalizer, packed
     if kernel != "xla":
       return fused.pack(params, state.normalizer, compute_dtype,
