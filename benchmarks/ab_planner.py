@@ -11,10 +11,13 @@ compiled first, then each round times every case ``--repeats`` times, in an orde
 one each round (:func:`dats_jax.benchmarking.time_interleaved`). On H100s a kernel's median
 sat up to 23% above its least run, more than the options differ; interleaved, a drift falls on
 all cases alike. One JSON line per case: its config, compile s, median and least ms per call
-over all rounds, each round's median, and its ratio to the first case (median, and how many
-rounds it was faster in). Cases whose plans should agree can be checked with
+over all rounds, each round's median, ms per plan (a call's median over its
+``plans_per_call``: e.g. ``{"plans_per_call": 10}`` plans 10 actions in one device loop, as a
+trial does), and its ratio to the first case per plan (median, and how many rounds it was
+faster in). Cases whose plans should agree can be checked with
 ``--same-actions TOL``: the largest difference of each case's planned actions from the first
-case's is recorded, and the exit status is 1 if any exceeds TOL.
+case's is recorded (of the first plan where a case plans several a call), and the exit
+status is 1 if any exceeds TOL.
 """
 
 from __future__ import annotations
@@ -57,21 +60,30 @@ def main(argv=None) -> int:
   timed = benchmarking.time_interleaved([(fn, a) for fn, a, _ in built], rounds=args.rounds,
                                         repeats=args.repeats)
   env = benchmarking.environment()
+  # a call plans plans_per_call actions (a device loop); cases are compared per plan
+  per = [t["run_ms_median"] / info["plans_per_call"] for (_, _, info), t in zip(built, timed)]
+  rounds = [[m / info["plans_per_call"] for m in t["round_ms_medians"]]
+            for (_, _, info), t in zip(built, timed)]
   first = timed[0]
   worst = 0.0
   rows = []
-  for case, (_, _, info), t in zip(cases, built, timed):
-    diff = float(np.max(np.abs(np.asarray(t["output"], np.float32)
-                               - np.asarray(first["output"], np.float32))))
+  for i, (case, (_, _, info), t) in enumerate(zip(cases, built, timed)):
+    out, ref = (np.asarray(x["output"], np.float32) for x in (t, first))
+    if out.ndim > ref.ndim:            # several plans a call: the first is the one to compare
+      out = out[0]
+    if ref.ndim > out.ndim:
+      ref = ref[0]
+    diff = float(np.max(np.abs(out - ref)))
     worst = max(worst, diff)
-    faster = sum(a < b for a, b in zip(t["round_ms_medians"], first["round_ms_medians"]))
+    faster = sum(a < b for a, b in zip(rounds[i], rounds[0]))
     row = {"part": "ab_planner", "case": case, **info,
            **{k: v for k, v in t.items() if k != "output"},
-           "ratio_to_first": t["run_ms_median"] / first["run_ms_median"],
+           "ms_per_plan": per[i], "ratio_to_first": per[i] / per[0],
            "rounds_faster_than_first": faster,
            "max_action_diff_from_first": diff, "environment": env}
     rows.append(row)
-    print(f"ab {json.dumps(case)}: {t['run_ms_median']:.3f} ms (min {t['run_ms_min']:.3f}), "
+    print(f"ab {json.dumps(case)}: {per[i]:.3f} ms a plan ({t['run_ms_median']:.3f} a call of "
+          f"{info['plans_per_call']}, min {t['run_ms_min']:.3f}), "
           f"x{row['ratio_to_first']:.3f} of the first, faster in {faster}/{args.rounds} rounds,"
           f" compile {t['compile_s']:.1f} s, actions within {diff:.2e}", flush=True)
   if args.out:

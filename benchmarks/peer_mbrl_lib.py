@@ -11,7 +11,10 @@ alpha 0.1, P 20 particles, H 30, a quadratic reward. mbrl-lib (PyTorch, float32 
 defaults them, i.e. no TF32) has no delay prefix; ours includes the DATS prefix of n = 4 pending
 actions, by default as a training run at delay 4 plans it (a 4-action buffer, ``min_delay`` 4: the
 prefix in a fixed-length scan); ``--max-delay 16 --min-delay 0`` gives a 16-action buffer rolled
-over a traced-length loop, as a run that may be asked for any delay up to 16. Each agent is warmed up (compile, CUDA context) before timing. Needs mbrl-lib 0.2
+over a traced-length loop, as a run that may be asked for any delay up to 16. ``--plans-per-call
+10`` times ours as a trial plans: weights prepared once, 10 plans in one device loop, the time
+a plan a call's over 10 (mbrl-lib's agent plans from Python, one call a step, as in its own
+loop). Each agent is warmed up (compile, CUDA context) before timing. Needs mbrl-lib 0.2
 (``../shared/gpu/stage-wheels.sh --peer``); the JSON says which precision each figure used.
 """
 
@@ -112,6 +115,10 @@ def main(argv=None):
   ap.add_argument("--max-delay", type=int, default=4, help="actions the prefix's buffer holds")
   ap.add_argument("--min-delay", type=int, default=4,
                   help="the prefix's steps in a fixed-length scan (the rest: a traced loop)")
+  ap.add_argument("--plans-per-call", type=int, default=1, metavar="M",
+                  help="ours plans M actions a call in one device loop from weights prepared "
+                       "once, as a trial's step loop plans (ms per action: a call's over M); "
+                       "1: one plan a call, packing included")
   ap.add_argument("--propagations", nargs="*", default=["ts1", "tsinf", "expectation"])
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -140,7 +147,8 @@ def main(argv=None):
             elites=size["elites"], iterations=size["iterations"], horizon=size["horizon"],
             hidden=(size["hidden"],) * size["layers"], delay=4, max_delay=args.max_delay,
             min_delay=args.min_delay, compute_dtype=dtype,
-            kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20, **tile)
+            kernel=kernel, unroll=int(unroll), repeats=3 if args.small else 20,
+            plans_per_call=args.plans_per_call, prepared=args.plans_per_call > 1, **tile)
       except Exception as e:  # noqa: BLE001 - a failing variant is a result; time the rest
         ours = {"spec": spec, "error": f"{type(e).__name__}: {str(e)[:600]}"}
       both = "ms_per_action" in peer and "ms_per_action" in ours

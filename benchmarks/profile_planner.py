@@ -72,6 +72,10 @@ def main(argv=None):
     msg = row.get("error") or (f"{row.get('ms_per_action', row.get('wall_ms_per_call')):.3f} ms"
                                f"  compile {row.get('compile_s', 0):.1f} s"
                                f"  kernels {row.get('kernels_per_call', '-')}")
+    if "gap_ms_per_call" in row:
+      msg += f"  idle between kernels {row['gap_ms_per_call']:.3f} ms, before: " + ", ".join(
+          f"{g['name'][:40]} {g['ms_per_call']:.3f} ms x{g['count_per_call']:g} "
+          f"(max {g['max_us']:.0f} us)" for g in row["gaps_before"][:6])
     print(f"{part:7s} {case}: {msg}", file=sys.stderr, flush=True)
 
   if args.case or args.profile_case:

@@ -123,7 +123,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
                  horizon: int | None = None, delay: int = 4, max_delay: int = 16,
                  seeds: int = 1, hidden: tuple[int, ...] = (200, 200, 200, 200),
                  ensemble_size: int = 5, compute_dtype: str = "float32",
-                 prepared: bool = False, **planner_options):
+                 prepared: bool = False, plans_per_call: int = 1, **planner_options):
   """A planning problem with random weights: (fn, args, description).
 
   ``fn(*args)`` plans one action for each of ``seeds`` vmapped seeds (DATS prefix of ``delay``
@@ -132,7 +132,14 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   ``prepared``: the model's weights go to ``fn`` already prepared (``Planner.prepare``: elites
   picked and packed for the kernel once, as the trainer does once a trial) instead of being
   prepared in every plan.
+  ``plans_per_call``: ``fn`` plans that many actions in a row in one device loop (a
+  ``lax.scan``, the warm start carried from plan to plan, a fresh key each) and returns them
+  stacked, [M, seeds, A] (the first as a single plan's), as a trial's step scan plans them:
+  the host's dispatch and its wait for the result are paid once a call, not once a plan. A
+  call's time over M is then the device's time a plan.
   """
+  if plans_per_call < 1:
+    raise ValueError(f"plans_per_call must be at least 1, got {plans_per_call}")
   spec = PLANNER_PROBLEMS[problem]
   s, a = spec["obs_size"], spec["action_size"]
   h = horizon or spec["horizon"]
@@ -148,7 +155,17 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
   obs = jax.random.normal(jax.random.key(1), (seeds, s))
   pending = jax.random.uniform(jax.random.key(2), (seeds, max_delay, a), minval=-1, maxval=1)
   act = jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None))
-  fn = lambda k, st, ps, o, p, n: act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
+  def fn(k, st, ps, o, p, n):
+    if plans_per_call == 1:
+      return act(jax.random.split(k, seeds), st, ps, o, p, n)[0]
+
+    def one(ps, key):
+      action, ps, _ = act(jax.random.split(key, seeds), st, ps, o, p, n)
+      return ps, action
+    # the first plan's key is a single plan's, so its action is a single plan's
+    ks = jnp.concatenate([k[None], jax.random.split(jax.random.fold_in(k, 1),
+                                                    plans_per_call - 1)])
+    return jax.lax.scan(one, ps, ks)[1]
   if prepared:
     states = jax.jit(jax.vmap(planner.prepare))(states)
   args = (jax.random.key(3), states, pstates, obs, pending, jnp.int32(delay))
@@ -165,7 +182,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,
           "max_delay": max_delay, "min_delay": cfg.min_delay, "seeds": seeds,
-          "prepared": prepared,
+          "prepared": prepared, "plans_per_call": plans_per_call,
           "ensemble": [ensemble_size, *hidden],
           "compute_dtype": compute_dtype, "kernel": cfg.kernel, "unroll": cfg.unroll,
           **({"block_rows": cfg.block_rows, "num_warps": cfg.num_warps}
@@ -173,13 +190,15 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           **({"activations": cfg.activations, **chunking}
              if cfg.kernel == "wgmma-rollout" else {}),
           **({"swish": cfg.swish, "mma": cfg.mma} if cfg.kernel.startswith("wgmma") else {}),
-          "model_evaluations": seeds * particles * (population * h * iterations + delay)}
+          "model_evaluations": plans_per_call * seeds * particles
+                               * (population * h * iterations + delay)}
   return fn, args, info
 
 
 def planner_throughput(repeats: int = 10, matmul_precision: str | None = None,
                        **case) -> dict:
-  """Milliseconds per planned action for :func:`planner_case` ``(**case)``.
+  """Milliseconds per planned action for :func:`planner_case` ``(**case)``: a call's time over
+  its seeds and its ``plans_per_call`` (ms_per_call is the call's own).
 
   ``matmul_precision``: JAX's precision for float32 matmuls (None: the backend default;
   "highest": full float32).
@@ -188,12 +207,40 @@ def planner_throughput(repeats: int = 10, matmul_precision: str | None = None,
   with jax.default_matmul_precision(matmul_precision):
     res = time_jitted(fn, *args, repeats=repeats)
   out = res.pop("output")
-  seeds = info["seeds"]
+  actions = info["seeds"] * info["plans_per_call"]
   return {**info, "matmul_precision": matmul_precision or "default",
           "finite": bool(jnp.all(jnp.isfinite(out))), **res,
-          "ms_per_action": res["run_ms_median"] / seeds if seeds > 1 else res["run_ms_median"],
+          "ms_per_action": res["run_ms_median"] / actions,
           "ms_per_call": res["run_ms_median"],
           "model_transitions_per_s": info["model_evaluations"] / (res["run_ms_median"] / 1e3)}
+
+
+def kernel_gaps(events, calls: int = 1, top: int = 12) -> dict:
+  """Where a device idles between kernels: each idle stretch charged to the kernel after it.
+
+  ``events``: (name, start_ns, end_ns) of every kernel and copy on the device's streams, in
+  any order, over ``calls`` traced calls. A stretch is the time from the latest end of all
+  that began before a kernel to the kernel's start (overlapping kernels leave none). Returns
+  gap_ms_per_call (the stretches' sum over ``calls``, the first kernel's start uncounted),
+  and gaps_before: the ``top`` kernel names by the idle time before them, each with
+  count_per_call, ms_per_call and max_us (its longest stretch). Between calls the host's
+  dispatch and wait show up as idle before each call's first kernel.
+  """
+  per, edge, total = {}, None, 0.0
+  for name, start, end in sorted(events, key=lambda e: e[1]):
+    if edge is not None and start > edge:
+      gap = (start - edge) / 1e6
+      total += gap
+      g = per.setdefault(name, [0, 0.0, 0.0])
+      g[0] += 1
+      g[1] += gap
+      g[2] = max(g[2], gap)
+    edge = end if edge is None else max(edge, end)
+  ranked = sorted(per.items(), key=lambda kv: -kv[1][1])[:top]
+  return {"gap_ms_per_call": total / calls,
+          "gaps_before": [{"name": n[:120], "count_per_call": c / calls,
+                           "ms_per_call": ms / calls, "max_us": 1e3 * mx}
+                          for n, (c, ms, mx) in ranked]}
 
 
 def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
@@ -201,7 +248,8 @@ def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
 
   Traces ``calls`` runs of :func:`planner_case` ``(**case)`` with ``jax.profiler`` and reads
   the trace back (``jax.profiler.ProfileData``). On a GPU, kernel events come from the device
-  plane's stream lines; elsewhere only the wall time is reported.
+  plane's stream lines, with the idle time between them charged to the kernel after each
+  stretch (:func:`kernel_gaps`); elsewhere only the wall time is reported.
   """
   import glob
   import tempfile
@@ -217,7 +265,7 @@ def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
     wall_ms = 1e3 * (time.perf_counter() - t) / calls
     jax.profiler.stop_trace()
     data = ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
-  kernels, lines = {}, []
+  kernels, lines, events = {}, [], []
   for plane in data.planes:
     if not plane.name.startswith("/device:GPU"):
       continue
@@ -229,6 +277,7 @@ def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
         k = kernels.setdefault(ev.name, [0, 0.0])
         k[0] += 1
         k[1] += ev.duration_ns / 1e6
+        events.append((ev.name, ev.start_ns, ev.end_ns))
   busy = sum(v[1] for v in kernels.values()) / calls
   count = sum(v[0] for v in kernels.values()) / calls
   ranked = sorted(kernels.items(), key=lambda kv: -kv[1][1])[:top]
@@ -236,6 +285,7 @@ def profile_planner(calls: int = 3, top: int = 12, **case) -> dict:
           "kernel_busy_ms_per_call": busy,
           "idle_fraction": 1.0 - busy / wall_ms if kernels else None,
           "device_lines": sorted(set(lines)),
+          **(kernel_gaps(events, calls, top) if events else {}),
           "top_kernels": [{"name": n[:120], "count_per_call": c / calls,
                            "ms_per_call": ms / calls} for n, (c, ms) in ranked]}
 

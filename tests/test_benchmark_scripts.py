@@ -94,6 +94,65 @@ def test_planner_case_takes_and_records_the_wgmma_kernel_options():
     benchmarking.planner_case(kernel="wgmma", mma="eager", **small)
 
 
+def test_planner_case_plans_several_actions_a_call_as_a_python_loop_of_single_plans():
+  """``plans_per_call`` M: one call plans M actions in a device loop, the warm start carried;
+  the same as M single-plan calls in a Python loop, each given the state the last returned
+  and the loop's keys (the first a single plan's key); its record counts M plans' model
+  evaluations, planner_throughput's ms per action is a call's over M and the seeds; M below 1
+  is refused."""
+  import jax
+  import numpy as np
+  from dats_jax import benchmarking
+  small = dict(problem="pendulum", population=8, elites=2, iterations=2, hidden=(8,),
+               horizon=3, propagation="tsinf", particles=5, delay=1, max_delay=2, seeds=2)
+  fn3, args, info3 = benchmarking.planner_case(plans_per_call=3, **small)
+  fn1, args1, info1 = benchmarking.planner_case(**small)
+  assert info3["model_evaluations"] == 3 * info1["model_evaluations"]
+  assert (info3["plans_per_call"], info1["plans_per_call"]) == (3, 1)
+  got = np.asarray(jax.jit(fn3)(*args))                            # [M, seeds, A]
+  assert got.shape == (3, 2, 1)
+  # the reference: the planner's act called once a plan, the state handed on in Python
+  from dats_jax.models import DynamicsModel, EnsembleConfig
+  from dats_jax.planning import PlannerConfig, make_model_planner
+  model = DynamicsModel(EnsembleConfig(5, (8,), weight_decays=(0.0, 0.0)), 3, 1)
+  cfg = PlannerConfig(horizon=3, population=8, elites=2, iterations=2, particles=5,
+                      propagation="tsinf")
+  planner = make_model_planner(cfg, model, benchmarking._bench_reward,
+                               benchmarking._bench_termination, 1)
+  act = jax.jit(jax.vmap(planner.act, in_axes=(0, 0, 0, 0, 0, None)))
+  k, states, ps, obs, pending, delay = args
+  keys = [k, *jax.random.split(jax.random.fold_in(k, 1), 2)]
+  want = []
+  for key in keys:
+    action, ps, _ = act(jax.random.split(key, 2), states, ps, obs, pending, delay)
+    want.append(np.asarray(action))
+  np.testing.assert_allclose(got, np.stack(want), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(got[0], np.asarray(jax.jit(fn1)(*args1)), rtol=1e-5, atol=1e-6)
+  assert not np.allclose(got[0], got[1])
+  timed = benchmarking.planner_throughput(repeats=1, plans_per_call=3, **small)
+  assert timed["ms_per_action"] == pytest.approx(timed["ms_per_call"] / (3 * 2))  # M x seeds
+  with pytest.raises(ValueError, match="plans_per_call"):
+    benchmarking.planner_case(plans_per_call=0, **small)
+
+
+def test_kernel_gaps_charges_each_idle_stretch_to_the_kernel_after_it():
+  """Hand-made timelines (ns): a stretch runs from the latest end so far, so a kernel inside
+  another's span leaves no gap; the totals are per call and the longest stretch is kept."""
+  from dats_jax import benchmarking
+  ev = [("b", 1_000_000, 1_500_000), ("a", 0, 800_000), ("c", 1_100_000, 1_200_000),
+        ("a", 2_000_000, 2_100_000), ("b", 2_400_000, 2_500_000)]
+  got = benchmarking.kernel_gaps(ev, calls=2)
+  # gaps: 0.2 ms before b (after a's end at 0.8), none before c (inside b), 0.5 ms before
+  # the second a (after b's end at 1.5), 0.3 ms before the second b
+  assert abs(got["gap_ms_per_call"] - 0.5) < 1e-12
+  by = {g["name"]: g for g in got["gaps_before"]}
+  assert set(by) == {"a", "b"}
+  assert abs(by["b"]["ms_per_call"] - 0.25) < 1e-12 and by["b"]["count_per_call"] == 1
+  assert abs(by["b"]["max_us"] - 300.0) < 1e-9
+  assert abs(by["a"]["ms_per_call"] - 0.25) < 1e-12 and by["a"]["count_per_call"] == 0.5
+  assert [g["name"] for g in got["gaps_before"]][:2] in (["a", "b"], ["b", "a"])
+
+
 def test_time_jitted_warms_up_for_the_given_time_before_timing():
   """The compiled function runs until ``warmup_s`` seconds have passed (and no run longer),
   then ``repeats`` timed runs follow: counted and clocked by a host callback that takes at
