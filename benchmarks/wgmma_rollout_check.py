@@ -20,7 +20,11 @@ wait (overlap, the default, or serial); two more where each step's state waits d
 stored (whole, the default, or pieces: 64 columns at a time), and one more whether the ring
 streams whole 64-row chunks (full, the default) or each as two of half the columns (halves:
 twice the slots; staggered: also each layer's left half's swish during its right half's last
-MMAs; pipelined: and its right half's during the next layer's first MMAs); ROWS sets how many instances run
+MMAs; pipelined: and its right half's during the next layer's first MMAs), and one more how
+the states' shared-memory buffer is laid out (swizzled, the default: 16-column tiles in the
+64-byte swizzle; rowmajor: the layout before 2026-12-24). With ``--rounds N`` the cases are
+timed in turn, N rounds (``benchmarking.time_interleaved``), so that options a few percent
+apart are ranked within one drift of the card. ROWS sets how many instances run
 (K * ROWS / BLOCK), which tells a latency-bound ring (time per chunk falls with more slots)
 from contended L2 (time per chunk falls with fewer instances).
 """
@@ -28,6 +32,7 @@ from contended L2 (time per chunk falls with fewer instances).
 import argparse
 import json
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -40,14 +45,15 @@ from dats_jax.planning import CHUNK_LAYOUTS
 
 CHOICES = (("smem", "registers"), ("tanh", "exact", "tanh-bf16"), ("overlap", "serial"),
            ("registers", "smem"), ("whole", "pieces"),
-           ("full", "halves", "staggered", "pipelined"))   # first: a case's default (the
-# kernel's own default chunk layout is staggered at these sizes since 2026-12-21)
+           ("full", "halves", "staggered", "pipelined"),    # first: a case's default (the
+           ("swizzled", "rowmajor"))  # kernel's own default chunk layout is staggered at these
+# sizes since 2026-12-21)
 USAGE = "BLOCK,SLOTS,ROWS[," + "[,".join("|".join(c) for c in CHOICES) + "]" * len(CHOICES)
 
 
 def _case(text: str) -> tuple:
-  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA[,STATE[,STORE[,CHUNKS]]]]]]" -> the tuple, defaults
-  filled in."""
+  """"BLOCK,SLOTS,ROWS[,ACTIVATIONS[,SWISH[,MMA[,STATE[,STORE[,CHUNKS[,STATES]]]]]]]" -> the
+  tuple, defaults filled in."""
   parts = text.split(",")
   if not 3 <= len(parts) <= 3 + len(CHOICES):
     raise SystemExit(f"--case takes {USAGE}, got {text!r}")
@@ -116,6 +122,9 @@ def main(argv=None):
                        "pipelined; none given: default), each optionally with a swish form "
                        "where the noise is drawn and the hidden padding after commas "
                        "(default,tanh-bf16; default,draws=kernel; whole,hidden_multiple=16)")
+  ap.add_argument("--rounds", type=int, default=0,
+                  help="time the cases in turn over this many rounds of 20 calls "
+                       "(0: each alone, 20 calls)")
   args = ap.parse_args(argv)
   if args.small:
     k, s, a, hidden, h, r, cases = 2, 3, 1, (40, 40), 4, 70, ["64,0,70"]
@@ -152,43 +161,72 @@ def main(argv=None):
          "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                   "rows_per_member": r}, "cases": []}
   chunks = packed.ring.shape[1]
-  for block, slots, rows, where, swish, overlap, state_in, store, width in cases:
+  timed = []                          # (row, fn) of the cases to time in turn
+  for block, slots, rows, where, swish, overlap, state_in, store, width, states in cases:
     opts = dict(block_rows=block, slots=slots or None, activations=where, swish=swish,
                 overlap=overlap == "overlap", state_in=state_in, piecewise=store == "pieces",
+                swizzled_states=states == "swizzled",
                 **CHUNK_LAYOUTS["whole" if width == "full" else width])
     fn = lambda p, x, rows=rows, opts=opts: wgmma_rollout.rollout_sampled(  # noqa: E731
         p, x[:, :rows], acts[:, :, :rows], eps[:, :, :rows], **opts)
     instances = k * -(-rows // block)
     variant = {"block_rows": block, "slots": slots or "default", "rows_per_member": rows,
                "activations": where, "swish": swish, "mma": overlap, "state": state_in,
-               "store": store, "chunks": width}
+               "store": store, "chunks": width, "states_buffer": states}
     try:
-      res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
-      got = res.pop("output")
+      if args.rounds:                 # once here for the errors; timed in turn below
+        t0 = time.perf_counter()
+        got = jax.block_until_ready(jax.jit(fn)(packed, x0))
+        res = {"first_call_s": time.perf_counter() - t0}
+      else:
+        res = benchmarking.time_jitted(fn, packed, x0, repeats=3 if args.small else 20)
+        got = res.pop("output")
       err = jnp.abs(got - ref[:, :, :rows]).max(axis=(0, 2, 3))      # [H]
       row = {**variant, "instances": instances, **res,
              "max_abs_err_by_step": [float(e) for e in err],
              "ref_abs_max": float(jnp.abs(ref).max()),
-             "ms_per_model_step": res["run_ms_median"] / h,
-             "us_per_chunk": 1e3 * res["run_ms_median"] / (h * chunks)}
+             **_per_step(res, h, chunks)}
     except Exception as e:  # noqa: BLE001 - a failing variant is a result
       row = {**variant, "error": f"{type(e).__name__}: {str(e)[:600]}"}
     out["cases"].append(row)
-    msg = row.get("error") or (f"{row['run_ms_median']:.3f} ms for {h} steps "
-                               f"({row['us_per_chunk']:.2f} us a weight chunk), compile "
-                               f"{row['compile_s']:.1f} s, max error step 1 / {h}: "
-                               f"{row['max_abs_err_by_step'][0]:.2e} / "
-                               f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
-                               f"{row['ref_abs_max']:.1f})")
-    print(f"wgmma-rollout {block} rows, {slots or 'default'} slots, activations in {where}, "
-          f"{swish} swish, {overlap} MMAs, state in {state_in}, {store} stores, {width} chunks, "
-          f"{rows} rows per member "
-          f"({instances} instances): {msg}", file=sys.stderr, flush=True)
+    if args.rounds and "error" not in row:
+      timed.append((row, fn))
+      continue
+    _report(row, h, rows, instances)
+  if timed:
+    results = benchmarking.time_interleaved([(fn, (packed, x0)) for _, fn in timed],
+                                            rounds=args.rounds,
+                                            repeats=3 if args.small else 20)
+    for (row, _), res in zip(timed, results):
+      res.pop("output")
+      row.update(res, **_per_step(res, h, chunks), rounds=args.rounds)
+      _report(row, h, row["rows_per_member"], row["instances"])
   if args.plans is not None:
     out["plans"] = [_plans(width, args.small) for width in args.plans or ["default"]]
   if args.out:
     with open(args.out, "w") as f:
       json.dump(out, f, indent=1)
+
+
+def _per_step(res: dict, h: int, chunks: int) -> dict:
+  if "run_ms_median" not in res:
+    return {}
+  return {"ms_per_model_step": res["run_ms_median"] / h,
+          "us_per_chunk": 1e3 * res["run_ms_median"] / (h * chunks)}
+
+
+def _report(row: dict, h: int, rows: int, instances: int) -> None:
+  msg = row.get("error") or (f"{row['run_ms_median']:.3f} ms for {h} steps "
+                             f"({row['us_per_chunk']:.2f} us a weight chunk), compile "
+                             f"{row['compile_s']:.1f} s, max error step 1 / {h}: "
+                             f"{row['max_abs_err_by_step'][0]:.2e} / "
+                             f"{row['max_abs_err_by_step'][-1]:.2e} (states up to "
+                             f"{row['ref_abs_max']:.1f})")
+  print(f"wgmma-rollout {row['block_rows']} rows, {row['slots']} slots, activations in "
+        f"{row['activations']}, {row['swish']} swish, {row['mma']} MMAs, state in "
+        f"{row['state']}, {row['store']} stores, {row['chunks']} chunks, states buffer "
+        f"{row['states_buffer']}, {rows} rows per member ({instances} instances): {msg}",
+        file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

@@ -81,7 +81,9 @@
 #            .whl-peer), ours with the prefix as a run at delay 4 plans it since 2026-12-21 (a
 #            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
 #            traced loop); PEER_OURS adds --ours specs, e.g.
-#            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined" (~100 s, a guess)
+#            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined"; PEER_PLANS=10 times ours as a
+#            trial plans (prepared weights, 10 plans a device loop; since 2026-12-24) (~100 s,
+#            a guess)
 #   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default until
 #            2026-12-21; staggered half chunks since),
 #            staggered half chunks and pipelined ones (stagger "across": each layer's right
@@ -93,9 +95,11 @@
 #            rounds), actions identical (~150 s, a guess). AB_CASES ("|"-separated JSON
 #            ab_planner cases), AB_CHECK (wgmma_rollout_check.py case fields after
 #            128,0,2000,smem; "none" skips the check) and AB_TOL (--same-actions; "" checks
-#            none) pick others; e.g. what the second session of 2026-12-22 wrote and could
-#            not run (no card came): packing once a trial, draws during the heads, the narrow
-#            padding, and the narrow padding's plans against float32 (~300 s, a guess):
+#            none) pick others; e.g. what the second session of 2026-12-22 wrote: packing once
+#            a trial, draws during the heads, the narrow padding, and the narrow padding's
+#            plans against float32 (ran on an H200 at e9a3e94 as '{}|{"hidden_multiple": 16}|
+#            {"prepared": true, "plans_per_call": 10}|{"draws": "kernel-early"}': 186 s for the
+#            ab part, plans skipped for time; benchmarks/results/ab_h200_e9a3e94/):
 #            AB_CHECK=none AB_CASES='{}|{"prepared": true}|{"draws": "kernel-early"}|{"hidden_multiple": 16}|{"hidden_multiple": 16, "draws": "kernel-early"}'
 #            AB_TOL="" PLAN_CHUNKS="whole,hidden_multiple=16" GPU_PENDING="ab plans"
 #   outside  #7: the target planner's work outside the whole-horizon kernel: the noise draws
@@ -105,8 +109,16 @@
 #            in turn against the loop, same actions (~150 s, a guess); OUTSIDE_KEYS adds
 #            planner keys to the traced cases
 #   planprof #7: the target planner (as ab times it) traced with jax.profiler: kernels per
-#            plan, GPU busy and idle time, the top kernels, so that the work outside the
-#            whole-horizon kernel is measured, not reckoned (~60 s, a guess)
+#            plan, GPU busy and idle time, the top kernels, and the idle stretches charged to
+#            the kernel after each (benchmarking.kernel_gaps), so that the work outside the
+#            whole-horizon kernel is measured, not reckoned; once a plan a call, and (since
+#            2026-12-24) from prepared weights with 10 plans a call in a device loop, as a
+#            trial plans (PLANPROF_CASES: "|"-separated JSON fields appended to the case;
+#            ~90 s, a guess)
+#   statebuf #7: the whole-horizon kernel alone (walker2d sizes, 128 rows, staggered halves)
+#            with its states' buffer in swizzled 16-column tiles (the default since 2026-12-24)
+#            and row-major (before), timed in turn over 10 rounds, each checked against
+#            float32 (wgmma_rollout_check.py --rounds; 50 s on a warm H200 at e9a3e94)
 #   plans    #7: the whole-horizon kernel's plans against full-float32 plans (walker2d TSinf,
 #            P 20, 8 random states; benchmarking.precision_check via wgmma_rollout_check.py
 #            --plans), for the chunk layouts PLAN_CHUNKS (default "default whole pipelined";
@@ -172,7 +184,7 @@ peer() {  # benchmarks/peer_mbrl_lib.py beside mbrl-lib (.whl-peer carried), in 
     --target /tmp/site .whl-peer/*.whl
   timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
     --ours wgmma-rollout,bfloat16,1,128,8 ${PEER_OURS:-} wgmma,bfloat16,30,128,8 \
-    --out "$OUT/peer.json" 2>&1 \
+    --plans-per-call "${PEER_PLANS:-1}" --out "$OUT/peer.json" 2>&1 \
     | grep -v -i warn | tail -n 8 | cut -c1-300
 }
 resume_oracle() {  # an earlier call's oracle files, carried in .oracle/, continue there
@@ -278,9 +290,11 @@ for p in ${GPU_PENDING:-target}; do
     planprof) piece planprof 70 && { . benchmarks/gpu_setup.sh
       W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
       W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
+      prof=(); IFS='|' read -r -a extra <<< "${PLANPROF_CASES-|, \"prepared\": true, \"plans_per_call\": 10}"
+      for e in "${extra[@]}"; do prof+=(--profile-case "{$W, \"min_delay\": 4$e}"); done
       timeout $(($(left) - 5)) python3 benchmarks/profile_planner.py \
-        --out "$OUT/target_planner_profile.jsonl" --profile-case "{$W, \"min_delay\": 4}" 2>&1 \
-        | grep "^profile" | cut -c1-300; } ;;
+        --out "$OUT/target_planner_profile.jsonl" "${prof[@]}" 2>&1 \
+        | grep "^profile" | cut -c1-700; } ;;
     outside) piece outside 150 && { . benchmarks/gpu_setup.sh
       W='"problem": "walker2d", "propagation": "tsinf", "particles": 20, "kernel": "wgmma-rollout"'
       W="$W"', "compute_dtype": "bfloat16", "block_rows": 128, "delay": 4, "max_delay": 4'
@@ -310,6 +324,11 @@ for p in ${GPU_PENDING:-target}; do
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
         --repeats 30 "${tol[@]}" --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
         | cut -c1-300; } ;;
+    statebuf) piece statebuf 90 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py --rounds 10 \
+        --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
+        --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered,rowmajor \
+        --out "$OUT/statebuf.json" 2>&1 | grep -E "wgmma-rollout|Error" | cut -c1-400; } ;;
     plans) piece plans 150 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \

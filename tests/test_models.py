@@ -389,6 +389,73 @@ def _sampled_rollout_reference(model, params, norm, x0, acts, eps):
   return jnp.stack(ref, axis=1), jnp.stack(spread)
 
 
+def test_the_rollout_kernels_noise_scale_is_the_ensembles_bounded_log_variance():
+  """wgmma_rollout.noise_scale (what the whole-horizon kernel multiplies its noise by) equals
+  exp(logvar / 2) with the ensemble's two softplus bounds, to float32 rounding, for raw
+  outputs from far below the lower bound to far above the upper one (exp(-raw) overflowing
+  at -100), and it is what pack_rollout's constants feed it."""
+  from dats_jax.models import wgmma_rollout as wr
+  from dats_jax.models.ensemble import bound_logvar
+  raw = jnp.concatenate([jnp.linspace(-100.0, 60.0, 3201), jnp.array([-1e4, 1e4])])[:, None]
+  hi, lo = jnp.array([[0.5, -1.0, 2.0]]), jnp.array([[-10.0, -4.0, -3.0]])
+  want = jnp.exp(0.5 * bound_logvar(jnp.broadcast_to(raw, (raw.shape[0], 3)), hi, lo))
+  got = wr.noise_scale(raw, jnp.exp(-hi), jnp.exp(lo))
+  assert bool(jnp.all(jnp.isfinite(got)))
+  np.testing.assert_allclose(got, want, rtol=2e-6)
+  # far below, var = exp(min); far above, exp(max) + exp(min) (the bounds are soft)
+  np.testing.assert_allclose(got[0], jnp.exp(0.5 * lo[0]), rtol=1e-6)
+  np.testing.assert_allclose(got[-1], jnp.sqrt(jnp.exp(hi[0]) + jnp.exp(lo[0])), rtol=1e-6)
+  model, params, norm, *_ = _sampled_rollout_case(2, (40, 80), 40)
+  consts = wr.pack_rollout(params, norm, 3, model.absolute_targets).consts
+  np.testing.assert_allclose(consts[:, 0, :3], jnp.exp(-params["max_logvar"][:, 0]), rtol=1e-6)
+  np.testing.assert_allclose(consts[:, 1, :3], jnp.exp(params["min_logvar"][:, 0]), rtol=1e-6)
+
+
+def test_swish_of_the_halved_pre_activation_is_swish_bit_for_bit():
+  """The whole-horizon kernel packs its hidden layers at half scale and takes swish of t = h / 2
+  (fused_wgmma.swish_function), which for "tanh" drops a multiply an element: for each form
+  the interpreter can run, swish computed from t equals the form computed from h as before
+  (written out here), bit for bit (h / 2 and 2t are exact), over values from 1e-3 to 1e3 of
+  both signs; and the
+  packed rings' hidden layers (whole-horizon and per-step kernels) are the unscaled packs'
+  halves."""
+  from dats_jax.models import fused_wgmma as fw, wgmma_rollout as wr
+  mag = jnp.logspace(-3, 3, 4001, dtype=jnp.float32)
+  h = jnp.concatenate([mag, -mag, jnp.zeros(1)])
+  def bf16_of_h(h):                     # t = h / 2 in bf16, tanh and t tanh t + t rounded
+    t = (0.5 * h).astype(jnp.bfloat16).astype(jnp.float32)
+    th = jnp.tanh(t).astype(jnp.bfloat16).astype(jnp.float32)
+    return (t * th + t).astype(jnp.bfloat16)
+  of_h = {"exact": lambda h: h / (1.0 + jnp.exp(-h)),
+          "tanh": lambda h: 0.5 * h + 0.5 * h * jnp.tanh(0.5 * h), "tanh-bf16": bf16_of_h}
+  for form, full in of_h.items():
+    half = fw.swish_function(form, True)(h / 2).astype(jnp.float32)
+    np.testing.assert_array_equal(half, full(h).astype(jnp.float32), err_msg=form)
+  model, params, norm, *_ = _sampled_rollout_case(2, (40, 80), 40)
+  packed = wr.pack_rollout(params, norm, 3, model.absolute_targets)
+  scale, wr.HALF = wr.HALF, 1.0
+  try:
+    unscaled = wr.pack_rollout(params, norm, 3, model.absolute_targets)
+  finally:
+    wr.HALF = scale
+  heads = packed.ring.shape[1] - 2                                  # layer 0, hidden, heads
+  np.testing.assert_array_equal(np.asarray(packed.ring[:, :heads], np.float32),
+                                0.5 * np.asarray(unscaled.ring[:, :heads], np.float32))
+  np.testing.assert_array_equal(packed.ring[:, heads:], unscaled.ring[:, heads:])
+  np.testing.assert_array_equal(np.asarray(packed.action_kernel, np.float32),
+                                0.5 * np.asarray(unscaled.action_kernel, np.float32))
+  # the per-step kernel's pack likewise (folded biases: its last ring chunk is the output's)
+  step = fw.pack(params, norm)
+  scale, fw.HALF = fw.HALF, 1.0
+  try:
+    step_unscaled = fw.pack(params, norm)
+  finally:
+    fw.HALF = scale
+  np.testing.assert_array_equal(np.asarray(step.ring[:, :-1], np.float32),
+                                0.5 * np.asarray(step_unscaled.ring[:, :-1], np.float32))
+  np.testing.assert_array_equal(step.ring[:, -1], step_unscaled.ring[:, -1])
+
+
 def test_wgmma_rollout_kernel_matches_a_python_loop_of_each_member():
   """wgmma_rollout.rollout_sampled (Mosaic GPU, interpreted) against TSinf steps of the flax
   ensemble in a loop: member k's rows sample its Gaussian with the given (bf16) noise, both
@@ -508,11 +575,15 @@ def test_wgmma_rollout_draws_its_noise_in_the_kernel_from_seed_words():
   # Other seed words draw other noise (the first seed of the batch).
   assert float(jnp.max(jnp.abs(got - both[0]))) > 0.05
   np.testing.assert_allclose(both[1], got, rtol=1e-6, atol=1e-6)
-  # Drawn while the heads' last product runs (early_draws): the same numbers, bit for bit.
+  # Drawn while the heads' last product runs (early_draws): the same numbers, bit for bit;
+  # so too with the states' buffer row-major instead of in swizzled tiles (the default).
   with jax.disable_jit():
     early = wr.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
                                early_draws=True)
+    row_major = wr.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
+                                   swizzled_states=False)
   np.testing.assert_array_equal(early, got)
+  np.testing.assert_array_equal(row_major, got)
   with pytest.raises(ValueError, match=r"seed words \[K, 2\] uint32"):
     wr.rollout_sampled(packed, x0, acts, seeds.astype(jnp.int32), block_rows=64)
   with pytest.raises(ValueError, match="draws must be"):
@@ -744,7 +815,7 @@ def test_packed_bf16_swish_emulation_is_swish_to_bf16_rounding():
   quarter of that)."""
   from dats_jax.models import fused_wgmma
   h = jnp.linspace(-12.0, 12.0, 4001)
-  got = fused_wgmma.swish_function("tanh-bf16", interpret=True)(h)
+  got = fused_wgmma.swish_function("tanh-bf16", interpret=True)(h / 2)   # of t = h / 2
   assert got.dtype == jnp.bfloat16
   want = h / (1.0 + jnp.exp(-h))
   err = jnp.abs(got.astype(jnp.float32) - want)

@@ -45,6 +45,7 @@ CHUNK = 64           # weight rows per ring slot (the 128-byte swizzle of bf16)
 BIAS_ROWS = 16       # K of the bias product (rows 0, 1: high and low bf16 parts)
 MAX_HIDDEN = 256     # wgmma's largest N; the float32 accumulator is 128 registers a thread
 ONES = 2             # spare columns that carry 1.0 into the next layer (bias high, low)
+HALF = 0.5           # the packed hidden layers' scale: accumulators hold h / 2 (SWISH)
 _SHARED_MEMORY_BYTES = 227 * 1024
 
 
@@ -151,20 +152,22 @@ def pack(params, normalizer, fold_biases: bool | None = None) -> WGMMAPacked:
     raise ValueError(f"folding the biases needs {ONES} spare input columns and hidden units "
                      f"in the padding to 64; got {n_in} inputs and {widest} hidden units")
   stats = params["max_logvar"], params["min_logvar"]
+  # the hidden layers (and their biases) at half scale: the kernel's accumulators hold h / 2,
+  # which its swish takes as is (exact in bf16 and float32: the same outputs)
   if room and fold_biases is not False:
-    chunks = [_with_bias(kernels[0], biases[0], i, h, i - ONES, True)]
-    chunks += [_with_bias(w, b, h, h, h - ONES, True) for w, b in zip(kernels[1:-1],
-                                                                        biases[1:-1])]
+    chunks = [HALF * _with_bias(kernels[0], biases[0], i, h, i - ONES, True)]
+    chunks += [HALF * _with_bias(w, b, h, h, h - ONES, True) for w, b in zip(kernels[1:-1],
+                                                                               biases[1:-1])]
     ring = jnp.concatenate(chunks, axis=1).reshape(k, -1, CHUNK, h)
     out = _side_by_side(_with_bias(kernels[-1], biases[-1], h, CHUNK, h - ONES, False))
     ring = jnp.concatenate([ring, out], axis=1).astype(jnp.bfloat16)
     empty = lambda *shape: jnp.zeros((k, *shape), jnp.bfloat16)  # noqa: E731
     return WGMMAPacked(ring, empty(len(names) - 1, 0), empty(0, CHUNK), *stats)
   ring = [_pad(kernels[0], (k, i, h))] + [_pad(w, (k, h, h)) for w in kernels[1:-1]]
-  ring = jnp.concatenate(ring, axis=1).reshape(k, -1, CHUNK, h)
+  ring = HALF * jnp.concatenate(ring, axis=1).reshape(k, -1, CHUNK, h)
   out = _side_by_side(_pad(kernels[-1], (k, h, CHUNK)))
   ring = jnp.concatenate([ring, out], axis=1).astype(jnp.bfloat16)
-  bias = jnp.concatenate([_split_bias(_pad(b, (k, h))) for b in biases[:-1]], axis=1)
+  bias = jnp.concatenate([_split_bias(_pad(HALF * b, (k, h))) for b in biases[:-1]], axis=1)
   return WGMMAPacked(ring, bias, _split_bias(_pad(biases[-1], (k, CHUNK))), *stats)
 
 
@@ -178,26 +181,33 @@ def _swish(h):
   return h / (1.0 + jnp.exp(-h))
 
 
-def _swish_tanh(h):
-  """swish(h) as t + t tanh(t), t = h / 2 (the same function): under Mosaic GPU's approx_math
-  one tanh.approx.f32 per element instead of an ex2.approx and an IEEE division."""
-  t = 0.5 * h
+# The kernels' swish forms take t = h / 2: both packs hold the hidden layers at half scale
+# (HALF; exact in bf16 and float32), so the accumulators hold t and "tanh" needs no multiply.
+
+def _swish_exact(t):
+  """swish(2t) exactly as :func:`_swish` computes swish(h) for h = 2t (doubling is exact)."""
+  return _swish(2.0 * t)
+
+
+def _swish_tanh(t):
+  """swish(2t) = t + t tanh(t) (the same function): under Mosaic GPU's approx_math one
+  tanh.approx.f32 and one FMA an element instead of an ex2.approx and an IEEE division."""
   return t + t * jnp.tanh(t)
 
 
-def _swish_bf16_emulated(h):
-  """What "tanh-bf16" computes, in XLA ops (the interpreter's path): t = h / 2 rounded to
-  bf16, tanh(t) rounded to bf16, t tanh(t) + t rounded once."""
-  t = (0.5 * h).astype(jnp.bfloat16).astype(jnp.float32)
+def _swish_bf16_emulated(t):
+  """What "tanh-bf16" computes, in XLA ops (the interpreter's path): t rounded to bf16,
+  tanh(t) rounded to bf16, t tanh(t) + t rounded once."""
+  t = t.astype(jnp.bfloat16).astype(jnp.float32)
   th = jnp.tanh(t).astype(jnp.bfloat16).astype(jnp.float32)
   return (t * th + t).astype(jnp.bfloat16)
 
 
-def _swish_bf16(h):
-  """swish(h) = t + t tanh(t), t = h / 2, on packed bf16 pairs (Mosaic GPU only): t rounded to
-  bf16, then tanh.approx.bf16x2 and fma.rn.bf16x2, one instruction per two elements each,
-  where "tanh" takes a tanh.approx.f32 and a float32 FMA per element and rounds at the end.
-  h: a WGMMA-layout float32 value [64, N] -> bf16 [64, N]."""
+def _swish_bf16(t):
+  """swish(2t) = t + t tanh(t) on packed bf16 pairs (Mosaic GPU only): t rounded to bf16,
+  then tanh.approx.bf16x2 and fma.rn.bf16x2, one instruction per two elements each, where
+  "tanh" takes a tanh.approx.f32 and a float32 FMA per element and rounds at the end.
+  t: a WGMMA-layout float32 value [64, N] -> bf16 [64, N]."""
   from jax.experimental.mosaic.gpu import fragmented_array as fa
   packed = fa.FragmentedArray._lift_fast_packed_instr
   tanh = packed("tanh.approx.bf16x2", "tanh.approx.bf16")
@@ -205,26 +215,28 @@ def _swish_bf16(h):
   layout = plgpu.Layout.WGMMA
 
   @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(
-      h.shape, jnp.bfloat16, layout=layout))
+      t.shape, jnp.bfloat16, layout=layout))
   def run(_, t):
     from jax._src.lib.mlir import ir
     t = t.astype(ir.BF16Type.get())
     return t._pointwise(fma, t._pointwise(tanh), t)   # t * tanh(t) + t
 
-  return run(0.5 * h)
+  return run(t)
 
 
-SWISH = {"exact": _swish, "tanh": _swish_tanh, "tanh-bf16": _swish_bf16}
+SWISH = {"exact": _swish_exact, "tanh": _swish_tanh, "tanh-bf16": _swish_bf16}
 
 
 def swish_function(swish: str, interpret: bool):
-  """The activation for a swish option name; off the GPU "tanh-bf16" is emulated in XLA ops."""
+  """The activation for a swish option name, a function of t = h / 2 (the packed layers' half
+  scale) returning swish(h); off the GPU "tanh-bf16" is emulated in XLA ops."""
   return _swish_bf16_emulated if interpret and swish == "tanh-bf16" else SWISH[swish]
 
 
 def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = False):
-  """dst[...] = swish(out) in bf16 (a shared-memory ref and an accumulator's value [64, H']);
-  with ``piecewise`` 64 columns at a time, so fewer results are live beside ``out``."""
+  """dst[...] = swish(2 out) in bf16 (a shared-memory ref and an accumulator's value [64, H'],
+  half the pre-activations: :func:`swish_function`); with ``piecewise`` 64 columns at a time,
+  so fewer results are live beside ``out``."""
   fn = swish_function(swish, interpret)
   if not piecewise:
     dst[...] = fn(out).astype(jnp.bfloat16)

@@ -22,7 +22,9 @@ registers too, as the next product's A operand, which leaves room for 5 slots at
 instead of 3; on an H200 it is as accurate but slower (5.7 against 5.2 ms per walker2d
 action, same card; benchmarks/README.md), so "smem" is the default. Two more options, on by
 default: ``swish="tanh"`` (the same function through one approximate tanh an element, in place
-of an exp and a division) and ``overlap=True`` (a chunk's MMAs run while the next chunk is
+of an exp and a division; the hidden layers are packed at half scale, so an accumulator holds
+h / 2 and t + t tanh(t) needs no multiply first: exact, the same states, since 2026-12-24) and
+``overlap=True`` (a chunk's MMAs run while the next chunk is
 awaited; :func:`fused_wgmma.ring_products`). Together they took the kernel from 0.995 to 0.888
 ms for 30 walker2d steps on an H200, states as accurate (2.57e-3 against 2.58e-3 after 30
 steps), and the paper's pendulum run from 174 to 157 s with the same returns (last 10 trials
@@ -64,14 +66,16 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from dats_jax.models.ensemble import layer_names
 from dats_jax.models.hashed_noise import STATE_COLUMNS, counters, hashed_normal
 from dats_jax.models.fused import fold_normalizer
-from dats_jax.models.fused_rollout import _softplus
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, MAX_HIDDEN, ONES, SWISH,
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, CHUNK, HALF, MAX_HIDDEN, ONES, SWISH,
                                          _interpret_params, _round_up, _side_by_side,
                                          _transforms, _with_bias, fold_vmap_into_members,
                                          ring_products, store_activations, swish_function)
 
 ACTIONS = 16          # padded action columns: the K of layer 0's action product
 STATES = STATE_COLUMNS  # padded state columns (64); the last two hold 1.0 (the bias inputs)
+# the states buffer's layout (_kernel_call's swizzled_states): float32 tiles of 16 columns (64
+# bytes, so that a state's sampled columns, a multiple of 16, slice whole tiles), 64-byte swizzle
+STATE_TRANSFORMS = (plgpu.TilingTransform((8, 16)), plgpu.SwizzleTransform(64))
 MAX_SLOTS = 5         # ring slots at most; at hidden 256, 3 fit beside the activations at 128 rows, 4 at 64
 _SHARED_MEMORY_BYTES = 227 * 1024
 _BARRIER_BYTES = 512  # room for the mbarriers (8 bytes each) and their alignment
@@ -86,9 +90,10 @@ class RolloutPacked(NamedTuple):
                             # log-variance and the mean heads, each as its 64-row pieces side by
                             # side (narrow layout: both heads side by side, chunked as a layer)
   action_kernel: jax.Array  # [K, 16, H'] bf16: layer 0's action rows
-  consts: jax.Array         # [K, 3, 64] float32 per-column constants: max log-variance, min
-                            # log-variance (0 past S), and keep: 1 where next = state + target
-                            # (deltas and the ones columns), 0 where the target is the state
+  consts: jax.Array         # [K, 3, 64] float32 per-column constants: exp(-max log-variance),
+                            # exp(min log-variance) (1 past S), and keep: 1 where next = state
+                            # + target (deltas and the ones columns), 0 where the target is the
+                            # state
 
 
 NARROW = 16           # pack_rollout's hidden_multiple for the narrow layout (32-byte swizzle)
@@ -98,6 +103,17 @@ def padded_hidden(hidden_sizes, multiple: int = CHUNK) -> int:
   """H': the hidden units the kernel multiplies for these hidden widths (the widest and the
   two ones units, rounded up to a multiple of ``multiple``: 64, or 16 for the narrow layout)."""
   return _round_up(max(hidden_sizes) + ONES, multiple)
+
+
+def noise_scale(raw, exp_neg_max, exp_min):
+  """exp(logvar / 2) for the ensemble's softly bounded log-variance, logvar = min +
+  softplus(max - softplus(max - raw) - min) (:mod:`dats_jax.models.ensemble`), from
+  exp(-max) and exp(min): that is var = exp(min) + 1 / (exp(-max) + exp(-raw)), an exp, a
+  reciprocal and a reciprocal square root an element (std = var rsqrt(var): Mosaic GPU
+  lowers no sqrt) where the two softplus and the exp take five transcendentals. Overflow is
+  benign: exp(-raw) = inf gives var = exp(min) > 0."""
+  var = exp_min + 1.0 / (exp_neg_max + jnp.exp(-raw))
+  return var * lax.rsqrt(var)
 
 
 def _pieces(h: int) -> list[int]:
@@ -158,9 +174,12 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
   rows = _round_up(h, CHUNK)                # a layer's ring rows (the last chunk's tail zero)
   per = rows // CHUNK
   w0 = kernels[0]
-  chunks = [_with_bias(w0[:, :s], biases[0], STATES, h, STATES - ONES, True)[:, None]]
+  # Hidden layers at half scale (HALF): the kernel's accumulators hold h / 2, which the swish
+  # takes as is; halving is exact for bf16 and float32 alike (bias parts included), so the
+  # states are the same as at full scale
+  chunks = [HALF * _with_bias(w0[:, :s], biases[0], STATES, h, STATES - ONES, True)[:, None]]
   for w, b in zip(kernels[1:-1], biases[1:-1]):
-    chunks.append(_with_bias(w, b, rows, h, h - ONES, True).reshape(k, per, CHUNK, h))
+    chunks.append(HALF * _with_bias(w, b, rows, h, h - ONES, True).reshape(k, per, CHUNK, h))
   w_out, b_out = kernels[-1], biases[-1]
   heads = [_with_bias(w_out[:, :, cols], b_out[:, cols], rows, CHUNK, h - ONES, False)
            for cols in (slice(0, s), slice(s, 2 * s))]         # [K, rows, 64] each
@@ -170,11 +189,12 @@ def pack_rollout(params, normalizer, obs_size: int, absolute,
     both = jnp.zeros((k, rows, h), jnp.float32).at[:, :, :2 * CHUNK].set(
         jnp.concatenate(heads, axis=-1))
     chunks.append(both.reshape(k, per, CHUNK, h))
-  action = jnp.zeros((k, ACTIONS, h), jnp.float32).at[:, :a, :w0.shape[2]].set(w0[:, s:])
+  action = HALF * jnp.zeros((k, ACTIONS, h), jnp.float32).at[:, :a, :w0.shape[2]].set(w0[:, s:])
   keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
   consts = jnp.stack([jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x)
-                      for x, fill in ((params["max_logvar"][:, 0], 0.0),
-                                      (params["min_logvar"][:, 0], 0.0), (keep, 1.0))], axis=1)
+                      for x, fill in ((jnp.exp(-params["max_logvar"][:, 0]), 1.0),
+                                      (jnp.exp(params["min_logvar"][:, 0]), 1.0), (keep, 1.0))],
+                     axis=1)
   return RolloutPacked(jnp.concatenate(chunks, axis=1).astype(jnp.bfloat16),
                        action.astype(jnp.bfloat16), consts)
 
@@ -262,7 +282,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
                  stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
-                 early_draws: bool = False):
+                 early_draws: bool = False, swizzled_states: bool = True):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
@@ -273,6 +293,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   instead of after both: at H' a multiple of 64 a step's draws during the log-variance head's
   product and that head's softplus bounds during the mean head's; in the narrow layout the
   draws during the one product of both heads. The same numbers.
+
+  ``swizzled_states``: the float32 states buffer (the start states in, each step's out) sits in
+  shared memory in 16-column tiles with the 64-byte swizzle, which the TMA copies undo, rather
+  than row-major: a warp group's WGMMA-layout loads and stores of a [64, 64] float32 state
+  then spread over the banks (row-major, the rows 256 bytes apart that a warp touches fall in
+  the same banks, 8 of them on each).
 
   ``sampled``: the state columns (a multiple of 16, at most 64) whose log-variance is bounded
   and noise added; the rest, which hold no state (padding and the two ones), keep the mean's
@@ -317,7 +343,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
   swizzled = _transforms(NARROW if narrow_h else CHUNK)   # the ring's and activations' tiles
   wgmma_layout = plgpu.Layout.WGMMA
   keep_h = activations == "smem" or interpret
-  swish_fn = swish_function(swish, interpret)
+  swish_fn = swish_function(swish, interpret)   # of h / 2: the ring's layers at HALF scale
   across = stagger == "across"
 
   def load(ref, idx, layout):
@@ -526,16 +552,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
 
-          early = drawn and early_draws   # draws (and logvar) while the heads' MMAs run
+          early = drawn and early_draws   # draws (and the noise scale) while the heads' MMAs run
           narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
 
-          def bounded(raw):
-            """The log-variance [64, sampled] from the head's raw output, softly bounded."""
+          def scale_of(raw):
+            """exp(logvar / 2) [64, sampled] from the head's raw output (:func:`noise_scale`)."""
             with jax.named_scope("logvar"):
-              hi = column(0, sampled)
-              logvar = hi - _softplus(hi - narrow(raw))
-              lo = column(1, sampled)
-              return lo + _softplus(logvar - lo)
+              return noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
 
           def draw():
             with jax.named_scope("draws"):
@@ -564,16 +587,16 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                                                                 wr.at[:, cols(m)])
                                                                for m in range(per)])
                             for q in range(halves)], STATES, work)
-          logvar = None
+          scale = None
           if narrow_h:            # with early, the draws while both heads' product runs
             mean, raw, eps = heads(draw if early else None)
           elif early:             # the log-variance head first, with the draws as it runs,
             raw, eps = head(c - 2, draw)
-            mean, logvar = head(c - 1, lambda: bounded(raw))   # then the mean's, its bounds
+            mean, scale = head(c - 1, lambda: scale_of(raw))   # then the mean's, its scale
           else:
             (raw, eps), (mean, _) = head(c - 2), head(c - 1)
-          if logvar is None:
-            logvar = bounded(raw)
+          if scale is None:
+            scale = scale_of(raw)
           if eps is None and drawn:
             eps = draw()
           elif eps is None:
@@ -589,7 +612,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             # head's are 0 there and keep 1, so they keep their start values in out_s, and
             # only the sampled ones are computed and stored.
             noisy = (narrow(state) * column(2, sampled) + narrow(mean)
-                     + jnp.exp(0.5 * logvar) * eps)
+                     + scale * eps)
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)          # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
@@ -615,7 +638,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.SMEM((slots, CHUNK, w), bf, transforms=swizzled),
         plgpu.SMEM((ACTIONS, h), bf, transforms=_transforms(ACTIONS)),
         plgpu.SMEM((3, STATES), f32),
-        plgpu.SMEM((block, STATES), f32),
+        plgpu.SMEM((block, STATES), f32, transforms=STATE_TRANSFORMS if swizzled_states else ()),
         plgpu.Barrier(num_arrivals=3 + bool(drawn), num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
@@ -654,14 +677,15 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
                stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
-               early_draws: bool = False):
+               early_draws: bool = False, swizzled_states: bool = True):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
                                  swish=swish, overlap=overlap, state_in=state_in,
                                  piecewise=piecewise, interpret=interpret, trace=trace,
                                  halves=halves, stagger=stagger, sampled=sampled,
-                                 drawn=drawn, early_draws=early_draws))
+                                 drawn=drawn, early_draws=early_draws,
+                                 swizzled_states=swizzled_states))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
@@ -676,7 +700,7 @@ def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
                                              "trace_dir", "half_chunks", "stagger", "halved",
-                                             "early_draws"))
+                                             "early_draws", "swizzled_states"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
@@ -684,7 +708,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                     interpret: bool | None = None, trace_dir: str | None = None,
                     half_chunks: bool | None = None,
                     stagger: bool | str | None = None, halved: bool = False,
-                    early_draws: bool = False) -> jax.Array:
+                    early_draws: bool = False, swizzled_states: bool = True) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -747,6 +771,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       log-variance's bounds) are computed while the heads' products run, not after them (the
       same numbers; experimental; ``draws="kernel-early"`` in the planner). Ignored given
       draws.
+    swizzled_states: the states' shared-memory buffer in swizzled 16-column tiles (the
+      default since 2026-12-24; the same numbers) or row-major (False, the layout before).
   """
   if stagger not in (None, False, True, "across"):
     raise ValueError(f"kernel 'wgmma-rollout' takes stagger False, True or 'across', "
@@ -821,7 +847,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
                    interpret, trace, halves, stagger, sampled, r if drawn else 0,
-                   bool(early_draws) and drawn)(
+                   bool(early_draws) and drawn, bool(swizzled_states))(
       halve_ring(packed.ring, stagger) if half_chunks and not halved else packed.ring,
       packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]
