@@ -93,7 +93,8 @@ class PlannerConfig:
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
   hidden_multiple: int | None = None  # wgmma-rollout: hidden layers padded to a multiple of
-                           # 64 (None) or 16 (experimental: 208 for 200 units, whole chunks)
+                           # 64 (None) or 16 (experimental: 208 for 200 units, whole chunks;
+                           # 1.126x the default's time on an H200, benchmarks/README.md)
   prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
                            # whole-horizon rollout in one call, where it has one (else a step
                            # at a time)

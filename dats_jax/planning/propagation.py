@@ -108,10 +108,12 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
       TSinf planner took 1.15x the time, benchmarks/README.md), or "kernel-early" (in the
       kernel, each step's draws computed while the heads' last product runs instead of after
-      it: the same numbers; experimental); other kernels draw with XLA.
+      it: the same numbers; experimental: x1.007 of the default's time on an H200); other
+      kernels draw with XLA.
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
-      swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`); other kernels ignore it.
+      swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
+      default's time on an H200); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64):
     raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
