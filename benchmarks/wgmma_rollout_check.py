@@ -66,11 +66,12 @@ def _case(text: str) -> tuple:
 PLAN_CHUNKS = {"default": {}, **CHUNK_LAYOUTS}
 
 
-def _plans(width: str, small: bool) -> dict:
+def _plans(width: str, small: bool, trained=None) -> dict:
   """The kernel's plans against full-float32 plans (``benchmarking.precision_check``) with chunk
   layout ``width`` ("LAYOUT", optionally followed by a swish form and "draws=kernel", e.g.
   "default,tanh-bf16" or "default,draws=kernel"): the first actions' largest difference and the mean return gap, each beside the same between two float32 plans
-  from different keys (CEM's own spread)."""
+  from different keys (CEM's own spread). ``trained``: a ``benchmarking.trained_model`` to plan
+  with (its task's reward and start states) instead of a fresh model."""
   layout, *more = width.split(",")
   options = dict(PLAN_CHUNKS.get(layout, {}))
   for m in more:
@@ -97,7 +98,7 @@ def _plans(width: str, small: bool) -> dict:
           dict(particles=20, cases=8, block_rows=128))
   try:
     row = benchmarking.precision_check(propagation="tsinf", kernel="wgmma-rollout",
-                                       **size, **options)
+                                       trained=trained, **size, **options)
   except Exception as e:  # noqa: BLE001 - a failing layout is a result
     row = {"error": f"{type(e).__name__}: {str(e)[:600]}"}
   row = {"chunks": width, **row}
@@ -105,7 +106,11 @@ def _plans(width: str, small: bool) -> dict:
         f"plans ({width} chunks): first-action difference {row['max_action_diff']:.3f} "
         f"(float32 vs float32 {row['max_action_diff_float32_vs_float32']:.3f}), return gap "
         f"{row['mean_return_rel_gap']:.4f} (float32 vs float32 "
-        f"{row['mean_return_rel_gap_float32_vs_float32']:.4f})", file=sys.stderr, flush=True)
+        f"{row['mean_return_rel_gap_float32_vs_float32']:.4f})"
+        + (f", absolute {row['mean_return_abs_gap']:.3f} (float32 vs float32 "
+           f"{row['mean_return_abs_gap_float32_vs_float32']:.3f}, mean |return| "
+           f"{row['mean_abs_return']:.3f})" if "mean_return_abs_gap" in row else ""),
+        file=sys.stderr, flush=True)
   return row
 
 
@@ -122,6 +127,10 @@ def main(argv=None):
                        "pipelined; none given: default), each optionally with a swish form "
                        "where the noise is drawn and the hidden padding after commas "
                        "(default,tanh-bf16; default,draws=kernel; whole,hidden_multiple=16)")
+  ap.add_argument("--plans-trained", metavar="TASK",
+                  help="--plans with a model trained on TASK's random-action transitions "
+                       "(walker2d-mbbl; benchmarking.trained_model) instead of a fresh one, "
+                       "whose predictions are too small for its precision to matter")
   ap.add_argument("--rounds", type=int, default=0,
                   help="time the cases in turn over this many rounds of 20 calls "
                        "(0: each alone, 20 calls)")
@@ -202,7 +211,14 @@ def main(argv=None):
       row.update(res, **_per_step(res, h, chunks), rounds=args.rounds)
       _report(row, h, row["rows_per_member"], row["instances"])
   if args.plans is not None:
-    out["plans"] = [_plans(width, args.small) for width in args.plans or ["default"]]
+    trained = None
+    if args.plans_trained:
+      trained = benchmarking.trained_model(
+          args.plans_trained, **(dict(transitions=2000, envs=20, epochs=2, hidden=(40, 40))
+                                 if args.small else {}))
+      out["plans_model"] = {"task": args.plans_trained,
+                            "heldout_rel_mse": trained.heldout_rel_mse}
+    out["plans"] = [_plans(width, args.small, trained) for width in args.plans or ["default"]]
   if args.out:
     with open(args.out, "w") as f:
       json.dump(out, f, indent=1)

@@ -7,10 +7,12 @@ commit, date).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import statistics
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -358,52 +360,159 @@ def env_stepping(env: str = "pendulum-mbbl", num_envs: int = 1, steps: int = 200
           "env_steps_per_s": num_envs * steps / (res["run_ms_median"] / 1e3)}
 
 
+class TrainedModel(NamedTuple):
+  """:func:`trained_model`'s result."""
+  model: DynamicsModel
+  state: object            # its ModelState, trained
+  obs: jax.Array           # [N, S] the observations its training steps started from
+  task: object             # the task (reward_fn, termination_fn)
+  heldout_rel_mse: float   # the members' mean squared error on held-out transitions over the
+                           # targets' variance there (0: perfect; about 1: no better than
+                           # their mean)
+
+
+def trained_model(task: str = "walker2d-mbbl", transitions: int = 10_000, envs: int = 50,
+                  epochs: int = 20, hidden: tuple[int, ...] = (200, 200, 200, 200),
+                  seed: int = 0) -> TrainedModel:
+  """The paper's ensemble fitted to ``task``'s random-action transitions, for checks whose
+  outcome depends on what a model has learned (a fresh model's means are about 0.005, so
+  planning with it is nearly blind to the model's precision).
+
+  ``envs`` copies of the task, reset from their own keys, each take ``transitions / envs``
+  steps of uniform actions in [-1, 1] (restarted where the task ends them); the ensemble
+  (the paper's weight decays, batch 32) trains ``epochs`` epochs on them, and is scored on as many
+  steps of ``envs / 10`` (at least 1) more copies, from other keys.
+  """
+  from dats_jax import envs as tasks
+  env = tasks.make(task)
+  s, a = env.observation_size, env.action_size
+  steps = max(transitions // envs, 1)
+  k_reset, k_act, k_train, k_init = jax.random.split(jax.random.key(seed), 4)
+
+  @functools.partial(jax.jit, static_argnums=2)
+  def collect(k_reset, k_act, envs):
+    first = jax.vmap(env.reset)(jax.random.split(k_reset, envs))
+
+    def step(st, xs):
+      key, k_new = xs
+      act = jax.random.uniform(key, (envs, a), minval=-1.0, maxval=1.0)
+      nxt = jax.vmap(env.step)(st, act)
+      fresh = jax.vmap(env.reset)(jax.random.split(k_new, envs))
+      done = nxt.done > 0
+      restart = jax.tree_util.tree_map(
+          lambda n, f: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), f, n),
+          nxt, fresh)
+      return restart, (st.obs, act, nxt.obs)
+    keys = jax.random.split(k_act, (2, steps))
+    _, (o, u, n) = jax.lax.scan(step, first, (keys[0], keys[1]))
+    return o.reshape(-1, s), u.reshape(-1, a), n.reshape(-1, s)
+
+  obs, act, nxt = collect(k_reset, k_act, envs)
+  paper = EnsembleConfig().weight_decays          # the paper's, for 4 hidden layers
+  decays = tuple(paper[min(i, 3)] for i in range(len(hidden))) + paper[-1:]
+  model = DynamicsModel(EnsembleConfig(5, hidden, weight_decays=decays, epochs=epochs), s, a)
+  buffer, _ = replay_add(replay_init(obs.shape[0], s, a), obs, act, nxt)
+  state, _ = model.train(k_train, model.init(k_init), buffer)
+  o, u, n = collect(jax.random.fold_in(k_reset, 1), jax.random.fold_in(k_act, 1),
+                    max(envs // 10, 1))
+  y = model.targets(o, n)
+  x = model.inputs(o, u)
+  mean, _ = model.apply(state.params, state.normalizer,
+                        jnp.broadcast_to(x, (model.config.ensemble_size, *x.shape)))
+  rel = jnp.mean(jnp.square(mean - y)) / jnp.mean(jnp.square(y - jnp.mean(y, 0)))
+  return TrainedModel(model, state, obs, env, float(rel))
+
+
+def _target_error(model, mstate, pool, compute_dtype: str, rows: int = 1024) -> dict:
+  """How big the model's predicted targets are at the check's start states (``pool``, or
+  standard normal states) and uniform actions, and their largest error with the XLA layers
+  on ``compute_dtype`` operands (float32 matmuls at full precision the reference)."""
+  k_obs, k_act = jax.random.split(jax.random.key(7))
+  e, s, a = model.config.ensemble_size, model.obs_size, model.action_size
+  obs = (jax.random.normal(k_obs, (rows, s)) if pool is None else
+         pool[jax.random.randint(k_obs, (rows,), 0, pool.shape[0])])
+  x = model.inputs(obs, jax.random.uniform(k_act, (rows, a), minval=-1.0, maxval=1.0))
+  x = jnp.broadcast_to(x, (e, *x.shape))
+  with jax.default_matmul_precision("highest"):
+    mean, _ = model.apply(mstate.params, mstate.normalizer, x)
+    low, _ = model.apply(mstate.params, mstate.normalizer, x, compute_dtype)
+  return {"target_mean_abs": float(jnp.mean(jnp.abs(mean))),
+          "target_max_abs_error": float(jnp.max(jnp.abs(low - mean))),
+          "target_mean_abs_error": float(jnp.mean(jnp.abs(low - mean)))}
+
+
 def precision_check(problem: str = "walker2d", propagation: str = "ts1", particles: int = 20,
                     compute_dtype: str = "bfloat16", cases: int = 8, delay: int = 4,
                     population: int = 500, elites: int = 50, iterations: int = 5,
-                    hidden: tuple[int, ...] = (200, 200, 200, 200), **planner_options) -> dict:
+                    hidden: tuple[int, ...] = (200, 200, 200, 200), trained=None,
+                    blind: bool = False, **planner_options) -> dict:
   """Does planning with ``compute_dtype`` matmuls choose as good plans as full float32?
 
   For ``cases`` random states, plans with full-float32 matmuls (the reference, "highest") and
   with ``compute_dtype``, from the same key; then scores both plans and a second reference plan
   (another key) with the float32 model on the same particles. Reports the action difference
-  and the return gap, next to the gap between two float32 plans (CEM's own spread).
+  and the return gap (relative, and absolute beside the returns' mean magnitude), next to the
+  gap between two float32 plans (CEM's own spread).
   ``planner_options`` (e.g. kernel="fused") apply to the reduced-precision planner only.
+
+  ``trained``: None plans with a fresh model (random weights, ``problem``'s sizes) and a
+  quadratic reward; or what :func:`trained_model` returns, whose model is planned with, whose
+  task gives the reward and termination, and whose observations give the start states (the
+  horizon stays ``problem``'s). Also reported: the mean magnitude of the model's predicted
+  targets at the start states, and their largest error with ``compute_dtype`` (over the
+  start states and uniform actions, float32 as reference).
+
+  ``blind``: a control, that the check can see a worse model at all: each state is also
+  planned in float32 from the first key by a fresh model (untrained weights) and scored
+  likewise (return_blind; mean_return_abs_gap_blind). Meaningful with ``trained``.
   """
   from dats_jax.planning import rollout_candidates, rollout_prefix
   spec = PLANNER_PROBLEMS[problem]
   s, a, h = spec["obs_size"], spec["action_size"], spec["horizon"]
-  model = DynamicsModel(EnsembleConfig(5, hidden, weight_decays=(0.0,) * (len(hidden) + 1)),
-                        s, a)
-  mstate = model.init(jax.random.key(0))
+  reward, termination = _bench_reward, _bench_termination
+  if trained is None:
+    model = DynamicsModel(EnsembleConfig(5, hidden, weight_decays=(0.0,) * (len(hidden) + 1)),
+                          s, a)
+    mstate = model.init(jax.random.key(0))
+    pool = None
+  else:
+    model, mstate, pool, env = trained[:4]
+    if (model.obs_size, model.action_size) != (s, a):
+      raise ValueError(f"the trained model's sizes ({model.obs_size}, {model.action_size}) are "
+                       f"not problem {problem!r}'s ({s}, {a})")
+    reward, termination = env.reward_fn, env.termination_fn
   base = dict(horizon=h, population=population, elites=elites, iterations=iterations,
               particles=particles, propagation=propagation)
   ref_prop = make_model_propagator(model, propagation)
-  ref = make_planner(PlannerConfig(**base), ref_prop, _bench_reward, _bench_termination, a)
+  ref = make_planner(PlannerConfig(**base), ref_prop, reward, termination, a)
   low = make_model_planner(PlannerConfig(**base, compute_dtype=compute_dtype, **planner_options),
-                           model, _bench_reward, _bench_termination, a)
+                           model, reward, termination, a)
 
   def plan_of(action, state):
     return jnp.concatenate([action[None], state.mean[:-1]], 0)
 
   def score(key, obs, pending, plans):
-    x, pre, alive = rollout_prefix(key, ref_prop, _bench_reward, _bench_termination, mstate,
-                                   obs, pending, delay, 200)
-    ret = rollout_candidates(jax.random.fold_in(key, 1), ref_prop, _bench_reward,
-                             _bench_termination, mstate, x, alive, plans, jnp.ones(h))
+    x, pre, alive = rollout_prefix(key, ref_prop, reward, termination, mstate, obs, pending,
+                                   delay, 200)
+    ret = rollout_candidates(jax.random.fold_in(key, 1), ref_prop, reward, termination, mstate,
+                             x, alive, plans, jnp.ones(h))
     return jnp.mean(pre[None] + ret, axis=1)
 
   @jax.jit
   def one(key):
     k_obs, k_pend, k_plan, k_plan2, k_score = jax.random.split(key, 5)
-    obs = jax.random.normal(k_obs, (s,))
+    obs = (jax.random.normal(k_obs, (s,)) if pool is None else
+           pool[jax.random.randint(k_obs, (), 0, pool.shape[0])])
     pending = jax.random.uniform(k_pend, (delay, a), minval=-1, maxval=1)
     a_ref, st_ref, _ = ref.act(k_plan, mstate, ref.init(), obs, pending, delay)
     a_low, st_low, _ = low.act(k_plan, mstate, low.init(), obs, pending, delay)
     a_ref2, st_ref2, _ = ref.act(k_plan2, mstate, ref.init(), obs, pending, delay)
-    plans = jnp.stack([plan_of(a_ref, st_ref), plan_of(a_low, st_low),
-                       plan_of(a_ref2, st_ref2)])
-    r = score(k_score, obs, pending, plans)
+    plans = [plan_of(a_ref, st_ref), plan_of(a_low, st_low), plan_of(a_ref2, st_ref2)]
+    if blind:
+      a_b, st_b, _ = ref.act(k_plan, model.init(jax.random.key(5)), ref.init(), obs, pending,
+                             delay)
+      plans.append(plan_of(a_b, st_b))
+    r = score(k_score, obs, pending, jnp.stack(plans))
     return a_ref, a_low, a_ref2, r
 
   rows = []
@@ -412,13 +521,26 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
       a_ref, a_low, a_ref2, r = (np.asarray(x) for x in one(jax.random.key(100 + i)))
       rows.append(dict(action_diff=float(np.max(np.abs(a_low - a_ref))),
                        action_diff_ref=float(np.max(np.abs(a_ref2 - a_ref))),
-                       return_ref=float(r[0]), return_low=float(r[1]), return_ref2=float(r[2])))
+                       return_ref=float(r[0]), return_low=float(r[1]), return_ref2=float(r[2]),
+                       **({"return_blind": float(r[3])} if blind else {})))
   rel = lambda x, y: abs(x - y) / max(abs(x), 1e-9)
   return {"problem": problem, "propagation": propagation, "particles": particles,
-          "compute_dtype": compute_dtype, **planner_options, "cases": rows,
+          "compute_dtype": compute_dtype, **planner_options,
+          "model": "fresh" if trained is None else f"trained on {type(trained.task).__name__}",
+          **({} if trained is None else {"model_heldout_rel_mse": trained.heldout_rel_mse}),
+          **_target_error(model, mstate, pool, compute_dtype), "cases": rows,
           "max_action_diff": max(r["action_diff"] for r in rows),
           "max_action_diff_float32_vs_float32": max(r["action_diff_ref"] for r in rows),
           "mean_return_rel_gap": float(np.mean([rel(r["return_ref"], r["return_low"])
                                                 for r in rows])),
           "mean_return_rel_gap_float32_vs_float32": float(np.mean(
-              [rel(r["return_ref"], r["return_ref2"]) for r in rows]))}
+              [rel(r["return_ref"], r["return_ref2"]) for r in rows])),
+          # returns near 0 (a trained task's often are) blow the relative gaps up: the gaps
+          # themselves, beside the returns' mean magnitude
+          "mean_return_abs_gap": float(np.mean([abs(r["return_ref"] - r["return_low"])
+                                                for r in rows])),
+          "mean_return_abs_gap_float32_vs_float32": float(np.mean(
+              [abs(r["return_ref"] - r["return_ref2"]) for r in rows])),
+          "mean_abs_return": float(np.mean([abs(r["return_ref"]) for r in rows])),
+          **({"mean_return_abs_gap_blind": float(np.mean(
+              [abs(r["return_ref"] - r["return_blind"]) for r in rows]))} if blind else {})}

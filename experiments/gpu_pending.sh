@@ -123,7 +123,10 @@
 #            P 20, 8 random states; benchmarking.precision_check via wgmma_rollout_check.py
 #            --plans), for the chunk layouts PLAN_CHUNKS (default "default whole pipelined";
 #            an entry LAYOUT,SWISH also picks the swish, e.g. "default,tanh-bf16"):
-#            first-action difference and return gap beside two float32 plans' (~120 s, a guess)
+#            first-action difference and return gap beside two float32 plans' (~120 s, a guess);
+#            PLANS_TRAINED=walker2d-mbbl plans with a model trained on that task's random-action
+#            transitions instead of a fresh model, whose predictions (about 0.005) leave plans
+#            blind to precision (since 2026-12-24; ~60 s more, a guess)
 #   walker   #7: walker2d-mbbl wall per 1,000 env steps for 1 and 10 seeds (benchmarks/gpu_e2e.sh's
 #            walker part: paper preset, n = 1, 2 trials of 1,000 steps) with the e2e's planner
 #            (the per-step wgmma kernel, tanh swish, overlapping MMAs, E2E_UNROLL) (last
@@ -332,7 +335,8 @@ for p in ${GPU_PENDING:-target}; do
     plans) piece plans 150 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
-        --plans ${PLAN_CHUNKS:-default whole pipelined} --out "$OUT/plans.json" 2>&1 \
+        --plans ${PLAN_CHUNKS:-default whole pipelined} ${PLANS_TRAINED:+--plans-trained "$PLANS_TRAINED"} \
+        --out "$OUT/plans.json" 2>&1 \
         | grep -E "^plans|wgmma-rollout|Error" | cut -c1-300; } ;;
     walker) piece walker 330 && E2E_PARTS=walker E2E_WALKER_LIMIT=$(( ($(left) - 10) / 2 )) \
       bash benchmarks/gpu_e2e.sh "${PLANNER[@]}" "${FAST[@]}" --planner-unroll "$E2E_UNROLL" \

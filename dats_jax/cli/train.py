@@ -38,7 +38,8 @@ OVERRIDES = [
     ("particles", "planner.particles", int, "trajectory-sampling particles P"),
     ("propagation", "planner.propagation", str, "ts1, tsinf, expectation (E) or single (DS)"),
     ("planner-dtype", "planner.compute_dtype", str,
-     "float32 or bfloat16: operand type of the model's matmuls while planning"),
+     "float32 or bfloat16: operand type of the model's matmuls while planning (float8_e4m3fn, "
+     "float8_e5m2: fp8 operands emulated on kernel xla, a precision study, not faster)"),
     ("planner-kernel", "planner.kernel", str,
      "xla, fused, fused-split, wgmma, rollout or wgmma-rollout: the ensemble's layers as XLA "
      "matmuls or one Pallas kernel (GPU; fused-split pads hidden sizes to multiples of 16, not "

@@ -27,6 +27,16 @@ def _trunc_normal_init(fan_in: int):
   return init
 
 
+def round_operand(x: jax.Array, dtype) -> jax.Array:
+  """x as a matmul operand of ``dtype``; fp8 saturates at its largest finite value (as
+  Hopper's cvt .satfinite does) where a plain cast would give NaN or inf."""
+  dtype = jnp.dtype(dtype)
+  if dtype.itemsize == 1 and jnp.issubdtype(dtype, jnp.floating):
+    big = float(jnp.finfo(dtype).max)
+    x = jnp.clip(x, -big, big)
+  return x.astype(dtype)
+
+
 class EnsembleDense(nn.Module):
   """A dense layer per member: x [E, B, I] -> [E, B, O].
 
@@ -46,7 +56,7 @@ class EnsembleDense(nn.Module):
     bias = self.param("bias", nn.initializers.zeros, (self.ensemble_size, 1, self.features))
     if self.compute_dtype != "float32":
       dt = jnp.dtype(self.compute_dtype)
-      y = jnp.einsum("ebi,eio->ebo", x.astype(dt), kernel.astype(dt),
+      y = jnp.einsum("ebi,eio->ebo", round_operand(x, dt), round_operand(kernel, dt),
                      preferred_element_type=jnp.float32)
       return y + bias
     return jnp.einsum("ebi,eio->ebo", x, kernel) + bias
@@ -70,7 +80,7 @@ class EnsembleMLP(nn.Module):
       if self.compute_dtype != "float32":
         # The next matmul rounds its operand to compute_dtype anyway; storing the activation
         # rounded halves the bytes between layers and changes no result.
-        x = x.astype(self.compute_dtype)
+        x = round_operand(x, self.compute_dtype)
     out = EnsembleDense(self.ensemble_size, 2 * self.out_size, self.compute_dtype,
                         name="output")(x)
     mean, raw = out[..., : self.out_size], out[..., self.out_size:]

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
-from dats_jax.planning.propagation import (COMPUTE_DTYPES, DRAWS, KERNELS, ROLLOUT_PROPAGATIONS,
-                                           canonical_propagation, make_model_propagator)
+from dats_jax.planning.propagation import (COMPUTE_DTYPES, DRAWS, FP8_DTYPES, KERNELS,
+                                           ROLLOUT_PROPAGATIONS, canonical_propagation, make_model_propagator)
 
 
 # ``--planner-chunks`` names for wgmma-rollout's chunk layouts: PlannerConfig (and
@@ -106,7 +106,11 @@ class PlannerConfig:
       raise ValueError(f"particles must be >= 1, got {self.particles}")
     object.__setattr__(self, "propagation", canonical_propagation(self.propagation))
     if self.compute_dtype not in COMPUTE_DTYPES:
-      raise ValueError(f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}")
+      raise ValueError(f"compute_dtype must be one of {', '.join(COMPUTE_DTYPES)}, got "
+                       f"{self.compute_dtype!r}")
+    if self.compute_dtype in FP8_DTYPES and self.kernel != "xla":
+      raise ValueError(f"compute_dtype {self.compute_dtype!r} runs on kernel 'xla' only; got "
+                       f"{self.kernel!r}")
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
     wgmma = self.kernel in ("wgmma", "wgmma-rollout")

@@ -46,7 +46,10 @@ def canonical_propagation(name: str) -> str:
   return name
 
 
-COMPUTE_DTYPES = ("float32", "bfloat16")
+COMPUTE_DTYPES = ("float32", "bfloat16", "float8_e4m3fn", "float8_e5m2")
+# operand types only the "xla" kernel takes: a study of what an fp8 kernel would do to the plans
+# (operands rounded, saturating, to fp8; products in float32), not a faster path
+FP8_DTYPES = ("float8_e4m3fn", "float8_e5m2")
 KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
@@ -82,7 +85,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     propagation: one of :data:`PROPAGATIONS` (or an alias).
     compute_dtype: "bfloat16" runs the ensemble's matmuls on bf16 operands (float32
       accumulation and state): about twice the matrix rate and half the activation bytes on a
-      GPU.
+      GPU. "float8_e4m3fn" and "float8_e5m2" (kernel "xla" only) round the operands to fp8,
+      saturating at the type's largest finite value as Hopper's conversions do, and multiply
+      them in float32: what an fp8 kernel's numbers would do to the plans
+      (:func:`dats_jax.benchmarking.precision_check`), not a faster planner.
     kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
       "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
@@ -125,6 +131,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+  if compute_dtype in FP8_DTYPES and kernel != "xla":
+    raise ValueError(f"compute_dtype {compute_dtype!r} runs on kernel 'xla' only; got "
+                     f"{kernel!r}")
   if kernel in ("wgmma", "wgmma-rollout") and compute_dtype != "bfloat16":
     raise ValueError(f"kernel {kernel!r} computes in bfloat16; got compute_dtype "
                      f"{compute_dtype!r}")
