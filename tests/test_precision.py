@@ -32,16 +32,17 @@ def _tiny_model():
 
 
 def test_fp8_compute_dtypes_plan_on_the_xla_kernel_only():
-  """float8_e4m3fn and float8_e5m2 are refused by every kernel but "xla" (the config and the
-  propagator both say so); on "xla" the model's outputs move by about fp8's rounding (more than
+  """float8_e4m3fn and float8_e5m2 are refused by the kernels that lack them, all but "xla"
+  (and "wgmma-rollout" for float8_e4m3fn: tests/test_fp8_rollout.py), by the config and the
+  propagator alike; on "xla" the model's outputs move by about fp8's rounding (more than
   bf16's, less than the outputs themselves) and a plan comes out finite."""
   model, state = _tiny_model()
   for dt in ("float8_e4m3fn", "float8_e5m2"):
-    for kernel in ("fused", "wgmma-rollout"):
-      with pytest.raises(ValueError, match="kernel 'xla' only"):
+    for kernel in ("fused", "wgmma", *(("wgmma-rollout",) if dt == "float8_e5m2" else ())):
+      with pytest.raises(ValueError, match="runs on kernel 'xla'"):
         PlannerConfig(horizon=2, population=4, elites=2, compute_dtype=dt, kernel=kernel,
                       propagation="tsinf")
-      with pytest.raises(ValueError, match="kernel 'xla' only"):
+      with pytest.raises(ValueError, match="runs on kernel 'xla'"):
         make_model_propagator(model, "tsinf", dt, kernel)
   x = jax.random.normal(jax.random.key(1), (5, 64, 4))
   with jax.default_matmul_precision("highest"):

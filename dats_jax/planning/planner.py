@@ -31,7 +31,8 @@ import jax.numpy as jnp
 
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
 from dats_jax.planning.propagation import (COMPUTE_DTYPES, DRAWS, FP8_DTYPES, KERNELS,
-                                           ROLLOUT_PROPAGATIONS, canonical_propagation, make_model_propagator)
+                                           ROLLOUT_PROPAGATIONS, canonical_propagation,
+                                           fp8_problem, make_model_propagator)
 
 
 # ``--planner-chunks`` names for wgmma-rollout's chunk layouts: PlannerConfig (and
@@ -108,13 +109,17 @@ class PlannerConfig:
     if self.compute_dtype not in COMPUTE_DTYPES:
       raise ValueError(f"compute_dtype must be one of {', '.join(COMPUTE_DTYPES)}, got "
                        f"{self.compute_dtype!r}")
-    if self.compute_dtype in FP8_DTYPES and self.kernel != "xla":
-      raise ValueError(f"compute_dtype {self.compute_dtype!r} runs on kernel 'xla' only; got "
-                       f"{self.kernel!r}")
+    problem = fp8_problem(self.compute_dtype, self.kernel, draws=self.draws,
+                          half_chunks=self.half_chunks, stagger=self.stagger,
+                          activations=self.activations, hidden_multiple=self.hidden_multiple,
+                          swish=self.swish)
+    if problem:
+      raise ValueError(problem)
     if self.kernel not in KERNELS:
       raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
     wgmma = self.kernel in ("wgmma", "wgmma-rollout")
-    if wgmma and self.compute_dtype != "bfloat16":
+    fp8_kernel = self.kernel == "wgmma-rollout" and self.compute_dtype in FP8_DTYPES
+    if wgmma and self.compute_dtype != "bfloat16" and not fp8_kernel:
       raise ValueError(f"kernel {self.kernel!r} computes in bfloat16: pass "
                        f"compute_dtype='bfloat16'")
     if wgmma and self.block_rows not in (64, 128):

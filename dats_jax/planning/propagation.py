@@ -27,7 +27,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dats_jax.models import fused, fused_rollout, fused_wgmma, hashed_noise, wgmma_rollout
+from dats_jax.models import (fp8_rollout, fused, fused_rollout, fused_wgmma, hashed_noise,
+                             wgmma_rollout)
 from dats_jax.models.dynamics import ModelState
 
 PROPAGATIONS = ("ts1", "tsinf", "expectation", "single")
@@ -47,9 +48,29 @@ def canonical_propagation(name: str) -> str:
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16", "float8_e4m3fn", "float8_e5m2")
-# operand types only the "xla" kernel takes: a study of what an fp8 kernel would do to the plans
-# (operands rounded, saturating, to fp8; products in float32), not a faster path
+# fp8 operand types: on kernel "xla" an emulation (operands rounded, saturating, to fp8;
+# products in float32), a study of what fp8 does to the plans; float8_e4m3fn also runs
+# "wgmma-rollout"'s fp8 kernel (dats_jax.models.fp8_rollout; experimental)
 FP8_DTYPES = ("float8_e4m3fn", "float8_e5m2")
+
+
+def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None, stagger=None,
+                activations: str = "smem", hidden_multiple=None, swish=None) -> str | None:
+  """Why this fp8 configuration cannot run (None where it can): fp8 runs on kernel "xla", and
+  float8_e4m3fn on "wgmma-rollout" with whole chunks, activations in shared memory, the
+  noise drawn in the kernel, the default padding and swish "exact" or "tanh"."""
+  if compute_dtype not in FP8_DTYPES or kernel == "xla":
+    return None
+  if kernel != "wgmma-rollout" or compute_dtype != "float8_e4m3fn":
+    return (f"compute_dtype {compute_dtype!r} runs on kernel 'xla' (and float8_e4m3fn on "
+            f"'wgmma-rollout'); got {kernel!r}")
+  if (half_chunks or stagger or activations != "smem" or hidden_multiple not in (None, 64)
+          or draws not in (None, "kernel") or swish not in (None, "exact", "tanh")):
+    return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks and "
+            "stagger off), keeps activations in 'smem', pads hidden layers as by default, "
+            "draws its noise in the kernel (draws 'kernel') and computes swish 'exact' or "
+            "'tanh'")
+  return None
 KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
@@ -85,10 +106,13 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     propagation: one of :data:`PROPAGATIONS` (or an alias).
     compute_dtype: "bfloat16" runs the ensemble's matmuls on bf16 operands (float32
       accumulation and state): about twice the matrix rate and half the activation bytes on a
-      GPU. "float8_e4m3fn" and "float8_e5m2" (kernel "xla" only) round the operands to fp8,
+      GPU. "float8_e4m3fn" and "float8_e5m2" on kernel "xla" round the operands to fp8,
       saturating at the type's largest finite value as Hopper's conversions do, and multiply
-      them in float32: what an fp8 kernel's numbers would do to the plans
-      (:func:`dats_jax.benchmarking.precision_check`), not a faster planner.
+      them in float32: what fp8 does to the plans
+      (:func:`dats_jax.benchmarking.precision_check`), not a faster planner;
+      "float8_e4m3fn" on "wgmma-rollout" runs its fp8 kernel
+      (:mod:`dats_jax.models.fp8_rollout`; experimental, whole chunks, draws in the
+      kernel), which computes what the emulation does (:func:`fp8_problem`).
     kernel: "xla" (one batched matmul per layer), "fused" (all layers in one Pallas kernel,
       :mod:`dats_jax.models.fused`; ``block_rows`` and ``num_warps`` tune it) or
       "fused-split" (the same with hidden sizes padded to multiples of 16 in power-of-two
@@ -131,12 +155,15 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
   if kernel not in KERNELS:
     raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-  if compute_dtype in FP8_DTYPES and kernel != "xla":
-    raise ValueError(f"compute_dtype {compute_dtype!r} runs on kernel 'xla' only; got "
-                     f"{kernel!r}")
-  if kernel in ("wgmma", "wgmma-rollout") and compute_dtype != "bfloat16":
-    raise ValueError(f"kernel {kernel!r} computes in bfloat16; got compute_dtype "
-                     f"{compute_dtype!r}")
+  fp8 = compute_dtype in FP8_DTYPES and kernel == "wgmma-rollout"
+  problem = fp8_problem(compute_dtype, kernel, draws=draws, half_chunks=half_chunks,
+                        stagger=stagger, activations=activations,
+                        hidden_multiple=hidden_multiple, swish=swish)
+  if problem:
+    raise ValueError(problem)
+  if kernel in ("wgmma", "wgmma-rollout") and compute_dtype != "bfloat16" and not fp8:
+    raise ValueError(f"kernel {kernel!r} computes in bfloat16 (wgmma-rollout: or "
+                     f"float8_e4m3fn); got compute_dtype {compute_dtype!r}")
   if kernel == "wgmma-rollout" and mode != "tsinf":
     raise ValueError(f"kernel 'wgmma-rollout' needs propagation tsinf; got {mode!r}")
   if kernel == "rollout" and mode not in ROLLOUT_PROPAGATIONS:
@@ -148,7 +175,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
   # wgmma-rollout: the chunk layout its options resolve to at the packed H'; where it streams
   # half chunks, prepare lays the ring out in halves once (not each CEM iteration's call)
   halved, halved_stagger = False, False
-  if kernel == "wgmma-rollout":
+  if kernel == "wgmma-rollout" and not fp8:
     halved, halved_stagger = wgmma_rollout.chunk_options(
         wgmma_rollout.padded_hidden(model.config.hidden_sizes,
                                     hidden_multiple or wgmma_rollout.CHUNK),
@@ -170,6 +197,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
           params, state.normalizer, model.obs_size, model.absolute_targets, compute_dtype)
     if kernel == "wgmma":
       return fused_wgmma.pack(params, state.normalizer)
+    if fp8:
+      return params, state.normalizer, fp8_rollout.pack(params, state.normalizer,
+                                                        model.obs_size, model.absolute_targets)
     if kernel == "wgmma-rollout":
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
@@ -236,7 +266,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     check_particles(p)
     noise = (hashed_noise.noise_seeds(key, k) if in_kernel else
              jax.random.normal(key, (k, h, n * p // k, s)))
-    if kernel == "wgmma-rollout":
+    if fp8:
+      traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
+                                         noise, block_rows=block_rows, swish=swish)
+    elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
                                            activations=activations, swish=swish,

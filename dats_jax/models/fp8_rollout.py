@@ -1,0 +1,406 @@
+"""The whole-horizon TSinf roll-out on fp8 operands (experimental; not yet run on a card).
+
+:mod:`dats_jax.models.wgmma_rollout` on ``float8_e4m3fn`` operands in place of bf16, float32
+accumulation. Hopper's fp8 wgmma multiplies at twice bf16's rate, and a step's weights stream
+through the ring in half the bytes (8 chunks of 32 KiB at walker2d sizes against 15). With a
+model trained on walker2d-mbbl, fp8 operands on every layer (emulated on the XLA layers) plan
+as well as float32 does: return gaps of 1.24 against 1.91 between two float32 plans from other
+keys, where an untrained model's plans lose about 30 (``benchmarks/precision.py --trained``,
+benchmarks/README.md).
+
+Layout, at H' (the widest hidden layer and its two ones units, rounded up to a multiple of
+128, the 128-byte swizzle of fp8):
+
+- fp8 wgmma takes its B operand K-major only, so every weight block is stored output-major
+  ([outputs, inputs], inputs contiguous) and multiplied through a transposed view.
+- Layer 0 stays in shared memory for the whole call (it is not streamed): its state rows
+  [H', 64] (the 64-byte swizzle) and its action rows [H', 32] (the 32-byte swizzle). The
+  kernel normalises each state in float32 (consts rows 3 and 4) before rounding it to fp8,
+  as the fp8-emulating XLA layers do; rounding the raw state and folding the normaliser into
+  the weights, as the bf16 kernel does, would lose up to 2^-4 |x| / std of a state near its
+  mean. The actions are normalised and rounded before the call.
+- Each hidden layer is H' / 128 ring chunks of [H', 128] (a step's chunk j in slot
+  (t C + j) mod slots, as in the bf16 kernel). Not at the bf16 kernel's half scale: halving
+  is exact in bf16, but an fp8 weight under 2^-5 would halve into the subnormals and lose
+  bits; the swish takes t = h / 2 by a multiply.
+- The two heads share H' / 128 chunks of [128, 128] outputs (the mean in columns 0-63, the
+  raw log-variance in 64-127).
+- Every bias is added in float32 to the product's accumulator (``Fp8Packed.bias``, consts rows
+  5 and 6 for the heads), not carried through the MMA on ones units as in the bf16 kernel: as
+  two fp8 parts a bias kept only about 8 bits, and its error flipped enough roundings of the
+  activations to fp8 to put the states half as far from the emulation as fp8 puts them from
+  float32 (interpreted, biases of about 0.3).
+- Whole chunks only (no halves, no stagger); the noise is drawn in the kernel from seed words
+  (:mod:`hashed_noise`), the states' buffer as in the bf16 kernel.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+from dats_jax.models.ensemble import layer_names, round_operand
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _interpret_params,
+                                         _round_up, fold_vmap_into_members, ring_products,
+                                         swish_function)
+from dats_jax.models.hashed_noise import STATE_COLUMNS, counters, hashed_normal
+from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS, _steps, noise_scale
+
+F8 = jnp.float8_e4m3fn
+K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
+STATES = STATE_COLUMNS  # 64 state columns; the last two hold 1.0 (layer 0's bias inputs)
+ACTIONS8 = 32           # padded action columns (fp8 wgmma's K comes in 32s)
+HEADS = 128             # the two heads' outputs: mean 0-63, raw log-variance 64-127
+MAX_HIDDEN = 256        # wgmma's largest N
+MAX_SLOTS = 4
+_SHARED_MEMORY_BYTES = 227 * 1024
+_ALIGN = 1024
+CONST_ROWS = 7          # exp(-max), exp(min), keep, state mean, 1 / state std, mean bias,
+                        # log-variance bias
+
+
+class Fp8Packed(NamedTuple):
+  """A model packed for :func:`rollout_sampled`."""
+  ring: jax.Array     # [K, C, H', 128] fp8: each hidden layer's H'/128 chunks, then the heads'
+                      # (their first 128 rows), output-major
+  first: jax.Array    # [K, H', 64] fp8: layer 0's state rows, output-major
+  action: jax.Array   # [K, H', 32] fp8: layer 0's action rows, output-major
+  consts: jax.Array   # [K, 7, 64] float32: CONST_ROWS per state column
+  bias: jax.Array     # [K, L + 1, H'] float32: layer 0's and each hidden layer's biases
+  action_norm: jax.Array  # [K, 2, A] float32: the actions' mean and 1 / std
+
+
+def _transforms(minor_bytes: int):
+  """Tiling and swizzle of an fp8 shared-memory operand whose rows are ``minor_bytes`` wide."""
+  return plgpu.TilingTransform((8, minor_bytes)), plgpu.SwizzleTransform(minor_bytes)
+
+
+def _padded(w: jax.Array, rows: int, cols: int) -> jax.Array:
+  """[K, rows, cols] float32: w [K, I, O] at the top left, zeros elsewhere."""
+  k, i, o = w.shape
+  return jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
+
+
+def padded_hidden(hidden_sizes) -> int:
+  """H': the widest hidden layer rounded up to a multiple of 128."""
+  return _round_up(max(hidden_sizes), K8)
+
+
+def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
+  """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
+  :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
+  are deltas). Raises ValueError when S > 62, A > 32 or a hidden layer is wider than 256."""
+  names = layer_names(sum(1 for n in params if n.startswith("layer_")))
+  kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
+  biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
+  k, n_in, _ = kernels[0].shape
+  s, a = obs_size, n_in - obs_size
+  if s > STATES - ONES:
+    raise ValueError(f"the fp8 roll-out takes at most {STATES - ONES} state dimensions, got {s}")
+  if a > ACTIONS8:
+    raise ValueError(f"the fp8 roll-out takes at most {ACTIONS8} action dimensions, got {a}")
+  widest = max(w.shape[2] for w in kernels[:-1])
+  h = padded_hidden([widest])
+  if h > MAX_HIDDEN:
+    raise ValueError(f"the fp8 roll-out takes hidden layers of at most {MAX_HIDDEN} units, "
+                     f"got {widest}")
+  out_t = lambda m: round_operand(jnp.swapaxes(m, -1, -2), F8)  # noqa: E731 - output-major
+  w0 = kernels[0]
+  first = out_t(_padded(w0[:, :s], STATES, h))                                # [K, H', 64]
+  action = out_t(_padded(w0[:, s:], ACTIONS8, h))                              # [K, H', 32]
+  chunks = []
+  for w in kernels[1:-1]:
+    m = _padded(w, h, h)                                                       # [K, H', H']
+    chunks += [m[:, i:i + K8] for i in range(0, h, K8)]                        # [K, 128, H']
+  w_out = kernels[-1]
+  heads = jnp.zeros((k, h, HEADS), jnp.float32)
+  heads = heads.at[:, :w_out.shape[1], :s].set(w_out[:, :, :s])
+  heads = heads.at[:, :w_out.shape[1], HEADS // 2:HEADS // 2 + s].set(w_out[:, :, s:2 * s])
+  chunks += [jnp.zeros((k, K8, h), jnp.float32).at[:, :, :HEADS].set(heads[:, i:i + K8])
+             for i in range(0, h, K8)]
+  ring = jnp.stack([out_t(c) for c in chunks], axis=1)                         # [K, C, H', 128]
+  b_out = biases[-1]
+  keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
+  mean, std = normalizer.mean, normalizer.std
+  rows = ((jnp.exp(-params["max_logvar"][:, 0]), 1.0), (jnp.exp(params["min_logvar"][:, 0]), 1.0),
+          (keep, 1.0), (jnp.broadcast_to(mean[:s], (k, s)), 0.0),
+          (jnp.broadcast_to(1.0 / std[:s], (k, s)), 1.0), (b_out[:, :s], 0.0),
+          (b_out[:, s:2 * s], 0.0))
+  consts = jnp.stack([jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x)
+                      for x, fill in rows], axis=1)
+  action_norm = jnp.broadcast_to(jnp.stack([mean[s:], 1.0 / std[s:]]), (k, 2, a))
+  bias = jnp.stack([jnp.zeros((k, h), jnp.float32).at[:, :b.shape[1]].set(b)
+                    for b in biases[:-1]], axis=1)                             # [K, L + 1, H']
+  return Fp8Packed(ring, first, action, consts, bias, action_norm)
+
+
+def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3) -> int:
+  """Shared memory of one instance: actions, seed words, ring, layer 0, constants, biases,
+  the float32 states, the rounded states, the activations; each buffer on a 1 KiB boundary."""
+  rows = groups * BLOCK_ROWS
+  buffers = [rows * ACTIONS8, 4 * 2 * STATES, slots * h * K8, h * STATES, h * ACTIONS8,
+             4 * CONST_ROWS * STATES, 4 * (layers + 1) * h, 4 * rows * STATES, rows * STATES,
+             rows * h]
+  return sum(_round_up(b, _ALIGN) for b in buffers) + 512
+
+
+def _slots(h: int, groups: int, c: int, layers: int = 3) -> int:
+  """The most ring slots (2 to MAX_SLOTS, at most C) that fit shared memory. (The bf16 kernel
+  prefers a count that divides C; here that would leave 2 slots at 128 rows, where 3 fit:
+  neither is timed yet.)"""
+  fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
+          if _shared_bytes(h, groups, n, layers) <= _SHARED_MEMORY_BYTES] or [2]
+  return max(fits)
+
+
+def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
+                 slots: int,
+                 layers: int, swish: str, sampled: int, drawn: int, interpret: bool):
+  """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+
+  Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
+  issuing the TMA copies (the start states, layer 0, the constants and seed words once; each
+  step's actions and ring chunks). ``drawn``: a member's rows R (the draws' counters)."""
+  k, cs, h, _ = ring.shape
+  per = h // K8                       # ring chunks of a hidden layer (and of the heads)
+  _, horizon, r, _ = actions.shape
+  block = groups * BLOCK_ROWS
+  f32 = jnp.float32
+  layout = plgpu.Layout.WGMMA
+  swish_fn = swish_function(swish, interpret)
+  chunk_rows = [h] * (cs - per) + [HEADS] * per
+
+  def load(ref, idx, layout=layout):
+    if interpret:
+      return ref.at[idx][...]
+    return plgpu.load(ref, (idx,), layout=layout, optimized=False)
+
+  def body(ring_g, first_g, action_g, consts_g, bias_g, x0_g, act_g, seeds_g, out_g):
+    member, row_block = lax.axis_index("k"), lax.axis_index("r")
+    wg = lax.axis_index("wg")
+    rows = pl.ds(row_block * block, block)
+
+    def scoped(a_s, n_s, ring_s, first_s, action_s, consts_s, bias_s, out_s, x_s, h_s,
+               loaded, ready, consumed, a_ready, a_free, *scratch):
+      def slot(phase, j):
+        return (phase * cs + j) % slots
+
+      @pl.when(wg == groups)
+      def _memory():
+        if groups > 1:
+          plgpu.set_max_registers(40, action="decrease")
+        for src, dst in ((x0_g.at[member, rows], out_s), (first_g.at[member], first_s),
+                         (action_g.at[member], action_s), (consts_g.at[member], consts_s),
+                         (bias_g.at[member], bias_s), (seeds_g.at[member], n_s)):
+          plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+
+        def step(t, phase, carry):
+          @pl.when(t > 0)
+          def _():
+            plgpu.barrier_wait(a_free.at[0])
+          plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
+          for j in range(cs):
+            s = slot(phase, j)
+            if j < slots:           # the slot's last chunk is done with it (if it had one:
+              @pl.when(t * cs + j >= slots)     # with C < slots, not before step 1)
+              def _():
+                plgpu.barrier_wait(consumed.at[s])
+            else:
+              plgpu.barrier_wait(consumed.at[s])
+            n = chunk_rows[j]
+            plgpu.copy_gmem_to_smem(ring_g.at[member, j].at[pl.ds(0, n)],
+                                    ring_s.at[s].at[pl.ds(0, n)], ready.at[s])
+          return carry
+
+        _steps(step, horizon, cs, slots)
+        for f in range(max(horizon * cs, slots), horizon * cs + slots):   # each slot's last use
+          plgpu.barrier_wait(consumed.at[f % slots])
+        plgpu.barrier_wait(a_free.at[0])
+
+      @pl.when(wg < groups)
+      def _compute():
+        if groups > 1:
+          plgpu.set_max_registers(232, action="increase")
+        mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
+        plgpu.barrier_wait(loaded.at[0])
+        spare = {ref.shape: ref.at[wg] for ref in scratch}   # interpreter only: B transposed
+
+        def b_operand(ref):
+          """The K-major block ``ref`` [N, K'] as wgmma's B operand [K', N]."""
+          if not interpret:
+            return plgpu.transpose_ref(ref, (1, 0))
+          dst = spare[(groups, *ref.shape[::-1])]    # the interpreter takes no transposed refs
+          dst[...] = ref[...].T
+          return dst
+
+        def column(n, width=STATES, ref=None):
+          v = load(consts_s if ref is None else ref, n, layout.reduce(0))
+          v = lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
+          return v if width == STATES else v[:, :width]
+
+        def draws(t):
+          def iota(dim):
+            v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
+            return v if interpret else plgpu.layout_cast(v, layout)
+          row = iota(0) + (row_block * block + wg * BLOCK_ROWS)
+          return hashed_normal(counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
+                               column(1, sampled, n_s))
+
+        def activate(out, n):
+          """Stores swish(out + layer n's bias) in fp8 (swish_fn takes t = h / 2)."""
+          b = lax.broadcast_in_dim(load(bias_s, n, layout.reduce(0)), (BLOCK_ROWS, h), (1,))
+          h_s.at[mine][...] = round_operand(swish_fn(HALF * (out + b)), F8)
+          plgpu.commit_smem()
+
+        def step(t, phase, carry):
+          plgpu.barrier_wait(a_ready.at[0])
+          state = load(out_s, mine)                       # the last step's states, float32
+          x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
+          plgpu.commit_smem()
+
+          def layer0(acc):
+            plgpu.wgmma(acc, x_s.at[mine], b_operand(first_s))
+            plgpu.wgmma(acc, a_s.at[mine], b_operand(action_s))
+            plgpu.wgmma_wait(0)
+            return acc[...]
+          out = pl.run_scoped(layer0, plgpu.ACC((BLOCK_ROWS, h), f32))
+          plgpu.barrier_arrive(a_free.at[0])
+          activate(out, 0)
+          for n in range(layers):
+            def hidden(acc, n=n):
+              items = [(slot(phase, n * per + i),
+                        lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
+                                          b_operand(wr))]) for i in range(per)]
+              ring_products(acc, items, ring_s, ready, consumed, True)
+              return acc[...]
+            activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1)
+
+          def heads(acc):
+            items = [(slot(phase, layers * per + i),
+                      lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
+                                        b_operand(wr.at[pl.ds(0, HEADS)]))])
+                     for i in range(per)]
+            ring_products(acc, items, ring_s, ready, consumed, True)
+            return acc[...]
+          both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, HEADS), f32))
+          mean = both[:, :STATES] + column(5)
+          raw = both[:, STATES:] + column(6)
+          narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
+          scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
+          noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * draws(t))
+          plgpu.wait_smem_to_gmem(0)              # step t - 1's states have left out_s
+          if sampled == STATES:
+            out_s.at[mine][...] = noisy
+          else:
+            out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
+          plgpu.commit_smem()
+          plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
+              member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
+          return carry
+
+        _steps(step, horizon, cs, slots)
+        plgpu.wait_smem_to_gmem(0)
+
+    scratch = []
+    if interpret:                         # B operands transposed, a warp group's own each
+      scratch = [plgpu.SMEM((groups, *shape), F8) for shape in
+                 sorted({(K8, h), (K8, HEADS), (STATES, h), (ACTIONS8, h)})]
+    pl.run_scoped(
+        scoped,
+        plgpu.SMEM((block, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
+        plgpu.SMEM((2, STATES), jnp.uint32),
+        plgpu.SMEM((slots, h, K8), F8, transforms=_transforms(K8)),
+        plgpu.SMEM((h, STATES), F8, transforms=_transforms(STATES)),
+        plgpu.SMEM((h, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
+        plgpu.SMEM((CONST_ROWS, STATES), f32),
+        plgpu.SMEM((layers + 1, h), f32),
+        plgpu.SMEM((block, STATES), f32, transforms=STATE_TRANSFORMS),
+        plgpu.SMEM((block, STATES), F8, transforms=_transforms(STATES)),
+        plgpu.SMEM((block, h), F8, transforms=_transforms(K8)),
+        plgpu.Barrier(num_arrivals=6, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=slots),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
+        plgpu.Barrier(num_arrivals=1, num_barriers=1),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        *scratch,
+        collective_axes="wg",
+    )
+
+  return plgpu.kernel(
+      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
+      grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
+      compiler_params=plgpu.CompilerParams(approx_math=True),
+      interpret=_interpret_params() if interpret else None,
+  )(ring, first, action, consts, bias, x0, actions, seeds)
+
+
+@functools.lru_cache(maxsize=None)
+def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
+               interpret: bool):
+  """The kernel with vmapped axes (seeds) folded into the member axis."""
+  return fold_vmap_into_members(
+      lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
+                                 sampled=sampled, drawn=drawn, interpret=interpret))
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "interpret"))
+def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
+                    block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
+                    interpret: bool | None = None) -> jax.Array:
+  """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
+  on fp8 operands, the noise drawn in the kernel.
+
+  Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * eps) with eps member k's
+  draws (:func:`hashed_noise.kernel_noise` of ``seeds``), as the bf16 kernel
+  (:func:`wgmma_rollout.rollout_sampled`) draws them.
+
+  Args:
+    packed: from :func:`pack`.
+    x0: start states [K, R, S] float32. actions: [K, H, R, A] (raw).
+    seeds: [K, 2] uint32 (:func:`hashed_noise.noise_seeds`).
+    block_rows: 64 or 128 rows an instance (one or two compute warp groups).
+    slots: ring slots (None: the most that fit, those dividing a step's chunks first).
+    swish: "exact" or "tanh" (:data:`fused_wgmma.SWISH`).
+    interpret: run in the Mosaic GPU interpreter (None: off a GPU).
+  """
+  if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
+    raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
+  if swish not in ("exact", "tanh"):
+    raise ValueError(f"the fp8 roll-out computes swish 'exact' or 'tanh', got {swish!r}")
+  if seeds.shape[-1:] != (2,) or seeds.dtype != jnp.uint32 or seeds.ndim != 2:
+    raise ValueError(f"the fp8 roll-out draws its noise from seed words [K, 2] uint32 "
+                     f"(hashed_noise.noise_seeds); got {seeds.dtype}{list(seeds.shape)}")
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
+  k, c, h, _ = packed.ring.shape
+  per = h // K8
+  layers = c // per - 1
+  groups = block_rows // BLOCK_ROWS
+  slots = _slots(h, groups, c, layers) if slots is None else slots
+  most = max(2, min(MAX_SLOTS, c))
+  if not 2 <= slots <= most:
+    raise ValueError(f"the fp8 roll-out takes 2 to {most} ring slots here, got {slots}")
+  need = _shared_bytes(h, groups, slots, layers)
+  if need > _SHARED_MEMORY_BYTES:
+    raise ValueError(f"the fp8 roll-out needs {need // 1024} KiB of shared memory at "
+                     f"{block_rows} rows and {slots} ring slots (at most "
+                     f"{_SHARED_MEMORY_BYTES // 1024}); use fewer slots or block_rows=64")
+  _, horizon, r, a = actions.shape
+  s = x0.shape[-1]
+  rp = _round_up(r, block_rows)
+  x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
+  mean, inv = packed.action_norm[:, 0], packed.action_norm[:, 1]            # [K, A]
+  normed = (actions - mean[:, None, None]) * inv[:, None, None]
+  acts = jnp.zeros((k, horizon, rp, ACTIONS8), F8).at[:, :, :r, :a].set(
+      round_operand(normed, F8))
+  words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
+  sampled = min(_round_up(s, 16), STATES)
+  out = _batchable(groups, slots, layers, swish, sampled, r, interpret)(
+      packed.ring, packed.first, packed.action, packed.consts, packed.bias, x, acts, words)
+  return out[:, :, :r, :s]

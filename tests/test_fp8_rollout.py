@@ -1,0 +1,146 @@
+"""The whole-horizon TSinf kernel on fp8 operands (dats_jax.models.fp8_rollout): interpreted
+against the XLA layers' fp8 emulation, lowered for CUDA, and planned with."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise
+from dats_jax.models.dynamics import Normalizer
+from dats_jax.planning import PlannerConfig, make_model_planner, make_model_propagator
+
+
+def _case(members=2, hidden=(40, 40), rows=64, horizon=3):
+  """A TSinf problem with biases on every layer, log-variances bending both bounds, a
+  normaliser and an absolute target (dim 0): (model, params, normaliser, x0, actions, seeds)."""
+  model = DynamicsModel(EnsembleConfig(members, hidden, weight_decays=(0,) * (len(hidden) + 1),
+                                       absolute_target_dims=(0,)), 3, 2)
+  params = dict(model.elite_params(model.init(jax.random.key(0))))
+  keys = iter(jax.random.split(jax.random.key(1), 16))
+  for name in [n for n in params if n.startswith("layer_")] + ["output"]:
+    b = params[name]["bias"]
+    params[name] = {**params[name], "bias": 0.3 * jax.random.normal(next(keys), b.shape)}
+  out = params["output"]
+  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
+  norm = Normalizer(jax.random.normal(next(keys), (5,)),
+                    jnp.exp(0.3 * jax.random.normal(next(keys), (5,))))
+  x0 = jax.random.normal(next(keys), (members, rows, 3))
+  acts = jax.random.uniform(next(keys), (members, horizon, rows, 2), minval=-1, maxval=1)
+  seeds = hashed_noise.noise_seeds(next(keys), members)
+  return model, params, norm, x0, acts, seeds
+
+
+def _loop(model, params, norm, x0, acts, seeds, dtype):
+  """TSinf steps of the flax ensemble in a Python loop, member k on its rows, with the
+  kernel's draws (hashed_noise.kernel_noise) -> [K, H, R, S]."""
+  eps = hashed_noise.kernel_noise(seeds, acts.shape[1], x0.shape[1], x0.shape[2])
+  x, out = x0, []
+  with jax.default_matmul_precision("highest"):
+    for t in range(acts.shape[1]):
+      mean, logvar = model.apply(params, norm, model.inputs(x, acts[:, t]), dtype)
+      x = model.from_targets(x, mean + jnp.exp(0.5 * logvar) * eps[:, t])
+      out.append(x)
+  return jnp.stack(out, axis=1)
+
+
+def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does():
+  """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
+  and 2 ring slots (a step's chunks in turn): the kernel's states are the flax ensemble's run with float8_e4m3fn operands
+  (the XLA layers' emulation) to float32 rounding, at every step, a hundredth of that
+  emulation's distance from float32 at most; and the fp8 states are no float32 states. (Two
+  compute warp groups, 128 rows, stall in the interpreter on this 2-core machine: three host
+  threads block on barriers inside XLA calls; they are checked by lowering, below.)"""
+  model, params, norm, x0, acts, seeds = _case(rows=128)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
+  assert packed.ring.dtype == jnp.float8_e4m3fn and packed.ring.shape == (2, 2, 128, 128)
+  with jax.disable_jit():
+    got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
+                                      swish="exact")
+  emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
+  full = _loop(model, params, norm, x0, acts, seeds, "float32")
+  assert got.shape == full.shape
+  for t in range(acts.shape[1]):
+    off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
+    fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
+    assert off < 0.01 * fp8, (t, off, fp8)
+  assert float(jnp.max(jnp.abs(got - full))) > 1e-3
+
+
+def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
+  """The kernel at the paper's walker2d sizes (H' 256: 8 ring chunks of 32 KiB a step) lowers
+  through Mosaic GPU for CUDA from this CPU, vmapped over seeds as the planner calls it, at 64
+  and 128 rows: fp8 wgmma with K-major B operands through transposed views, fp8 stores to
+  the 32-, 64- and 128-byte swizzles. At 128 rows 3 slots fit (199 KiB) and are taken."""
+  model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
+  state = model.init(jax.random.key(0))
+  packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
+                            model.absolute_targets)
+  assert packed.ring.shape == (5, 8, 256, 128)
+  assert fp8_rollout._slots(256, 2, 8) == 3 and fp8_rollout._slots(256, 1, 8) == 4
+  assert fp8_rollout._shared_bytes(256, 2, 3) <= fp8_rollout._SHARED_MEMORY_BYTES
+  assert fp8_rollout._shared_bytes(256, 2, 4) > fp8_rollout._SHARED_MEMORY_BYTES
+  for rows in (64, 128):
+    call = jax.vmap(lambda p, x, a, s, rows=rows: fp8_rollout.rollout_sampled(
+        p, x, a, s, block_rows=rows, interpret=False), in_axes=(None, 0, 0, 0))
+    exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
+        packed, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
+        jnp.zeros((2, 5, 2), jnp.uint32))
+    assert "mosaic_gpu" in exported.mlir_module()
+
+
+def test_fp8_kernel_refuses_what_it_cannot_run():
+  model, params, norm, x0, acts, seeds = _case()
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
+  with pytest.raises(ValueError, match="seed words"):
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds.astype(jnp.int32))
+  with pytest.raises(ValueError, match="block_rows"):
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=32)
+  with pytest.raises(ValueError, match="ring slots"):
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, slots=3)        # a step has 2 chunks
+  with pytest.raises(ValueError, match="swish"):
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, swish="tanh-bf16")
+  wide = DynamicsModel(EnsembleConfig(2, (300,), weight_decays=(0, 0)), 3, 2)
+  w_state = wide.init(jax.random.key(0))
+  with pytest.raises(ValueError, match="at most 256"):
+    fp8_rollout.pack(wide.elite_params(w_state), w_state.normalizer, 3, wide.absolute_targets)
+
+
+def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
+  """PlannerConfig(kernel="wgmma-rollout", compute_dtype="float8_e4m3fn") plans through the
+  fp8 kernel (called once a CEM iteration, the prefix stepping on the XLA layers' fp8 emulation
+  as it has no fixed steps here; interpreted op by
+  op: inside a jit the interpreter's warp groups can stall on this 2-core machine) and, from
+  the same key, so the same in-kernel draws, finds the plan the bf16 kernel finds for a fresh
+  model (whose small outputs leave the noise to decide). Options the fp8 kernel lacks are
+  refused by the config and the propagator alike."""
+  model = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 3, 1)
+  state = model.init(jax.random.key(0))
+  reward = lambda o, a, nxt: -jnp.sum(nxt ** 2, -1) - 0.1 * jnp.sum(a ** 2, -1)  # noqa: E731
+  stop = lambda nxt: jnp.zeros(nxt.shape[:-1])                                   # noqa: E731
+  base = dict(horizon=4, population=16, elites=4, iterations=2, propagation="tsinf",
+              particles=2, block_rows=64, kernel="wgmma-rollout")
+  calls = []
+  fp8_call = fp8_rollout.rollout_sampled
+  monkeypatch.setattr(fp8_rollout, "rollout_sampled",
+                      lambda *a, **kw: calls.append(a[2].shape) or fp8_call(*a, **kw))
+  plans = {}
+  for dtype in ("bfloat16", "float8_e4m3fn"):
+    planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype), model, reward,
+                                 stop, 1)
+    with jax.disable_jit():
+      _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
+                             jnp.full((2, 1), 0.5), 2)
+    plans[dtype] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
+  assert [shape[1] for shape in calls] == [4, 4]    # once a CEM iteration, the horizon's steps
+  np.testing.assert_allclose(plans["float8_e4m3fn"][1], plans["bfloat16"][1], rtol=0.02)
+  np.testing.assert_allclose(plans["float8_e4m3fn"][0], plans["bfloat16"][0], atol=0.05)
+  base = {**base, "compute_dtype": "float8_e4m3fn"}
+  for bad in (dict(half_chunks=True), dict(draws="xla"), dict(activations="registers"),
+              dict(swish="tanh-bf16"), dict(hidden_multiple=16)):
+    with pytest.raises(ValueError, match="float8_e4m3fn"):
+      PlannerConfig(**base, **bad)
+  with pytest.raises(ValueError, match="float8_e4m3fn"):
+    PlannerConfig(**{**base, "compute_dtype": "float8_e5m2"})
+  with pytest.raises(ValueError, match="float8_e4m3fn"):
+    make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
