@@ -81,10 +81,12 @@ def _plans(width: str, small: bool, trained=None) -> dict:
       options["draws"] = m.split("=")[1]
     elif m in ("hidden_multiple=16", "hidden_multiple=64"):
       options["hidden_multiple"] = int(m.split("=")[1])
+    elif m == "fp8":                      # the fp8 kernel (fp8_rollout; whole chunks)
+      options["compute_dtype"] = "float8_e4m3fn"
     else:
       layout = None
   if layout not in PLAN_CHUNKS:
-    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla|kernel-early][,hidden_multiple=16|64]"
+    raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla|kernel-early][,hidden_multiple=16|64][,fp8]"
                      f" with LAYOUT one of "
                      f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])}, "
                      f"got {width!r}")
@@ -97,8 +99,10 @@ def _plans(width: str, small: bool, trained=None) -> dict:
                hidden=(40, 40), block_rows=64) if small else
           dict(particles=20, cases=8, block_rows=128))
   try:
+    compute = options.pop("compute_dtype", "bfloat16")
     row = benchmarking.precision_check(propagation="tsinf", kernel="wgmma-rollout",
-                                       trained=trained, **size, **options)
+                                       compute_dtype=compute, trained=trained, **size,
+                                       **options)
   except Exception as e:  # noqa: BLE001 - a failing layout is a result
     row = {"error": f"{type(e).__name__}: {str(e)[:600]}"}
   row = {"chunks": width, **row}
@@ -126,7 +130,8 @@ def main(argv=None):
                        "sizes), once per chunk layout given (default, whole, halves, staggered, "
                        "pipelined; none given: default), each optionally with a swish form "
                        "where the noise is drawn and the hidden padding after commas "
-                       "(default,tanh-bf16; default,draws=kernel; whole,hidden_multiple=16)")
+                       "(default,tanh-bf16; default,draws=kernel; whole,hidden_multiple=16; "
+                       "whole,fp8: the fp8 kernel)")
   ap.add_argument("--plans-trained", metavar="TASK",
                   help="--plans with a model trained on TASK's random-action transitions "
                        "(walker2d-mbbl; benchmarking.trained_model) instead of a fresh one, "

@@ -115,6 +115,15 @@
 #            2026-12-24) from prepared weights with 10 plans a call in a device loop, as a
 #            trial plans (PLANPROF_CASES: "|"-separated JSON fields appended to the case;
 #            ~90 s, a guess)
+#   fp8      #7: the whole-horizon kernel on fp8 operands (dats_jax.models.fp8_rollout, written
+#            2026-12-24, never run on a card): first the kernel alone beside the bf16 one, timed
+#            in turn over 10 rounds with 3 slots (the default at 128 rows) and 2, and their
+#            states against float32 and the fp8 kernel's against the XLA fp8 emulation
+#            (benchmarks/fp8_rollout_check.py); then the target planner in turn: bf16 and fp8,
+#            each a plan a call and 10 plans a call from prepared weights (ab_planner.py); then
+#            the fp8 planner's plans against float32 with a model trained on walker2d-mbbl
+#            (wgmma_rollout_check.py --plans whole,fp8 --plans-trained; needs .whl's MJX)
+#            (~300 s, a guess)
 #   statebuf #7: the whole-horizon kernel alone (walker2d sizes, 128 rows, staggered halves)
 #            with its states' buffer in swizzled 16-column tiles (the default since 2026-12-24)
 #            and row-major (before), timed in turn over 10 rounds, each checked against
@@ -327,6 +336,17 @@ for p in ${GPU_PENDING:-target}; do
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py "${args[@]}" --rounds 10 \
         --repeats 30 "${tol[@]}" --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
         | cut -c1-300; } ;;
+    fp8) piece fp8 200 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py --slots 2 --rounds 10 \
+        --out "$OUT/fp8_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      P='{"prepared": true, "plans_per_call": 10}'; F='"compute_dtype": "float8_e4m3fn"'
+      timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py --case '{}' --case "{$F}" \
+        --case "$P" --case "{$F, ${P:1}" --rounds 10 --repeats 30 \
+        --out "$OUT/fp8_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300
+      [ "$(left)" -gt 100 ] && timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
+        --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
+        --plans default whole,fp8 --plans-trained walker2d-mbbl --out "$OUT/fp8_plans.json" \
+        2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
     statebuf) piece statebuf 90 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py --rounds 10 \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \

@@ -443,8 +443,9 @@ def test_wgmma_rollout_check_plans_each_chunk_layout_against_float32(monkeypatch
 
   monkeypatch.setattr(mod.benchmarking, "precision_check", fake_check)
   monkeypatch.setattr(mod.jax, "default_backend", lambda: "gpu")
-  rows = [mod._plans(w, False) for w in ("default", "whole", "pipelined")]
-  assert [r["chunks"] for r in rows] == ["default", "whole", "pipelined"]
+  rows = [mod._plans(w, False) for w in ("default", "whole", "pipelined", "whole,fp8")]
+  assert [r["chunks"] for r in rows] == ["default", "whole", "pipelined", "whole,fp8"]
+  assert [kw["compute_dtype"] for kw in seen] == ["bfloat16"] * 3 + ["float8_e4m3fn"]
   assert all(kw["kernel"] == "wgmma-rollout" and kw["propagation"] == "tsinf"
              and kw["particles"] == 20 and kw["block_rows"] == 128 for kw in seen)
   assert "half_chunks" not in seen[0] and "stagger" not in seen[0]
@@ -453,7 +454,7 @@ def test_wgmma_rollout_check_plans_each_chunk_layout_against_float32(monkeypatch
   with pytest.raises(SystemExit):
     mod._plans("quarters", False)
   monkeypatch.setattr(mod.jax, "default_backend", lambda: "cpu")
-  assert "skipped" in mod._plans("default", False) and len(seen) == 3
+  assert "skipped" in mod._plans("default", False) and len(seen) == 4
 
 
 def test_noise_draws_times_each_way_and_the_unrolled_cem_plans_the_same(tmp_path):
@@ -473,3 +474,19 @@ def test_noise_draws_times_each_way_and_the_unrolled_cem_plans_the_same(tmp_path
   rc = ab.main(["--small", "--rounds", "1", "--repeats", "1", "--case", "{}",
                 "--case", '{"cem_unroll": 2}', "--same-actions", "1e-6"])
   assert rc == 0
+
+
+def test_fp8_rollout_check_compares_both_kernels_states(tmp_path):
+  """benchmarks/fp8_rollout_check.py --small (interpreted, untimed): a row for the bf16 kernel
+  and one for the fp8 kernel, each with its states' distance from float32 at every step; the
+  fp8 kernel's states are the fp8 emulation's (to 1e-4) and further from float32 than bf16's."""
+  mod = _module("fp8_rollout_check")
+  out = tmp_path / "fp8.json"
+  assert mod.main(["--small", "--out", str(out)]) == 0
+  rec = json.loads(out.read_text())
+  bf16, fp8 = rec["cases"]
+  assert (bf16["kernel"], fp8["kernel"]) == ("bf16", "fp8") and fp8["slots"] == 2
+  assert len(fp8["max_abs_err_by_step_vs_float32"]) == rec["size"]["horizon"] == 3
+  assert max(fp8["max_abs_err_by_step_vs_fp8_emulation"]) < 1e-4
+  assert fp8["max_abs_err_by_step_vs_float32"][-1] > bf16["max_abs_err_by_step_vs_float32"][-1]
+  assert rec["environment"]["jax"]

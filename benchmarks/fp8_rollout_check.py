@@ -1,0 +1,125 @@
+"""The whole-horizon kernel on fp8 operands beside the bf16 one: time and states (issue #7).
+
+    python benchmarks/fp8_rollout_check.py --out fp8.json            # GPU, walker2d sizes
+    python benchmarks/fp8_rollout_check.py --small                   # CPU interpreter
+
+Both kernels (``fp8_rollout.rollout_sampled`` and ``wgmma_rollout.rollout_sampled`` with its
+default chunk layout) roll the same rows of a walker2d-sized ensemble (5 members x 2,000 rows,
+30 steps, the noise drawn in the kernel from the same seed words) from weights packed once;
+they are timed in turn over ``--rounds`` rounds (``benchmarking.time_interleaved``), and each
+one's states are compared with the flax ensemble's in float32 ("highest") on the same draws,
+and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh
+weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
+kernel with other ring slot counts too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+
+from dats_jax import benchmarking
+from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise
+from dats_jax.models import wgmma_rollout
+from dats_jax.models.dynamics import Normalizer
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--small", action="store_true", help="CPU sizes, interpreted, 64 rows")
+  ap.add_argument("--rounds", type=int, default=10)
+  ap.add_argument("--repeats", type=int, default=20)
+  ap.add_argument("--block-rows", type=int, default=128)
+  ap.add_argument("--slots", type=int, nargs="*", default=[],
+                  help="fp8 ring slot counts to time beside the default")
+  ap.add_argument("--out")
+  args = ap.parse_args(argv)
+  if args.small:
+    k, s, a, hidden, h, r, block = 2, 3, 2, (40, 40), 3, 64, 64
+  else:
+    k, s, a, hidden, h, r, block = 5, 17, 6, (200, 200, 200, 200), 30, 2000, args.block_rows
+  model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
+  keys = jax.random.split(jax.random.key(1), 6)
+  params = model.elite_params(model.init(jax.random.key(0)))
+  norm = Normalizer(jax.random.normal(keys[0], (s + a,)),
+                    jnp.exp(0.3 * jax.random.normal(keys[1], (s + a,))))
+  x0 = jax.random.normal(keys[2], (k, r, s))
+  acts = jax.random.uniform(keys[3], (k, h, r, a), minval=-1, maxval=1)
+  seeds = hashed_noise.noise_seeds(keys[4], k)
+  eps = hashed_noise.kernel_noise(seeds, h, r, s)
+
+  def reference(dtype):
+    @jax.jit
+    def run(x0):
+      def step(x, inp):
+        act, e = inp
+        mean, logvar = model.apply(params, norm, model.inputs(x, act), dtype)
+        nxt = model.from_targets(x, mean + jnp.exp(0.5 * logvar) * e)
+        return nxt, nxt
+      _, traj = jax.lax.scan(step, x0, (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(eps, 0, 1)))
+      return jnp.swapaxes(traj, 0, 1)
+    with jax.default_matmul_precision("highest"):
+      return run(x0)
+
+  full, emulated = reference("float32"), reference("float8_e4m3fn")
+  p8 = fp8_rollout.pack(params, norm, s, model.absolute_targets)
+  p16 = wgmma_rollout.pack_rollout(params, norm, s, model.absolute_targets)
+  interpret = args.small or None
+  cases = [("bf16", lambda p, x: wgmma_rollout.rollout_sampled(
+      p, x, acts, seeds, block_rows=block, interpret=interpret), p16, {})]
+  for slots in [None, *args.slots]:
+    cases.append(("fp8" + ("" if slots is None else f",slots={slots}"),
+                  lambda p, x, slots=slots: fp8_rollout.rollout_sampled(
+                      p, x, acts, seeds, block_rows=block, slots=slots, interpret=interpret),
+                  p8, {"slots": slots or fp8_rollout._slots(p8.ring.shape[2], block // 64,
+                                                            p8.ring.shape[1])}))
+  rows = []
+  if args.small:                          # the interpreter stalls inside a jit: op by op
+    for name, fn, packed, info in cases:
+      with jax.disable_jit():
+        got = fn(packed, x0)
+      rows.append({"kernel": name, **info, "output": got})
+  else:
+    timed = benchmarking.time_interleaved([(fn, (packed, x0)) for _, fn, packed, _ in cases],
+                                          rounds=args.rounds, repeats=args.repeats)
+    rows = [{"kernel": name, **info, **t} for (name, _, _, info), t in zip(cases, timed)]
+  env = benchmarking.environment()
+  first = rows[0].get("run_ms_median")
+  for row in rows:
+    got = row.pop("output")
+    row["max_abs_err_by_step_vs_float32"] = [float(e) for e in
+                                             jnp.abs(got - full).max(axis=(0, 2, 3))]
+    if row["kernel"].startswith("fp8"):
+      row["max_abs_err_by_step_vs_fp8_emulation"] = [float(e) for e in
+                                                    jnp.abs(got - emulated).max(axis=(0, 2, 3))]
+    if first:
+      row["ratio_to_bf16"] = row["run_ms_median"] / first
+      row["rounds_faster_than_bf16"] = sum(
+          x < y for x, y in zip(row["round_ms_medians"], rows[0]["round_ms_medians"]))
+    err = row["max_abs_err_by_step_vs_float32"]
+    print(f"{row['kernel']:14s} " + (f"{row['run_ms_median']:.3f} ms (min {row['run_ms_min']:.3f}"
+                                      f", x{row['ratio_to_bf16']:.3f} of bf16, faster in "
+                                      f"{row['rounds_faster_than_bf16']}/{args.rounds} rounds, "
+                                      f"compile {row['compile_s']:.1f} s) "
+                                      if first else "")
+          + f"states vs float32 {err[0]:.2e} after 1 step, {err[-1]:.2e} after {h}"
+          + (f"; vs the fp8 emulation {row['max_abs_err_by_step_vs_fp8_emulation'][-1]:.2e}"
+             if "max_abs_err_by_step_vs_fp8_emulation" in row else ""), file=sys.stderr,
+          flush=True)
+  emu = [float(e) for e in jnp.abs(emulated - full).max(axis=(0, 2, 3))]
+  record = {"benchmark": "fp8_rollout_check", "environment": env,
+            "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
+                     "rows_per_member": r, "block_rows": block},
+            "fp8_emulation_max_abs_err_by_step_vs_float32": emu, "cases": rows}
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(record, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
