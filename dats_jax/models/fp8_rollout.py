@@ -49,8 +49,9 @@ from dats_jax.models.ensemble import layer_names, round_operand
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _interpret_params,
                                          _round_up, fold_vmap_into_members, ring_products,
                                          swish_function)
-from dats_jax.models.hashed_noise import STATE_COLUMNS, counters, hashed_normal
-from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS, _steps, noise_scale
+from dats_jax.models.hashed_noise import STATE_COLUMNS
+from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, noise_scale, row_constant,
+                                           warp_group_draws)
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -239,18 +240,12 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           dst[...] = ref[...].T
           return dst
 
-        def column(n, width=STATES, ref=None):
-          v = load(consts_s if ref is None else ref, n, layout.reduce(0))
-          v = lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
-          return v if width == STATES else v[:, :width]
+        def column(n, width=STATES):           # constant n (CONST_ROWS) on every row
+          return row_constant(load, consts_s, n, layout, width)
 
         def draws(t):
-          def iota(dim):
-            v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
-            return v if interpret else plgpu.layout_cast(v, layout)
-          row = iota(0) + (row_block * block + wg * BLOCK_ROWS)
-          return hashed_normal(counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
-                               column(1, sampled, n_s))
+          return warp_group_draws(t, drawn, row_block * block + wg * BLOCK_ROWS, n_s, load,
+                                  layout, sampled, interpret)
 
         def activate(out, n):
           """Stores swish(out + layer n's bias) in fp8 (swish_fn takes t = h / 2)."""

@@ -116,6 +116,26 @@ def noise_scale(raw, exp_neg_max, exp_min):
   return var * lax.rsqrt(var)
 
 
+def row_constant(load, ref, n: int, layout, width: int = STATES):
+  """Row n of the shared-memory buffer ``ref`` (of 64 columns) on each of a warp group's 64
+  rows, its first ``width`` columns: ``load(ref, n, layout.reduce(0))`` broadcast."""
+  v = lax.broadcast_in_dim(load(ref, n, layout.reduce(0)), (BLOCK_ROWS, STATES), (1,))
+  return v if width == STATES else v[:, :width]
+
+
+def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: int,
+                     interpret: bool):
+  """Step t's noise [64, sampled] for a warp group's 64 rows from ``first_row`` on, of a
+  member's ``rows`` (:func:`hashed_noise.kernel_noise`), from the seed words in ``seeds_s``
+  [2, 64] (each word on every column)."""
+  def iota(dim):
+    v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
+    return v if interpret else plgpu.layout_cast(v, layout)
+  return hashed_normal(counters(t, rows, iota(0) + first_row, iota(1)),
+                       row_constant(load, seeds_s, 0, layout, sampled),
+                       row_constant(load, seeds_s, 1, layout, sampled))
+
+
 def _pieces(h: int) -> list[int]:
   """Rows of each 64-row ring chunk of a layer with H' inputs (the last one shorter at an H'
   that is no multiple of 64)."""
@@ -441,21 +461,15 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
               plgpu.commit_smem()
           return tail if stagger else None
 
-        def column(n, width=STATES, ref=None):
-          """Constant n (0 max, 1 min log-variance, 2 keep) on every row [64, width]; with
-          ``ref``, row n of that buffer."""
-          v = load(consts_s if ref is None else ref, n, wgmma_layout.reduce(0))
-          v = lax.broadcast_in_dim(v, (BLOCK_ROWS, STATES), (1,))
-          return v if width == STATES else v[:, :width]
+        def column(n, width=STATES):
+          """Constant n (0 exp(-max), 1 exp(min log-variance), 2 keep) on every row [64,
+          width]."""
+          return row_constant(load, consts_s, n, wgmma_layout, width)
 
         def draws(t):
           """Step t's noise [64, sampled] of this warp group's rows (hashed_noise.kernel_noise)."""
-          def iota(dim):
-            v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
-            return v if interpret else plgpu.layout_cast(v, wgmma_layout)
-          row = iota(0) + (row_block * block + wg * BLOCK_ROWS)
-          return hashed_normal(counters(t, drawn, row, iota(1)), column(0, sampled, n_s),
-                               column(1, sampled, n_s))
+          return warp_group_draws(t, drawn, row_block * block + wg * BLOCK_ROWS, n_s, load,
+                                  wgmma_layout, sampled, interpret)
 
         carried = state_in == "registers"
         start = load(out_s, mine, wgmma_layout) if carried else None   # float32 start states
