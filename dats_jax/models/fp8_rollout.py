@@ -4,12 +4,12 @@
 accumulation. Hopper's fp8 wgmma multiplies at twice bf16's rate, and a step's weights stream
 through the ring in half the bytes (8 chunks of 32 KiB at walker2d sizes against 15). With a
 model trained on walker2d-mbbl, fp8 operands on every layer (emulated on the XLA layers) plan
-as well as float32 does: return gaps of 1.24 against 1.91 between two float32 plans from other
-keys, where an untrained model's plans lose about 30 (``benchmarks/precision.py --trained``,
-benchmarks/README.md).
+about as well as float32 does: a mean return gap of 1.60 to the float32 plan against 1.35
+between two float32 plans from other keys, where an untrained model's plans lose 29.75
+(``benchmarks/precision.py --trained``, CPU; benchmarks/README.md).
 
-Layout, at H' (the widest hidden layer and its two ones units, rounded up to a multiple of
-128, the 128-byte swizzle of fp8):
+Layout, at H' (the widest hidden layer rounded up to a multiple of 128, the 128-byte swizzle
+of fp8):
 
 - fp8 wgmma takes its B operand K-major only, so every weight block is stored output-major
   ([outputs, inputs], inputs contiguous) and multiplied through a transposed view.
