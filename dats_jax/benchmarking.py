@@ -476,11 +476,11 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
     mstate = model.init(jax.random.key(0))
     pool = None
   else:
-    model, mstate, pool, env = trained[:4]
+    model, mstate, pool = trained.model, trained.state, trained.obs
     if (model.obs_size, model.action_size) != (s, a):
       raise ValueError(f"the trained model's sizes ({model.obs_size}, {model.action_size}) are "
                        f"not problem {problem!r}'s ({s}, {a})")
-    reward, termination = env.reward_fn, env.termination_fn
+    reward, termination = trained.task.reward_fn, trained.task.termination_fn
   base = dict(horizon=h, population=population, elites=elites, iterations=iterations,
               particles=particles, propagation=propagation)
   ref_prop = make_model_propagator(model, propagation)
@@ -524,6 +524,7 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
                        return_ref=float(r[0]), return_low=float(r[1]), return_ref2=float(r[2]),
                        **({"return_blind": float(r[3])} if blind else {})))
   rel = lambda x, y: abs(x - y) / max(abs(x), 1e-9)
+  gap = lambda other: float(np.mean([abs(r["return_ref"] - r[other]) for r in rows]))  # noqa: E731
   return {"problem": problem, "propagation": propagation, "particles": particles,
           "compute_dtype": compute_dtype, **planner_options,
           "model": "fresh" if trained is None else f"trained on {type(trained.task).__name__}",
@@ -537,10 +538,7 @@ def precision_check(problem: str = "walker2d", propagation: str = "ts1", particl
               [rel(r["return_ref"], r["return_ref2"]) for r in rows])),
           # returns near 0 (a trained task's often are) blow the relative gaps up: the gaps
           # themselves, beside the returns' mean magnitude
-          "mean_return_abs_gap": float(np.mean([abs(r["return_ref"] - r["return_low"])
-                                                for r in rows])),
-          "mean_return_abs_gap_float32_vs_float32": float(np.mean(
-              [abs(r["return_ref"] - r["return_ref2"]) for r in rows])),
+          "mean_return_abs_gap": gap("return_low"),
+          "mean_return_abs_gap_float32_vs_float32": gap("return_ref2"),
           "mean_abs_return": float(np.mean([abs(r["return_ref"]) for r in rows])),
-          **({"mean_return_abs_gap_blind": float(np.mean(
-              [abs(r["return_ref"] - r["return_blind"]) for r in rows]))} if blind else {})}
+          **({"mean_return_abs_gap_blind": gap("return_blind")} if blind else {})}
