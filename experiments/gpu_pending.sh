@@ -337,7 +337,8 @@ for p in ${GPU_PENDING:-target}; do
         --repeats 30 "${tol[@]}" --out "$OUT/ab_planner.jsonl" 2>&1 | grep "^ab\|differ" \
         | cut -c1-300; } ;;
     fp8) piece fp8 200 && { . benchmarks/gpu_setup.sh
-      timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py --slots 2 --rounds 10 \
+      t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
+      timeout $t python3 benchmarks/fp8_rollout_check.py --slots 2 --rounds 10 \
         --out "$OUT/fp8_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       P='{"prepared": true, "plans_per_call": 10}'; F='"compute_dtype": "float8_e4m3fn"'
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py --case '{}' --case "{$F}" \
