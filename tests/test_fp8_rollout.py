@@ -71,13 +71,15 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   """The kernel at the paper's walker2d sizes (H' 256: 8 ring chunks of 32 KiB a step) lowers
   through Mosaic GPU for CUDA from this CPU, vmapped over seeds as the planner calls it, at 64
   and 128 rows: fp8 wgmma with K-major B operands through transposed views, fp8 stores to
-  the 32-, 64- and 128-byte swizzles. At 128 rows 3 slots fit (199 KiB) and are taken."""
+  the 32-, 64- and 128-byte swizzles. At 128 rows 3 slots fit (199 KiB),
+  but 2, which divide a step's 8 chunks, are taken (faster on an H100); at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
                             model.absolute_targets)
   assert packed.ring.shape == (5, 8, 256, 128)
-  assert fp8_rollout._slots(256, 2, 8) == 3 and fp8_rollout._slots(256, 1, 8) == 4
+  assert fp8_rollout._slots(256, 2, 8) == 2 and fp8_rollout._slots(256, 1, 8) == 4
+  assert fp8_rollout._slots(256, 2, 9) == 3       # none divides 9: the most that fit
   assert fp8_rollout._shared_bytes(256, 2, 3) <= fp8_rollout._SHARED_MEMORY_BYTES
   assert fp8_rollout._shared_bytes(256, 2, 4) > fp8_rollout._SHARED_MEMORY_BYTES
   for rows in (64, 128):

@@ -152,12 +152,13 @@ def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3) -> int:
 
 
 def _slots(h: int, groups: int, c: int, layers: int = 3) -> int:
-  """The most ring slots (2 to MAX_SLOTS, at most C) that fit shared memory. (The bf16 kernel
-  prefers a count that divides C; here that would leave 2 slots at 128 rows, where 3 fit:
-  neither is timed yet.)"""
+  """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
+  divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
+  128 rows) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127 ms,
+  against 0.858 ms for the bf16 kernel (benchmarks/results/fp8_h100_43081bd/)."""
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
           if _shared_bytes(h, groups, n, layers) <= _SHARED_MEMORY_BYTES] or [2]
-  return max(fits)
+  return max(fits, key=lambda n: (c % n == 0, n))
 
 
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
