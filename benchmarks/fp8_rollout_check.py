@@ -10,7 +10,8 @@ they are timed in turn over ``--rounds`` rounds (``benchmarking.time_interleaved
 one's states are compared with the flax ensemble's in float32 ("highest") on the same draws,
 and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh
 weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
-kernel with other ring slot counts too.
+kernel with other ring slot counts too, ``--unstaggered`` also with each layer's swish after
+all its MMAs (``stagger=False``; the default staggers column blocks).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def main(argv=None) -> int:
   ap.add_argument("--block-rows", type=int, default=128)
   ap.add_argument("--slots", type=int, nargs="*", default=[],
                   help="fp8 ring slot counts to time beside the default")
+  ap.add_argument("--unstaggered", action="store_true",
+                  help="also time the fp8 kernel unstaggered (stagger=False, its default slots)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -71,12 +74,17 @@ def main(argv=None) -> int:
   interpret = args.small or None
   cases = [("bf16", lambda p, x: wgmma_rollout.rollout_sampled(
       p, x, acts, seeds, block_rows=block, interpret=interpret), p16, {})]
-  for slots in [None, *args.slots]:
-    cases.append(("fp8" + ("" if slots is None else f",slots={slots}"),
-                  lambda p, x, slots=slots: fp8_rollout.rollout_sampled(
-                      p, x, acts, seeds, block_rows=block, slots=slots, interpret=interpret),
-                  p8, {"slots": slots or fp8_rollout._slots(p8.ring.shape[2], block // 64,
-                                                            p8.ring.shape[1])}))
+  variants = [(slots, True) for slots in [None, *args.slots]]
+  for slots, stagger in variants + [(None, False)] * args.unstaggered:
+    name = "fp8" + ("" if slots is None else f",slots={slots}") + ("" if stagger else
+                                                                    ",unstaggered")
+    cases.append((name, lambda p, x, slots=slots, stagger=stagger: fp8_rollout.rollout_sampled(
+                      p, x, acts, seeds, block_rows=block, slots=slots, stagger=stagger,
+                      interpret=interpret),
+                  p8, {"stagger": stagger,
+                       "slots": slots or fp8_rollout._slots(p8.ring.shape[2], block // 64,
+                                                            p8.ring.shape[1],
+                                                            stagger=stagger)}))
   rows = []
   if args.small:                          # the interpreter stalls inside a jit: op by op
     for name, fn, packed, info in cases:

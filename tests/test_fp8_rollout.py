@@ -44,19 +44,25 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
   return jnp.stack(out, axis=1)
 
 
-def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does():
+@pytest.mark.parametrize("hidden,stagger", [((40, 40), True), ((150, 60), True),
+                                            ((150, 60), False)])
+def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
-  and 2 ring slots (a step's chunks in turn): the kernel's states are the flax ensemble's run with float8_e4m3fn operands
+  and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
+  the first's swish beside the second's MMAs, two activation buffers) or not: the kernel's
+  states are the flax ensemble's run with float8_e4m3fn operands
   (the XLA layers' emulation) to float32 rounding, at every step, a hundredth of that
   emulation's distance from float32 at most; and the fp8 states are no float32 states. (Two
   compute warp groups, 128 rows, stall in the interpreter on this 2-core machine: three host
   threads block on barriers inside XLA calls; they are checked by lowering, below.)"""
-  model, params, norm, x0, acts, seeds = _case(rows=128)
+  model, params, norm, x0, acts, seeds = _case(hidden=hidden, rows=128)
   packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
-  assert packed.ring.dtype == jnp.float8_e4m3fn and packed.ring.shape == (2, 2, 128, 128)
+  wide = 128 * (1 + (max(hidden) > 128))
+  assert packed.ring.dtype == jnp.float8_e4m3fn
+  assert packed.ring.shape == (2, len(hidden) * wide // 128, wide, 128)   # layer 0 resident
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
-                                      swish="exact")
+                                      swish="exact", stagger=stagger)
   emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
   full = _loop(model, params, norm, x0, acts, seeds, "float32")
   assert got.shape == full.shape
@@ -71,20 +77,25 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   """The kernel at the paper's walker2d sizes (H' 256: 8 ring chunks of 32 KiB a step) lowers
   through Mosaic GPU for CUDA from this CPU, vmapped over seeds as the planner calls it, at 64
   and 128 rows: fp8 wgmma with K-major B operands through transposed views, fp8 stores to
-  the 32-, 64- and 128-byte swizzles. At 128 rows 3 slots fit (199 KiB),
-  but 2, which divide a step's 8 chunks, are taken (faster on an H100); at 64 rows 4."""
+  the 32-, 64- and 128-byte swizzles; staggered (two activation buffers) and not. Unstaggered,
+  at 128 rows 3 slots fit (199 KiB) but 2, which divide a step's 8 chunks, are taken (faster
+  on an H100); staggered only 2 fit; at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
                             model.absolute_targets)
   assert packed.ring.shape == (5, 8, 256, 128)
   assert fp8_rollout._slots(256, 2, 8) == 2 and fp8_rollout._slots(256, 1, 8) == 4
-  assert fp8_rollout._slots(256, 2, 9) == 3       # none divides 9: the most that fit
-  assert fp8_rollout._shared_bytes(256, 2, 3) <= fp8_rollout._SHARED_MEMORY_BYTES
-  assert fp8_rollout._shared_bytes(256, 2, 4) > fp8_rollout._SHARED_MEMORY_BYTES
-  for rows in (64, 128):
-    call = jax.vmap(lambda p, x, a, s, rows=rows: fp8_rollout.rollout_sampled(
-        p, x, a, s, block_rows=rows, interpret=False), in_axes=(None, 0, 0, 0))
+  assert fp8_rollout._slots(256, 2, 8, stagger=False) == 2
+  assert fp8_rollout._slots(256, 2, 9, stagger=False) == 3    # none divides 9: the most that fit
+  assert fp8_rollout._slots(256, 2, 9) == 2
+  bytes_ = fp8_rollout._shared_bytes
+  assert bytes_(256, 2, 3, stagger=False) <= fp8_rollout._SHARED_MEMORY_BYTES
+  assert bytes_(256, 2, 4, stagger=False) > fp8_rollout._SHARED_MEMORY_BYTES
+  assert bytes_(256, 2, 2) <= fp8_rollout._SHARED_MEMORY_BYTES < bytes_(256, 2, 3)
+  for rows, stagger in ((64, True), (128, True), (128, False)):
+    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger: fp8_rollout.rollout_sampled(
+        p, x, a, s, block_rows=rows, stagger=stagger, interpret=False), in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         packed, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
         jnp.zeros((2, 5, 2), jnp.uint32))
@@ -125,21 +136,27 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   calls = []
   fp8_call = fp8_rollout.rollout_sampled
   monkeypatch.setattr(fp8_rollout, "rollout_sampled",
-                      lambda *a, **kw: calls.append(a[2].shape) or fp8_call(*a, **kw))
+                      lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"]))
+                      or fp8_call(*a, **kw))
   plans = {}
-  for dtype in ("bfloat16", "float8_e4m3fn"):
-    planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype), model, reward,
-                                 stop, 1)
+  for dtype, extra in (("bfloat16", {}), ("float8_e4m3fn", {}),
+                       ("float8_e4m3fn", {"stagger": False})):
+    planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
+                                 reward, stop, 1)
     with jax.disable_jit():
       _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                              jnp.full((2, 1), 0.5), 2)
-    plans[dtype] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
-  assert [shape[1] for shape in calls] == [4, 4]    # once a CEM iteration, the horizon's steps
-  np.testing.assert_allclose(plans["float8_e4m3fn"][1], plans["bfloat16"][1], rtol=0.02)
-  np.testing.assert_allclose(plans["float8_e4m3fn"][0], plans["bfloat16"][0], atol=0.05)
+    plans[dtype, bool(extra)] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
+  # once a CEM iteration, the horizon's steps; staggered by default
+  assert calls == [(4, True)] * 2 + [(4, False)] * 2
+  fp8, bf16 = plans["float8_e4m3fn", False], plans["bfloat16", False]
+  np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
+  np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)
+  # H' 128: one column block a layer, so unstaggered computes what staggered does
+  np.testing.assert_allclose(plans["float8_e4m3fn", True][0], fp8[0], atol=1e-6)
   base = {**base, "compute_dtype": "float8_e4m3fn"}
   for bad in (dict(half_chunks=True), dict(draws="xla"), dict(activations="registers"),
-              dict(swish="tanh-bf16"), dict(hidden_multiple=16)):
+              dict(swish="tanh-bf16"), dict(hidden_multiple=16), dict(stagger="across")):
     with pytest.raises(ValueError, match="float8_e4m3fn"):
       PlannerConfig(**base, **bad)
   with pytest.raises(ValueError, match="float8_e4m3fn"):

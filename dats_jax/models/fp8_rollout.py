@@ -1,4 +1,4 @@
-"""The whole-horizon TSinf roll-out on fp8 operands (experimental; not yet run on a card).
+"""The whole-horizon TSinf roll-out on fp8 operands (experimental).
 
 :mod:`dats_jax.models.wgmma_rollout` on ``float8_e4m3fn`` operands in place of bf16, float32
 accumulation. Hopper's fp8 wgmma multiplies at twice bf16's rate, and a step's weights stream
@@ -30,8 +30,11 @@ of fp8):
   two fp8 parts a bias kept only about 8 bits, and its error flipped enough roundings of the
   activations to fp8 to put the states half as far from the emulation as fp8 puts them from
   float32 (interpreted, biases of about 0.3).
-- Whole chunks only (no halves, no stagger); the noise is drawn in the kernel from seed words
-  (:mod:`hashed_noise`), the states' buffer as in the bf16 kernel.
+- Whole chunks only (no halves); with ``stagger`` (the default) each layer's product runs in
+  column blocks of 128 outputs, one accumulator each, all issued before any is awaited, and
+  block q's swish runs while the later blocks' MMAs do, into the other of two activation
+  buffers. The noise is drawn in the kernel from seed words (:mod:`hashed_noise`), the
+  states' buffer as in the bf16 kernel.
 """
 
 from __future__ import annotations
@@ -141,34 +144,41 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
   return Fp8Packed(ring, first, action, consts, bias, action_norm)
 
 
-def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3) -> int:
+def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
+                  stagger: bool = True) -> int:
   """Shared memory of one instance: actions, seed words, ring, layer 0, constants, biases,
-  the float32 states, the rounded states, the activations; each buffer on a 1 KiB boundary."""
+  the float32 states, the rounded states, the activations (two buffers with ``stagger``);
+  each buffer on a 1 KiB boundary."""
   rows = groups * BLOCK_ROWS
   buffers = [rows * ACTIONS8, 4 * 2 * STATES, slots * h * K8, h * STATES, h * ACTIONS8,
              4 * CONST_ROWS * STATES, 4 * (layers + 1) * h, 4 * rows * STATES, rows * STATES,
-             rows * h]
+             (1 + stagger) * rows * h]
   return sum(_round_up(b, _ALIGN) for b in buffers) + 512
 
 
-def _slots(h: int, groups: int, c: int, layers: int = 3) -> int:
+def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True) -> int:
   """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
   divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
   128 rows) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127 ms,
   against 0.858 ms for the bf16 kernel (benchmarks/results/fp8_h100_43081bd/)."""
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
-          if _shared_bytes(h, groups, n, layers) <= _SHARED_MEMORY_BYTES] or [2]
+          if _shared_bytes(h, groups, n, layers, stagger) <= _SHARED_MEMORY_BYTES] or [2]
   return max(fits, key=lambda n: (c % n == 0, n))
 
 
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
-                 slots: int,
-                 layers: int, swish: str, sampled: int, drawn: int, interpret: bool):
+                 slots: int, layers: int, swish: str, sampled: int, drawn: int,
+                 interpret: bool, stagger: bool = True):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
   issuing the TMA copies (the start states, layer 0, the constants and seed words once; each
-  step's actions and ring chunks). ``drawn``: a member's rows R (the draws' counters)."""
+  step's actions and ring chunks). ``drawn``: a member's rows R (the draws' counters).
+
+  ``stagger``: each layer's product in column blocks of 128 outputs, one accumulator each,
+  all issued at once; block q's swish runs while the later blocks' MMAs do, and stores to the
+  other of two activation buffers (the pending MMAs read the layer's input from the first).
+  Off: one accumulator a layer, its swish after all its MMAs."""
   k, cs, h, _ = ring.shape
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
@@ -248,11 +258,40 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           return warp_group_draws(t, drawn, row_block * block + wg * BLOCK_ROWS, n_s, load,
                                   layout, sampled, interpret)
 
-        def activate(out, n):
-          """Stores swish(out + layer n's bias) in fp8 (swish_fn takes t = h / 2)."""
-          b = lax.broadcast_in_dim(load(bias_s, n, layout.reduce(0)), (BLOCK_ROWS, h), (1,))
-          h_s.at[mine][...] = round_operand(swish_fn(HALF * (out + b)), F8)
-          plgpu.commit_smem()
+        def buffer(b):                         # this warp group's activation buffer b
+          return h_s.at[b].at[mine] if stagger else h_s.at[mine]
+
+        def activate(out, n, dst, start=0):
+          """Stores swish(out + layer n's bias) in fp8 to dst's columns from ``start`` (out
+          [64, W]; swish_fn takes t = h / 2)."""
+          width = out.shape[1]
+          b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
+          b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
+          target = dst if width == h else dst.at[:, pl.ds(start, width)]
+          target[...] = round_operand(swish_fn(HALF * (out + b)), F8)
+
+        def blocks(src_slots, operands, n, dst):
+          """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
+          ``operands(q)`` lists block q's (A, K-major B) pairs, issued for every block before
+          any is awaited; ``src_slots``: the ring slots they read (released once their MMAs
+          are done, before the last block's swish), where each of ``operands(q)``'s pairs is
+          one chunk's. Stores swish(block q) to dst's columns q K8.."""
+          def run(*accs):
+            for q, acc in enumerate(accs):
+              for i, (a, b) in enumerate(operands(q)):
+                if q == 0 and src_slots:
+                  plgpu.barrier_wait(ready.at[src_slots[i]])
+                plgpu.wgmma(acc, a, b_operand(b))
+            groups_each = len(operands(0))
+            for q, acc in enumerate(accs[:-1]):
+              out = plgpu.wgmma_accumulator_load(acc, wait_n=(per - 1 - q) * groups_each)
+              activate(out, n, dst, q * K8)
+            for i, s_i in enumerate(src_slots):       # chunk i's last MMA: block per - 1's
+              plgpu.wgmma_wait(groups_each - 1 - i)
+              plgpu.barrier_arrive(consumed.at[s_i])
+            activate(plgpu.wgmma_accumulator_load(accs[-1], wait_n=0), n, dst, (per - 1) * K8)
+            plgpu.commit_smem()
+          pl.run_scoped(run, *[plgpu.ACC((BLOCK_ROWS, K8), f32)] * per)
 
         def step(t, phase, carry):
           plgpu.barrier_wait(a_ready.at[0])
@@ -260,26 +299,41 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
           plgpu.commit_smem()
 
-          def layer0(acc):
-            plgpu.wgmma(acc, x_s.at[mine], b_operand(first_s))
-            plgpu.wgmma(acc, a_s.at[mine], b_operand(action_s))
-            plgpu.wgmma_wait(0)
-            return acc[...]
-          out = pl.run_scoped(layer0, plgpu.ACC((BLOCK_ROWS, h), f32))
-          plgpu.barrier_arrive(a_free.at[0])
-          activate(out, 0)
-          for n in range(layers):
-            def hidden(acc, n=n):
-              items = [(slot(phase, n * per + i),
-                        lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
-                                          b_operand(wr))]) for i in range(per)]
-              ring_products(acc, items, ring_s, ready, consumed, True)
+          if stagger:
+            rows_of = lambda ref, q: ref.at[pl.ds(q * K8, K8)]      # noqa: E731
+            blocks([], lambda q: [(x_s.at[mine], rows_of(first_s, q)),
+                                  (a_s.at[mine], rows_of(action_s, q))], 0, buffer(0))
+            plgpu.barrier_arrive(a_free.at[0])
+            for n in range(layers):
+              src, chunk = buffer(n % 2), [slot(phase, n * per + i) for i in range(per)]
+              blocks(chunk, lambda q, src=src, chunk=chunk: [
+                  (src.at[:, pl.ds(i * K8, K8)], rows_of(ring_s.at[chunk[i]], q))
+                  for i in range(per)], n + 1, buffer((n + 1) % 2))
+          else:
+            def layer0(acc):
+              plgpu.wgmma(acc, x_s.at[mine], b_operand(first_s))
+              plgpu.wgmma(acc, a_s.at[mine], b_operand(action_s))
+              plgpu.wgmma_wait(0)
               return acc[...]
-            activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1)
+            out = pl.run_scoped(layer0, plgpu.ACC((BLOCK_ROWS, h), f32))
+            plgpu.barrier_arrive(a_free.at[0])
+            activate(out, 0, buffer(0))
+            plgpu.commit_smem()
+            for n in range(layers):
+              def hidden(acc, n=n):
+                items = [(slot(phase, n * per + i),
+                          lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
+                                            b_operand(wr))]) for i in range(per)]
+                ring_products(acc, items, ring_s, ready, consumed, True)
+                return acc[...]
+              activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1,
+                       buffer(0))
+              plgpu.commit_smem()
+          last = buffer(layers % 2)                     # the last hidden layer's activations
 
           def heads(acc):
             items = [(slot(phase, layers * per + i),
-                      lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
+                      lambda wr, i=i: [(last.at[:, pl.ds(i * K8, K8)],
                                         b_operand(wr.at[pl.ds(0, HEADS)]))])
                      for i in range(per)]
             ring_products(acc, items, ring_s, ready, consumed, True)
@@ -306,7 +360,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
     scratch = []
     if interpret:                         # B operands transposed, a warp group's own each
       scratch = [plgpu.SMEM((groups, *shape), F8) for shape in
-                 sorted({(K8, h), (K8, HEADS), (STATES, h), (ACTIONS8, h)})]
+                 sorted({(K8, h), (K8, HEADS), (STATES, h), (ACTIONS8, h), (STATES, K8),
+                         (ACTIONS8, K8)})]
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
@@ -318,7 +373,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         plgpu.SMEM((layers + 1, h), f32),
         plgpu.SMEM((block, STATES), f32, transforms=STATE_TRANSFORMS),
         plgpu.SMEM((block, STATES), F8, transforms=_transforms(STATES)),
-        plgpu.SMEM((block, h), F8, transforms=_transforms(K8)),
+        plgpu.SMEM((2, block, h) if stagger else (block, h), F8, transforms=_transforms(K8)),
         plgpu.Barrier(num_arrivals=6, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
@@ -338,17 +393,19 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
-               interpret: bool):
+               interpret: bool, stagger: bool):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
-                                 sampled=sampled, drawn=drawn, interpret=interpret))
+                                 sampled=sampled, drawn=drawn, interpret=interpret,
+                                 stagger=stagger))
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
+                                             "interpret"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
-                    interpret: bool | None = None) -> jax.Array:
+                    stagger: bool = True, interpret: bool | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -363,6 +420,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     block_rows: 64 or 128 rows an instance (one or two compute warp groups).
     slots: ring slots (None: the most that fit, those dividing a step's chunks first).
     swish: "exact" or "tanh" (:data:`fused_wgmma.SWISH`).
+    stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
+      blocks' MMAs (two activation buffers; :func:`_kernel_call`); False: a layer's swish
+      after all its MMAs.
     interpret: run in the Mosaic GPU interpreter (None: off a GPU).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
@@ -378,11 +438,12 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   per = h // K8
   layers = c // per - 1
   groups = block_rows // BLOCK_ROWS
-  slots = _slots(h, groups, c, layers) if slots is None else slots
+  stagger = bool(stagger)
+  slots = _slots(h, groups, c, layers, stagger) if slots is None else slots
   most = max(2, min(MAX_SLOTS, c))
   if not 2 <= slots <= most:
     raise ValueError(f"the fp8 roll-out takes 2 to {most} ring slots here, got {slots}")
-  need = _shared_bytes(h, groups, slots, layers)
+  need = _shared_bytes(h, groups, slots, layers, stagger)
   if need > _SHARED_MEMORY_BYTES:
     raise ValueError(f"the fp8 roll-out needs {need // 1024} KiB of shared memory at "
                      f"{block_rows} rows and {slots} ring slots (at most "
@@ -397,6 +458,6 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       round_operand(normed, F8))
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
   sampled = min(_round_up(s, 16), STATES)
-  out = _batchable(groups, slots, layers, swish, sampled, r, interpret)(
+  out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger)(
       packed.ring, packed.first, packed.action, packed.consts, packed.bias, x, acts, words)
   return out[:, :, :r, :s]

@@ -86,7 +86,9 @@ class PlannerConfig:
                            # multiplied; "across" (experimental): its right half's also runs
                            # while the next layer's first chunks are (hidden layers padded to
                            # 256). Both None: the kernel's choice, staggered half chunks where
-                           # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere
+                           # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere.
+                           # fp8 kernel (whole chunks): True or None staggers each layer's
+                           # column blocks of 128 outputs, False does not
   draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel", the
                            # default), by XLA before it ("xla"), or in the kernel while the
                            # heads' last product runs ("kernel-early", experimental)
@@ -151,7 +153,8 @@ class PlannerConfig:
       raise ValueError(f"draws must be one of {', '.join(DRAWS)}, got {self.draws!r}")
     if self.stagger not in (None, False, True, "across"):
       raise ValueError(f"stagger must be False, True or 'across', got {self.stagger!r}")
-    if self.stagger and not (self.half_chunks is not False and self.mma == "overlap"):
+    if self.stagger and not fp8_kernel and not (self.half_chunks is not False
+                                                and self.mma == "overlap"):
       raise ValueError(f"stagger needs half_chunks and mma 'overlap', not half_chunks "
                        f"{self.half_chunks} with mma {self.mma!r}")
     if self.mma not in ("serial", "overlap"):

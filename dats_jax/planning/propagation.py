@@ -57,17 +57,20 @@ FP8_DTYPES = ("float8_e4m3fn", "float8_e5m2")
 def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None, stagger=None,
                 activations: str = "smem", hidden_multiple=None, swish=None) -> str | None:
   """Why this fp8 configuration cannot run (None where it can): fp8 runs on kernel "xla", and
-  float8_e4m3fn on "wgmma-rollout" with whole chunks, activations in shared memory, the
-  noise drawn in the kernel, the default padding and swish "exact" or "tanh"."""
+  float8_e4m3fn on "wgmma-rollout" with whole chunks (``stagger`` True or None: each layer in
+  column blocks, a block's swish beside the next's MMAs; False: not), activations in shared
+  memory, the noise drawn in the kernel, the default padding and swish "exact" or "tanh"."""
   if compute_dtype not in FP8_DTYPES or kernel == "xla":
     return None
   if kernel != "wgmma-rollout" or compute_dtype != "float8_e4m3fn":
     return (f"compute_dtype {compute_dtype!r} runs on kernel 'xla' (and float8_e4m3fn on "
             f"'wgmma-rollout'); got {kernel!r}")
-  if (half_chunks or stagger or activations != "smem" or hidden_multiple not in (None, 64)
-          or draws not in (None, "kernel") or swish not in (None, "exact", "tanh")):
-    return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks and "
-            "stagger off), keeps activations in 'smem', pads hidden layers as by default, "
+  if (half_chunks or stagger not in (None, False, True) or activations != "smem"
+          or hidden_multiple not in (None, 64) or draws not in (None, "kernel")
+          or swish not in (None, "exact", "tanh")):
+    return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks off; "
+            "stagger True, False or None, not 'across'), keeps activations in 'smem', pads "
+            "hidden layers as by default, "
             "draws its noise in the kernel (draws 'kernel') and computes swish 'exact' or "
             "'tanh'")
   return None
@@ -268,7 +271,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
              jax.random.normal(key, (k, h, n * p // k, s)))
     if fp8:
       traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
-                                         noise, block_rows=block_rows, swish=swish)
+                                         noise, block_rows=block_rows, swish=swish,
+                                         stagger=stagger is not False)
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
