@@ -4,6 +4,7 @@
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2 --case 64,3,30 --case 128,2,16
     python benchmarks/wgmma_rollout_profile.py --case 128,3,2,exact --case 128,3,2,tanh-bf16
     python benchmarks/wgmma_rollout_profile.py --case 128,5,4,tanh,halves
+    python benchmarks/wgmma_rollout_profile.py --fp8 --case 128,2,8,tanh,staggered
 
 Each ``--case BLOCK,SLOTS,STEPS[,SWISH[,CHUNKS]]`` (CHUNKS: full, halves for
 ``half_chunks``, staggered for ``half_chunks`` and ``stagger``, pipelined for stagger "across") rolls walker2d-sized rows (5 members x 2,000 rows, 4 x 200
@@ -17,7 +18,9 @@ arithmetic, the swish of the heads), each step's cycles, and for each of a step'
 how long the compute warp groups waited for its weights (chunk_wait) and for its MMAs
 (mma_wait, mma_drain). The kernel is also timed without the trace, so the figures can be
 read against the untraced kernel. Writes JSON with device, versions and commit; the raw
-traces stay in ``--trace-dir``.
+traces stay in ``--trace-dir``. With ``--fp8`` the cases run the fp8 kernel
+(``fp8_rollout.rollout_sampled``, the noise drawn in the kernel; CHUNKS full: ``stagger=False``,
+staggered: its default column blocks), whose regions are the same names.
 """
 
 import argparse
@@ -32,7 +35,7 @@ import tempfile
 import jax
 
 from dats_jax import benchmarking
-from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
+from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise, wgmma_rollout
 from dats_jax.planning import CHUNK_LAYOUTS
 
 
@@ -126,6 +129,8 @@ def main(argv=None):
                   "64,3,30 128,2,16 128,3,2,tanh-bf16 128,5,4,tanh,halves "
                   "128,5,4,tanh,staggered)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
+  ap.add_argument("--fp8", action="store_true", help="profile the fp8 kernel (CHUNKS full or "
+                  "staggered; SWISH tanh or exact)")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -137,13 +142,21 @@ def main(argv=None):
   k, s, a, hidden, r = 5, 17, 6, (200, 200, 200, 200), args.rows
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
-  packed = wgmma_rollout.pack_rollout(model.elite_params(state), state.normalizer, s,
-                                      model.absolute_targets)
+  if args.fp8:
+    bad = [c for c in cases if c[3] not in ("tanh", "exact") or c[4] not in ("full", "staggered")]
+    if bad:
+      raise SystemExit(f"--fp8 cases take SWISH tanh or exact and CHUNKS full or staggered; "
+                       f"got {bad}")
+    packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, s,
+                              model.absolute_targets)
+  else:
+    packed = wgmma_rollout.pack_rollout(model.elite_params(state), state.normalizer, s,
+                                        model.absolute_targets)
   chunks = packed.ring.shape[1]
   root = args.trace_dir or tempfile.mkdtemp(prefix="wgmma_trace_")
   rows = []
   result = {"benchmark": "wgmma_rollout_profile", "environment": benchmarking.environment(),
-            "kernel": "wgmma-rollout", "dtype": "bfloat16",
+            "kernel": "wgmma-rollout", "dtype": "float8_e4m3fn" if args.fp8 else "bfloat16",
             "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
             "trace_dir": root}
   for case in cases:
@@ -170,12 +183,18 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
   keys = jax.random.split(jax.random.key(steps), 3)
   x0 = jax.random.normal(keys[0], (k, r, s))
   acts = jax.random.uniform(keys[1], (k, steps, r, a), minval=-1, maxval=1)
-  eps = jax.random.normal(keys[2], (k, steps, r, s))
-  kw = dict(block_rows=block, slots=slots, swish=swish,
-            **CHUNK_LAYOUTS["whole" if width == "full" else width])
-  plain = benchmarking.time_jitted(
-      jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e, **kw)),
-      x0, acts, eps)
+  fp8 = isinstance(packed, fp8_rollout.Fp8Packed)
+  if fp8:                              # its noise from seed words, in the kernel
+    eps = hashed_noise.noise_seeds(keys[2], k)
+    kw = dict(block_rows=block, slots=slots, swish=swish, stagger=width == "staggered")
+    roll = fp8_rollout.rollout_sampled
+  else:
+    eps = jax.random.normal(keys[2], (k, steps, r, s))
+    kw = dict(block_rows=block, slots=slots, swish=swish,
+              **CHUNK_LAYOUTS["whole" if width == "full" else width])
+    roll = wgmma_rollout.rollout_sampled
+  plain = benchmarking.time_jitted(jax.jit(lambda x, u, e: roll(packed, x, u, e, **kw)),
+                                   x0, acts, eps)
   plain.pop("output")
   row = {"block_rows": block, "slots": slots, "steps": steps, "swish": swish, "chunks": width,
          "rows_per_member": r, "instances": k * -(-r // block), "chunks_per_step": chunks,
@@ -185,8 +204,7 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
   folder = os.path.join(root, f"rows{block}_slots{slots}_steps{steps}_{swish}_{width}")
   os.makedirs(folder, exist_ok=True)
   try:
-    traced = jax.jit(lambda x, u, e: wgmma_rollout.rollout_sampled(packed, x, u, e,
-                                                                   trace_dir=folder, **kw))
+    traced = jax.jit(lambda x, u, e: roll(packed, x, u, e, trace_dir=folder, **kw))
     for _ in range(3):                 # the last call's trace is read (the first compiles)
       jax.block_until_ready(traced(x0, acts, eps))
     jax.effects_barrier()
@@ -195,7 +213,7 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
       raise RuntimeError(f"no *trace.json in {folder} (it holds {os.listdir(folder)})")
     with open(files[-1]) as f:
       summary = summarise(regions(json.load(f)), block // 64,
-                          chunks * (1 if width == "full" else 2))
+                          chunks * (1 if width == "full" or fp8 else 2))
   except Exception as e:  # noqa: BLE001 - the untraced time stands; say why the trace did not
     row["trace_error"] = f"{type(e).__name__}: {e}"[:2000]
     print(f"  trace failed: {row['trace_error']}", flush=True)

@@ -113,6 +113,11 @@ def test_fp8_kernel_refuses_what_it_cannot_run():
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, slots=3)        # a step has 2 chunks
   with pytest.raises(ValueError, match="swish"):
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, swish="tanh-bf16")
+  space = fp8_rollout.trace_events(128, 2, 2, layers=1)    # a trace's regions must fit
+  steps = (space - 4) // fp8_rollout.trace_regions_per_step(128, layers=1) + 1
+  long = jnp.zeros((2, steps, 64, 2))
+  with pytest.raises(ValueError, match=f"trace at most {steps - 1} steps"):
+    fp8_rollout.rollout_sampled(packed, x0, long, seeds, trace_dir="/tmp", interpret=False)
   wide = DynamicsModel(EnsembleConfig(2, (300,), weight_decays=(0, 0)), 3, 2)
   w_state = wide.init(jax.random.key(0))
   with pytest.raises(ValueError, match="at most 256"):

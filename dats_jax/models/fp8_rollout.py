@@ -168,7 +168,8 @@ def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True) -
 
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
-                 interpret: bool, stagger: bool = True):
+                 interpret: bool, stagger: bool = True,
+                 trace: tuple[str, int] | None = None):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -178,7 +179,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   ``stagger``: each layer's product in column blocks of 128 outputs, one accumulator each,
   all issued at once; block q's swish runs while the later blocks' MMAs do, and stores to the
   other of two activation buffers (the pending MMAs read the layer's input from the first).
-  Off: one accumulator a layer, its swish after all its MMAs."""
+  Off: one accumulator a layer, its swish after all its MMAs. ``trace`` = (directory, events):
+  each warp group records its named regions, as the bf16 kernel's ``trace``."""
   k, cs, h, _ = ring.shape
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
@@ -215,16 +217,19 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         def step(t, phase, carry):
           @pl.when(t > 0)
           def _():
-            plgpu.barrier_wait(a_free.at[0])
+            with jax.named_scope("actions_free_wait"):
+              plgpu.barrier_wait(a_free.at[0])
           plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
           for j in range(cs):
             s = slot(phase, j)
             if j < slots:           # the slot's last chunk is done with it (if it had one:
               @pl.when(t * cs + j >= slots)     # with C < slots, not before step 1)
               def _():
-                plgpu.barrier_wait(consumed.at[s])
+                with jax.named_scope("slot_wait"):
+                  plgpu.barrier_wait(consumed.at[s])
             else:
-              plgpu.barrier_wait(consumed.at[s])
+              with jax.named_scope("slot_wait"):
+                plgpu.barrier_wait(consumed.at[s])
             n = chunk_rows[j]
             plgpu.copy_gmem_to_smem(ring_g.at[member, j].at[pl.ds(0, n)],
                                     ring_s.at[s].at[pl.ds(0, n)], ready.at[s])
@@ -268,7 +273,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
           b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
           target = dst if width == h else dst.at[:, pl.ds(start, width)]
-          target[...] = round_operand(swish_fn(HALF * (out + b)), F8)
+          with jax.named_scope("swish"):
+            target[...] = round_operand(swish_fn(HALF * (out + b)), F8)
 
         def blocks(src_slots, operands, n, dst):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
@@ -280,24 +286,31 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             for q, acc in enumerate(accs):
               for i, (a, b) in enumerate(operands(q)):
                 if q == 0 and src_slots:
-                  plgpu.barrier_wait(ready.at[src_slots[i]])
+                  with jax.named_scope("chunk_wait"):
+                    plgpu.barrier_wait(ready.at[src_slots[i]])
                 plgpu.wgmma(acc, a, b_operand(b))
             groups_each = len(operands(0))
             for q, acc in enumerate(accs[:-1]):
-              out = plgpu.wgmma_accumulator_load(acc, wait_n=(per - 1 - q) * groups_each)
+              with jax.named_scope("mma_wait"):
+                out = plgpu.wgmma_accumulator_load(acc, wait_n=(per - 1 - q) * groups_each)
               activate(out, n, dst, q * K8)
             for i, s_i in enumerate(src_slots):       # chunk i's last MMA: block per - 1's
-              plgpu.wgmma_wait(groups_each - 1 - i)
+              with jax.named_scope("mma_drain"):
+                plgpu.wgmma_wait(groups_each - 1 - i)
               plgpu.barrier_arrive(consumed.at[s_i])
-            activate(plgpu.wgmma_accumulator_load(accs[-1], wait_n=0), n, dst, (per - 1) * K8)
+            with jax.named_scope("mma_drain"):
+              out = plgpu.wgmma_accumulator_load(accs[-1], wait_n=0)
+            activate(out, n, dst, (per - 1) * K8)
             plgpu.commit_smem()
           pl.run_scoped(run, *[plgpu.ACC((BLOCK_ROWS, K8), f32)] * per)
 
         def step(t, phase, carry):
-          plgpu.barrier_wait(a_ready.at[0])
-          state = load(out_s, mine)                       # the last step's states, float32
-          x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
-          plgpu.commit_smem()
+          with jax.named_scope("actions_wait"):
+            plgpu.barrier_wait(a_ready.at[0])
+          with jax.named_scope("states_in"):
+            state = load(out_s, mine)                     # the last step's states, float32
+            x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
+            plgpu.commit_smem()
 
           if stagger:
             rows_of = lambda ref, q: ref.at[pl.ds(q * K8, K8)]      # noqa: E731
@@ -339,19 +352,22 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             ring_products(acc, items, ring_s, ready, consumed, True)
             return acc[...]
           both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, HEADS), f32))
-          mean = both[:, :STATES] + column(5)
-          raw = both[:, STATES:] + column(6)
-          narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
-          scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
-          noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * draws(t))
-          plgpu.wait_smem_to_gmem(0)              # step t - 1's states have left out_s
-          if sampled == STATES:
-            out_s.at[mine][...] = noisy
-          else:
-            out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
-          plgpu.commit_smem()
-          plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
-              member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
+          with jax.named_scope("sample"):
+            mean = both[:, :STATES] + column(5)
+            raw = both[:, STATES:] + column(6)
+            narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
+            scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
+            noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * draws(t))
+          with jax.named_scope("states_out_wait"):
+            plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
+          with jax.named_scope("states_out"):
+            if sampled == STATES:
+              out_s.at[mine][...] = noisy
+            else:
+              out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
+            plgpu.commit_smem()
+            plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
+                member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
           return carry
 
         _steps(step, horizon, cs, slots)
@@ -386,26 +402,43 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   return plgpu.kernel(
       body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
-      compiler_params=plgpu.CompilerParams(approx_math=True),
+      compiler_params=plgpu.CompilerParams(
+          approx_math=True, **({} if trace is None else dict(profile_dir=trace[0],
+                                                             profile_space=trace[1]))),
       interpret=_interpret_params() if interpret else None,
   )(ring, first, action, consts, bias, x0, actions, seeds)
 
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
-               interpret: bool, stagger: bool):
+               interpret: bool, stagger: bool, trace: tuple[str, int] | None = None):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
                                  sampled=sampled, drawn=drawn, interpret=interpret,
-                                 stagger=stagger))
+                                 stagger=stagger, trace=trace))
+
+
+def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True) -> int:
+  """How many regions each warp group can record in the shared memory the kernel leaves spare
+  (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
+  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, layers, stagger) - 1024
+  return max(0, (spare // (groups + 1) - 12) // 16)
+
+
+def trace_regions_per_step(h: int, layers: int = 3) -> int:
+  """A bound on the regions a compute warp group records a step: actions_wait, states_in,
+  sample, states_out_wait and states_out; for each layer, layer 0 and the heads included, up
+  to 4 a ring chunk (chunk_wait, mma_wait, mma_drain, swish) and 2 more."""
+  return 5 + (layers + 2) * (4 * (h // K8) + 2)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
-                                             "interpret"))
+                                             "interpret", "trace_dir"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
-                    stagger: bool = True, interpret: bool | None = None) -> jax.Array:
+                    stagger: bool = True, interpret: bool | None = None,
+                    trace_dir: str | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -424,6 +457,10 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False: a layer's swish
       after all its MMAs.
     interpret: run in the Mosaic GPU interpreter (None: off a GPU).
+    trace_dir: on the GPU, each call writes its warp groups' named regions (actions_wait,
+      chunk_wait, mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome
+      trace in this directory (Mosaic GPU's profiler, in the spare shared memory:
+      :func:`trace_events` regions a warp group); ValueError if the horizon's do not fit.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -449,6 +486,16 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      f"{block_rows} rows and {slots} ring slots (at most "
                      f"{_SHARED_MEMORY_BYTES // 1024}); use fewer slots or block_rows=64")
   _, horizon, r, a = actions.shape
+  trace = None
+  if trace_dir is not None and not interpret:
+    space = trace_events(h, groups, slots, layers, stagger)
+    per_step = trace_regions_per_step(h, layers)
+    if horizon * per_step + 4 > space:
+      raise ValueError(f"a trace of {horizon} steps takes up to {horizon * per_step + 4} "
+                       f"regions a warp group; {space} fit in the spare shared memory at "
+                       f"{block_rows} rows and {slots} slots: trace at most "
+                       f"{(space - 4) // per_step} steps")
+    trace = (trace_dir, space)
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
   x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
@@ -458,6 +505,6 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       round_operand(normed, F8))
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
   sampled = min(_round_up(s, 16), STATES)
-  out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger)(
+  out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace)(
       packed.ring, packed.first, packed.action, packed.consts, packed.bias, x, acts, words)
   return out[:, :, :r, :s]
