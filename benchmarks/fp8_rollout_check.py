@@ -11,7 +11,11 @@ one's states are compared with the flax ensemble's in float32 ("highest") on the
 and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh
 weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
 kernel with other ring slot counts too, ``--unstaggered`` also with each layer's swish after
-all its MMAs (``stagger=False``; the default staggers column blocks).
+all its MMAs (``stagger=False``; the default staggers column blocks), and ``--variants`` with
+the activation arithmetic's options: each variant names some of halved_bias (t = h / 2 in
+one FMA), noclip (trust the conversion's saturation), tanh-bf16 or exact (the swish),
+unstaggered, joined by "+" (e.g. ``halved_bias+noclip``). A variant that fails to compile
+becomes a row with its error; the others are timed.
 """
 
 from __future__ import annotations
@@ -39,6 +43,9 @@ def main(argv=None) -> int:
                   help="fp8 ring slot counts to time beside the default")
   ap.add_argument("--unstaggered", action="store_true",
                   help="also time the fp8 kernel unstaggered (stagger=False, its default slots)")
+  ap.add_argument("--variants", nargs="*", default=[],
+                  help="fp8 kernel options to time beside the default, each of halved_bias, "
+                       "noclip, tanh-bf16, exact, unstaggered joined by '+'")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -85,6 +92,27 @@ def main(argv=None) -> int:
                        "slots": slots or fp8_rollout._slots(p8.ring.shape[2], block // 64,
                                                             p8.ring.shape[1],
                                                             stagger=stagger)}))
+  tokens = {"halved_bias": ("halved_bias", True), "noclip": ("clip", False),
+            "tanh-bf16": ("swish", "tanh-bf16"), "exact": ("swish", "exact"),
+            "unstaggered": ("stagger", False)}
+  failed = []
+  for variant in args.variants:
+    names = variant.split("+")
+    if not all(n in tokens for n in names):
+      raise SystemExit(f"--variants takes {', '.join(tokens)} joined by '+', got {variant!r}")
+    kw = dict(tokens[n] for n in names)
+    fn = (lambda p, x, kw=kw: fp8_rollout.rollout_sampled(p, x, acts, seeds, block_rows=block,
+                                                            interpret=interpret, **kw))
+    info = {"stagger": kw.get("stagger", True), "options": kw,
+            "slots": fp8_rollout._slots(p8.ring.shape[2], block // 64, p8.ring.shape[1],
+                                        stagger=kw.get("stagger", True))}
+    try:
+      if not args.small:
+        jax.jit(fn).lower(p8, x0).compile()
+      cases.append(("fp8," + variant, fn, p8, info))
+    except Exception as e:  # noqa: BLE001 - a variant that does not build is a result
+      failed.append({"kernel": "fp8," + variant, **info, "error": f"{type(e).__name__}: {e}"[:1500]})
+      print(f"fp8,{variant}: failed: {failed[-1]['error'][:300]}", file=sys.stderr, flush=True)
   rows = []
   if args.small:                          # the interpreter stalls inside a jit: op by op
     for name, fn, packed, info in cases:
@@ -122,7 +150,7 @@ def main(argv=None) -> int:
   record = {"benchmark": "fp8_rollout_check", "environment": env,
             "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                      "rows_per_member": r, "block_rows": block},
-            "fp8_emulation_max_abs_err_by_step_vs_float32": emu, "cases": rows}
+            "fp8_emulation_max_abs_err_by_step_vs_float32": emu, "cases": rows + failed}
   if args.out:
     with open(args.out, "w") as f:
       json.dump(record, f, indent=1)

@@ -44,9 +44,11 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
   return jnp.stack(out, axis=1)
 
 
-@pytest.mark.parametrize("hidden,stagger", [((40, 40), True), ((150, 60), True),
-                                            ((150, 60), False)])
-def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger):
+@pytest.mark.parametrize("hidden,stagger,options", [
+    ((40, 40), True, {}), ((150, 60), True, {}), ((150, 60), False, {}),
+    ((150, 60), True, {"halved_bias": True, "clip": False}),
+    ((150, 60), True, {"swish": "tanh-bf16", "halved_bias": True})])
+def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
   and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
   the first's swish beside the second's MMAs, two activation buffers) or not: the kernel's
@@ -62,14 +64,20 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   assert packed.ring.shape == (2, len(hidden) * wide // 128, wide, 128)   # layer 0 resident
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
-                                      swish="exact", stagger=stagger)
+                                      stagger=stagger, **{"swish": "exact", **options})
   emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
   full = _loop(model, params, norm, x0, acts, seeds, "float32")
   assert got.shape == full.shape
   for t in range(acts.shape[1]):
     off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
     fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
-    assert off < 0.01 * fp8, (t, off, fp8)
+    if options.get("swish") == "tanh-bf16":
+      # t and tanh(t) rounded to bf16 before the fp8 rounding: a second error of fp8's size
+      # (interpreted: 1.07 times its distance from the emulation after a step)
+      gap = float(jnp.max(jnp.abs(got[:, t] - full[:, t])))
+      assert off < 2 * fp8 and gap < 2.5 * fp8, (t, off, gap, fp8)
+    else:
+      assert off < 0.01 * fp8, (t, off, fp8)
   assert float(jnp.max(jnp.abs(got - full))) > 1e-3
 
 
@@ -112,7 +120,7 @@ def test_fp8_kernel_refuses_what_it_cannot_run():
   with pytest.raises(ValueError, match="ring slots"):
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, slots=3)        # a step has 2 chunks
   with pytest.raises(ValueError, match="swish"):
-    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, swish="tanh-bf16")
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, swish="fast")
   space = fp8_rollout.trace_events(128, 2, 2, layers=1)    # a trace's regions must fit
   steps = (space - 4) // fp8_rollout.trace_regions_per_step(128, layers=1) + 1
   long = jnp.zeros((2, steps, 64, 2))

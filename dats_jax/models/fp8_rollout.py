@@ -169,7 +169,8 @@ def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True) -
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
                  interpret: bool, stagger: bool = True,
-                 trace: tuple[str, int] | None = None):
+                 trace: tuple[str, int] | None = None, halved_bias: bool = False,
+                 clip: bool = True):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -180,7 +181,10 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   all issued at once; block q's swish runs while the later blocks' MMAs do, and stores to the
   other of two activation buffers (the pending MMAs read the layer's input from the first).
   Off: one accumulator a layer, its swish after all its MMAs. ``trace`` = (directory, events):
-  each warp group records its named regions, as the bf16 kernel's ``trace``."""
+  each warp group records its named regions, as the bf16 kernel's ``trace``. ``halved_bias``:
+  ``bias`` holds the hidden biases halved, so t = h / 2 is one FMA of the product (the same
+  float32 value: halving is exact); ``clip``: clip the activations to fp8's range before the
+  conversion (as the emulation's round_operand does) rather than trust its saturation."""
   k, cs, h, _ = ring.shape
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
@@ -274,7 +278,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
           target = dst if width == h else dst.at[:, pl.ds(start, width)]
           with jax.named_scope("swish"):
-            target[...] = round_operand(swish_fn(HALF * (out + b)), F8)
+            y = swish_fn(out * HALF + b if halved_bias else HALF * (out + b))
+            target[...] = round_operand(y, F8) if clip else y.astype(F8)
 
         def blocks(src_slots, operands, n, dst):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
@@ -411,12 +416,14 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
-               interpret: bool, stagger: bool, trace: tuple[str, int] | None = None):
+               interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
+               halved_bias: bool = False, clip: bool = True):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
                                  sampled=sampled, drawn=drawn, interpret=interpret,
-                                 stagger=stagger, trace=trace))
+                                 stagger=stagger, trace=trace, halved_bias=halved_bias,
+                                 clip=clip))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True) -> int:
@@ -434,11 +441,12 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
-                                             "interpret", "trace_dir"))
+                                             "interpret", "trace_dir", "halved_bias", "clip"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = True, interpret: bool | None = None,
-                    trace_dir: str | None = None) -> jax.Array:
+                    trace_dir: str | None = None, halved_bias: bool = False,
+                    clip: bool = True) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -452,7 +460,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     seeds: [K, 2] uint32 (:func:`hashed_noise.noise_seeds`).
     block_rows: 64 or 128 rows an instance (one or two compute warp groups).
     slots: ring slots (None: the most that fit, those dividing a step's chunks first).
-    swish: "exact" or "tanh" (:data:`fused_wgmma.SWISH`).
+    swish: "exact", "tanh" or "tanh-bf16" (:data:`fused_wgmma.SWISH`; the last rounds t to
+      bf16 and takes packed bf16 pairs' tanh: half the tanh instructions; experimental).
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False: a layer's swish
       after all its MMAs.
@@ -461,11 +470,13 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       chunk_wait, mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome
       trace in this directory (Mosaic GPU's profiler, in the spare shared memory:
       :func:`trace_events` regions a warp group); ValueError if the horizon's do not fit.
+    halved_bias, clip: activation arithmetic (:func:`_kernel_call`; experimental).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
-  if swish not in ("exact", "tanh"):
-    raise ValueError(f"the fp8 roll-out computes swish 'exact' or 'tanh', got {swish!r}")
+  if swish not in ("exact", "tanh", "tanh-bf16"):
+    raise ValueError(f"the fp8 roll-out computes swish 'exact', 'tanh' or 'tanh-bf16', got "
+                     f"{swish!r}")
   if seeds.shape[-1:] != (2,) or seeds.dtype != jnp.uint32 or seeds.ndim != 2:
     raise ValueError(f"the fp8 roll-out draws its noise from seed words [K, 2] uint32 "
                      f"(hashed_noise.noise_seeds); got {seeds.dtype}{list(seeds.shape)}")
@@ -505,6 +516,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       round_operand(normed, F8))
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
   sampled = min(_round_up(s, 16), STATES)
-  out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace)(
-      packed.ring, packed.first, packed.action, packed.consts, packed.bias, x, acts, words)
+  bias = packed.bias * HALF if halved_bias else packed.bias
+  out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
+                   bool(halved_bias), bool(clip))(
+      packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   return out[:, :, :r, :s]
