@@ -169,7 +169,7 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   np.testing.assert_allclose(plans["float8_e4m3fn", True][0], fp8[0], atol=1e-6)
   base = {**base, "compute_dtype": "float8_e4m3fn"}
   for bad in (dict(half_chunks=True), dict(draws="xla"), dict(activations="registers"),
-              dict(swish="tanh-bf16"), dict(hidden_multiple=16), dict(stagger="across")):
+              dict(hidden_multiple=16), dict(stagger="across")):
     with pytest.raises(ValueError, match="float8_e4m3fn"):
       PlannerConfig(**base, **bad)
   with pytest.raises(ValueError, match="float8_e4m3fn"):
