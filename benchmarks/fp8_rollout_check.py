@@ -12,10 +12,11 @@ and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should com
 weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
 kernel with other ring slot counts too, ``--unstaggered`` also with each layer's swish after
 all its MMAs (``stagger=False``; the default staggers column blocks), and ``--variants`` with
-the activation arithmetic's options: each variant names some of halved_bias (t = h / 2 in
-one FMA), noclip (trust the conversion's saturation), tanh-bf16 or exact (the swish),
-unstaggered, joined by "+" (e.g. ``halved_bias+noclip``). A variant that fails to compile
-becomes a row with its error; the others are timed.
+the activation arithmetic's options away from the kernel's defaults: each variant names some
+of bias (the bias added before halving: ``halved_bias=False``), clip (clip before the
+conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), unstaggered, joined by "+"
+(e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
+row with its error; the others are timed.
 """
 
 from __future__ import annotations
@@ -44,8 +45,8 @@ def main(argv=None) -> int:
   ap.add_argument("--unstaggered", action="store_true",
                   help="also time the fp8 kernel unstaggered (stagger=False, its default slots)")
   ap.add_argument("--variants", nargs="*", default=[],
-                  help="fp8 kernel options to time beside the default, each of halved_bias, "
-                       "noclip, tanh-bf16, exact, unstaggered joined by '+'")
+                  help="fp8 kernel options to time beside the default, each of bias, clip, "
+                       "tanh-f16, exact, unstaggered joined by '+'")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -92,8 +93,8 @@ def main(argv=None) -> int:
                        "slots": slots or fp8_rollout._slots(p8.ring.shape[2], block // 64,
                                                             p8.ring.shape[1],
                                                             stagger=stagger)}))
-  tokens = {"halved_bias": ("halved_bias", True), "noclip": ("clip", False),
-            "tanh-bf16": ("swish", "tanh-bf16"), "exact": ("swish", "exact"),
+  tokens = {"bias": ("halved_bias", False), "clip": ("clip", True),
+            "tanh-f16": ("swish", "tanh-f16"), "exact": ("swish", "exact"),
             "unstaggered": ("stagger", False)}
   failed = []
   for variant in args.variants:

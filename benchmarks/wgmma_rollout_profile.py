@@ -39,7 +39,8 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_n
 from dats_jax.planning import CHUNK_LAYOUTS
 
 
-SWISH = ("tanh", "exact", "tanh-bf16")   # the first of each is the kernel's default
+SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16")   # the first of each: the default
+# (tanh-bf16: the bf16 kernel's only; tanh-f16: the fp8 kernel's only)
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
@@ -130,7 +131,7 @@ def main(argv=None):
                   "128,5,4,tanh,staggered)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--fp8", action="store_true", help="profile the fp8 kernel (CHUNKS full or "
-                  "staggered; SWISH tanh or exact)")
+                  "staggered; SWISH tanh, exact or tanh-f16)")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -143,10 +144,11 @@ def main(argv=None):
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
   if args.fp8:
-    bad = [c for c in cases if c[3] not in ("tanh", "exact") or c[4] not in ("full", "staggered")]
+    bad = [c for c in cases
+           if c[3] not in fp8_rollout.SWISH_FP8 or c[4] not in ("full", "staggered")]
     if bad:
-      raise SystemExit(f"--fp8 cases take SWISH tanh or exact and CHUNKS full or staggered; "
-                       f"got {bad}")
+      raise SystemExit(f"--fp8 cases take SWISH {' or '.join(fp8_rollout.SWISH_FP8)} and "
+                       f"CHUNKS full or staggered; got {bad}")
     packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, s,
                               model.absolute_targets)
   else:

@@ -46,8 +46,8 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
 
 @pytest.mark.parametrize("hidden,stagger,options", [
     ((40, 40), True, {}), ((150, 60), True, {}), ((150, 60), False, {}),
-    ((150, 60), True, {"halved_bias": True, "clip": False}),
-    ((150, 60), True, {"swish": "tanh-bf16", "halved_bias": True})])
+    ((150, 60), True, {"halved_bias": False, "clip": True}),
+    ((150, 60), True, {"swish": "tanh-f16"})])
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
   and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
@@ -71,11 +71,12 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   for t in range(acts.shape[1]):
     off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
     fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
-    if options.get("swish") == "tanh-bf16":
-      # t and tanh(t) rounded to bf16 before the fp8 rounding: a second error of fp8's size
-      # (interpreted: 1.07 times its distance from the emulation after a step)
+    if options.get("swish") == "tanh-f16":
+      # t and tanh(t) rounded to float16 before the fp8 rounding: a few fp8 roundings flip
+      # (interpreted: 0.76 of fp8's distance from float32 off the emulation after a step),
+      # and the states stay as far from float32 as the emulation's (1.00 times after a step)
       gap = float(jnp.max(jnp.abs(got[:, t] - full[:, t])))
-      assert off < 2 * fp8 and gap < 2.5 * fp8, (t, off, gap, fp8)
+      assert off < fp8 and gap < 1.5 * fp8, (t, off, gap, fp8)
     else:
       assert off < 0.01 * fp8, (t, off, fp8)
   assert float(jnp.max(jnp.abs(got - full))) > 1e-3
@@ -85,7 +86,8 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   """The kernel at the paper's walker2d sizes (H' 256: 8 ring chunks of 32 KiB a step) lowers
   through Mosaic GPU for CUDA from this CPU, vmapped over seeds as the planner calls it, at 64
   and 128 rows: fp8 wgmma with K-major B operands through transposed views, fp8 stores to
-  the 32-, 64- and 128-byte swizzles; staggered (two activation buffers) and not. Unstaggered,
+  the 32-, 64- and 128-byte swizzles; staggered (two activation buffers) and not, and with
+  swish on float16 pairs (whose conversion to fp8 pairs Mosaic GPU has). Unstaggered,
   at 128 rows 3 slots fit (199 KiB) but 2, which divide a step's 8 chunks, are taken (faster
   on an H100); staggered only 2 fit; at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
@@ -101,9 +103,12 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   assert bytes_(256, 2, 3, stagger=False) <= fp8_rollout._SHARED_MEMORY_BYTES
   assert bytes_(256, 2, 4, stagger=False) > fp8_rollout._SHARED_MEMORY_BYTES
   assert bytes_(256, 2, 2) <= fp8_rollout._SHARED_MEMORY_BYTES < bytes_(256, 2, 3)
-  for rows, stagger in ((64, True), (128, True), (128, False)):
-    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger: fp8_rollout.rollout_sampled(
-        p, x, a, s, block_rows=rows, stagger=stagger, interpret=False), in_axes=(None, 0, 0, 0))
+  for rows, stagger, swish in ((64, True, "tanh"), (128, True, "tanh"), (128, False, "tanh"),
+                              (128, True, "tanh-f16")):
+    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish:
+                    fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
+                                                swish=swish, interpret=False),
+                    in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         packed, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
         jnp.zeros((2, 5, 2), jnp.uint32))
@@ -169,10 +174,13 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   np.testing.assert_allclose(plans["float8_e4m3fn", True][0], fp8[0], atol=1e-6)
   base = {**base, "compute_dtype": "float8_e4m3fn"}
   for bad in (dict(half_chunks=True), dict(draws="xla"), dict(activations="registers"),
-              dict(hidden_multiple=16), dict(stagger="across")):
+              dict(hidden_multiple=16), dict(stagger="across"), dict(swish="tanh-bf16")):
     with pytest.raises(ValueError, match="float8_e4m3fn"):
       PlannerConfig(**base, **bad)
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     PlannerConfig(**{**base, "compute_dtype": "float8_e5m2"})
+  assert PlannerConfig(**base, swish="tanh-f16").swish == "tanh-f16"   # the fp8 kernel's only
+  with pytest.raises(ValueError, match="tanh-f16"):
+    PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")

@@ -80,6 +80,47 @@ class Fp8Packed(NamedTuple):
   action_norm: jax.Array  # [K, 2, A] float32: the actions' mean and 1 / std
 
 
+def _swish_f16_emulated(t):
+  """What "tanh-f16" computes, in XLA ops (the interpreter's path): t rounded to float16,
+  tanh(t) rounded to float16, t tanh(t) + t rounded once, in float16."""
+  t = t.astype(jnp.float16).astype(jnp.float32)
+  th = jnp.tanh(t).astype(jnp.float16).astype(jnp.float32)
+  return (t * th + t).astype(jnp.float16)
+
+
+def _swish_f16(t):
+  """swish(2t) = t + t tanh(t) on packed float16 pairs (Mosaic GPU only): t rounded to
+  float16, then tanh.approx.f16x2 and fma.rn.f16x2, one instruction per two elements each
+  (half the tanh instructions of "tanh"), and the float16 pairs convert to fp8 pairs in one
+  cvt.rn.satfinite.e4m3x2.f16x2 (bf16 pairs have no such conversion before PTX ISA 9.2).
+  t beyond float16's range (|t| > 65504) rounds to an infinity, and swish(-inf) is NaN.
+  t: a WGMMA-layout float32 value [64, N] -> float16 [64, N]."""
+  from jax.experimental.mosaic.gpu import fragmented_array as fa
+  packed = fa.FragmentedArray._lift_fast_packed_instr
+  tanh = packed("tanh.approx.f16x2", "tanh.approx.f16")
+  fma = packed("fma.rn.f16x2", "fma.rn.f16")
+  layout = plgpu.Layout.WGMMA
+
+  @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(
+      t.shape, jnp.float16, layout=layout))
+  def run(_, t):
+    from jax._src.lib.mlir import ir
+    t = t.astype(ir.F16Type.get())
+    return t._pointwise(fma, t._pointwise(tanh), t)   # t * tanh(t) + t
+
+  return run(t)
+
+
+SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
+
+
+def _swish(swish: str, interpret: bool):
+  """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8 name."""
+  if swish == "tanh-f16":
+    return _swish_f16_emulated if interpret else _swish_f16
+  return swish_function(swish, interpret)
+
+
 def _transforms(minor_bytes: int):
   """Tiling and swizzle of an fp8 shared-memory operand whose rows are ``minor_bytes`` wide."""
   return plgpu.TilingTransform((8, minor_bytes)), plgpu.SwizzleTransform(minor_bytes)
@@ -169,8 +210,8 @@ def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True) -
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
                  interpret: bool, stagger: bool = True,
-                 trace: tuple[str, int] | None = None, halved_bias: bool = False,
-                 clip: bool = True):
+                 trace: tuple[str, int] | None = None, halved_bias: bool = True,
+                 clip: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -184,14 +225,16 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   each warp group records its named regions, as the bf16 kernel's ``trace``. ``halved_bias``:
   ``bias`` holds the hidden biases halved, so t = h / 2 is one FMA of the product (the same
   float32 value: halving is exact); ``clip``: clip the activations to fp8's range before the
-  conversion (as the emulation's round_operand does) rather than trust its saturation."""
+  conversion (as the emulation's round_operand does) rather than trust its saturation
+  (Mosaic GPU converts float32 and float16 pairs to fp8 with cvt.rn.satfinite, which clips
+  as round_operand does; the interpreter always clips: XLA's conversion does not)."""
   k, cs, h, _ = ring.shape
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
   block = groups * BLOCK_ROWS
   f32 = jnp.float32
   layout = plgpu.Layout.WGMMA
-  swish_fn = swish_function(swish, interpret)
+  swish_fn = _swish(swish, interpret)
   chunk_rows = [h] * (cs - per) + [HEADS] * per
 
   def load(ref, idx, layout=layout):
@@ -279,7 +322,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           target = dst if width == h else dst.at[:, pl.ds(start, width)]
           with jax.named_scope("swish"):
             y = swish_fn(out * HALF + b if halved_bias else HALF * (out + b))
-            target[...] = round_operand(y, F8) if clip else y.astype(F8)
+            target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
 
         def blocks(src_slots, operands, n, dst):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
@@ -417,7 +460,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
-               halved_bias: bool = False, clip: bool = True):
+               halved_bias: bool = True, clip: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
@@ -445,8 +488,8 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = True, interpret: bool | None = None,
-                    trace_dir: str | None = None, halved_bias: bool = False,
-                    clip: bool = True) -> jax.Array:
+                    trace_dir: str | None = None, halved_bias: bool = True,
+                    clip: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -460,8 +503,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     seeds: [K, 2] uint32 (:func:`hashed_noise.noise_seeds`).
     block_rows: 64 or 128 rows an instance (one or two compute warp groups).
     slots: ring slots (None: the most that fit, those dividing a step's chunks first).
-    swish: "exact", "tanh" or "tanh-bf16" (:data:`fused_wgmma.SWISH`; the last rounds t to
-      bf16 and takes packed bf16 pairs' tanh: half the tanh instructions; experimental).
+    swish: "tanh", "exact" (:data:`fused_wgmma.SWISH`) or "tanh-f16" (t rounded to float16,
+      tanh and FMA on packed float16 pairs: half the tanh instructions; :func:`_swish_f16`;
+      experimental).
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False: a layer's swish
       after all its MMAs.
@@ -470,12 +514,14 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       chunk_wait, mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome
       trace in this directory (Mosaic GPU's profiler, in the spare shared memory:
       :func:`trace_events` regions a warp group); ValueError if the horizon's do not fit.
-    halved_bias, clip: activation arithmetic (:func:`_kernel_call`; experimental).
+    halved_bias, clip: activation arithmetic (:func:`_kernel_call`). On an H100 (33bf29d)
+      halved biases took the kernel from 0.763 to 0.747 ms and no clip to 0.737 ms (faster in
+      7 and 6 of 10 rounds; benchmarks/results/fp8_variants_h100_33bf29d/).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
-  if swish not in ("exact", "tanh", "tanh-bf16"):
-    raise ValueError(f"the fp8 roll-out computes swish 'exact', 'tanh' or 'tanh-bf16', got "
+  if swish not in SWISH_FP8:
+    raise ValueError(f"the fp8 roll-out computes swish as one of {', '.join(SWISH_FP8)}, got "
                      f"{swish!r}")
   if seeds.shape[-1:] != (2,) or seeds.dtype != jnp.uint32 or seeds.ndim != 2:
     raise ValueError(f"the fp8 roll-out draws its noise from seed words [K, 2] uint32 "

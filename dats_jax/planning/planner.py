@@ -74,8 +74,9 @@ class PlannerConfig:
                            # memory, or in "registers" (room for 5 ring slots; experimental)
   swish: str | None = None  # wgmma kernels: "tanh" (their default) computes swish through one
                            # approximate tanh an element, "exact" as h / (1 + exp(-h)),
-                           # "tanh-bf16" on packed bf16 pairs (experimental); other kernels:
-                           # "exact" only; None: the kernel's default
+                           # "tanh-bf16" on packed bf16 pairs (experimental; the fp8 kernel:
+                           # "tanh-f16" on float16 pairs instead); other kernels: "exact"
+                           # only; None: the kernel's default
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other
                            # kernels: "serial" only; None: the kernel's default
@@ -141,8 +142,9 @@ class PlannerConfig:
     for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
       if getattr(self, name) is None:
         object.__setattr__(self, name, fast if wgmma else plain)
-    if self.swish not in ("exact", "tanh", "tanh-bf16"):
-      raise ValueError(f"swish must be exact, tanh or tanh-bf16, got {self.swish!r}")
+    if self.swish not in ("exact", "tanh", "tanh-bf16") + ("tanh-f16",) * fp8_kernel:
+      raise ValueError(f"swish must be exact, tanh or tanh-bf16 (or with the fp8 kernel "
+                       f"tanh-f16), got {self.swish!r}")
     if self.hidden_multiple not in (None, 16, 64):
       raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
