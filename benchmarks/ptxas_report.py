@@ -7,7 +7,9 @@
 Reads ptxas's verbose report (``Used N registers``, ``N bytes spill stores``) and the SASS
 (counts of local loads and stores, ``LDL``/``STL``, which is where spilled registers go; and of
 the ``WARPGROUP``/``HGMMA`` and ``SETMAXNREG`` instructions, and of ``WARPGROUP.DEPBAR``, the
-waits for outstanding MMAs), and ptxas's "Potential Performance Loss" lines (where it
+waits for outstanding MMAs; and a histogram of every opcode, ``MUFU``, ``F2FP``, ``STS``,
+``FFMA``..., static counts: where a loop body is unrolled, what a step issues), and ptxas's
+"Potential Performance Loss" lines (where it
 serialises wgmma instructions, i.e. waits for each before the next), from every file given or found
 under a directory given, in the order they appear, one row per compiled entry function. Mosaic
 GPU writes the report to a file under MOSAIC_GPU_DUMP_TO (or to stdout without it), so both the
@@ -15,6 +17,7 @@ directory and the captured log are accepted.
 """
 
 import argparse
+import collections
 import json
 import os
 import re
@@ -26,6 +29,7 @@ _USED = re.compile(r"Used (\d+) registers")
 _SMEM = re.compile(r"(\d+) bytes smem")
 _LOSS = re.compile(r"Potential Performance Loss:\s*(.*\S)")
 _SASS_FN = re.compile(r"^\s*Function : (\S+)", re.M)
+_SASS_OP = re.compile(r"/\*[0-9a-f]{4,}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)")
 _SASS_COUNTS = {"local_loads": r"\bLDL(?:\.\S+)?\s", "local_stores": r"\bSTL(?:\.\S+)?\s",
                 "wgmma": r"\bHGMMA\.", "wgmma_waits": r"\bWARPGROUP\.DEPBAR\b",
                 "setmaxnreg": r"\bUSETMAXREG\b|\bSETMAXNREG\b",
@@ -59,13 +63,16 @@ def parse_ptxas(text: str) -> list[dict]:
 
 def parse_sass(text: str) -> list[dict]:
   """One dict per ``Function :`` section of a SASS listing: counts of local loads and stores
-  (spill traffic), warpgroup MMAs, register reallocations and instructions."""
+  (spill traffic), warpgroup MMAs, register reallocations and instructions, and ``opcodes``:
+  each opcode's count (its name before the first dot, the predicate dropped), most first."""
   starts = [(m.start(), m.group(1)) for m in _SASS_FN.finditer(text)]
   rows = []
   for i, (at, name) in enumerate(starts):
     body = text[at:starts[i + 1][0] if i + 1 < len(starts) else len(text)]
+    ops = collections.Counter(_SASS_OP.findall(body))
     rows.append({"function": name, **{k: len(re.findall(p, body)) for k, p in
-                                      _SASS_COUNTS.items()}})
+                                      _SASS_COUNTS.items()},
+                 "opcodes": dict(sorted(ops.items(), key=lambda kv: (-kv[1], kv[0])))})
   return rows
 
 
@@ -114,7 +121,9 @@ def main(argv=None):
   for r in rep["sass"]:
     print(f"{r['file']}: {r['function']}: {r['instructions']} instructions, LDL {r['local_loads']},"
           f" STL {r['local_stores']}, HGMMA {r['wgmma']}, DEPBAR {r['wgmma_waits']}, SETMAXNREG "
-          f"{r['setmaxnreg']}", file=sys.stderr)
+          f"{r['setmaxnreg']}; opcodes " + ", ".join(f"{k} {v}" for k, v in
+                                                     list(r["opcodes"].items())[:16]),
+          file=sys.stderr)
   for w in rep["warnings"]:
     print(f"{w['file']}: Potential Performance Loss: {w['message']}", file=sys.stderr)
 

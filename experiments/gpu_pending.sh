@@ -129,6 +129,12 @@
 #            model trained on walker2d-mbbl (wgmma_rollout_check.py --plans whole,fp8
 #            --plans-trained; needs .whl's MJX) (~300 s, a guess; 530 s at 43081bd with 3 slots,
 #            whose compiles took 60 s each)
+#   fp8sass  #7: what the fp8 kernel issues: fp8_rollout_check.py (2 rounds; its defaults and
+#            FP8SASS_VARIANTS, default "tanh-f16") compiled with ptxas's verbose report and the
+#            SASS, then benchmarks/ptxas_report.py: registers, spills and each kernel's opcode
+#            counts (MUFU, F2FP, STS, FFMA, ...) into fp8_ptxas.json, beside the bf16 kernel's
+#            (the trace at c888ea0 put the swish at 44% of a step, ~12 instructions an
+#            element, and MMA waits at 2.5%; ~60 s, a guess)
 #   statebuf #7: the whole-horizon kernel alone (walker2d sizes, 128 rows, staggered halves)
 #            with its states' buffer in swizzled 16-column tiles (the default since 2026-12-24)
 #            and row-major (before), timed in turn over 10 rounds, each checked against
@@ -358,6 +364,15 @@ for p in ${GPU_PENDING:-target}; do
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
         --plans default whole,fp8 --plans-trained walker2d-mbbl --out "$OUT/fp8_plans.json" \
         2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
+    fp8sass) piece fp8sass 80 && { . benchmarks/gpu_setup.sh; mkdir -p /tmp/fp8dump
+      MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO=/tmp/fp8dump \
+      timeout $(($(left) - 10)) python3 benchmarks/fp8_rollout_check.py --rounds 2 \
+        --variants ${FP8SASS_VARIANTS:-tanh-f16} --out "$OUT/fp8sass_check.json" \
+        > "$OUT/fp8sass_log.txt" 2>&1
+      python3 benchmarks/ptxas_report.py /tmp/fp8dump "$OUT/fp8sass_log.txt" \
+        --out "$OUT/fp8_ptxas.json" 2>&1 | cut -c1-600 | head -20
+      grep -E "^bf16|^fp8|Error" "$OUT/fp8sass_log.txt" | cut -c1-300
+      (cd /tmp/fp8dump && tar czf "$OUT/fp8_sass.tgz" $(ls | grep -i sass | head -6)); } ;;
     statebuf) piece statebuf 90 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py --rounds 10 \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
@@ -412,7 +427,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, pendprof, graphs, train, profile, target, peer, ab, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -46,6 +46,7 @@ SASS = """\
         /*0038*/                   WARPGROUP.DEPBAR.LE gsb0, 0x0 ;
         /*0040*/                   LDL.64 R4, [R1+0x8] ;
         /*0050*/                   LDL R6, [R1+0x10] ;
+        /*0060*/              @!P0 MUFU.TANH R6, R6 ;
 		Function : kernel_a
         /*0000*/                   MOV R1, c[0x0][0x28] ;
         /*0010*/                   EXIT ;
@@ -62,7 +63,9 @@ def test_ptxas_and_sass_counts(tmp_path):
   assert (rows[1]["spill_store_bytes"], rows[1]["spill_load_bytes"]) == (120, 88)
   sass = mod.parse_sass(SASS)
   assert sass[0] == {"function": "kernel_b", "local_loads": 2, "local_stores": 1, "wgmma": 1,
-                     "wgmma_waits": 1, "setmaxnreg": 1, "instructions": 7}
+                     "wgmma_waits": 1, "setmaxnreg": 1, "instructions": 8,
+                     "opcodes": {"LDL": 2, "HGMMA": 1, "MOV": 1, "MUFU": 1, "STL": 1,
+                                 "USETMAXREG": 1, "WARPGROUP": 1}}
   assert mod.parse_warnings(PTXAS) == [
       "wgmma.mma_async instructions are serialized due to the presence of Extern calls in the "
       "function 'kernel_b'."]
