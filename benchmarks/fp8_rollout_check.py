@@ -112,7 +112,8 @@ def main(argv=None) -> int:
         jax.jit(fn).lower(p8, x0).compile()
       cases.append(("fp8," + variant, fn, p8, info))
     except Exception as e:  # noqa: BLE001 - a variant that does not build is a result
-      failed.append({"kernel": "fp8," + variant, **info, "error": f"{type(e).__name__}: {e}"[:1500]})
+      failed.append({"kernel": "fp8," + variant, **info,
+                     "error": f"{type(e).__name__}: {e}"[:1500]})
       print(f"fp8,{variant}: failed: {failed[-1]['error'][:300]}", file=sys.stderr, flush=True)
   rows = []
   if args.small:                          # the interpreter stalls inside a jit: op by op

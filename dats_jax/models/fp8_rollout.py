@@ -50,7 +50,8 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names, round_operand
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _interpret_params,
-                                         _round_up, fold_vmap_into_members, ring_products,
+                                         _round_up, fold_vmap_into_members, packed_swish,
+                                         packed_swish_emulated, ring_products,
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
 from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, noise_scale, row_constant,
@@ -80,35 +81,13 @@ class Fp8Packed(NamedTuple):
   action_norm: jax.Array  # [K, 2, A] float32: the actions' mean and 1 / std
 
 
-def _swish_f16_emulated(t):
-  """What "tanh-f16" computes, in XLA ops (the interpreter's path): t rounded to float16,
-  tanh(t) rounded to float16, t tanh(t) + t rounded once, in float16."""
-  t = t.astype(jnp.float16).astype(jnp.float32)
-  th = jnp.tanh(t).astype(jnp.float16).astype(jnp.float32)
-  return (t * th + t).astype(jnp.float16)
-
-
 def _swish_f16(t):
-  """swish(2t) = t + t tanh(t) on packed float16 pairs (Mosaic GPU only): t rounded to
-  float16, then tanh.approx.f16x2 and fma.rn.f16x2, one instruction per two elements each
-  (half the tanh instructions of "tanh"), and the float16 pairs convert to fp8 pairs in one
-  cvt.rn.satfinite.e4m3x2.f16x2 (bf16 pairs have no such conversion before PTX ISA 9.2).
-  t beyond float16's range (|t| > 65504) rounds to an infinity, and swish(-inf) is NaN.
-  t: a WGMMA-layout float32 value [64, N] -> float16 [64, N]."""
-  from jax.experimental.mosaic.gpu import fragmented_array as fa
-  packed = fa.FragmentedArray._lift_fast_packed_instr
-  tanh = packed("tanh.approx.f16x2", "tanh.approx.f16")
-  fma = packed("fma.rn.f16x2", "fma.rn.f16")
-  layout = plgpu.Layout.WGMMA
-
-  @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(
-      t.shape, jnp.float16, layout=layout))
-  def run(_, t):
-    from jax._src.lib.mlir import ir
-    t = t.astype(ir.F16Type.get())
-    return t._pointwise(fma, t._pointwise(tanh), t)   # t * tanh(t) + t
-
-  return run(t)
+  """swish(2t) = t + t tanh(t) on packed float16 pairs ("tanh-f16"; Mosaic GPU only:
+  :func:`fused_wgmma.packed_swish`): half the tanh instructions of "tanh", and the float16
+  pairs convert to fp8 pairs in one cvt.rn.satfinite.e4m3x2.f16x2 (bf16 pairs have no such
+  conversion before PTX ISA 9.2). t beyond float16's range (|t| > 65504) rounds to an
+  infinity, and swish(-inf) is NaN."""
+  return packed_swish(t, jnp.float16)
 
 
 SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
@@ -117,7 +96,9 @@ SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its 
 def _swish(swish: str, interpret: bool):
   """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8 name."""
   if swish == "tanh-f16":
-    return _swish_f16_emulated if interpret else _swish_f16
+    if interpret:
+      return functools.partial(packed_swish_emulated, dtype=jnp.float16)
+    return _swish_f16
   return swish_function(swish, interpret)
 
 

@@ -195,33 +195,40 @@ def _swish_tanh(t):
   return t + t * jnp.tanh(t)
 
 
-def _swish_bf16_emulated(t):
-  """What "tanh-bf16" computes, in XLA ops (the interpreter's path): t rounded to bf16,
-  tanh(t) rounded to bf16, t tanh(t) + t rounded once."""
-  t = t.astype(jnp.bfloat16).astype(jnp.float32)
-  th = jnp.tanh(t).astype(jnp.bfloat16).astype(jnp.float32)
-  return (t * th + t).astype(jnp.bfloat16)
+def packed_swish_emulated(t, dtype=jnp.bfloat16):
+  """What :func:`packed_swish` computes, in XLA ops (the interpreter's path): t rounded to
+  ``dtype``, tanh(t) rounded to it, t tanh(t) + t rounded once."""
+  t = t.astype(dtype).astype(jnp.float32)
+  th = jnp.tanh(t).astype(dtype).astype(jnp.float32)
+  return (t * th + t).astype(dtype)
 
 
-def _swish_bf16(t):
-  """swish(2t) = t + t tanh(t) on packed bf16 pairs (Mosaic GPU only): t rounded to bf16,
-  then tanh.approx.bf16x2 and fma.rn.bf16x2, one instruction per two elements each, where
-  "tanh" takes a tanh.approx.f32 and a float32 FMA per element and rounds at the end.
-  t: a WGMMA-layout float32 value [64, N] -> bf16 [64, N]."""
+def packed_swish(t, dtype=jnp.bfloat16):
+  """swish(2t) = t + t tanh(t) on packed 16-bit pairs (Mosaic GPU only): t rounded to
+  ``dtype`` (bfloat16 or float16), then tanh.approx and fma.rn on pairs (bf16x2 or f16x2),
+  one instruction per two elements each, where "tanh" takes a tanh.approx.f32 and a float32
+  FMA per element and rounds at the end. t: a WGMMA-layout float32 value [64, N] -> ``dtype``
+  [64, N]."""
   from jax.experimental.mosaic.gpu import fragmented_array as fa
+  from jax._src.lib.mlir import ir
+  name = {jnp.dtype(jnp.bfloat16): "bf16", jnp.dtype(jnp.float16): "f16"}[jnp.dtype(dtype)]
   packed = fa.FragmentedArray._lift_fast_packed_instr
-  tanh = packed("tanh.approx.bf16x2", "tanh.approx.bf16")
-  fma = packed("fma.rn.bf16x2", "fma.rn.bf16")
+  tanh = packed(f"tanh.approx.{name}x2", f"tanh.approx.{name}")
+  fma = packed(f"fma.rn.{name}x2", f"fma.rn.{name}")
   layout = plgpu.Layout.WGMMA
 
   @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(
-      t.shape, jnp.bfloat16, layout=layout))
+      t.shape, dtype, layout=layout))
   def run(_, t):
-    from jax._src.lib.mlir import ir
-    t = t.astype(ir.BF16Type.get())
+    t = t.astype(ir.BF16Type.get() if name == "bf16" else ir.F16Type.get())
     return t._pointwise(fma, t._pointwise(tanh), t)   # t * tanh(t) + t
 
   return run(t)
+
+
+def _swish_bf16(t):
+  """swish(2t) on packed bf16 pairs ("tanh-bf16"; :func:`packed_swish`)."""
+  return packed_swish(t, jnp.bfloat16)
 
 
 SWISH = {"exact": _swish_exact, "tanh": _swish_tanh, "tanh-bf16": _swish_bf16}
@@ -230,7 +237,9 @@ SWISH = {"exact": _swish_exact, "tanh": _swish_tanh, "tanh-bf16": _swish_bf16}
 def swish_function(swish: str, interpret: bool):
   """The activation for a swish option name, a function of t = h / 2 (the packed layers' half
   scale) returning swish(h); off the GPU "tanh-bf16" is emulated in XLA ops."""
-  return _swish_bf16_emulated if interpret and swish == "tanh-bf16" else SWISH[swish]
+  if interpret and swish == "tanh-bf16":
+    return packed_swish_emulated
+  return SWISH[swish]
 
 
 def store_activations(dst, out, swish: str, piecewise: bool, interpret: bool = False):
