@@ -22,7 +22,8 @@ of fp8):
 - Each hidden layer is H' / 128 ring chunks of [H', 128] (a step's chunk j in slot
   (t C + j) mod slots, as in the bf16 kernel). Not at the bf16 kernel's half scale: halving
   is exact in bf16, but an fp8 weight under 2^-5 would halve into the subnormals and lose
-  bits; the swish takes t = h / 2 by a multiply.
+  bits; the swish takes t = h / 2 in one FMA of the product with the halved bias (the
+  kernel's ``halved_bias``, the same float32 value).
 - The two heads share H' / 128 chunks of [128, 128] outputs (the mean in columns 0-63, the
   raw log-variance in 64-127).
 - Every bias is added in float32 to the product's accumulator (``Fp8Packed.bias``, consts rows
