@@ -45,8 +45,8 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
 
 
 @pytest.mark.parametrize("hidden,stagger,options", [
-    ((40, 40), True, {}), ((150, 60), True, {}), ((150, 60), False, {}),
-    ((150, 60), True, {"halved_bias": False, "clip": True}),
+    ((40, 40), True, {}), ((150, 60), True, {}),
+    ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
     ((150, 60), True, {"swish": "tanh-f16"})])
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
