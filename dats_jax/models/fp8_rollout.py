@@ -50,13 +50,14 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names, round_operand
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _interpret_params,
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _SHARED_MEMORY_BYTES,
                                          _round_up, fold_vmap_into_members, packed_swish,
                                          packed_swish_emulated, ring_products,
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
-from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, noise_scale, row_constant,
-                                           warp_group_draws)
+from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, horizon_kernel,
+                                           noise_scale, row_constant, spare_trace_regions,
+                                           trace_option, warp_group_draws)
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -65,7 +66,6 @@ ACTIONS8 = 32           # padded action columns (fp8 wgmma's K comes in 32s)
 HEADS = 128             # the two heads' outputs: mean 0-63, raw log-variance 64-127
 MAX_HIDDEN = 256        # wgmma's largest N
 MAX_SLOTS = 4
-_SHARED_MEMORY_BYTES = 227 * 1024
 _ALIGN = 1024
 CONST_ROWS = 7          # exp(-max), exp(min), keep, state mean, 1 / state std, mean bias,
                         # log-variance bias
@@ -429,14 +429,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         collective_axes="wg",
     )
 
-  return plgpu.kernel(
-      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
-      grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
-      compiler_params=plgpu.CompilerParams(
-          approx_math=True, **({} if trace is None else dict(profile_dir=trace[0],
-                                                             profile_space=trace[1]))),
-      interpret=_interpret_params() if interpret else None,
-  )(ring, first, action, consts, bias, x0, actions, seeds)
+  return horizon_kernel(body, k, horizon, r, block, groups, trace, interpret)(
+      ring, first, action, consts, bias, x0, actions, seeds)
 
 
 @functools.lru_cache(maxsize=None)
@@ -453,9 +447,8 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
-  (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
-  spare = _SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, layers, stagger) - 1024
-  return max(0, (spare // (groups + 1) - 12) // 16)
+  (:func:`wgmma_rollout.spare_trace_regions`)."""
+  return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger), groups)
 
 
 def trace_regions_per_step(h: int, layers: int = 3) -> int:
@@ -527,14 +520,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   _, horizon, r, a = actions.shape
   trace = None
   if trace_dir is not None and not interpret:
-    space = trace_events(h, groups, slots, layers, stagger)
-    per_step = trace_regions_per_step(h, layers)
-    if horizon * per_step + 4 > space:
-      raise ValueError(f"a trace of {horizon} steps takes up to {horizon * per_step + 4} "
-                       f"regions a warp group; {space} fit in the spare shared memory at "
-                       f"{block_rows} rows and {slots} slots: trace at most "
-                       f"{(space - 4) // per_step} steps")
-    trace = (trace_dir, space)
+    trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger),
+                         trace_regions_per_step(h, layers), horizon, block_rows, slots)
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
   x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)

@@ -665,14 +665,42 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         collective_axes="wg",
     )
 
+  return horizon_kernel(body, k, horizon, r, block, groups, trace, interpret)(
+      ring, action_kernel, consts, x0, actions, noise)
+
+
+def horizon_kernel(body, k: int, horizon: int, r: int, block: int, groups: int, trace,
+                   interpret: bool):
+  """The Mosaic GPU kernel of a whole-horizon roll-out ``body`` (this module's and
+  :mod:`fp8_rollout`'s): grid (members K, row blocks of ``block``), ``groups`` compute warp
+  groups and the copy one, states [K, H, R', 64] float32 out, approximate math; ``trace`` =
+  (directory, events) turns on Mosaic GPU's profiler (:func:`trace_option`)."""
   return plgpu.kernel(
-      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), f32),
+      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), jnp.float32),
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
       compiler_params=plgpu.CompilerParams(
           approx_math=True, **({} if trace is None else dict(profile_dir=trace[0],
                                                              profile_space=trace[1]))),
-      interpret=_interpret_params() if interpret else None,
-  )(ring, action_kernel, consts, x0, actions, noise)
+      interpret=_interpret_params() if interpret else None)
+
+
+def spare_trace_regions(used_bytes: int, groups: int) -> int:
+  """How many regions each warp group can record in the shared memory a kernel using
+  ``used_bytes`` leaves spare (16 bytes a region, a 12-byte header; 1 KiB kept for
+  alignment)."""
+  return max(0, ((_SHARED_MEMORY_BYTES - used_bytes - 1024) // (groups + 1) - 12) // 16)
+
+
+def trace_option(trace_dir: str, space: int, per_step: int, horizon: int, block_rows: int,
+                 slots: int) -> tuple[str, int]:
+  """A kernel's ``trace`` = (trace_dir, space); ValueError where ``horizon`` steps of up to
+  ``per_step`` regions a warp group (and 4 more) do not fit in ``space``."""
+  needed = horizon * per_step + 4
+  if needed > space:
+    raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
+                     f"{space} fit in the spare shared memory at {block_rows} rows and {slots} "
+                     f"slots: trace at most {(space - 4) // per_step} steps")
+  return trace_dir, space
 
 
 def _steps(step, horizon: int, c: int, slots: int, carry=None):
@@ -705,10 +733,8 @@ def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: b
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
                  halves: int = 1, drawn: bool = False) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
-  (16 bytes a region, a 12-byte header; 1 KiB kept for alignment)."""
-  spare = (_SHARED_MEMORY_BYTES - _shared_bytes(h, groups, slots, activations, halves, drawn)
-           - 1024)
-  return max(0, (spare // (groups + 1) - 12) // 16)
+  (:func:`spare_trace_regions`)."""
+  return spare_trace_regions(_shared_bytes(h, groups, slots, activations, halves, drawn), groups)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
@@ -852,12 +878,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
     space = trace_events(h, groups, slots, activations, halves, drawn)
     layers = _step_layout(c, h)[0]
     per_step = 2 * halves * c + (1 + bool(stagger)) * (layers + 1) + 8   # a compute warp group's regions
-    needed = horizon * per_step + 4
-    if needed > space:
-      raise ValueError(f"a trace of {horizon} steps takes up to {needed} regions a warp group; "
-                       f"{space} fit in the spare shared memory at {block_rows} rows and {slots} "
-                       f"slots: trace at most {(space - 4) // per_step} steps")
-    trace = (trace_dir, space)
+    trace = trace_option(trace_dir, space, per_step, horizon, block_rows, slots)
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
                    interpret, trace, halves, stagger, sampled, r if drawn else 0,
