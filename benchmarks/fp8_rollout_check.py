@@ -14,7 +14,9 @@ kernel with other ring slot counts too, ``--unstaggered`` also with each layer's
 all its MMAs (``stagger=False``; the default staggers column blocks), and ``--variants`` with
 the activation arithmetic's options away from the kernel's defaults: each variant names some
 of bias (the bias added before halving: ``halved_bias=False``), clip (clip before the
-conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), unstaggered, joined by "+"
+conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), unstaggered, pingpong (the
+two compute warp groups take turns to issue their MMAs: ``pingpong=True``; nopingpong: not), copydraws
+(the copy warp group draws the noise: ``copy_draws=True``), slotsN (N ring slots), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
                   help="also time the fp8 kernel unstaggered (stagger=False, its default slots)")
   ap.add_argument("--variants", nargs="*", default=[],
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
-                       "tanh-f16, exact, unstaggered joined by '+'")
+                       "tanh-f16, exact, unstaggered, pingpong, nopingpong, copydraws, slotsN joined by '+'")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -95,18 +97,22 @@ def main(argv=None) -> int:
                                                             stagger=stagger)}))
   tokens = {"bias": ("halved_bias", False), "clip": ("clip", True),
             "tanh-f16": ("swish", "tanh-f16"), "exact": ("swish", "exact"),
-            "unstaggered": ("stagger", False)}
+            "unstaggered": ("stagger", False), "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
+            "copydraws": ("copy_draws", True)}
   failed = []
   for variant in args.variants:
     names = variant.split("+")
-    if not all(n in tokens for n in names):
-      raise SystemExit(f"--variants takes {', '.join(tokens)} joined by '+', got {variant!r}")
-    kw = dict(tokens[n] for n in names)
+    slot_names = [n for n in names if n.startswith("slots") and n[5:].isdigit()]
+    if not all(n in tokens for n in names if n not in slot_names):
+      raise SystemExit(f"--variants takes {', '.join(tokens)} or slotsN joined by '+', got "
+                       f"{variant!r}")
+    kw = dict(tokens[n] for n in names if n not in slot_names)
+    kw.update(("slots", int(n[5:])) for n in slot_names)
     fn = (lambda p, x, kw=kw: fp8_rollout.rollout_sampled(p, x, acts, seeds, block_rows=block,
                                                             interpret=interpret, **kw))
     info = {"stagger": kw.get("stagger", True), "options": kw,
-            "slots": fp8_rollout._slots(p8.ring.shape[2], block // 64, p8.ring.shape[1],
-                                        stagger=kw.get("stagger", True))}
+            "slots": kw.get("slots") or fp8_rollout._slots(
+                p8.ring.shape[2], block // 64, p8.ring.shape[1], stagger=kw.get("stagger", True))}
     try:
       if not args.small:
         jax.jit(fn).lower(p8, x0).compile()

@@ -365,14 +365,22 @@ for p in ${GPU_PENDING:-target}; do
         --plans default whole,fp8 --plans-trained walker2d-mbbl --out "$OUT/fp8_plans.json" \
         2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
     fp8sass) piece fp8sass 80 && { . benchmarks/gpu_setup.sh; mkdir -p /tmp/fp8dump
-      MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_TO=/tmp/fp8dump \
+      # the card has ptxas but no nvdisasm: carry .whl-tools (pip download nvidia-cuda-nvdisasm)
+      ls .whl-tools/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps \
+        --no-compile --target /tmp/tools .whl-tools/*.whl && export PATH=/tmp/tools/nvidia/cu13/bin:$PATH
+      MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 MOSAIC_GPU_DUMP_PTX=1 MOSAIC_GPU_DUMP_TO=/tmp/fp8dump \
       timeout $(($(left) - 10)) python3 benchmarks/fp8_rollout_check.py --rounds 2 \
         --variants ${FP8SASS_VARIANTS:-tanh-f16} --out "$OUT/fp8sass_check.json" \
         > "$OUT/fp8sass_log.txt" 2>&1
+      if ! ls /tmp/fp8dump | grep -qi sass && command -v nvdisasm >/dev/null; then
+        ptxas=$(find / -name ptxas -type f 2>/dev/null | head -1)   # SASS from the dumped PTX
+        for f in /tmp/fp8dump/*.ptx; do "$ptxas" -arch=sm_90a -o "${f%.ptx}.cubin" "$f" &&
+          nvdisasm "${f%.ptx}.cubin" > "${f%.ptx}.sass"; done; fi
       python3 benchmarks/ptxas_report.py /tmp/fp8dump "$OUT/fp8sass_log.txt" \
         --out "$OUT/fp8_ptxas.json" 2>&1 | cut -c1-600 | head -20
       grep -E "^bf16|^fp8|Error" "$OUT/fp8sass_log.txt" | cut -c1-300
-      (cd /tmp/fp8dump && tar czf "$OUT/fp8_sass.tgz" $(ls | grep -i sass | head -6)); } ;;
+      ls -la /tmp/fp8dump | head -30 > "$OUT/fp8dump_list.txt"
+      (cd /tmp/fp8dump && tar czf "$OUT/fp8_sass.tgz" $(ls | grep -iE "sass|ptx$" | head -8)); } ;;
     statebuf) piece statebuf 90 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py --rounds 10 \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \

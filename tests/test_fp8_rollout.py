@@ -45,7 +45,7 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
 
 
 @pytest.mark.parametrize("hidden,stagger,options", [
-    ((40, 40), True, {}), ((150, 60), True, {}),
+    ((40, 40), True, {"copy_draws": True}), ((150, 60), True, {}),
     ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
     ((150, 60), True, {"swish": "tanh-f16"})])
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
@@ -87,7 +87,9 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   through Mosaic GPU for CUDA from this CPU, vmapped over seeds as the planner calls it, at 64
   and 128 rows: fp8 wgmma with K-major B operands through transposed views, fp8 stores to
   the 32-, 64- and 128-byte swizzles; staggered (two activation buffers) and not, and with
-  swish on float16 pairs (whose conversion to fp8 pairs Mosaic GPU has). Unstaggered,
+  swish on float16 pairs (whose conversion to fp8 pairs Mosaic GPU has) with the compute warp
+  groups taking turns (also unstaggered: the default there) and the copy warp group drawing
+  the noise (two compute warp groups stall in the interpreter here: only lowered). Unstaggered,
   at 128 rows 3 slots fit (199 KiB) but 2, which divide a step's 8 chunks, are taken (faster
   on an H100); staggered only 2 fit; at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
@@ -103,11 +105,13 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   assert bytes_(256, 2, 3, stagger=False) <= fp8_rollout._SHARED_MEMORY_BYTES
   assert bytes_(256, 2, 4, stagger=False) > fp8_rollout._SHARED_MEMORY_BYTES
   assert bytes_(256, 2, 2) <= fp8_rollout._SHARED_MEMORY_BYTES < bytes_(256, 2, 3)
-  for rows, stagger, swish in ((64, True, "tanh"), (128, True, "tanh"), (128, False, "tanh"),
-                              (128, True, "tanh-f16")):
-    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish:
+  assert bytes_(256, 2, 2, copy_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
+  for rows, stagger, swish, turns in ((64, True, "tanh", None), (128, True, "tanh", None),
+                                      (128, False, "tanh", None), (128, True, "tanh-f16", True)):
+    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
-                                                swish=swish, interpret=False),
+                                                swish=swish, interpret=False, pingpong=turns,
+                                                copy_draws=turns is True),
                     in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         packed, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),

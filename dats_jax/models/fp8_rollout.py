@@ -66,6 +66,8 @@ ACTIONS8 = 32           # padded action columns (fp8 wgmma's K comes in 32s)
 HEADS = 128             # the two heads' outputs: mean 0-63, raw log-variance 64-127
 MAX_HIDDEN = 256        # wgmma's largest N
 MAX_SLOTS = 4
+MEMORY_REGISTERS = 72   # with copy_draws: the copy warp group's registers (it draws the noise),
+COMPUTE_REGISTERS = 216  # and the compute warp groups' (2 x 216 + 72 <= 512 a thread's share)
 _ALIGN = 1024
 CONST_ROWS = 7          # exp(-max), exp(min), keep, state mean, 1 / state std, mean bias,
                         # log-variance bias
@@ -168,24 +170,27 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
 
 
 def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
-                  stagger: bool = True) -> int:
+                  stagger: bool = True, copy_columns: int = 0) -> int:
   """Shared memory of one instance: actions, seed words, ring, layer 0, constants, biases,
-  the float32 states, the rounded states, the activations (two buffers with ``stagger``);
+  the float32 states, the rounded states, the activations (two buffers with ``stagger``),
+  the copy warp group's draws (``copy_columns`` float32 columns a row; a 512-byte stand-in without);
   each buffer on a 1 KiB boundary."""
   rows = groups * BLOCK_ROWS
   buffers = [rows * ACTIONS8, 4 * 2 * STATES, slots * h * K8, h * STATES, h * ACTIONS8,
              4 * CONST_ROWS * STATES, 4 * (layers + 1) * h, 4 * rows * STATES, rows * STATES,
-             (1 + stagger) * rows * h]
+             (1 + stagger) * rows * h, 4 * rows * copy_columns or 4 * 8 * 16]
   return sum(_round_up(b, _ALIGN) for b in buffers) + 512
 
 
-def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True) -> int:
+def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True,
+           copy_columns: int = 0) -> int:
   """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
   divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
   128 rows) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127 ms,
   against 0.858 ms for the bf16 kernel (benchmarks/results/fp8_h100_43081bd/)."""
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
-          if _shared_bytes(h, groups, n, layers, stagger) <= _SHARED_MEMORY_BYTES] or [2]
+          if _shared_bytes(h, groups, n, layers, stagger, copy_columns)
+          <= _SHARED_MEMORY_BYTES] or [2]
   return max(fits, key=lambda n: (c % n == 0, n))
 
 
@@ -193,7 +198,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
                  interpret: bool, stagger: bool = True,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
-                 clip: bool = False):
+                 clip: bool = False, pingpong: bool = False, copy_draws: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -209,7 +214,17 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   float32 value: halving is exact); ``clip``: clip the activations to fp8's range before the
   conversion (as the emulation's round_operand does) rather than trust its saturation
   (Mosaic GPU converts float32 and float16 pairs to fp8 with cvt.rn.satfinite, which clips
-  as round_operand does; the interpreter always clips: XLA's conversion does not)."""
+  as round_operand does; the interpreter always clips: XLA's conversion does not).
+
+  ``pingpong`` (two compute warp groups): the warp groups take turns to issue their layers'
+  MMAs (warp group 0 layer n, then 1 layer n, then 0 layer n + 1, ...; a barrier each way), so
+  that one's swish runs while the tensor cores multiply the other's layer, rather than both
+  multiplying and then both activating at once (the ring keeps them a layer apart at most).
+
+  ``copy_draws``: the copy warp group draws each step's noise (step 0's before the loop, step
+  t's once step t's third ring chunk is on its way, after the compute warp groups have read
+  step t - 1's) into a shared-memory buffer, which the compute warp groups read instead of
+  drawing the noise themselves (the same draws: :func:`wgmma_rollout.warp_group_draws`)."""
   k, cs, h, _ = ring.shape
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
@@ -230,18 +245,38 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
     rows = pl.ds(row_block * block, block)
 
     def scoped(a_s, n_s, ring_s, first_s, action_s, consts_s, bias_s, out_s, x_s, h_s,
-               loaded, ready, consumed, a_ready, a_free, *scratch):
+               loaded, ready, consumed, a_ready, a_free, turn, e_s, e_ready, e_free,
+               *scratch):
       def slot(phase, j):
         return (phase * cs + j) % slots
+
+      def draws_of(t, g):
+        """Step t's noise [64, sampled] for compute warp group g's rows."""
+        return warp_group_draws(t, drawn, row_block * block + g * BLOCK_ROWS, n_s, load,
+                                layout, sampled, interpret)
+
+      def draw_in_copy_group(t, first: bool = False):
+        """The copy warp group: step t's noise into the buffer, once the compute warp groups
+        have read step t - 1's (``first``: step 0, before the loop)."""
+        if not first:
+          with jax.named_scope("draws_free_wait"):
+            plgpu.barrier_wait(e_free.at[0])
+        with jax.named_scope("draws"):
+          for g in range(groups):
+            e_s.at[pl.ds(g * BLOCK_ROWS, BLOCK_ROWS)][...] = draws_of(t, g)
+        plgpu.barrier_arrive(e_ready.at[0])
 
       @pl.when(wg == groups)
       def _memory():
         if groups > 1:
-          plgpu.set_max_registers(40, action="decrease")
+          plgpu.set_max_registers(MEMORY_REGISTERS if copy_draws else 40, action="decrease")
         for src, dst in ((x0_g.at[member, rows], out_s), (first_g.at[member], first_s),
                          (action_g.at[member], action_s), (consts_g.at[member], consts_s),
                          (bias_g.at[member], bias_s), (seeds_g.at[member], n_s)):
           plgpu.copy_gmem_to_smem(src, dst, loaded.at[0])
+        if copy_draws:
+          plgpu.barrier_wait(loaded.at[0])        # the seed words
+          draw_in_copy_group(0, first=True)
 
         def step(t, phase, carry):
           @pl.when(t > 0)
@@ -262,17 +297,25 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             n = chunk_rows[j]
             plgpu.copy_gmem_to_smem(ring_g.at[member, j].at[pl.ds(0, n)],
                                     ring_s.at[s].at[pl.ds(0, n)], ready.at[s])
+            if copy_draws and j == min(2, cs - 1):   # the compute warp groups are in step t
+
+              @pl.when(t > 0)
+              def _():
+                draw_in_copy_group(t)
           return carry
 
         _steps(step, horizon, cs, slots)
         for f in range(max(horizon * cs, slots), horizon * cs + slots):   # each slot's last use
           plgpu.barrier_wait(consumed.at[f % slots])
         plgpu.barrier_wait(a_free.at[0])
+        if copy_draws:
+          plgpu.barrier_wait(e_free.at[0])        # the last step's draws are read
 
       @pl.when(wg < groups)
       def _compute():
         if groups > 1:
-          plgpu.set_max_registers(232, action="increase")
+          plgpu.set_max_registers(COMPUTE_REGISTERS if copy_draws else 232,
+                                  action="increase")
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
         spare = {ref.shape: ref.at[wg] for ref in scratch}   # interpreter only: B transposed
@@ -289,8 +332,32 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           return row_constant(load, consts_s, n, layout, width)
 
         def draws(t):
-          return warp_group_draws(t, drawn, row_block * block + wg * BLOCK_ROWS, n_s, load,
-                                  layout, sampled, interpret)
+          if not copy_draws:
+            return draws_of(t, wg)
+          with jax.named_scope("draws_wait"):
+            plgpu.barrier_wait(e_ready.at[0])
+          eps = load(e_s, mine)
+          plgpu.barrier_arrive(e_free.at[0])
+          return eps
+
+        alternate = pingpong and groups == 2
+
+        def my_turn(t=None):
+          """With ``pingpong``: wait until the other warp group has issued its last layer's
+          MMAs (``t``: the step's first layer, which warp group 0 issues at once on step 0)."""
+          if not alternate:
+            return
+          if t is None:
+            plgpu.barrier_wait(turn.at[wg])
+            return
+
+          @pl.when(jnp.logical_or(wg > 0, t > 0))
+          def _():
+            plgpu.barrier_wait(turn.at[wg])
+
+        def pass_turn():
+          if alternate:
+            plgpu.barrier_arrive(turn.at[1 - wg])
 
         def buffer(b):                         # this warp group's activation buffer b
           return h_s.at[b].at[mine] if stagger else h_s.at[mine]
@@ -306,19 +373,22 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             y = swish_fn(out * HALF + b if halved_bias else HALF * (out + b))
             target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
 
-        def blocks(src_slots, operands, n, dst):
+        def blocks(src_slots, operands, n, dst, t=None):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
           ``operands(q)`` lists block q's (A, K-major B) pairs, issued for every block before
           any is awaited; ``src_slots``: the ring slots they read (released once their MMAs
           are done, before the last block's swish), where each of ``operands(q)``'s pairs is
-          one chunk's. Stores swish(block q) to dst's columns q K8.."""
+          one chunk's. Stores swish(block q) to dst's columns q K8.. ``t``: the step, for
+          its first layer (:func:`my_turn`)."""
           def run(*accs):
+            my_turn(t)
             for q, acc in enumerate(accs):
               for i, (a, b) in enumerate(operands(q)):
                 if q == 0 and src_slots:
                   with jax.named_scope("chunk_wait"):
                     plgpu.barrier_wait(ready.at[src_slots[i]])
                 plgpu.wgmma(acc, a, b_operand(b))
+            pass_turn()
             groups_each = len(operands(0))
             for q, acc in enumerate(accs[:-1]):
               with jax.named_scope("mma_wait"):
@@ -345,7 +415,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           if stagger:
             rows_of = lambda ref, q: ref.at[pl.ds(q * K8, K8)]      # noqa: E731
             blocks([], lambda q: [(x_s.at[mine], rows_of(first_s, q)),
-                                  (a_s.at[mine], rows_of(action_s, q))], 0, buffer(0))
+                                  (a_s.at[mine], rows_of(action_s, q))], 0, buffer(0), t)
             plgpu.barrier_arrive(a_free.at[0])
             for n in range(layers):
               src, chunk = buffer(n % 2), [slot(phase, n * per + i) for i in range(per)]
@@ -354,8 +424,10 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                   for i in range(per)], n + 1, buffer((n + 1) % 2))
           else:
             def layer0(acc):
+              my_turn(t)
               plgpu.wgmma(acc, x_s.at[mine], b_operand(first_s))
               plgpu.wgmma(acc, a_s.at[mine], b_operand(action_s))
+              pass_turn()
               plgpu.wgmma_wait(0)
               return acc[...]
             out = pl.run_scoped(layer0, plgpu.ACC((BLOCK_ROWS, h), f32))
@@ -367,7 +439,9 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                 items = [(slot(phase, n * per + i),
                           lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
                                             b_operand(wr))]) for i in range(per)]
-                ring_products(acc, items, ring_s, ready, consumed, True)
+                my_turn()
+                ring_products(acc, items, ring_s, ready, consumed, True,
+                              after={per - 1: pass_turn})
                 return acc[...]
               activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1,
                        buffer(0))
@@ -379,7 +453,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                       lambda wr, i=i: [(last.at[:, pl.ds(i * K8, K8)],
                                         b_operand(wr.at[pl.ds(0, HEADS)]))])
                      for i in range(per)]
-            ring_products(acc, items, ring_s, ready, consumed, True)
+            my_turn()
+            ring_products(acc, items, ring_s, ready, consumed, True, after={per - 1: pass_turn})
             return acc[...]
           both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, HEADS), f32))
           with jax.named_scope("sample"):
@@ -401,6 +476,11 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           return carry
 
         _steps(step, horizon, cs, slots)
+        if alternate:                             # warp group 1's last turn handed over
+
+          @pl.when(wg == 0)
+          def _():
+            plgpu.barrier_wait(turn.at[0])
         plgpu.wait_smem_to_gmem(0)
 
     scratch = []
@@ -425,6 +505,11 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=2),
+        plgpu.SMEM((block, sampled) if copy_draws else (8, 16), f32,
+                   transforms=STATE_TRANSFORMS),
+        plgpu.Barrier(num_arrivals=1, num_barriers=1),
+        plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         *scratch,
         collective_axes="wg",
     )
@@ -436,35 +521,41 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 @functools.lru_cache(maxsize=None)
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
-               halved_bias: bool = True, clip: bool = False):
+               halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
+               copy_draws: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
                                  sampled=sampled, drawn=drawn, interpret=interpret,
                                  stagger=stagger, trace=trace, halved_bias=halved_bias,
-                                 clip=clip))
+                                 clip=clip, pingpong=pingpong, copy_draws=copy_draws))
 
 
-def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True) -> int:
+def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True,
+                 copy_columns: int = 0) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
   (:func:`wgmma_rollout.spare_trace_regions`)."""
-  return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger), groups)
+  return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger, copy_columns),
+                             groups)
 
 
 def trace_regions_per_step(h: int, layers: int = 3) -> int:
   """A bound on the regions a compute warp group records a step: actions_wait, states_in,
-  sample, states_out_wait and states_out; for each layer, layer 0 and the heads included, up
-  to 4 a ring chunk (chunk_wait, mma_wait, mma_drain, swish) and 2 more."""
-  return 5 + (layers + 2) * (4 * (h // K8) + 2)
+  sample, draws_wait (with copy_draws), states_out_wait and states_out; for each layer, layer
+  0 and the heads included, up to 4 a ring chunk (chunk_wait, mma_wait, mma_drain, swish) and
+  2 more."""
+  return 6 + (layers + 2) * (4 * (h // K8) + 2)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
-                                             "interpret", "trace_dir", "halved_bias", "clip"))
+                                             "interpret", "trace_dir", "halved_bias", "clip",
+                                             "pingpong", "copy_draws"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = True, interpret: bool | None = None,
                     trace_dir: str | None = None, halved_bias: bool = True,
-                    clip: bool = False) -> jax.Array:
+                    clip: bool = False, pingpong: bool | None = None,
+                    copy_draws: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -492,6 +583,14 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     halved_bias, clip: activation arithmetic (:func:`_kernel_call`). On an H100 (33bf29d)
       halved biases took the kernel from 0.763 to 0.747 ms and no clip to 0.737 ms (faster in
       7 and 6 of 10 rounds; benchmarks/results/fp8_variants_h100_33bf29d/).
+    pingpong: at 128 rows, the two compute warp groups take turns to issue their layers' MMAs
+      (:func:`_kernel_call`); None: where unstaggered. On an H100 (d252e0b, 8 and 10 rounds)
+      unstaggered with turns took 0.707 and 0.844 ms against 0.726 (unstaggered alone) and
+      0.725 / 0.871 (staggered); staggered with turns 0.734 (benchmarks/results/
+      fp8_turns_h100_d252e0b/).
+    copy_draws: the copy warp group draws the noise, and the compute warp groups read it from
+      shared memory (:func:`_kernel_call`; the same draws). No faster: 0.905 against 0.871 ms
+      (same call as above); experimental.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -508,11 +607,14 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   layers = c // per - 1
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
-  slots = _slots(h, groups, c, layers, stagger) if slots is None else slots
+  pingpong = not stagger if pingpong is None else bool(pingpong)
+  sampled = min(_round_up(x0.shape[-1], 16), STATES)   # the state columns drawn for
+  copied = sampled if copy_draws else 0
+  slots = _slots(h, groups, c, layers, stagger, copied) if slots is None else slots
   most = max(2, min(MAX_SLOTS, c))
   if not 2 <= slots <= most:
     raise ValueError(f"the fp8 roll-out takes 2 to {most} ring slots here, got {slots}")
-  need = _shared_bytes(h, groups, slots, layers, stagger)
+  need = _shared_bytes(h, groups, slots, layers, stagger, copied)
   if need > _SHARED_MEMORY_BYTES:
     raise ValueError(f"the fp8 roll-out needs {need // 1024} KiB of shared memory at "
                      f"{block_rows} rows and {slots} ring slots (at most "
@@ -520,7 +622,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   _, horizon, r, a = actions.shape
   trace = None
   if trace_dir is not None and not interpret:
-    trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger),
+    trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied),
                          trace_regions_per_step(h, layers), horizon, block_rows, slots)
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
@@ -530,9 +632,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   acts = jnp.zeros((k, horizon, rp, ACTIONS8), F8).at[:, :, :r, :a].set(
       round_operand(normed, F8))
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
-  sampled = min(_round_up(s, 16), STATES)
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
-                   bool(halved_bias), bool(clip))(
+                   bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws))(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   return out[:, :, :r, :s]
