@@ -10,13 +10,15 @@ they are timed in turn over ``--rounds`` rounds (``benchmarking.time_interleaved
 one's states are compared with the flax ensemble's in float32 ("highest") on the same draws,
 and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh
 weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
-kernel with other ring slot counts too, ``--unstaggered`` also with each layer's swish after
-all its MMAs (``stagger=False``; the default staggers column blocks), and ``--variants`` with
+kernel with other ring slot counts too, ``--staggered`` also with each layer's column blocks
+staggered (``stagger=True``; the default since 2026-12-25 is unstaggered, the compute warp
+groups taking turns to issue their MMAs), and ``--variants`` with
 the activation arithmetic's options away from the kernel's defaults: each variant names some
 of bias (the bias added before halving: ``halved_bias=False``), clip (clip before the
-conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), unstaggered, pingpong (the
-two compute warp groups take turns to issue their MMAs: ``pingpong=True``; nopingpong: not), copydraws
-(the copy warp group draws the noise: ``copy_draws=True``), slotsN (N ring slots), joined by "+"
+conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), staggered, unstaggered,
+pingpong (the two compute warp groups take turns to issue their MMAs: ``pingpong=True``;
+nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=True``),
+slotsN (N ring slots), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -44,11 +46,12 @@ def main(argv=None) -> int:
   ap.add_argument("--block-rows", type=int, default=128)
   ap.add_argument("--slots", type=int, nargs="*", default=[],
                   help="fp8 ring slot counts to time beside the default")
-  ap.add_argument("--unstaggered", action="store_true",
-                  help="also time the fp8 kernel unstaggered (stagger=False, its default slots)")
+  ap.add_argument("--staggered", action="store_true",
+                  help="also time the fp8 kernel staggered (stagger=True, its default slots)")
   ap.add_argument("--variants", nargs="*", default=[],
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
-                       "tanh-f16, exact, unstaggered, pingpong, nopingpong, copydraws, slotsN joined by '+'")
+                       "tanh-f16, exact, staggered, unstaggered, pingpong, nopingpong, "
+                       "copydraws, slotsN joined by '+'")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -84,10 +87,10 @@ def main(argv=None) -> int:
   interpret = args.small or None
   cases = [("bf16", lambda p, x: wgmma_rollout.rollout_sampled(
       p, x, acts, seeds, block_rows=block, interpret=interpret), p16, {})]
-  variants = [(slots, True) for slots in [None, *args.slots]]
-  for slots, stagger in variants + [(None, False)] * args.unstaggered:
-    name = "fp8" + ("" if slots is None else f",slots={slots}") + ("" if stagger else
-                                                                    ",unstaggered")
+  variants = [(slots, False) for slots in [None, *args.slots]]
+  for slots, stagger in variants + [(None, True)] * args.staggered:
+    name = "fp8" + ("" if slots is None else f",slots={slots}") + (",staggered" if stagger
+                                                                    else "")
     cases.append((name, lambda p, x, slots=slots, stagger=stagger: fp8_rollout.rollout_sampled(
                       p, x, acts, seeds, block_rows=block, slots=slots, stagger=stagger,
                       interpret=interpret),
@@ -97,7 +100,8 @@ def main(argv=None) -> int:
                                                             stagger=stagger)}))
   tokens = {"bias": ("halved_bias", False), "clip": ("clip", True),
             "tanh-f16": ("swish", "tanh-f16"), "exact": ("swish", "exact"),
-            "unstaggered": ("stagger", False), "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
+            "unstaggered": ("stagger", False), "staggered": ("stagger", True),
+            "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
             "copydraws": ("copy_draws", True)}
   failed = []
   for variant in args.variants:
@@ -110,9 +114,10 @@ def main(argv=None) -> int:
     kw.update(("slots", int(n[5:])) for n in slot_names)
     fn = (lambda p, x, kw=kw: fp8_rollout.rollout_sampled(p, x, acts, seeds, block_rows=block,
                                                             interpret=interpret, **kw))
-    info = {"stagger": kw.get("stagger", True), "options": kw,
+    info = {"stagger": kw.get("stagger", False), "options": kw,
             "slots": kw.get("slots") or fp8_rollout._slots(
-                p8.ring.shape[2], block // 64, p8.ring.shape[1], stagger=kw.get("stagger", True))}
+                p8.ring.shape[2], block // 64, p8.ring.shape[1],
+                stagger=kw.get("stagger", False))}
     try:
       if not args.small:
         jax.jit(fn).lower(p8, x0).compile()

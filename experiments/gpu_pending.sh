@@ -115,20 +115,18 @@
 #            2026-12-24) from prepared weights with 10 plans a call in a device loop, as a
 #            trial plans (PLANPROF_CASES: "|"-separated JSON fields appended to the case;
 #            ~90 s, a guess)
-#   fp8      #7: the whole-horizon kernel on fp8 operands (dats_jax.models.fp8_rollout; ran on
-#            an H100 2026-12-25: correct, 2 slots the default since 0709874; at 33bf29d 0.737 ms
-#            with halved biases and no clip, the defaults since, against bf16's 0.834):
-#            first the kernel alone beside the bf16 one, timed in turn over 10 rounds, with
-#            FP8_VARIANTS (fp8_rollout_check.py --variants; default "bias+clip tanh-f16
-#            tanh-f16+unstaggered": the kernel before 2026-12-25, and swish on float16 pairs,
-#            never run on a card), their states against float32 and the fp8 kernel's against
-#            the XLA fp8 emulation; then the fp8 kernel's regions traced
-#            (wgmma_rollout_profile.py --fp8, 128 rows, 8 steps); then the target planner in
-#            turn at 10 plans a call from prepared weights: bf16, fp8, and fp8 with swish
-#            tanh-f16 (ab_planner.py); then the fp8 planner's plans against float32 with a
-#            model trained on walker2d-mbbl (wgmma_rollout_check.py --plans whole,fp8
-#            --plans-trained; needs .whl's MJX) (~300 s, a guess; 530 s at 43081bd with 3 slots,
-#            whose compiles took 60 s each)
+#   fp8      #7: the whole-horizon kernel on fp8 operands (dats_jax.models.fp8_rollout; H100,
+#            2026-12-25, 49f3c9a: correct; unstaggered with the compute warp groups taking
+#            turns, the default since, x0.968 of staggered's plan time): first the kernel alone
+#            beside the bf16 one, timed in turn over 10 rounds, with FP8_VARIANTS
+#            (fp8_rollout_check.py --variants; default "staggered copydraws tanh-f16"), their
+#            states against float32 and the fp8 kernel's against the XLA fp8 emulation; then
+#            the fp8 kernel's regions traced (wgmma_rollout_profile.py --fp8, 128 rows, 8
+#            steps, unstaggered and staggered); then the target planner in turn at 10 plans a
+#            call from prepared weights: bf16, fp8, and fp8 staggered (ab_planner.py); then the
+#            fp8 planner's plans against float32 with a model trained on walker2d-mbbl
+#            (wgmma_rollout_check.py --plans whole,fp8 --plans-trained; needs .whl's MJX)
+#            (~300 s, a guess)
 #   fp8sass  #7: what the fp8 kernel issues: fp8_rollout_check.py (2 rounds; its defaults and
 #            FP8SASS_VARIANTS, default "tanh-f16") compiled with ptxas's verbose report and the
 #            SASS, then benchmarks/ptxas_report.py: registers, spills and each kernel's opcode
@@ -350,15 +348,15 @@ for p in ${GPU_PENDING:-target}; do
     fp8) piece fp8 200 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${FP8_VARIANTS:-bias+clip tanh-f16 tanh-f16+unstaggered} \
+        --variants ${FP8_VARIANTS:-staggered copydraws tanh-f16} \
         --out "$OUT/fp8_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
-      timeout 90 python3 benchmarks/wgmma_rollout_profile.py --fp8 --case 128,2,8,tanh,staggered \
-        --case 128,2,8,tanh-f16,staggered --trace-dir /tmp/fp8_traces \
+      timeout 90 python3 benchmarks/wgmma_rollout_profile.py --fp8 --case 128,2,8,tanh,full \
+        --case 128,2,8,tanh,staggered --trace-dir /tmp/fp8_traces \
         --out "$OUT/fp8_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py --case "{$P}" --case "{$F, $P}" \
-        --case "{$F, \"swish\": \"tanh-f16\", $P}" --rounds 10 --repeats 30 \
+        --case "{$F, \"stagger\": true, $P}" --rounds 10 --repeats 30 \
         --out "$OUT/fp8_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300
       [ "$(left)" -gt 100 ] && timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \

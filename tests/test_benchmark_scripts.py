@@ -480,22 +480,25 @@ def test_noise_draws_times_each_way_and_the_unrolled_cem_plans_the_same(tmp_path
 
 
 def test_fp8_rollout_check_compares_both_kernels_states(tmp_path):
-  """benchmarks/fp8_rollout_check.py --small --unstaggered --variants (interpreted, untimed): a
-  row for the bf16 kernel and one for the fp8 kernel staggered, unstaggered and with the bias
-  added before halving and a clip, each with its states' distance from float32 at every step; the
-  fp8 kernel's states are the fp8 emulation's (to 1e-4) and further from float32 than bf16's."""
+  """benchmarks/fp8_rollout_check.py --small --staggered --variants (interpreted, untimed): a
+  row for the bf16 kernel and one for the fp8 kernel unstaggered (its default), staggered and
+  with the bias added before halving and a clip, each with its states' distance from float32
+  at every step; the fp8 kernel's states are the fp8 emulation's (to 1e-4) and further from
+  float32 than bf16's."""
   mod = _module("fp8_rollout_check")
   out = tmp_path / "fp8.json"
-  assert mod.main(["--small", "--unstaggered", "--variants", "bias+clip",
+  assert mod.main(["--small", "--staggered", "--variants", "bias+clip",
                    "--out", str(out)]) == 0
   rec = json.loads(out.read_text())
-  bf16, fp8, plain, halved = rec["cases"]
-  assert (bf16["kernel"], fp8["kernel"], plain["kernel"]) == ("bf16", "fp8", "fp8,unstaggered")
+  bf16, fp8, staggered, halved = rec["cases"]
+  assert (bf16["kernel"], fp8["kernel"], staggered["kernel"]) == ("bf16", "fp8",
+                                                                  "fp8,staggered")
   assert halved["options"] == {"halved_bias": False, "clip": True}
   assert max(halved["max_abs_err_by_step_vs_fp8_emulation"]) < 1e-4
-  assert fp8["slots"] == plain["slots"] == 2 and (fp8["stagger"], plain["stagger"]) == (1, 0)
+  assert fp8["slots"] == staggered["slots"] == 2
+  assert (fp8["stagger"], staggered["stagger"]) == (0, 1)
   assert len(fp8["max_abs_err_by_step_vs_float32"]) == rec["size"]["horizon"] == 3
-  for row in (fp8, plain):
+  for row in (fp8, staggered):
     assert max(row["max_abs_err_by_step_vs_fp8_emulation"]) < 1e-4
   assert fp8["max_abs_err_by_step_vs_float32"][-1] > bf16["max_abs_err_by_step_vs_float32"][-1]
   assert rec["environment"]["jax"]

@@ -97,15 +97,15 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
                             model.absolute_targets)
   assert packed.ring.shape == (5, 8, 256, 128)
-  assert fp8_rollout._slots(256, 2, 8) == 2 and fp8_rollout._slots(256, 1, 8) == 4
-  assert fp8_rollout._slots(256, 2, 8, stagger=False) == 2
-  assert fp8_rollout._slots(256, 2, 9, stagger=False) == 3    # none divides 9: the most that fit
-  assert fp8_rollout._slots(256, 2, 9) == 2
+  assert fp8_rollout._slots(256, 2, 8, stagger=True) == 2 and fp8_rollout._slots(256, 1, 8) == 4
+  assert fp8_rollout._slots(256, 2, 8) == 2
+  assert fp8_rollout._slots(256, 2, 9) == 3    # none divides 9: the most that fit
+  assert fp8_rollout._slots(256, 2, 9, stagger=True) == 2
   bytes_ = fp8_rollout._shared_bytes
-  assert bytes_(256, 2, 3, stagger=False) <= fp8_rollout._SHARED_MEMORY_BYTES
-  assert bytes_(256, 2, 4, stagger=False) > fp8_rollout._SHARED_MEMORY_BYTES
-  assert bytes_(256, 2, 2) <= fp8_rollout._SHARED_MEMORY_BYTES < bytes_(256, 2, 3)
-  assert bytes_(256, 2, 2, copy_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
+  assert bytes_(256, 2, 3) <= fp8_rollout._SHARED_MEMORY_BYTES < bytes_(256, 2, 4)
+  assert (bytes_(256, 2, 2, stagger=True) <= fp8_rollout._SHARED_MEMORY_BYTES
+          < bytes_(256, 2, 3, stagger=True))
+  assert bytes_(256, 2, 2, stagger=True, copy_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
   for rows, stagger, swish, turns in ((64, True, "tanh", None), (128, True, "tanh", None),
                                       (128, False, "tanh", None), (128, True, "tanh-f16", True)):
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns:
@@ -131,6 +131,7 @@ def test_fp8_kernel_refuses_what_it_cannot_run():
   with pytest.raises(ValueError, match="swish"):
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, swish="fast")
   space = fp8_rollout.trace_events(128, 2, 2, layers=1)    # a trace's regions must fit
+  assert space != fp8_rollout.trace_events(128, 2, 2, layers=1, stagger=True)
   steps = (space - 4) // fp8_rollout.trace_regions_per_step(128, layers=1) + 1
   long = jnp.zeros((2, steps, 64, 2))
   with pytest.raises(ValueError, match=f"trace at most {steps - 1} steps"):
@@ -162,15 +163,15 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
                       or fp8_call(*a, **kw))
   plans = {}
   for dtype, extra in (("bfloat16", {}), ("float8_e4m3fn", {}),
-                       ("float8_e4m3fn", {"stagger": False})):
+                       ("float8_e4m3fn", {"stagger": True})):
     planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
                                  reward, stop, 1)
     with jax.disable_jit():
       _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                              jnp.full((2, 1), 0.5), 2)
     plans[dtype, bool(extra)] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
-  # once a CEM iteration, the horizon's steps; staggered by default
-  assert calls == [(4, True)] * 2 + [(4, False)] * 2
+  # once a CEM iteration, the horizon's steps; unstaggered by default
+  assert calls == [(4, False)] * 2 + [(4, True)] * 2
   fp8, bf16 = plans["float8_e4m3fn", False], plans["bfloat16", False]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)

@@ -31,10 +31,12 @@ of fp8):
   two fp8 parts a bias kept only about 8 bits, and its error flipped enough roundings of the
   activations to fp8 to put the states half as far from the emulation as fp8 puts them from
   float32 (interpreted, biases of about 0.3).
-- Whole chunks only (no halves); with ``stagger`` (the default) each layer's product runs in
-  column blocks of 128 outputs, one accumulator each, all issued before any is awaited, and
-  block q's swish runs while the later blocks' MMAs do, into the other of two activation
-  buffers. The noise is drawn in the kernel from seed words (:mod:`hashed_noise`), the
+- Whole chunks only (no halves). By default each layer's product is one accumulator, its
+  swish after all its MMAs, and the two compute warp groups take turns to issue their layers'
+  MMAs (``pingpong``), so that one's swish runs beside the other's products; with ``stagger``
+  each layer's product runs in column blocks of 128 outputs, one accumulator each, all issued
+  before any is awaited, and block q's swish runs while the later blocks' MMAs do, into the
+  other of two activation buffers (3% slower in the planner on an H100). The noise is drawn in the kernel from seed words (:mod:`hashed_noise`), the
   states' buffer as in the bf16 kernel.
 """
 
@@ -170,7 +172,7 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
 
 
 def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
-                  stagger: bool = True, copy_columns: int = 0) -> int:
+                  stagger: bool = False, copy_columns: int = 0) -> int:
   """Shared memory of one instance: actions, seed words, ring, layer 0, constants, biases,
   the float32 states, the rounded states, the activations (two buffers with ``stagger``),
   the copy warp group's draws (``copy_columns`` float32 columns a row; a 512-byte stand-in without);
@@ -182,7 +184,7 @@ def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
   return sum(_round_up(b, _ALIGN) for b in buffers) + 512
 
 
-def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True,
+def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = False,
            copy_columns: int = 0) -> int:
   """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
   divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
@@ -196,7 +198,7 @@ def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = True,
 
 def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, groups: int,
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
-                 interpret: bool, stagger: bool = True,
+                 interpret: bool, stagger: bool = False,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
@@ -531,7 +533,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws))
 
 
-def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = True,
+def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
                  copy_columns: int = 0) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
   (:func:`wgmma_rollout.spare_trace_regions`)."""
@@ -552,7 +554,7 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
                                              "pingpong", "copy_draws"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
-                    stagger: bool = True, interpret: bool | None = None,
+                    stagger: bool = False, interpret: bool | None = None,
                     trace_dir: str | None = None, halved_bias: bool = True,
                     clip: bool = False, pingpong: bool | None = None,
                     copy_draws: bool = False) -> jax.Array:
@@ -573,8 +575,10 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       tanh and FMA on packed float16 pairs: half the tanh instructions; :func:`_swish_f16`;
       experimental).
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
-      blocks' MMAs (two activation buffers; :func:`_kernel_call`); False: a layer's swish
-      after all its MMAs.
+      blocks' MMAs (two activation buffers; :func:`_kernel_call`); False (the default since
+      2026-12-25, with ``pingpong``): a layer's swish after all its MMAs. In the planner
+      (H100, 49f3c9a) unstaggered with turns took 2.261 ms a plan against staggered's 2.337
+      (x0.968, faster in 10/10 rounds, the same actions).
     interpret: run in the Mosaic GPU interpreter (None: off a GPU).
     trace_dir: on the GPU, each call writes its warp groups' named regions (actions_wait,
       chunk_wait, mma_wait, swish, slot_wait, ...; clock cycles at entry and exit) to a Chrome

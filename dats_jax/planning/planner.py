@@ -88,8 +88,10 @@ class PlannerConfig:
                            # while the next layer's first chunks are (hidden layers padded to
                            # 256). Both None: the kernel's choice, staggered half chunks where
                            # they apply (wgmma_rollout.chunk_options), whole chunks elsewhere.
-                           # fp8 kernel (whole chunks): True or None staggers each layer's
-                           # column blocks of 128 outputs, False does not
+                           # fp8 kernel (whole chunks): True staggers each layer's column
+                           # blocks of 128 outputs; False or None does not, the compute warp
+                           # groups taking turns to issue their MMAs (x0.968 of staggered's
+                           # plan time on an H100, benchmarks/README.md)
   draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel", the
                            # default), by XLA before it ("xla"), or in the kernel while the
                            # heads' last product runs ("kernel-early", experimental)

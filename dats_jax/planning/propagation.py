@@ -57,8 +57,8 @@ FP8_DTYPES = ("float8_e4m3fn", "float8_e5m2")
 def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None, stagger=None,
                 activations: str = "smem", hidden_multiple=None, swish=None) -> str | None:
   """Why this fp8 configuration cannot run (None where it can): fp8 runs on kernel "xla", and
-  float8_e4m3fn on "wgmma-rollout" with whole chunks (``stagger`` True or None: each layer in
-  column blocks, a block's swish beside the next's MMAs; False: not), activations in shared
+  float8_e4m3fn on "wgmma-rollout" with whole chunks (``stagger`` True: each layer in column
+  blocks, a block's swish beside the next's MMAs; False or None: not), activations in shared
   memory, the noise drawn in the kernel, the default padding and swish "exact", "tanh" or
   "tanh-f16" (the fp8 kernel's only; "tanh-bf16" does not build there: Mosaic GPU converts
   bf16 to fp8 only from PTX ISA 9.2)."""
@@ -274,7 +274,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if fp8:
       traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                          noise, block_rows=block_rows, swish=swish,
-                                         stagger=stagger is not False)
+                                         stagger=stagger is True)
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
