@@ -5,15 +5,15 @@
     python benchmarks/ptxas_report.py dump log.txt --out ptxas.json
 
 Reads ptxas's verbose report (``Used N registers``, ``N bytes spill stores``) and the SASS
-(counts of local loads and stores, ``LDL``/``STL``, which is where spilled registers go; and of
-the ``WARPGROUP``/``HGMMA`` and ``SETMAXNREG`` instructions, and of ``WARPGROUP.DEPBAR``, the
-waits for outstanding MMAs; and a histogram of every opcode, ``MUFU``, ``F2FP``, ``STS``,
-``FFMA``..., static counts: where a loop body is unrolled, what a step issues), and ptxas's
-"Potential Performance Loss" lines (where it
-serialises wgmma instructions, i.e. waits for each before the next), from every file given or found
-under a directory given, in the order they appear, one row per compiled entry function. Mosaic
-GPU writes the report to a file under MOSAIC_GPU_DUMP_TO (or to stdout without it), so both the
-directory and the captured log are accepted.
+(cuobjdump's or nvdisasm's listing: counts of local loads and stores, ``LDL``/``STL``, which is
+where spilled registers go; and of the ``WARPGROUP``/``HGMMA``/``QGMMA`` (fp8) and
+``SETMAXNREG`` instructions, and of ``WARPGROUP.DEPBAR``, the waits for outstanding MMAs; and a
+histogram of every opcode, ``MUFU``, ``F2FP``, ``STS``, ``FFMA``..., static counts: where a loop
+body is unrolled, what a step issues), and ptxas's "Potential Performance Loss" lines (where it
+serialises wgmma instructions, i.e. waits for each before the next), from every file given or
+found under a directory given, in the order they appear, one row per compiled entry function.
+Mosaic GPU writes the report to a file under MOSAIC_GPU_DUMP_TO (or to stdout without it), so
+both the directory and the captured log are accepted.
 """
 
 import argparse
@@ -28,10 +28,11 @@ _FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) b
 _USED = re.compile(r"Used (\d+) registers")
 _SMEM = re.compile(r"(\d+) bytes smem")
 _LOSS = re.compile(r"Potential Performance Loss:\s*(.*\S)")
-_SASS_FN = re.compile(r"^\s*Function : (\S+)", re.M)
+_SASS_FN = re.compile(r"^\s*Function : (\S+)|^\.text\.(\S+):", re.M)   # cuobjdump | nvdisasm
+_SECTION = re.compile(r"^//-{5,}", re.M)   # nvdisasm's next section (data after the code)
 _SASS_OP = re.compile(r"/\*[0-9a-f]{4,}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)")
 _SASS_COUNTS = {"local_loads": r"\bLDL(?:\.\S+)?\s", "local_stores": r"\bSTL(?:\.\S+)?\s",
-                "wgmma": r"\bHGMMA\.", "wgmma_waits": r"\bWARPGROUP\.DEPBAR\b",
+                "wgmma": r"\b[HQ]GMMA\.", "wgmma_waits": r"\bWARPGROUP\.DEPBAR\b",
                 "setmaxnreg": r"\bUSETMAXREG\b|\bSETMAXNREG\b",
                 "instructions": r"/\*[0-9a-f]{4,}\*/"}
 
@@ -65,10 +66,12 @@ def parse_sass(text: str) -> list[dict]:
   """One dict per ``Function :`` section of a SASS listing: counts of local loads and stores
   (spill traffic), warpgroup MMAs, register reallocations and instructions, and ``opcodes``:
   each opcode's count (its name before the first dot, the predicate dropped), most first."""
-  starts = [(m.start(), m.group(1)) for m in _SASS_FN.finditer(text)]
+  starts = [(m.start(), m.group(1) or m.group(2)) for m in _SASS_FN.finditer(text)]
   rows = []
   for i, (at, name) in enumerate(starts):
     body = text[at:starts[i + 1][0] if i + 1 < len(starts) else len(text)]
+    end = _SECTION.search(body)
+    body = body[:end.start()] if end else body
     ops = collections.Counter(_SASS_OP.findall(body))
     rows.append({"function": name, **{k: len(re.findall(p, body)) for k, p in
                                       _SASS_COUNTS.items()},

@@ -52,6 +52,22 @@ SASS = """\
         /*0010*/                   EXIT ;
 """
 
+# nvdisasm's listing of a cubin (what Mosaic GPU's MOSAIC_GPU_DUMP_SASS writes): data sections
+# whose byte lines carry addresses too, and the code under .text.<function>:
+NVDISASM = """\
+//--------------------- .debug_frame              --------------------------
+        /*0000*/ 	.byte	0xff, 0xff, 0xff, 0xff
+//--------------------- .text.kernel_c --------------------------
+	.section	.text.kernel_c,"ax",@progbits
+.text.kernel_c:
+.L_x_1:
+        /*0000*/                   MUFU.TANH R227, R88 ;
+        /*12270*/                   QGMMA.64x128x32.F32.E4M3.E4M3 R24, gdesc[UR4], R24 ;
+        /*12280*/              @!P1 BRA `(.L_x_1) ;
+//--------------------- .nv.shared.reserved.0      --------------------------
+        /*0000*/ 	.zero	16
+"""
+
 
 def test_ptxas_and_sass_counts(tmp_path):
   mod = _module()
@@ -70,6 +86,9 @@ def test_ptxas_and_sass_counts(tmp_path):
       "wgmma.mma_async instructions are serialized due to the presence of Extern calls in the "
       "function 'kernel_b'."]
   assert sass[1]["local_loads"] == sass[1]["local_stores"] == 0 and sass[1]["instructions"] == 2
+  (nv,) = mod.parse_sass(NVDISASM)       # the code section only; fp8 MMAs are QGMMA
+  assert (nv["function"], nv["instructions"], nv["wgmma"]) == ("kernel_c", 3, 1)
+  assert nv["opcodes"] == {"BRA": 1, "MUFU": 1, "QGMMA": 1}
   # A dump directory and a log file together; each row names its file.
   (tmp_path / "dump").mkdir()
   (tmp_path / "dump" / "k.ptxas").write_text(PTXAS)

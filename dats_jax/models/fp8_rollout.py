@@ -36,8 +36,9 @@ of fp8):
   MMAs (``pingpong``), so that one's swish runs beside the other's products; with ``stagger``
   each layer's product runs in column blocks of 128 outputs, one accumulator each, all issued
   before any is awaited, and block q's swish runs while the later blocks' MMAs do, into the
-  other of two activation buffers (3% slower in the planner on an H100). The noise is drawn in the kernel from seed words (:mod:`hashed_noise`), the
-  states' buffer as in the bf16 kernel.
+  other of two activation buffers (3% slower in the planner on an H100). The noise is drawn
+  in the kernel from seed words (:mod:`hashed_noise`), the states' buffer as in the bf16
+  kernel.
 """
 
 from __future__ import annotations
