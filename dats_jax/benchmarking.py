@@ -178,6 +178,8 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
     chunking = dict(zip(("half_chunks", "stagger"), wgmma_rollout.chunk_options(
         wgmma_rollout.padded_hidden(hidden, multiple), cfg.activations, cfg.mma == "overlap",
         cfg.half_chunks, cfg.stagger)))
+    if compute_dtype == "float8_e4m3fn":   # the fp8 kernel: whole chunks, staggered if asked
+      chunking = {"half_chunks": False, "stagger": cfg.stagger is True}
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
