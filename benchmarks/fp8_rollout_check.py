@@ -9,7 +9,8 @@ default chunk layout) roll the same rows of a walker2d-sized ensemble (5 members
 they are timed in turn over ``--rounds`` rounds (``benchmarking.time_interleaved``), and each
 one's states are compared with the flax ensemble's in float32 ("highest") on the same draws,
 and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh
-weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--slots`` times the fp8
+weights with a spread normaliser, as ``wgmma_rollout_check.py``; ``--bf16-turns`` also times
+the bf16 kernel with its compute warp groups taking turns; ``--slots`` times the fp8
 kernel with other ring slot counts too, ``--staggered`` also with each layer's column blocks
 staggered (``stagger=True``; the default since 2026-12-25 is unstaggered, the compute warp
 groups taking turns to issue their MMAs), and ``--variants`` with
@@ -52,6 +53,9 @@ def main(argv=None) -> int:
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
                        "tanh-f16, exact, staggered, unstaggered, pingpong, nopingpong, "
                        "copydraws, slotsN joined by '+'")
+  ap.add_argument("--bf16-turns", action="store_true",
+                  help="also time the bf16 kernel with its compute warp groups taking turns "
+                       "(pingpong=True), by default and with whole chunks, and whole alone")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
   if args.small:
@@ -87,6 +91,13 @@ def main(argv=None) -> int:
   interpret = args.small or None
   cases = [("bf16", lambda p, x: wgmma_rollout.rollout_sampled(
       p, x, acts, seeds, block_rows=block, interpret=interpret), p16, {})]
+  if args.bf16_turns:
+    for name, kw in (("bf16,pingpong", {"pingpong": True}),
+                     ("bf16,whole", {"half_chunks": False}),
+                     ("bf16,whole,pingpong", {"half_chunks": False, "pingpong": True})):
+      cases.append((name, lambda p, x, kw=kw: wgmma_rollout.rollout_sampled(
+          p, x, acts, seeds, block_rows=block, interpret=interpret, **kw), p16,
+          {"options": kw}))
   variants = [(slots, False) for slots in [None, *args.slots]]
   for slots, stagger in variants + [(None, True)] * args.staggered:
     name = "fp8" + ("" if slots is None else f",slots={slots}") + (",staggered" if stagger

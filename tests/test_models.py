@@ -752,9 +752,10 @@ def test_wgmma_rollout_kernel_lowers_for_a_gpu():
     assert "mosaic_gpu" in exported.mlir_module()
   # The noise drawn in the kernel from seed words (iota, integer hashing, log, cos in the
   # WGMMA layout), with the default staggered halves and with whole chunks, after the heads'
-  # products or while the last one runs (early_draws).
-  for chunks in ({}, {"half_chunks": False}, {"early_draws": True},
-                 {"half_chunks": False, "early_draws": True}):
+  # products or while the last one runs (early_draws), the two compute warp groups taking turns
+  # to issue their products' MMAs (pingpong) or not.
+  for chunks in ({}, {"half_chunks": False}, {"early_draws": True, "pingpong": True},
+                 {"half_chunks": False, "early_draws": True, "pingpong": True}):
     call = jax.vmap(lambda x, a, w: wr.rollout_sampled(packed, x, a, w, block_rows=128,
                                                        interpret=False, **chunks))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(

@@ -59,8 +59,8 @@ from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _SHARED_MEMORY_
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
 from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, horizon_kernel,
-                                           noise_scale, row_constant, spare_trace_regions,
-                                           trace_option, warp_group_draws)
+                                           mma_turns, noise_scale, row_constant,
+                                           spare_trace_regions, trace_option, warp_group_draws)
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -343,24 +343,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           plgpu.barrier_arrive(e_free.at[0])
           return eps
 
-        alternate = pingpong and groups == 2
-
-        def my_turn(t=None):
-          """With ``pingpong``: wait until the other warp group has issued its last layer's
-          MMAs (``t``: the step's first layer, which warp group 0 issues at once on step 0)."""
-          if not alternate:
-            return
-          if t is None:
-            plgpu.barrier_wait(turn.at[wg])
-            return
-
-          @pl.when(jnp.logical_or(wg > 0, t > 0))
-          def _():
-            plgpu.barrier_wait(turn.at[wg])
-
-        def pass_turn():
-          if alternate:
-            plgpu.barrier_arrive(turn.at[1 - wg])
+        my_turn, pass_turn, last_turn = mma_turns(turn, wg, pingpong and groups == 2)
 
         def buffer(b):                         # this warp group's activation buffer b
           return h_s.at[b].at[mine] if stagger else h_s.at[mine]
@@ -382,7 +365,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           any is awaited; ``src_slots``: the ring slots they read (released once their MMAs
           are done, before the last block's swish), where each of ``operands(q)``'s pairs is
           one chunk's. Stores swish(block q) to dst's columns q K8.. ``t``: the step, for
-          its first layer (:func:`my_turn`)."""
+          its first layer (``my_turn``: :func:`wgmma_rollout.mma_turns`)."""
           def run(*accs):
             my_turn(t)
             for q, acc in enumerate(accs):
@@ -479,11 +462,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           return carry
 
         _steps(step, horizon, cs, slots)
-        if alternate:                             # warp group 1's last turn handed over
-
-          @pl.when(wg == 0)
-          def _():
-            plgpu.barrier_wait(turn.at[0])
+        last_turn()
         plgpu.wait_smem_to_gmem(0)
 
     scratch = []

@@ -136,6 +136,36 @@ def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: in
                        row_constant(load, seeds_s, 1, layout, sampled))
 
 
+def mma_turns(turn, wg, on: bool):
+  """(wait, hand_over) for compute warp groups 0 and 1 taking turns to issue their products'
+  MMAs (``pingpong``): warp group 0 a product, then 1 the same, then 0 the next, ... ``turn``:
+  two barriers of one arrival, warp group w waiting on turn[w]. ``wait(t)`` before a product's
+  first MMA (``t``: the step of its first product, which warp group 0 issues at once on step
+  0), ``hand_over()`` after its last; ``last()`` once after the loop (warp group 1's last turn,
+  which warp group 0 takes, so every phase is observed). No-ops unless ``on``."""
+  def wait(t=None):
+    if not on:
+      return
+    if t is None:
+      plgpu.barrier_wait(turn.at[wg])
+      return
+
+    @pl.when(jnp.logical_or(wg > 0, t > 0))
+    def _():
+      plgpu.barrier_wait(turn.at[wg])
+
+  def hand_over():
+    if on:
+      plgpu.barrier_arrive(turn.at[1 - wg])
+
+  def last():
+    if on:
+      @pl.when(wg == 0)
+      def _():
+        plgpu.barrier_wait(turn.at[0])
+  return wait, hand_over, last
+
+
 def _pieces(h: int) -> list[int]:
   """Rows of each 64-row ring chunk of a layer with H' inputs (the last one shorter at an H'
   that is no multiple of 64)."""
@@ -302,8 +332,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                  state_in: str, piecewise: bool, interpret: bool,
                  trace: tuple[str, int] | None = None, halves: int = 1,
                  stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
-                 early_draws: bool = False, swizzled_states: bool = True):
+                 early_draws: bool = False, swizzled_states: bool = True,
+                 pingpong: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+
+  ``pingpong`` (two compute warp groups, not with stagger "across"): the warp groups take
+  turns to issue their products' MMAs (:func:`mma_turns`), layer 0, each hidden layer and each
+  head a product.
 
   ``noise``: the draws [K, H, R', 64] bf16, or with ``drawn`` = R (a member's rows) the seed
   words [K, 2, 64] uint32 (each word on every column), from which each step draws its noise in
@@ -378,7 +413,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
     rows = pl.ds(row_block * block, block)
 
     def scoped(a_s, n_s, ring_s, ak_s, consts_s, out_s,
-               loaded, ready, consumed, a_ready, a_free, n_ready, n_free, *scratch):
+               loaded, ready, consumed, a_ready, a_free, n_ready, n_free, turn, *scratch):
       h_s = scratch[0] if keep_h else None
       x_s = scratch[1:] if interpret else ()
 
@@ -436,6 +471,11 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           plgpu.set_max_registers(232, action="increase")
         mine = pl.ds(wg * BLOCK_ROWS, BLOCK_ROWS)
         plgpu.barrier_wait(loaded.at[0])
+        my_turn, pass_turn, last_turn = mma_turns(turn, wg, pingpong and groups == 2
+                                                  and not across)
+
+        def handing(items):         # ring_products' after: the turn passes after the last chunk
+          return {"after": {len(items) - 1: pass_turn}}
 
         def chunks(phase, items, acc, tail=None, **options):
           """The (j, pieces) chunks of one product of step phase ``phase`` into acc
@@ -486,12 +526,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             x = x_s[0].at[mine]
 
           def first(*accs):         # one accumulator per ring chunk of a 64-row chunk
+            my_turn(t)
             for q, acc in enumerate(accs):
               plgpu.wgmma(acc, a_s.at[mine],
                           ak_s if halves == 1 else ak_s.at[:, pl.ds(q * w, w)])
-            held = chunks(phase, [(q, lambda wr, acc=acc: [(acc, x, wr)])
-                                  for q, acc in enumerate(accs)], None, left_swish(accs[0], 1),
-                          drain=not across)
+            items = [(q, lambda wr, acc=acc: [(acc, x, wr)]) for q, acc in enumerate(accs)]
+            held = chunks(phase, items, None, left_swish(accs[0], 1), drain=not across,
+                          **({} if across else handing(items)))
             plgpu.barrier_arrive(a_free.at[0])   # the action products have finished
             if across:
               return across_layers(1, accs[1], held)
@@ -561,8 +602,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
                        for i, j in enumerate(j for j in range(c) if owner[j] == n)
                        for q, acc in enumerate(accs)]
               # the order of the ring: with stagger the left half's chunks first
+              my_turn()
               chunks(phase, sorted(items, key=lambda item: item[0]), None,
-                     left_swish(accs[0], 2))
+                     left_swish(accs[0], 2), **handing(items))
               return [acc[...] for acc in accs[stagger:]]
             piece = activate(pl.run_scoped(hidden, *accs))
 
@@ -584,7 +626,9 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
             leave a run_scoped body only as what it returns)."""
             def run(acc):
               got = []
-              chunks(phase, items, acc, (lambda: got.append(work())) if work else None)
+              my_turn()
+              chunks(phase, items, acc, (lambda: got.append(work())) if work else None,
+                     **handing(items))
               return acc[...], (got[0] if got else None)
             return pl.run_scoped(run, plgpu.ACC((BLOCK_ROWS, width), f32))
 
@@ -642,6 +686,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
           return nxt if carried else None
 
         _steps(step, horizon, cs, slots, start)
+        last_turn()
         plgpu.wait_smem_to_gmem(0)
 
     pl.run_scoped(
@@ -660,6 +705,7 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
+        plgpu.Barrier(num_arrivals=1, num_barriers=2),
         *([plgpu.SMEM((block, h), bf, transforms=swizzled)] if keep_h else []),
         *([plgpu.SMEM((block, STATES), bf, transforms=_transforms(STATES))] if interpret else []),
         collective_axes="wg",
@@ -719,7 +765,8 @@ def _steps(step, horizon: int, c: int, slots: int, carry=None):
 def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: bool,
                state_in: str, piecewise: bool, interpret: bool, trace=None, halves: int = 1,
                stagger: bool | str = False, sampled: int = STATES, drawn: int = 0,
-               early_draws: bool = False, swizzled_states: bool = True):
+               early_draws: bool = False, swizzled_states: bool = True,
+               pingpong: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, activations=activations,
@@ -727,7 +774,7 @@ def _batchable(groups: int, slots: int, activations: str, swish: str, overlap: b
                                  piecewise=piecewise, interpret=interpret, trace=trace,
                                  halves=halves, stagger=stagger, sampled=sampled,
                                  drawn=drawn, early_draws=early_draws,
-                                 swizzled_states=swizzled_states))
+                                 swizzled_states=swizzled_states, pingpong=pingpong))
 
 
 def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
@@ -740,7 +787,7 @@ def trace_events(h: int, groups: int, slots: int, activations: str = "smem",
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "activations", "swish",
                                              "overlap", "state_in", "piecewise", "interpret",
                                              "trace_dir", "half_chunks", "stagger", "halved",
-                                             "early_draws", "swizzled_states"))
+                                             "early_draws", "swizzled_states", "pingpong"))
 def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, noise: jax.Array,
                     block_rows: int = 128, slots: int | None = None,
                     activations: str = "smem", swish: str = "tanh", overlap: bool = True,
@@ -748,7 +795,8 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
                     interpret: bool | None = None, trace_dir: str | None = None,
                     half_chunks: bool | None = None,
                     stagger: bool | str | None = None, halved: bool = False,
-                    early_draws: bool = False, swizzled_states: bool = True) -> jax.Array:
+                    early_draws: bool = False, swizzled_states: bool = True,
+                    pingpong: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian.
 
   Step t: next = from_targets(s, mean_k + exp(logvar_k / 2) * noise[k, t]) as TSinf does step
@@ -811,6 +859,9 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
       log-variance's bounds) are computed while the heads' products run, not after them (the
       same numbers; experimental; ``draws="kernel-early"`` in the planner). Ignored given
       draws.
+    pingpong: at 128 rows, the two compute warp groups take turns to issue their products'
+      MMAs (:func:`mma_turns`; experimental; ignored with stagger "across"). In the fp8
+      kernel, unstaggered, it took the planner to x0.968 of the staggered time on an H100.
     swizzled_states: the states' shared-memory buffer in swizzled 16-column tiles (the
       default since 2026-12-24; the same numbers) or row-major (False, the layout before).
   """
@@ -882,7 +933,7 @@ def rollout_sampled(packed: RolloutPacked, x0: jax.Array, actions: jax.Array, no
   sampled = min(_round_up(s, 16), STATES)   # the columns that hold a state's targets
   out = _batchable(groups, slots, activations, swish, bool(overlap), state_in, bool(piecewise),
                    interpret, trace, halves, stagger, sampled, r if drawn else 0,
-                   bool(early_draws) and drawn, bool(swizzled_states))(
+                   bool(early_draws) and drawn, bool(swizzled_states), bool(pingpong))(
       halve_ring(packed.ring, stagger) if half_chunks and not halved else packed.ring,
       packed.action_kernel, packed.consts, x, acts, eps)
   return out[:, :, :r, :s]
