@@ -825,3 +825,61 @@ def test_packed_bf16_swish_emulation_is_swish_to_bf16_rounding():
   assert bool(jnp.all(err[~pos] <= jnp.abs(h[~pos]) / 2 * 2.0 ** -8 + 1e-3))
   assert float(err[~pos].max()) > 2e-3    # the cancellation is there (the bound is not loose)
   assert fused_wgmma.swish_function("tanh", interpret=True) is fused_wgmma.SWISH["tanh"]
+
+
+def _play_turns(products, slots, steps, hand_over):
+  """The ring and the turns of the whole-horizon kernels played out step by step in Python:
+  the copy warp group loads the ring chunks in order, chunk g into slot g mod ``slots`` once
+  both compute warp groups have released chunk g - slots; warp group 0 takes product p's turn
+  once warp group 1 has handed over product p - 1, warp group 1 once warp group 0 has handed
+  over product p; each issues its product's chunks in order as they load, releases a chunk
+  once it has issued the next (the overlapping MMAs) or the product ends, and hands over after
+  position ``hand_over(chunks, slots)``. ``products``: ring chunks of a step's products.
+  True when both warp groups finish, False when no one can move."""
+  sizes = [n for _ in range(steps) for n in products]
+  starts = [sum(sizes[:p]) for p in range(len(sizes))]
+  total = sum(sizes)
+  loaded = 0                              # chunks loaded so far (in ring order)
+  released = [set(), set()]
+  handed = [-1, -1]                       # the last product each warp group handed over
+  at = [(0, 0), (0, 0)]                   # (product, position) each warp group is at
+  while at[0][0] < len(sizes) or at[1][0] < len(sizes):
+    moved = False
+    while loaded < total and (loaded < slots or all(loaded - slots in r for r in released)):
+      loaded, moved = loaded + 1, True
+    for w in (0, 1):
+      p, n = at[w]
+      if p >= len(sizes):
+        continue
+      turn = handed[1] >= p - 1 if w == 0 else handed[0] >= p
+      g = starts[p] + n
+      if not turn or g >= loaded:
+        continue
+      if n:                               # issuing chunk n releases chunk n - 1
+        released[w].add(g - 1)
+      if n == hand_over(sizes[p], slots):
+        handed[w] = p
+      if n + 1 == sizes[p]:               # the product ends: its last chunk is released too
+        released[w].add(g)
+        at[w] = (p + 1, 0)
+      else:
+        at[w] = (p, n + 1)
+      moved = True
+    if not moved:
+      return False
+  return True
+
+
+def test_compute_warp_groups_taking_turns_never_stall_on_the_ring():
+  """wgmma_rollout.hand_over_after, played out against the ring (_play_turns): the products
+  of the bf16 kernel's steps at walker2d sizes (layer 0, 3 hidden layers and 2 heads, in half
+  chunks: 2, 8, 8, 8, 2, 2 with 6 slots; whole: 1, 4, 4, 4, 1, 1 with 3) and the fp8 kernel's
+  (2 chunks a product, 2 slots) finish for every slot count from 2 to 8, where handing over
+  after a product's last chunk, as at 1c4d80c, stalls once a product has more chunks than
+  there are slots."""
+  from dats_jax.models import wgmma_rollout as wr
+  last = lambda chunks, slots: chunks - 1          # noqa: E731
+  for products in ((2, 8, 8, 8, 2, 2), (1, 4, 4, 4, 1, 1), (2, 2, 2, 2, 2), (1, 3, 1)):
+    for slots in range(2, 9):
+      assert _play_turns(products, slots, 3, wr.hand_over_after), (products, slots)
+      assert _play_turns(products, slots, 3, last) == (max(products) <= slots), (products, slots)

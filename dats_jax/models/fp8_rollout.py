@@ -58,9 +58,10 @@ from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _SHARED_MEMORY_
                                          packed_swish_emulated, ring_products,
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
-from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, horizon_kernel,
-                                           mma_turns, noise_scale, row_constant,
-                                           spare_trace_regions, trace_option, warp_group_draws)
+from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, hand_over_after,
+                                           horizon_kernel, mma_turns, noise_scale,
+                                           row_constant, spare_trace_regions, trace_option,
+                                           warp_group_draws)
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -427,7 +428,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                                             b_operand(wr))]) for i in range(per)]
                 my_turn()
                 ring_products(acc, items, ring_s, ready, consumed, True,
-                              after={per - 1: pass_turn})
+                              after={hand_over_after(per, slots): pass_turn})
                 return acc[...]
               activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1,
                        buffer(0))
@@ -440,7 +441,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                                         b_operand(wr.at[pl.ds(0, HEADS)]))])
                      for i in range(per)]
             my_turn()
-            ring_products(acc, items, ring_s, ready, consumed, True, after={per - 1: pass_turn})
+            ring_products(acc, items, ring_s, ready, consumed, True,
+                          after={hand_over_after(per, slots): pass_turn})
             return acc[...]
           both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, HEADS), f32))
           with jax.named_scope("sample"):

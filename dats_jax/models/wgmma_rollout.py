@@ -136,9 +136,20 @@ def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: in
                        row_constant(load, seeds_s, 1, layout, sampled))
 
 
+def hand_over_after(chunks: int, slots: int) -> int:
+  """The position (from 0) of a product's ring chunk after whose MMAs are issued a compute
+  warp group hands the turn over (:func:`mma_turns`): the product's last chunk, or its
+  ``slots``-th where it has more. Later chunks reuse slots that only the other warp group can
+  free, once it has the turn (handing over after the last of more than ``slots`` chunks
+  stalls both: tests/test_models.py plays the ring and the turns out)."""
+  return min(chunks, slots) - 1
+
+
 def mma_turns(turn, wg, on: bool):
-  """(wait, hand_over) for compute warp groups 0 and 1 taking turns to issue their products'
-  MMAs (``pingpong``): warp group 0 a product, then 1 the same, then 0 the next, ... ``turn``:
+  """(wait, hand_over, last) for compute warp groups 0 and 1 taking turns to issue their
+  products' MMAs (``pingpong``): warp group 0 a product, then 1 the same, then 0 the next, ...
+  A product of more ring chunks than slots must hand over before its chunks wrap round the
+  ring (the other warp group frees the slots), else the kernel stalls. ``turn``:
   two barriers of one arrival, warp group w waiting on turn[w]. ``wait(t)`` before a product's
   first MMA (``t``: the step of its first product, which warp group 0 issues at once on step
   0), ``hand_over()`` after its last; ``last()`` once after the loop (warp group 1's last turn,
@@ -474,8 +485,12 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
         my_turn, pass_turn, last_turn = mma_turns(turn, wg, pingpong and groups == 2
                                                   and not across)
 
-        def handing(items):         # ring_products' after: the turn passes after the last chunk
-          return {"after": {len(items) - 1: pass_turn}}
+        def handing(items):
+          """ring_products' after: the turn passes once the product's first ``slots`` chunks
+          (all of them, if fewer) are issued (:func:`hand_over_after`). Handing over after
+          the last of a hidden layer's 8 half chunks, with 6 slots, as at 1c4d80c, stalls:
+          a call timing it on an H100 ran out its 220 s without a row."""
+          return {"after": {hand_over_after(len(items), slots): pass_turn}}
 
         def chunks(phase, items, acc, tail=None, **options):
           """The (j, pieces) chunks of one product of step phase ``phase`` into acc
