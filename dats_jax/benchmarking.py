@@ -181,7 +181,9 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
     if compute_dtype == "float8_e4m3fn":   # the fp8 kernel: whole chunks, staggered if asked
       chunking = {"half_chunks": False, "stagger": cfg.stagger is True}
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
-                    cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout)
+                    cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout,
+                    turns=(not chunking["stagger"] if compute_dtype == "float8_e4m3fn"
+                           and cfg.turns is None else bool(cfg.turns)))
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,

@@ -127,6 +127,13 @@
 #            fp8 planner's plans against float32 with a model trained on walker2d-mbbl
 #            (wgmma_rollout_check.py --plans whole,fp8 --plans-trained; needs .whl's MJX)
 #            (~300 s, a guess)
+#   turns    #7: the bf16 whole-horizon kernel with its compute warp groups taking turns
+#            (pingpong; hand-over fixed at 45c4812 after a stall at 1c4d80c; never run since):
+#            first the kernel alone (fp8_rollout_check.py --bf16-turns, 8 rounds, bounded at
+#            150 s in case it still stalls: bf16 default, with turns, whole chunks, whole with
+#            turns, fp8), then the target planner in turn at 10 plans a call from prepared
+#            weights: bf16, bf16 with turns, bf16 whole with turns (ab_planner.py) (~250 s, a
+#            guess)
 #   fp8sass  #7: what the fp8 kernel issues: fp8_rollout_check.py (2 rounds; its defaults and
 #            FP8SASS_VARIANTS, default "tanh-f16") compiled with ptxas's verbose report and the
 #            SASS, then benchmarks/ptxas_report.py: registers, spills and each kernel's opcode
@@ -362,6 +369,14 @@ for p in ${GPU_PENDING:-target}; do
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
         --plans default whole,fp8 --plans-trained walker2d-mbbl --out "$OUT/fp8_plans.json" \
         2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
+    turns) piece turns 250 && { . benchmarks/gpu_setup.sh
+      timeout 150 python3 benchmarks/fp8_rollout_check.py --rounds 8 --bf16-turns \
+        --out "$OUT/bf16_turns.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      P='"prepared": true, "plans_per_call": 10'
+      [ "$(left)" -gt 100 ] && timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py \
+        --case "{$P}" --case "{\"turns\": true, $P}" \
+        --case "{\"turns\": true, \"half_chunks\": false, $P}" --rounds 10 --repeats 30 \
+        --out "$OUT/bf16_turns_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300; } ;;
     fp8sass) piece fp8sass 80 && { . benchmarks/gpu_setup.sh; mkdir -p /tmp/fp8dump
       # the card has ptxas but no nvdisasm: carry .whl-tools (pip download nvidia-cuda-nvdisasm)
       ls .whl-tools/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps \
@@ -433,7 +448,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -246,6 +246,12 @@ def test_planner_chunks_flag_reaches_the_planner_config():
   with pytest.raises(UsageError, match="half_chunks is an option"):
     resolve_config(parse(["--planner-chunks", "halves", "--planner-activations", "registers"]),
                    "dats", 1)
+  # Whether the compute warp groups take turns (None: the kernel's choice).
+  assert resolve_config(parse([]), "dats", 1).planner.turns is None
+  assert resolve_config(parse(["--planner-turns", "on"]), "dats", 1).planner.turns is True
+  assert resolve_config(parse(["--planner-turns", "off"]), "dats", 1).planner.turns is False
+  with pytest.raises(UsageError, match="--planner-turns takes on or off"):
+    resolve_config(parse(["--planner-turns", "yes"]), "dats", 1)
   # Where the noise is drawn, and CEM iterations per device-loop step.
   assert resolve_config(parse([]), "dats", 1).planner.draws is None          # the kernel's
   assert resolve_config(parse(["--planner-draws", "xla"]), "dats", 1).planner.draws == "xla"

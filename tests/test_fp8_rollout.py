@@ -159,19 +159,21 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   calls = []
   fp8_call = fp8_rollout.rollout_sampled
   monkeypatch.setattr(fp8_rollout, "rollout_sampled",
-                      lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"]))
+                      lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"],
+                                                     kw["pingpong"]))
                       or fp8_call(*a, **kw))
   plans = {}
   for dtype, extra in (("bfloat16", {}), ("float8_e4m3fn", {}),
-                       ("float8_e4m3fn", {"stagger": True})):
+                       ("float8_e4m3fn", {"stagger": True, "turns": False})):
     planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
                                  reward, stop, 1)
     with jax.disable_jit():
       _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                              jnp.full((2, 1), 0.5), 2)
     plans[dtype, bool(extra)] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
-  # once a CEM iteration, the horizon's steps; unstaggered by default
-  assert calls == [(4, False)] * 2 + [(4, True)] * 2
+  # once a CEM iteration, the horizon's steps; unstaggered by default, turns the kernel's
+  # choice (PlannerConfig.turns None) unless set
+  assert calls == [(4, False, None)] * 2 + [(4, True, False)] * 2
   fp8, bf16 = plans["float8_e4m3fn", False], plans["bfloat16", False]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)

@@ -74,6 +74,10 @@ OVERRIDES = [
     ("planner-hidden-multiple", "planner.hidden_multiple", int,
      "wgmma-rollout: hidden layers padded to a multiple of 64 (default) or 16 (experimental: "
      "208 for 200 units, 0.69x the multiply-adds; whole chunks)"),
+    ("planner-turns", "planner.turns", str,
+     "wgmma-rollout at 128 rows: on or off: its two compute warp groups take turns to issue "
+     "their MMAs (default: on for --planner-dtype float8_e4m3fn, where it took a plan 3% less "
+     "time on an H100, off for bfloat16, where it is experimental)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
@@ -196,6 +200,10 @@ def resolve_config(args, algo: str, delay: int):
         raise UsageError(f"--{flag} takes {', '.join(names)} or {last}, got {value!r}")
       _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
       value = CHUNK_LAYOUTS[value]["half_chunks"]
+    if path == "planner.turns":
+      if value not in ("on", "off"):
+        raise UsageError(f"--{flag} takes on or off, got {value!r}")
+      value = value == "on"
     _set(d, path, value)
   if args.initial_action is not None:
     try:

@@ -104,6 +104,10 @@ class PlannerConfig:
   prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
                            # whole-horizon rollout in one call, where it has one (else a step
                            # at a time)
+  turns: bool | None = None  # wgmma-rollout at 128 rows: its two compute warp groups take
+                           # turns to issue their products' MMAs (None: the kernel's choice,
+                           # on for fp8 unstaggered, off for bf16; bf16 with turns is
+                           # experimental and not yet run on a card)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -382,11 +386,12 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
   (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
-  half_chunks, stagger, draws);
+  half_chunks, stagger, draws, hidden_multiple, turns);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
                                     config.mma == "overlap", config.half_chunks,
-                                    config.stagger, config.draws, config.hidden_multiple)
+                                    config.stagger, config.draws, config.hidden_multiple,
+                                    config.turns)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

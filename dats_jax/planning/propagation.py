@@ -99,7 +99,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           activations: str = "smem", swish: str = "tanh",
                           overlap: bool = True, half_chunks: bool | None = None,
                           stagger: bool | str | None = None, draws: str | None = None,
-                          hidden_multiple: int | None = None):
+                          hidden_multiple: int | None = None, turns: bool | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -149,6 +149,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
       default's time on an H200); other kernels ignore it.
+    turns: "wgmma-rollout" at 128 rows: the two compute warp groups take turns to issue
+      their products' MMAs (``pingpong`` of both kernels; None: on for fp8 unstaggered, off
+      for bf16; bf16 with turns is experimental); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64):
     raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
@@ -274,14 +277,15 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if fp8:
       traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                          noise, block_rows=block_rows, swish=swish,
-                                         stagger=stagger is True)
+                                         stagger=stagger is True, pingpong=turns)
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
                                            activations=activations, swish=swish,
                                            overlap=overlap, half_chunks=half_chunks,
                                            stagger=stagger, halved=halved,
-                                           early_draws=draws == "kernel-early")
+                                           early_draws=draws == "kernel-early",
+                                           pingpong=bool(turns))
     else:
       traj = fused_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows, num_warps=num_warps)
