@@ -19,7 +19,8 @@ of bias (the bias added before halving: ``halved_bias=False``), clip (clip befor
 conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), staggered, unstaggered,
 pingpong (the two compute warp groups take turns to issue their MMAs: ``pingpong=True``;
 nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=True``),
-slotsN (N ring slots), joined by "+"
+states32 (packed with 32 state columns: ``pack(..., state_columns=32)``), slotsN (N ring
+slots), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -52,7 +53,7 @@ def main(argv=None) -> int:
   ap.add_argument("--variants", nargs="*", default=[],
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
                        "tanh-f16, exact, staggered, unstaggered, pingpong, nopingpong, "
-                       "copydraws, slotsN joined by '+'")
+                       "copydraws, states32, slotsN joined by '+'")
   ap.add_argument("--bf16-turns", action="store_true",
                   help="also time the bf16 kernel with its compute warp groups taking turns "
                        "(pingpong=True), by default and with whole chunks, and whole alone")
@@ -118,6 +119,10 @@ def main(argv=None) -> int:
   for variant in args.variants:
     names = variant.split("+")
     slot_names = [n for n in names if n.startswith("slots") and n[5:].isdigit()]
+    packed = p8
+    if "states32" in names:             # packed with 32 state columns (pack's state_columns)
+      names.remove("states32")
+      packed = fp8_rollout.pack(params, norm, s, model.absolute_targets, state_columns=32)
     if not all(n in tokens for n in names if n not in slot_names):
       raise SystemExit(f"--variants takes {', '.join(tokens)} or slotsN joined by '+', got "
                        f"{variant!r}")
@@ -125,14 +130,15 @@ def main(argv=None) -> int:
     kw.update(("slots", int(n[5:])) for n in slot_names)
     fn = (lambda p, x, kw=kw: fp8_rollout.rollout_sampled(p, x, acts, seeds, block_rows=block,
                                                             interpret=interpret, **kw))
-    info = {"stagger": kw.get("stagger", False), "options": kw,
+    sc = packed.first.shape[-1]
+    info = {"stagger": kw.get("stagger", False), "options": kw, "state_columns": sc,
             "slots": kw.get("slots") or fp8_rollout._slots(
-                p8.ring.shape[2], block // 64, p8.ring.shape[1],
-                stagger=kw.get("stagger", False))}
+                packed.ring.shape[2], block // 64, packed.ring.shape[1],
+                stagger=kw.get("stagger", False), state_columns=sc)}
     try:
       if not args.small:
-        jax.jit(fn).lower(p8, x0).compile()
-      cases.append(("fp8," + variant, fn, p8, info))
+        jax.jit(fn).lower(packed, x0).compile()
+      cases.append(("fp8," + variant, fn, packed, info))
     except Exception as e:  # noqa: BLE001 - a variant that does not build is a result
       failed.append({"kernel": "fp8," + variant, **info,
                      "error": f"{type(e).__name__}: {e}"[:1500]})

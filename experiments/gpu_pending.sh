@@ -119,7 +119,8 @@
 #            2026-12-25, 49f3c9a: correct; unstaggered with the compute warp groups taking
 #            turns, the default since, x0.968 of staggered's plan time): first the kernel alone
 #            beside the bf16 one, timed in turn over 10 rounds, with FP8_VARIANTS
-#            (fp8_rollout_check.py --variants; default "staggered copydraws tanh-f16"), their
+#            (fp8_rollout_check.py --variants; default "staggered states32 states32+slots2":
+#            32 state columns, 4 ring slots by default there, never run on a card), their
 #            states against float32 and the fp8 kernel's against the XLA fp8 emulation; then
 #            the fp8 kernel's regions traced (wgmma_rollout_profile.py --fp8, 128 rows, 8
 #            steps, unstaggered and staggered); then the target planner in turn at 10 plans a
@@ -355,7 +356,7 @@ for p in ${GPU_PENDING:-target}; do
     fp8) piece fp8 200 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${FP8_VARIANTS:-staggered copydraws tanh-f16} \
+        --variants ${FP8_VARIANTS:-staggered states32 states32+slots2} \
         --out "$OUT/fp8_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       timeout 90 python3 benchmarks/wgmma_rollout_profile.py --fp8 --case 128,2,8,tanh,full \
         --case 128,2,8,tanh,staggered --trace-dir /tmp/fp8_traces \

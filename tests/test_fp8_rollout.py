@@ -46,6 +46,7 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
 
 @pytest.mark.parametrize("hidden,stagger,options", [
     ((40, 40), True, {"copy_draws": True}), ((150, 60), True, {}),
+    ((150, 60), False, {"state_columns": 32}),
     ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
     ((150, 60), True, {"swish": "tanh-f16"})])
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
@@ -58,10 +59,13 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   compute warp groups, 128 rows, stall in the interpreter on this 2-core machine: three host
   threads block on barriers inside XLA calls; they are checked by lowering, below.)"""
   model, params, norm, x0, acts, seeds = _case(hidden=hidden, rows=128)
-  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
+  options = dict(options)
+  columns = options.pop("state_columns", 64)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=columns)
   wide = 128 * (1 + (max(hidden) > 128))
   assert packed.ring.dtype == jnp.float8_e4m3fn
   assert packed.ring.shape == (2, len(hidden) * wide // 128, wide, 128)   # layer 0 resident
+  assert packed.first.shape == (2, wide, columns) and packed.consts.shape == (2, 7, columns)
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
                                       stagger=stagger, **{"swish": "exact", **options})
@@ -89,9 +93,10 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   the 32-, 64- and 128-byte swizzles; staggered (two activation buffers) and not, and with
   swish on float16 pairs (whose conversion to fp8 pairs Mosaic GPU has) with the compute warp
   groups taking turns (also unstaggered: the default there) and the copy warp group drawing
-  the noise (two compute warp groups stall in the interpreter here: only lowered). Unstaggered,
-  at 128 rows 3 slots fit (199 KiB) but 2, which divide a step's 8 chunks, are taken (faster
-  on an H100); staggered only 2 fit; at 64 rows 4."""
+  the noise (two compute warp groups stall in the interpreter here: only lowered), and packed
+  with 32 state columns (4 ring slots). Unstaggered, at 128 rows 3 slots fit (204.5 KiB) but
+  2, which divide a step's 8 chunks, are taken (faster on an H100); with 32 state columns 4
+  fit; staggered only 2 fit; at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
@@ -106,15 +111,23 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   assert (bytes_(256, 2, 2, stagger=True) <= fp8_rollout._SHARED_MEMORY_BYTES
           < bytes_(256, 2, 3, stagger=True))
   assert bytes_(256, 2, 2, stagger=True, copy_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
-  for rows, stagger, swish, turns in ((64, True, "tanh", None), (128, True, "tanh", None),
-                                      (128, False, "tanh", None), (128, True, "tanh-f16", True)):
+  # 32 state columns leave room for 4 slots (two layers of the ring) unstaggered
+  assert fp8_rollout._slots(256, 2, 8, state_columns=32) == 4
+  narrow = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
+                            model.absolute_targets, state_columns=32)
+  assert narrow.first.shape == (5, 256, 32) and narrow.ring.shape == packed.ring.shape
+  for rows, stagger, swish, turns, p in ((64, True, "tanh", None, packed),
+                                         (128, True, "tanh", None, packed),
+                                         (128, False, "tanh", None, packed),
+                                         (128, True, "tanh-f16", True, packed),
+                                         (128, False, "tanh", None, narrow)):
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
                                                 swish=swish, interpret=False, pingpong=turns,
                                                 copy_draws=turns is True),
                     in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
-        packed, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
+        p, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
         jnp.zeros((2, 5, 2), jnp.uint32))
     assert "mosaic_gpu" in exported.mlir_module()
 
@@ -140,6 +153,15 @@ def test_fp8_kernel_refuses_what_it_cannot_run():
   w_state = wide.init(jax.random.key(0))
   with pytest.raises(ValueError, match="at most 256"):
     fp8_rollout.pack(wide.elite_params(w_state), w_state.normalizer, 3, wide.absolute_targets)
+  with pytest.raises(ValueError, match="state_columns 64 or 32"):
+    fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=16)
+  big = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 40, 2)
+  b_state = big.init(jax.random.key(0))
+  with pytest.raises(ValueError, match="at most 32 state dimensions"):
+    fp8_rollout.pack(big.elite_params(b_state), b_state.normalizer, 40, big.absolute_targets,
+                     state_columns=32)
+  assert fp8_rollout.pack(big.elite_params(b_state), b_state.normalizer, 40,
+                          big.absolute_targets).first.shape[-1] == 64
 
 
 def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):

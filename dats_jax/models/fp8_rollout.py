@@ -14,7 +14,8 @@ of fp8):
 - fp8 wgmma takes its B operand K-major only, so every weight block is stored output-major
   ([outputs, inputs], inputs contiguous) and multiplied through a transposed view.
 - Layer 0 stays in shared memory for the whole call (it is not streamed): its state rows
-  [H', 64] (the 64-byte swizzle) and its action rows [H', 32] (the 32-byte swizzle). The
+  [H', SC] (SC = 64 state columns, the 64-byte swizzle; or 32, the 32-byte swizzle: pack's
+  ``state_columns``) and its action rows [H', 32] (the 32-byte swizzle). The
   kernel normalises each state in float32 (consts rows 3 and 4) before rounding it to fp8,
   as the fp8-emulating XLA layers do; rounding the raw state and folding the normaliser into
   the weights, as the bf16 kernel does, would lose up to 2^-4 |x| / std of a state near its
@@ -24,8 +25,8 @@ of fp8):
   is exact in bf16, but an fp8 weight under 2^-5 would halve into the subnormals and lose
   bits; the swish takes t = h / 2 in one FMA of the product with the halved bias (the
   kernel's ``halved_bias``, the same float32 value).
-- The two heads share H' / 128 chunks of [128, 128] outputs (the mean in columns 0-63, the
-  raw log-variance in 64-127).
+- The two heads share H' / 128 chunks of [2 SC, 128] outputs (the mean in columns 0 to SC -
+  1, the raw log-variance in SC to 2 SC - 1).
 - Every bias is added in float32 to the product's accumulator (``Fp8Packed.bias``, consts rows
   5 and 6 for the heads), not carried through the MMA on ones units as in the bf16 kernel: as
   two fp8 parts a bias kept only about 8 bits, and its error flipped enough roundings of the
@@ -53,7 +54,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.ensemble import layer_names, round_operand
-from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, ONES, _SHARED_MEMORY_BYTES,
+from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          _round_up, fold_vmap_into_members, packed_swish,
                                          packed_swish_emulated, ring_products,
                                          swish_function)
@@ -65,9 +66,8 @@ from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, hand_over_a
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
-STATES = STATE_COLUMNS  # 64 state columns; the last two hold 1.0 (layer 0's bias inputs)
+STATES = STATE_COLUMNS  # state columns by default (64; or 32: pack's state_columns)
 ACTIONS8 = 32           # padded action columns (fp8 wgmma's K comes in 32s)
-HEADS = 128             # the two heads' outputs: mean 0-63, raw log-variance 64-127
 MAX_HIDDEN = 256        # wgmma's largest N
 MAX_SLOTS = 4
 MEMORY_REGISTERS = 72   # with copy_draws: the copy warp group's registers (it draws the noise),
@@ -80,10 +80,10 @@ CONST_ROWS = 7          # exp(-max), exp(min), keep, state mean, 1 / state std, 
 class Fp8Packed(NamedTuple):
   """A model packed for :func:`rollout_sampled`."""
   ring: jax.Array     # [K, C, H', 128] fp8: each hidden layer's H'/128 chunks, then the heads'
-                      # (their first 128 rows), output-major
-  first: jax.Array    # [K, H', 64] fp8: layer 0's state rows, output-major
+                      # (their first 2 SC rows), output-major
+  first: jax.Array    # [K, H', SC] fp8: layer 0's state rows, output-major
   action: jax.Array   # [K, H', 32] fp8: layer 0's action rows, output-major
-  consts: jax.Array   # [K, 7, 64] float32: CONST_ROWS per state column
+  consts: jax.Array   # [K, 7, SC] float32: CONST_ROWS per state column
   bias: jax.Array     # [K, L + 1, H'] float32: layer 0's and each hidden layer's biases
   action_norm: jax.Array  # [K, 2, A] float32: the actions' mean and 1 / std
 
@@ -125,17 +125,24 @@ def padded_hidden(hidden_sizes) -> int:
   return _round_up(max(hidden_sizes), K8)
 
 
-def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
+def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATES) -> Fp8Packed:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
   :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
-  are deltas). Raises ValueError when S > 62, A > 32 or a hidden layer is wider than 256."""
+  are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32;
+  experimental: half the states' shared memory and output, heads of 64 outputs, room for a
+  fourth ring slot unstaggered at 128 rows; not yet run on a card). Raises ValueError when S
+  > state_columns, A > 32 or a hidden layer is wider than 256."""
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
   k, n_in, _ = kernels[0].shape
   s, a = obs_size, n_in - obs_size
-  if s > STATES - ONES:
-    raise ValueError(f"the fp8 roll-out takes at most {STATES - ONES} state dimensions, got {s}")
+  sc = state_columns
+  if sc not in (STATES, STATES // 2):
+    raise ValueError(f"the fp8 roll-out takes state_columns {STATES} or {STATES // 2}, got {sc}")
+  if s > sc:
+    raise ValueError(f"the fp8 roll-out takes at most {sc} state dimensions at state_columns "
+                     f"{sc}, got {s}")
   if a > ACTIONS8:
     raise ValueError(f"the fp8 roll-out takes at most {ACTIONS8} action dimensions, got {a}")
   widest = max(w.shape[2] for w in kernels[:-1])
@@ -145,17 +152,17 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
                      f"got {widest}")
   out_t = lambda m: round_operand(jnp.swapaxes(m, -1, -2), F8)  # noqa: E731 - output-major
   w0 = kernels[0]
-  first = out_t(_padded(w0[:, :s], STATES, h))                                # [K, H', 64]
+  first = out_t(_padded(w0[:, :s], sc, h))                                    # [K, H', SC]
   action = out_t(_padded(w0[:, s:], ACTIONS8, h))                              # [K, H', 32]
   chunks = []
   for w in kernels[1:-1]:
     m = _padded(w, h, h)                                                       # [K, H', H']
     chunks += [m[:, i:i + K8] for i in range(0, h, K8)]                        # [K, 128, H']
   w_out = kernels[-1]
-  heads = jnp.zeros((k, h, HEADS), jnp.float32)
+  heads = jnp.zeros((k, h, 2 * sc), jnp.float32)
   heads = heads.at[:, :w_out.shape[1], :s].set(w_out[:, :, :s])
-  heads = heads.at[:, :w_out.shape[1], HEADS // 2:HEADS // 2 + s].set(w_out[:, :, s:2 * s])
-  chunks += [jnp.zeros((k, K8, h), jnp.float32).at[:, :, :HEADS].set(heads[:, i:i + K8])
+  heads = heads.at[:, :w_out.shape[1], sc:sc + s].set(w_out[:, :, s:2 * s])
+  chunks += [jnp.zeros((k, K8, h), jnp.float32).at[:, :, :2 * sc].set(heads[:, i:i + K8])
              for i in range(0, h, K8)]
   ring = jnp.stack([out_t(c) for c in chunks], axis=1)                         # [K, C, H', 128]
   b_out = biases[-1]
@@ -165,7 +172,7 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
           (keep, 1.0), (jnp.broadcast_to(mean[:s], (k, s)), 0.0),
           (jnp.broadcast_to(1.0 / std[:s], (k, s)), 1.0), (b_out[:, :s], 0.0),
           (b_out[:, s:2 * s], 0.0))
-  consts = jnp.stack([jnp.full((k, STATES), fill, jnp.float32).at[:, :s].set(x)
+  consts = jnp.stack([jnp.full((k, sc), fill, jnp.float32).at[:, :s].set(x)
                       for x, fill in rows], axis=1)
   action_norm = jnp.broadcast_to(jnp.stack([mean[s:], 1.0 / std[s:]]), (k, 2, a))
   bias = jnp.stack([jnp.zeros((k, h), jnp.float32).at[:, :b.shape[1]].set(b)
@@ -174,26 +181,27 @@ def pack(params, normalizer, obs_size: int, absolute) -> Fp8Packed:
 
 
 def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
-                  stagger: bool = False, copy_columns: int = 0) -> int:
+                  stagger: bool = False, copy_columns: int = 0,
+                  state_columns: int = STATES) -> int:
   """Shared memory of one instance: actions, seed words, ring, layer 0, constants, biases,
   the float32 states, the rounded states, the activations (two buffers with ``stagger``),
   the copy warp group's draws (``copy_columns`` float32 columns a row; a 512-byte stand-in without);
   each buffer on a 1 KiB boundary."""
-  rows = groups * BLOCK_ROWS
-  buffers = [rows * ACTIONS8, 4 * 2 * STATES, slots * h * K8, h * STATES, h * ACTIONS8,
-             4 * CONST_ROWS * STATES, 4 * (layers + 1) * h, 4 * rows * STATES, rows * STATES,
+  rows, sc = groups * BLOCK_ROWS, state_columns
+  buffers = [rows * ACTIONS8, 4 * 2 * sc, slots * h * K8, h * sc, h * ACTIONS8,
+             4 * CONST_ROWS * sc, 4 * (layers + 1) * h, 4 * rows * sc, rows * sc,
              (1 + stagger) * rows * h, 4 * rows * copy_columns or 4 * 8 * 16]
   return sum(_round_up(b, _ALIGN) for b in buffers) + 512
 
 
 def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = False,
-           copy_columns: int = 0) -> int:
+           copy_columns: int = 0, state_columns: int = STATES) -> int:
   """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
   divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
   128 rows) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127 ms,
   against 0.858 ms for the bf16 kernel (benchmarks/results/fp8_h100_43081bd/)."""
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
-          if _shared_bytes(h, groups, n, layers, stagger, copy_columns)
+          if _shared_bytes(h, groups, n, layers, stagger, copy_columns, state_columns)
           <= _SHARED_MEMORY_BYTES] or [2]
   return max(fits, key=lambda n: (c % n == 0, n))
 
@@ -203,7 +211,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  interpret: bool, stagger: bool = False,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False):
-  """The pallas kernel: member k's rows through H steps -> states [K, H, R', 64] float32.
+  """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
   issuing the TMA copies (the start states, layer 0, the constants and seed words once; each
@@ -230,13 +238,15 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   step t - 1's) into a shared-memory buffer, which the compute warp groups read instead of
   drawing the noise themselves (the same draws: :func:`wgmma_rollout.warp_group_draws`)."""
   k, cs, h, _ = ring.shape
+  sc = first.shape[-1]                # state columns (STATES or half)
+  heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
   per = h // K8                       # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
   block = groups * BLOCK_ROWS
   f32 = jnp.float32
   layout = plgpu.Layout.WGMMA
   swish_fn = _swish(swish, interpret)
-  chunk_rows = [h] * (cs - per) + [HEADS] * per
+  chunk_rows = [h] * (cs - per) + [heads_n] * per
 
   def load(ref, idx, layout=layout):
     if interpret:
@@ -332,7 +342,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           dst[...] = ref[...].T
           return dst
 
-        def column(n, width=STATES):           # constant n (CONST_ROWS) on every row
+        def column(n, width=sc):               # constant n (CONST_ROWS) on every row
           return row_constant(load, consts_s, n, layout, width)
 
         def draws(t):
@@ -438,23 +448,23 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           def heads(acc):
             items = [(slot(phase, layers * per + i),
                       lambda wr, i=i: [(last.at[:, pl.ds(i * K8, K8)],
-                                        b_operand(wr.at[pl.ds(0, HEADS)]))])
+                                        b_operand(wr.at[pl.ds(0, heads_n)]))])
                      for i in range(per)]
             my_turn()
             ring_products(acc, items, ring_s, ready, consumed, True,
                           after={hand_over_after(per, slots): pass_turn})
             return acc[...]
-          both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, HEADS), f32))
+          both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, heads_n), f32))
           with jax.named_scope("sample"):
-            mean = both[:, :STATES] + column(5)
-            raw = both[:, STATES:] + column(6)
-            narrow = lambda v: v if sampled == STATES else v[:, :sampled]  # noqa: E731
+            mean = both[:, :sc] + column(5)
+            raw = both[:, sc:] + column(6)
+            narrow = lambda v: v if sampled == sc else v[:, :sampled]  # noqa: E731
             scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
             noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * draws(t))
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
-            if sampled == STATES:
+            if sampled == sc:
               out_s.at[mine][...] = noisy
             else:
               out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
@@ -470,19 +480,19 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
     scratch = []
     if interpret:                         # B operands transposed, a warp group's own each
       scratch = [plgpu.SMEM((groups, *shape), F8) for shape in
-                 sorted({(K8, h), (K8, HEADS), (STATES, h), (ACTIONS8, h), (STATES, K8),
+                 sorted({(K8, h), (K8, heads_n), (sc, h), (ACTIONS8, h), (sc, K8),
                          (ACTIONS8, K8)})]
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
-        plgpu.SMEM((2, STATES), jnp.uint32),
+        plgpu.SMEM((2, sc), jnp.uint32),
         plgpu.SMEM((slots, h, K8), F8, transforms=_transforms(K8)),
-        plgpu.SMEM((h, STATES), F8, transforms=_transforms(STATES)),
+        plgpu.SMEM((h, sc), F8, transforms=_transforms(sc)),
         plgpu.SMEM((h, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
-        plgpu.SMEM((CONST_ROWS, STATES), f32),
+        plgpu.SMEM((CONST_ROWS, sc), f32),
         plgpu.SMEM((layers + 1, h), f32),
-        plgpu.SMEM((block, STATES), f32, transforms=STATE_TRANSFORMS),
-        plgpu.SMEM((block, STATES), F8, transforms=_transforms(STATES)),
+        plgpu.SMEM((block, sc), f32, transforms=STATE_TRANSFORMS),
+        plgpu.SMEM((block, sc), F8, transforms=_transforms(sc)),
         plgpu.SMEM((2, block, h) if stagger else (block, h), F8, transforms=_transforms(K8)),
         plgpu.Barrier(num_arrivals=6, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
@@ -498,7 +508,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         collective_axes="wg",
     )
 
-  return horizon_kernel(body, k, horizon, r, block, groups, trace, interpret)(
+  return horizon_kernel(body, k, horizon, r, block, groups, trace, interpret, sc)(
       ring, first, action, consts, bias, x0, actions, seeds)
 
 
@@ -516,11 +526,11 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
-                 copy_columns: int = 0) -> int:
+                 copy_columns: int = 0, state_columns: int = STATES) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
   (:func:`wgmma_rollout.spare_trace_regions`)."""
-  return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger, copy_columns),
-                             groups)
+  return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger, copy_columns,
+                                           state_columns), groups)
 
 
 def trace_regions_per_step(h: int, layers: int = 3) -> int:
@@ -594,13 +604,17 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
   pingpong = not stagger if pingpong is None else bool(pingpong)
-  sampled = min(_round_up(x0.shape[-1], 16), STATES)   # the state columns drawn for
+  sc = packed.first.shape[-1]                          # state columns (pack's state_columns)
+  if x0.shape[-1] > sc:
+    raise ValueError(f"the fp8 roll-out was packed for at most {sc} state dimensions, got "
+                     f"{x0.shape[-1]}")
+  sampled = min(_round_up(x0.shape[-1], 16), sc)       # the state columns drawn for
   copied = sampled if copy_draws else 0
-  slots = _slots(h, groups, c, layers, stagger, copied) if slots is None else slots
+  slots = _slots(h, groups, c, layers, stagger, copied, sc) if slots is None else slots
   most = max(2, min(MAX_SLOTS, c))
   if not 2 <= slots <= most:
     raise ValueError(f"the fp8 roll-out takes 2 to {most} ring slots here, got {slots}")
-  need = _shared_bytes(h, groups, slots, layers, stagger, copied)
+  need = _shared_bytes(h, groups, slots, layers, stagger, copied, sc)
   if need > _SHARED_MEMORY_BYTES:
     raise ValueError(f"the fp8 roll-out needs {need // 1024} KiB of shared memory at "
                      f"{block_rows} rows and {slots} ring slots (at most "
@@ -608,16 +622,16 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   _, horizon, r, a = actions.shape
   trace = None
   if trace_dir is not None and not interpret:
-    trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied),
+    trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied, sc),
                          trace_regions_per_step(h, layers), horizon, block_rows, slots)
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
-  x = jnp.zeros((k, rp, STATES), jnp.float32).at[:, :r, :s].set(x0).at[:, :, -ONES:].set(1.0)
+  x = jnp.zeros((k, rp, sc), jnp.float32).at[:, :r, :s].set(x0)
   mean, inv = packed.action_norm[:, 0], packed.action_norm[:, 1]            # [K, A]
   normed = (actions - mean[:, None, None]) * inv[:, None, None]
   acts = jnp.zeros((k, horizon, rp, ACTIONS8), F8).at[:, :, :r, :a].set(
       round_operand(normed, F8))
-  words = jnp.broadcast_to(seeds[:, :, None], (k, 2, STATES))
+  words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
                    bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws))(

@@ -117,10 +117,12 @@ def noise_scale(raw, exp_neg_max, exp_min):
 
 
 def row_constant(load, ref, n: int, layout, width: int = STATES):
-  """Row n of the shared-memory buffer ``ref`` (of 64 columns) on each of a warp group's 64
-  rows, its first ``width`` columns: ``load(ref, n, layout.reduce(0))`` broadcast."""
-  v = lax.broadcast_in_dim(load(ref, n, layout.reduce(0)), (BLOCK_ROWS, STATES), (1,))
-  return v if width == STATES else v[:, :width]
+  """Row n of the shared-memory buffer ``ref`` (of 64 columns, or 32) on each of a warp
+  group's 64 rows, its first ``width`` columns: ``load(ref, n, layout.reduce(0))``
+  broadcast."""
+  cols = ref.shape[-1]
+  v = lax.broadcast_in_dim(load(ref, n, layout.reduce(0)), (BLOCK_ROWS, cols), (1,))
+  return v if width == cols else v[:, :width]
 
 
 def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: int,
@@ -731,13 +733,13 @@ def _kernel_call(ring, action_kernel, consts, x0, actions, noise, *,
 
 
 def horizon_kernel(body, k: int, horizon: int, r: int, block: int, groups: int, trace,
-                   interpret: bool):
+                   interpret: bool, columns: int = STATES):
   """The Mosaic GPU kernel of a whole-horizon roll-out ``body`` (this module's and
   :mod:`fp8_rollout`'s): grid (members K, row blocks of ``block``), ``groups`` compute warp
-  groups and the copy one, states [K, H, R', 64] float32 out, approximate math; ``trace`` =
-  (directory, events) turns on Mosaic GPU's profiler (:func:`trace_option`)."""
+  groups and the copy one, states [K, H, R', columns] float32 out, approximate math;
+  ``trace`` = (directory, events) turns on Mosaic GPU's profiler (:func:`trace_option`)."""
   return plgpu.kernel(
-      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, STATES), jnp.float32),
+      body, out_type=jax.ShapeDtypeStruct((k, horizon, r, columns), jnp.float32),
       grid=(k, r // block), grid_names=("k", "r"), num_threads=groups + 1, thread_name="wg",
       compiler_params=plgpu.CompilerParams(
           approx_math=True, **({} if trace is None else dict(profile_dir=trace[0],
