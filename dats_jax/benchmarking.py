@@ -178,12 +178,13 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
     chunking = dict(zip(("half_chunks", "stagger"), wgmma_rollout.chunk_options(
         wgmma_rollout.padded_hidden(hidden, multiple), cfg.activations, cfg.mma == "overlap",
         cfg.half_chunks, cfg.stagger)))
+    turns = bool(cfg.turns)
     if compute_dtype == "float8_e4m3fn":   # the fp8 kernel: whole chunks, staggered if asked
+      from dats_jax.models import fp8_rollout
       chunking = {"half_chunks": False, "stagger": cfg.stagger is True}
+      turns = fp8_rollout.takes_turns(chunking["stagger"], cfg.turns)
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
-                    cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout,
-                    turns=(not chunking["stagger"] if compute_dtype == "float8_e4m3fn"
-                           and cfg.turns is None else bool(cfg.turns)))
+                    cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,
           "population": population, "elites": elites, "iterations": iterations,
           "particles": particles, "propagation": cfg.propagation, "delay": delay,

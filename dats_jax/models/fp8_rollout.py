@@ -120,6 +120,12 @@ def _padded(w: jax.Array, rows: int, cols: int) -> jax.Array:
   return jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
 
 
+def takes_turns(stagger: bool, pingpong: bool | None) -> bool:
+  """Whether :func:`rollout_sampled` has its compute warp groups take turns: ``pingpong``, or
+  where None, unstaggered."""
+  return not stagger if pingpong is None else bool(pingpong)
+
+
 def padded_hidden(hidden_sizes) -> int:
   """H': the widest hidden layer rounded up to a multiple of 128."""
   return _round_up(max(hidden_sizes), K8)
@@ -603,7 +609,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   layers = c // per - 1
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
-  pingpong = not stagger if pingpong is None else bool(pingpong)
+  pingpong = takes_turns(stagger, pingpong)
   sc = packed.first.shape[-1]                          # state columns (pack's state_columns)
   if x0.shape[-1] > sc:
     raise ValueError(f"the fp8 roll-out was packed for at most {sc} state dimensions, got "
