@@ -16,7 +16,8 @@ staggered (``stagger=True``; the default since 2026-12-25 is unstaggered, the co
 groups taking turns to issue their MMAs), and ``--variants`` with
 the activation arithmetic's options away from the kernel's defaults: each variant names some
 of bias (the bias added before halving: ``halved_bias=False``), clip (clip before the
-conversion to fp8: ``clip=True``), tanh-f16 or exact (the swish), staggered, unstaggered,
+conversion to fp8: ``clip=True``), tanh-f16, exact, poly-f16 or half-poly (the swish),
+staggered, unstaggered,
 pingpong (the two compute warp groups take turns to issue their MMAs: ``pingpong=True``;
 nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=True``),
 states32 (packed with 32 state columns: ``pack(..., state_columns=32)``), slotsN (N ring
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +54,8 @@ def main(argv=None) -> int:
                   help="also time the fp8 kernel staggered (stagger=True, its default slots)")
   ap.add_argument("--variants", nargs="*", default=[],
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
-                       "tanh-f16, exact, staggered, unstaggered, pingpong, nopingpong, "
+                       "tanh-f16, exact, poly-f16, half-poly, staggered, unstaggered, "
+                       "pingpong, nopingpong, "
                        "copydraws, states32, slotsN joined by '+'")
   ap.add_argument("--bf16-turns", action="store_true",
                   help="also time the bf16 kernel with its compute warp groups taking turns "
@@ -112,6 +115,7 @@ def main(argv=None) -> int:
                                                             stagger=stagger)}))
   tokens = {"bias": ("halved_bias", False), "clip": ("clip", True),
             "tanh-f16": ("swish", "tanh-f16"), "exact": ("swish", "exact"),
+            "poly-f16": ("swish", "poly-f16"), "half-poly": ("swish", "half-poly"),
             "unstaggered": ("stagger", False), "staggered": ("stagger", True),
             "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
             "copydraws": ("copy_draws", True)}
@@ -136,8 +140,10 @@ def main(argv=None) -> int:
                 packed.ring.shape[2], block // 64, packed.ring.shape[1],
                 stagger=kw.get("stagger", False), state_columns=sc)}
     try:
-      if not args.small:
+      if not args.small:                 # compiled here, so that a failure becomes a row
+        t0 = time.perf_counter()
         jax.jit(fn).lower(packed, x0).compile()
+        info["compile_s"] = time.perf_counter() - t0   # the timing's own is a cache hit
       cases.append(("fp8," + variant, fn, packed, info))
     except Exception as e:  # noqa: BLE001 - a variant that does not build is a result
       failed.append({"kernel": "fp8," + variant, **info,
@@ -152,7 +158,7 @@ def main(argv=None) -> int:
   else:
     timed = benchmarking.time_interleaved([(fn, (packed, x0)) for _, fn, packed, _ in cases],
                                           rounds=args.rounds, repeats=args.repeats)
-    rows = [{"kernel": name, **info, **t} for (name, _, _, info), t in zip(cases, timed)]
+    rows = [{"kernel": name, **t, **info} for (name, _, _, info), t in zip(cases, timed)]
   env = benchmarking.environment()
   first = rows[0].get("run_ms_median")
   for row in rows:

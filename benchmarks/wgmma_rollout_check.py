@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from dats_jax import benchmarking
-from dats_jax.models import DynamicsModel, EnsembleConfig, wgmma_rollout
+from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, wgmma_rollout
 from dats_jax.models.dynamics import Normalizer
 from dats_jax.planning import CHUNK_LAYOUTS
 
@@ -75,7 +75,7 @@ def _plans(width: str, small: bool, trained=None) -> dict:
   layout, *more = width.split(",")
   options = dict(PLAN_CHUNKS.get(layout, {}))
   for m in more:
-    if m in CHOICES[1]:
+    if m in CHOICES[1] or m in fp8_rollout.SWISH_FP8:   # the fp8 kernel's own with ",fp8"
       options["swish"] = m
     elif m in ("draws=kernel", "draws=xla", "draws=kernel-early"):
       options["draws"] = m.split("=")[1]
@@ -88,7 +88,8 @@ def _plans(width: str, small: bool, trained=None) -> dict:
   if layout not in PLAN_CHUNKS:
     raise SystemExit(f"--plans takes LAYOUT[,SWISH][,draws=kernel|xla|kernel-early][,hidden_multiple=16|64][,fp8]"
                      f" with LAYOUT one of "
-                     f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])}, "
+                     f"{', '.join(PLAN_CHUNKS)} and SWISH one of {', '.join(CHOICES[1])} (with "
+                     f"fp8: {', '.join(fp8_rollout.SWISH_FP8)}), "
                      f"got {width!r}")
   if jax.default_backend() != "gpu":   # the interpreter stalls inside the enclosing jit here
     row = {"chunks": width, "skipped": "plans need a GPU: in the CPU interpreter the kernel's "

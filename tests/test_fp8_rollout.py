@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise
+from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise, poly_swish
 from dats_jax.models.dynamics import Normalizer
 from dats_jax.planning import PlannerConfig, make_model_planner, make_model_propagator
 
@@ -48,7 +48,8 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
     ((40, 40), True, {"copy_draws": True}), ((150, 60), True, {}),
     ((150, 60), False, {"state_columns": 32}),
     ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
-    ((150, 60), True, {"swish": "tanh-f16"})])
+    ((150, 60), True, {"swish": "tanh-f16"}),
+    ((150, 60), False, {"swish": "half-poly"})])   # H' 256: tanh, then the polynomial
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
   and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
@@ -75,7 +76,7 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   for t in range(acts.shape[1]):
     off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
     fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
-    if options.get("swish") == "tanh-f16":
+    if options.get("swish") in ("tanh-f16", "half-poly"):
       # t and tanh(t) rounded to float16 before the fp8 rounding: a few fp8 roundings flip
       # (interpreted: 0.76 of fp8's distance from float32 off the emulation after a step),
       # and the states stay as far from float32 as the emulation's (1.00 times after a step)
@@ -84,6 +85,29 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
     else:
       assert off < 0.01 * fp8, (t, off, fp8)
   assert float(jnp.max(jnp.abs(got - full))) > 1e-3
+
+
+def test_polynomial_swish_stays_within_float16_of_swish():
+  """poly-f16's arithmetic (float16 FMAs, emulated) against swish(h) = h / (1 + e^-h) in
+  float64 at h = 2t: within 4e-3 for |t| < 1 and 0.5% relative where |swish| > 0.5 (the
+  float16 grid's own rounding there is 0.05% to 0.1%; fp8 keeps 6%), within 8e-3 anywhere
+  up to |t| = 12 (float16's spacing at 24 is 1.6e-2), no mean bias over |t| < 4, and past
+  the bound under half fp8's smallest subnormal (2^-10), so that fp8 rounds it to 0 as it
+  does swish there; the fitted coefficients are float16 values. A wrong coefficient or a
+  dropped term breaks it."""
+  c = poly_swish.coefficients()
+  assert len(c) == poly_swish.DEGREE + 1
+  assert all(float(np.float16(x)) == x for x in c)
+  t = np.linspace(-12.0, 12.0, 96001).astype(np.float32)
+  got = np.asarray(poly_swish.swish_emulated(jnp.asarray(t)), np.float64)
+  h = 2.0 * t.astype(np.float64)
+  want = h / (1.0 + np.exp(-h))
+  err = np.abs(got - want)
+  assert err[np.abs(t) < 1].max() < 4e-3 and err.max() < 8e-3
+  big = np.abs(want) > 0.5
+  assert (err[big] / np.abs(want[big])).max() < 5e-3
+  assert abs(np.mean((got - want)[np.abs(t) < 4])) < 5e-4
+  assert np.abs(got[t < -poly_swish.BOUND]).max() < 2.0 ** -10
 
 
 def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
@@ -120,6 +144,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
                                          (128, True, "tanh", None, packed),
                                          (128, False, "tanh", None, packed),
                                          (128, True, "tanh-f16", True, packed),
+                                         (128, False, "half-poly", None, packed),
                                          (128, False, "tanh", None, narrow)):
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
@@ -209,6 +234,7 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     PlannerConfig(**{**base, "compute_dtype": "float8_e5m2"})
   assert PlannerConfig(**base, swish="tanh-f16").swish == "tanh-f16"   # the fp8 kernel's only
+  assert PlannerConfig(**base, swish="poly-f16").swish == "poly-f16"
   with pytest.raises(ValueError, match="tanh-f16"):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):

@@ -53,6 +53,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
+from dats_jax.models import poly_swish
 from dats_jax.models.ensemble import layer_names, round_operand
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          _round_up, fold_vmap_into_members, packed_swish,
@@ -97,16 +98,33 @@ def _swish_f16(t):
   return packed_swish(t, jnp.float16)
 
 
-SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
+SWISH_FP8 = ("tanh", "exact", "tanh-f16", "poly-f16", "half-poly")   # the fp8 kernel's swish
+                                                                     # forms, its default first
 
 
 def _swish(swish: str, interpret: bool):
-  """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8 name."""
+  """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8 name other than "half-poly"."""
   if swish == "tanh-f16":
     if interpret:
       return functools.partial(packed_swish_emulated, dtype=jnp.float16)
     return _swish_f16
+  if swish == "poly-f16":
+    return poly_swish.swish_emulated if interpret else poly_swish.swish_packed
   return swish_function(swish, interpret)
+
+
+def swish_pieces(swish: str, width: int, interpret: bool):
+  """[(start, width, activation)]: the column pieces of a layer's [64, width] product and
+  the SWISH_FP8 activation of each. "half-poly": the first half through "tanh" (one MUFU an
+  element) and the second through "poly-f16" (FMA pipes only), so that the two pipes share
+  the work, where the halves are whole 128-column swizzle atoms (width 256); "poly-f16"
+  throughout narrower."""
+  if swish != "half-poly":
+    return [(0, width, _swish(swish, interpret))]
+  if width % (2 * K8):
+    return [(0, width, _swish("poly-f16", interpret))]
+  half = width // 2
+  return [(0, half, _swish("tanh", interpret)), (half, half, _swish("poly-f16", interpret))]
 
 
 def _transforms(minor_bytes: int):
@@ -251,7 +269,6 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   block = groups * BLOCK_ROWS
   f32 = jnp.float32
   layout = plgpu.Layout.WGMMA
-  swish_fn = _swish(swish, interpret)
   chunk_rows = [h] * (cs - per) + [heads_n] * per
 
   def load(ref, idx, layout=layout):
@@ -367,14 +384,17 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
         def activate(out, n, dst, start=0):
           """Stores swish(out + layer n's bias) in fp8 to dst's columns from ``start`` (out
-          [64, W]; swish_fn takes t = h / 2)."""
+          [64, W]; each piece's activation takes t = h / 2: :func:`swish_pieces`)."""
           width = out.shape[1]
           b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
           b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
-          target = dst if width == h else dst.at[:, pl.ds(start, width)]
           with jax.named_scope("swish"):
-            y = swish_fn(out * HALF + b if halved_bias else HALF * (out + b))
-            target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
+            t = out * HALF + b if halved_bias else HALF * (out + b)
+            for lo, n_cols, fn in swish_pieces(swish, width, interpret):
+              y = fn(t if n_cols == width else t[:, lo:lo + n_cols])
+              target = (dst if n_cols == h and start + lo == 0
+                        else dst.at[:, pl.ds(start + lo, n_cols)])
+              target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
 
         def blocks(src_slots, operands, n, dst, t=None):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
@@ -569,9 +589,11 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     seeds: [K, 2] uint32 (:func:`hashed_noise.noise_seeds`).
     block_rows: 64 or 128 rows an instance (one or two compute warp groups).
     slots: ring slots (None: the most that fit, those dividing a step's chunks first).
-    swish: "tanh", "exact" (:data:`fused_wgmma.SWISH`) or "tanh-f16" (t rounded to float16,
+    swish: "tanh", "exact" (:data:`fused_wgmma.SWISH`), "tanh-f16" (t rounded to float16,
       tanh and FMA on packed float16 pairs: half the tanh instructions; :func:`_swish_f16`;
-      experimental).
+      experimental), "poly-f16" (a polynomial on float16 pairs, no MUFU instruction:
+      :mod:`poly_swish`; experimental) or "half-poly" (half a layer's columns each way:
+      :func:`swish_pieces`; experimental).
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False (the default since
       2026-12-25, with ``pingpong``): a layer's swish after all its MMAs. In the planner

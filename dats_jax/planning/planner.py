@@ -29,6 +29,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dats_jax.models import fp8_rollout
 from dats_jax.planning.cem import CEMConfig, cem_optimize, rank_returns
 from dats_jax.planning.propagation import (COMPUTE_DTYPES, DRAWS, FP8_DTYPES, KERNELS,
                                            ROLLOUT_PROPAGATIONS, canonical_propagation,
@@ -75,7 +76,8 @@ class PlannerConfig:
   swish: str | None = None  # wgmma kernels: "tanh" (their default) computes swish through one
                            # approximate tanh an element, "exact" as h / (1 + exp(-h)),
                            # "tanh-bf16" on packed bf16 pairs (experimental; the fp8 kernel:
-                           # "tanh-f16" on float16 pairs instead); other kernels: "exact"
+                           # "tanh-f16" on float16 pairs instead, or "poly-f16", "half-poly":
+                           # fp8_rollout.SWISH_FP8); other kernels: "exact"
                            # only; None: the kernel's default
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other
@@ -148,9 +150,10 @@ class PlannerConfig:
     for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
       if getattr(self, name) is None:
         object.__setattr__(self, name, fast if wgmma else plain)
-    if self.swish not in ("exact", "tanh", "tanh-bf16") + ("tanh-f16",) * fp8_kernel:
+    fp8_own = fp8_rollout.SWISH_FP8[2:]       # the fp8 kernel's own forms
+    if self.swish not in ("exact", "tanh", "tanh-bf16") + fp8_own * fp8_kernel:
       raise ValueError(f"swish must be exact, tanh or tanh-bf16 (or with the fp8 kernel "
-                       f"tanh-f16), got {self.swish!r}")
+                       f"{', '.join(fp8_own)}), got {self.swish!r}")
     if self.hidden_multiple not in (None, 16, 64):
       raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks

@@ -60,8 +60,9 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
   float8_e4m3fn on "wgmma-rollout" with whole chunks (``stagger`` True: each layer in column
   blocks, a block's swish beside the next's MMAs; False or None: not), activations in shared
   memory, the noise drawn in the kernel, the default padding and swish "exact", "tanh" or
-  "tanh-f16" (the fp8 kernel's only; "tanh-bf16" does not build there: Mosaic GPU converts
-  bf16 to fp8 only from PTX ISA 9.2)."""
+  one of the fp8 kernel's own (``fp8_rollout.SWISH_FP8``: "tanh-f16", "poly-f16",
+  "half-poly"; "tanh-bf16" does not build there: Mosaic GPU converts bf16 to fp8 only from
+  PTX ISA 9.2)."""
   if compute_dtype not in FP8_DTYPES or kernel == "xla":
     return None
   if kernel != "wgmma-rollout" or compute_dtype != "float8_e4m3fn":
@@ -69,12 +70,12 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
             f"'wgmma-rollout'); got {kernel!r}")
   if (half_chunks or stagger not in (None, False, True) or activations != "smem"
           or hidden_multiple not in (None, 64) or draws not in (None, "kernel")
-          or swish not in (None, "exact", "tanh", "tanh-f16")):
+          or swish not in (None, *fp8_rollout.SWISH_FP8)):
     return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks off; "
             "stagger True, False or None, not 'across'), keeps activations in 'smem', pads "
             "hidden layers as by default, "
-            "draws its noise in the kernel (draws 'kernel') and computes swish 'exact', "
-            "'tanh' or 'tanh-f16'")
+            f"draws its noise in the kernel (draws 'kernel') and computes swish as one of "
+            f"{', '.join(fp8_rollout.SWISH_FP8)}")
   return None
 KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
