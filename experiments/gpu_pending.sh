@@ -128,6 +128,11 @@
 #            fp8 planner's plans against float32 with a model trained on walker2d-mbbl
 #            (wgmma_rollout_check.py --plans whole,fp8 --plans-trained; needs .whl's MJX)
 #            (~300 s, a guess)
+#   states32 #7: the fp8 kernel packed with 32 state columns (PlannerConfig.state_columns;
+#            the kernel alone x0.971 and x0.905 of 64 columns' time on an H200 at 83a6984 and
+#            778466f, 2 slots): the target planner at 10 plans a call from prepared weights, fp8
+#            and fp8 with 32 state columns (ab_planner.py), then the kernel alone with 32
+#            columns at 2 and 4 slots (fp8_rollout_check.py) (~200 s, a guess)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial; never run on a card): the kernel alone
@@ -378,6 +383,14 @@ for p in ${GPU_PENDING:-target}; do
         --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
         --plans default whole,fp8 --plans-trained walker2d-mbbl --out "$OUT/fp8_plans.json" \
         2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
+    states32) piece states32 200 && { . benchmarks/gpu_setup.sh
+      P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
+      timeout $(( ($(left) - 5) * 2 / 3 )) python3 benchmarks/ab_planner.py --case "{$F, $P}" \
+        --case "{$F, \"state_columns\": 32, $P}" --rounds 10 --repeats 30 \
+        --out "$OUT/states32_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300
+      [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py \
+        --rounds 10 --variants states32 states32+slots4 --out "$OUT/states32_check.json" 2>&1 \
+        | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
     poly) piece poly 300 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \

@@ -118,9 +118,9 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   swish on float16 pairs (whose conversion to fp8 pairs Mosaic GPU has) with the compute warp
   groups taking turns (also unstaggered: the default there) and the copy warp group drawing
   the noise (two compute warp groups stall in the interpreter here: only lowered), and packed
-  with 32 state columns (4 ring slots). Unstaggered, at 128 rows 3 slots fit (204.5 KiB) but
-  2, which divide a step's 8 chunks, are taken (faster on an H100); with 32 state columns 4
-  fit; staggered only 2 fit; at 64 rows 4."""
+  with 32 state columns. Unstaggered, at 128 rows 3 slots fit (204.5 KiB) but 2, which divide
+  a step's 8 chunks, are taken (faster on an H100); with 32 state columns 4 fit, and 2 are
+  taken (4 were no faster on an H200); staggered only 2 fit; at 64 rows 4."""
   model = DynamicsModel(EnsembleConfig(5, (200,) * 4), 17, 6)
   state = model.init(jax.random.key(0))
   packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
@@ -135,8 +135,11 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   assert (bytes_(256, 2, 2, stagger=True) <= fp8_rollout._SHARED_MEMORY_BYTES
           < bytes_(256, 2, 3, stagger=True))
   assert bytes_(256, 2, 2, stagger=True, copy_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
-  # 32 state columns leave room for 4 slots (two layers of the ring) unstaggered
-  assert fp8_rollout._slots(256, 2, 8, state_columns=32) == 4
+  # 32 state columns leave room for 4 slots (two layers of the ring) unstaggered; 2 are
+  # taken at 128 rows all the same (4 were no faster on an H200)
+  assert bytes_(256, 2, 4, state_columns=32) <= fp8_rollout._SHARED_MEMORY_BYTES
+  assert fp8_rollout._slots(256, 2, 8, state_columns=32) == 2
+  assert fp8_rollout._slots(256, 1, 8, state_columns=32) == 4
   narrow = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
                             model.absolute_targets, state_columns=32)
   assert narrow.first.shape == (5, 256, 32) and narrow.ring.shape == packed.ring.shape
@@ -239,3 +242,11 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
+  # 32 state columns: the planner's propagator packs them; bf16 refuses the option
+  narrow = make_model_planner(PlannerConfig(**base, state_columns=32), model, reward, stop, 1)
+  assert narrow.prepare(state)[2].first.shape[-1] == 32
+  assert make_model_planner(PlannerConfig(**base), model, reward, stop,
+                            1).prepare(state)[2].first.shape[-1] == 64
+  for bad in (dict(state_columns=48), dict(compute_dtype="bfloat16", state_columns=32)):
+    with pytest.raises(ValueError, match="state_columns"):
+      PlannerConfig(**{**base, **bad})

@@ -153,8 +153,8 @@ def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATE
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
   :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
   are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32;
-  experimental: half the states' shared memory and output, heads of 64 outputs, room for a
-  fourth ring slot unstaggered at 128 rows; not yet run on a card). Raises ValueError when S
+  experimental: half the states' shared memory and output, heads of 64 outputs; the kernel
+  alone x0.971 and x0.905 of 64 columns' time in two calls on an H200). Raises ValueError when S
   > state_columns, A > 32 or a hidden layer is wider than 256."""
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
@@ -220,13 +220,17 @@ def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
 
 def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = False,
            copy_columns: int = 0, state_columns: int = STATES) -> int:
-  """Ring slots by default: the most (2 to MAX_SLOTS, at most C) that fit shared memory and
-  divide C, else the most that fit, as in the bf16 kernel. On an H100 at walker2d sizes (C = 8,
-  128 rows) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127 ms,
-  against 0.858 ms for the bf16 kernel (benchmarks/results/fp8_h100_43081bd/)."""
+  """Ring slots by default: at 128 rows (two compute warp groups) 2 where C is even; else
+  the most (2 to MAX_SLOTS, at most C) that fit shared memory and divide C, else the most that
+  fit, as in the bf16 kernel. More slots were no faster at 128 rows: on an H100 at walker2d
+  sizes (C = 8) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127
+  ms (benchmarks/results/fp8_h100_43081bd/); with 32 state columns on an H200 4 slots took
+  x1.017 of 2 slots' time (0.906 against 0.891 ms, one call: turns_fp8_h200_83a6984/)."""
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
           if _shared_bytes(h, groups, n, layers, stagger, copy_columns, state_columns)
           <= _SHARED_MEMORY_BYTES] or [2]
+  if groups == 2 and c % 2 == 0:
+    return 2
   return max(fits, key=lambda n: (c % n == 0, n))
 
 

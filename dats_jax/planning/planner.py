@@ -109,7 +109,9 @@ class PlannerConfig:
   turns: bool | None = None  # wgmma-rollout at 128 rows: its two compute warp groups take
                            # turns to issue their products' MMAs (None: the kernel's choice,
                            # on for fp8 unstaggered, off for bf16; bf16 with turns is
-                           # experimental and not yet run on a card)
+                           # experimental: x1.095 of bf16's plan time on an H200)
+  state_columns: int | None = None  # fp8 kernel: the states' padded columns, 64 or 32 (S <=
+                           # 32: half the states' shared memory and heads; None: 64)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -156,6 +158,11 @@ class PlannerConfig:
                        f"{', '.join(fp8_own)}), got {self.swish!r}")
     if self.hidden_multiple not in (None, 16, 64):
       raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
+    if self.state_columns is not None and (self.state_columns not in (32, 64)
+                                           or not fp8_kernel):
+      raise ValueError(f"state_columns (32 or 64) is an option of the fp8 kernel "
+                       f"(kernel 'wgmma-rollout', compute_dtype 'float8_e4m3fn'), got "
+                       f"{self.state_columns!r} with {self.kernel!r}, {self.compute_dtype!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
                                        or self.stagger or self.activations != "smem"):
       raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
@@ -389,12 +396,12 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                        action_size: int) -> Planner:
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
   (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
-  half_chunks, stagger, draws, hidden_multiple, turns);
+  half_chunks, stagger, draws, hidden_multiple, turns, state_columns);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
                                     config.activations, config.swish,
                                     config.mma == "overlap", config.half_chunks,
                                     config.stagger, config.draws, config.hidden_multiple,
-                                    config.turns)
+                                    config.turns, config.state_columns)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

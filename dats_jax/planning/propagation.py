@@ -100,7 +100,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           activations: str = "smem", swish: str = "tanh",
                           overlap: bool = True, half_chunks: bool | None = None,
                           stagger: bool | str | None = None, draws: str | None = None,
-                          hidden_multiple: int | None = None, turns: bool | None = None):
+                          hidden_multiple: int | None = None, turns: bool | None = None,
+                          state_columns: int | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -153,6 +154,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     turns: "wgmma-rollout" at 128 rows: the two compute warp groups take turns to issue
       their products' MMAs (``pingpong`` of both kernels; None: on for fp8 unstaggered, off
       for bf16; bf16 with turns is experimental); other kernels ignore it.
+    state_columns: the fp8 kernel's padded state columns, 64 (None) or 32 (S <= 32:
+      ``fp8_rollout.pack``); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64):
     raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
@@ -207,8 +210,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if kernel == "wgmma":
       return fused_wgmma.pack(params, state.normalizer)
     if fp8:
-      return params, state.normalizer, fp8_rollout.pack(params, state.normalizer,
-                                                        model.obs_size, model.absolute_targets)
+      return params, state.normalizer, fp8_rollout.pack(
+          params, state.normalizer, model.obs_size, model.absolute_targets,
+          state_columns or fp8_rollout.STATES)
     if kernel == "wgmma-rollout":
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
