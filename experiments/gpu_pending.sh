@@ -130,9 +130,10 @@
 #            (~300 s, a guess)
 #   states32 #7: the fp8 kernel packed with 32 state columns (PlannerConfig.state_columns;
 #            the kernel alone x0.971 and x0.905 of 64 columns' time on an H200 at 83a6984 and
-#            778466f, 2 slots): the target planner at 10 plans a call from prepared weights, fp8
-#            and fp8 with 32 state columns (ab_planner.py), then the kernel alone with 32
-#            columns at 2 and 4 slots (fp8_rollout_check.py) (~200 s, a guess)
+#            778466f, 2 slots; the planner x0.946 on an H100 at 73d5dc5, the default since):
+#            the target planner at 10 plans a call from prepared weights, fp8 (32 columns), fp8
+#            with 64 and bf16 (ab_planner.py), then the kernel alone with 32 columns at 2 and 4
+#            slots (fp8_rollout_check.py) (130 s on an H100 at 73d5dc5 with two planner cases)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial; never run on a card): the kernel alone
@@ -386,7 +387,7 @@ for p in ${GPU_PENDING:-target}; do
     states32) piece states32 200 && { . benchmarks/gpu_setup.sh
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
       timeout $(( ($(left) - 5) * 2 / 3 )) python3 benchmarks/ab_planner.py --case "{$F, $P}" \
-        --case "{$F, \"state_columns\": 32, $P}" --rounds 10 --repeats 30 \
+        --case "{$F, \"state_columns\": 64, $P}" --case "{$P}" --rounds 10 --repeats 30 \
         --out "$OUT/states32_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300
       [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py \
         --rounds 10 --variants states32 states32+slots4 --out "$OUT/states32_check.json" 2>&1 \

@@ -242,11 +242,12 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
-  # 32 state columns: the planner's propagator packs them; bf16 refuses the option
-  narrow = make_model_planner(PlannerConfig(**base, state_columns=32), model, reward, stop, 1)
-  assert narrow.prepare(state)[2].first.shape[-1] == 32
-  assert make_model_planner(PlannerConfig(**base), model, reward, stop,
-                            1).prepare(state)[2].first.shape[-1] == 64
+  # 32 state columns where S <= 32 by default (3 here), 64 on request; bf16 refuses the option
+  for columns, want in ((None, 32), (64, 64)):
+    planner = make_model_planner(PlannerConfig(**base, state_columns=columns), model, reward,
+                                 stop, 1)
+    assert planner.prepare(state)[2].first.shape[-1] == want
+  assert fp8_rollout.default_state_columns(33) == 64
   for bad in (dict(state_columns=48), dict(compute_dtype="bfloat16", state_columns=32)):
     with pytest.raises(ValueError, match="state_columns"):
       PlannerConfig(**{**base, **bad})

@@ -80,8 +80,8 @@ OVERRIDES = [
      "their MMAs (default: on for --planner-dtype float8_e4m3fn, where it took a plan 3% less "
      "time on an H100, off for bfloat16, where it is experimental)"),
     ("planner-state-columns", "planner.state_columns", int,
-     "--planner-dtype float8_e4m3fn: the kernel's padded state columns, 64 (default) or 32 "
-     "(at most 32 state dimensions; experimental)"),
+     "--planner-dtype float8_e4m3fn: the kernel's padded state columns, 32 or 64 (default: "
+     "32 where there are at most 32 state dimensions, 64 otherwise)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),

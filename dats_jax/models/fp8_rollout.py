@@ -144,6 +144,13 @@ def takes_turns(stagger: bool, pingpong: bool | None) -> bool:
   return not stagger if pingpong is None else bool(pingpong)
 
 
+def default_state_columns(obs_size: int) -> int:
+  """The planner's state columns for S state dimensions: 32 where S <= 32 (the target
+  planner, walker2d TSinf P 20, took 2.106 ms a plan against 2.227 at 64, x0.946, faster in
+  10/10 rounds, the same actions: H100, benchmarks/results/states32_h100_73d5dc5/), else 64."""
+  return STATES // 2 if obs_size <= STATES // 2 else STATES
+
+
 def padded_hidden(hidden_sizes) -> int:
   """H': the widest hidden layer rounded up to a multiple of 128."""
   return _round_up(max(hidden_sizes), K8)

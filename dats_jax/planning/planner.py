@@ -111,7 +111,8 @@ class PlannerConfig:
                            # on for fp8 unstaggered, off for bf16; bf16 with turns is
                            # experimental: x1.095 of bf16's plan time on an H200)
   state_columns: int | None = None  # fp8 kernel: the states' padded columns, 64 or 32 (S <=
-                           # 32: half the states' shared memory and heads; None: 64)
+                           # 32: half the states' shared memory and heads; None: 32 where
+                           # S <= 32, x0.946 of 64's plan time on an H100)
 
   def __post_init__(self):
     if self.horizon < 1:

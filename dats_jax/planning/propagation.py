@@ -154,8 +154,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     turns: "wgmma-rollout" at 128 rows: the two compute warp groups take turns to issue
       their products' MMAs (``pingpong`` of both kernels; None: on for fp8 unstaggered, off
       for bf16; bf16 with turns is experimental); other kernels ignore it.
-    state_columns: the fp8 kernel's padded state columns, 64 (None) or 32 (S <= 32:
-      ``fp8_rollout.pack``); other kernels ignore it.
+    state_columns: the fp8 kernel's padded state columns, 64 or 32 (S <= 32:
+      ``fp8_rollout.pack``; None: 32 where S <= 32, which took x0.946 of 64's plan time on an
+      H100, benchmarks/README.md); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64):
     raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
@@ -212,7 +213,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if fp8:
       return params, state.normalizer, fp8_rollout.pack(
           params, state.normalizer, model.obs_size, model.absolute_targets,
-          state_columns or fp8_rollout.STATES)
+          state_columns or fp8_rollout.default_state_columns(model.obs_size))
     if kernel == "wgmma-rollout":
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
