@@ -136,12 +136,11 @@
 #            slots (fp8_rollout_check.py) (130 s on an H100 at 73d5dc5 with two planner cases)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
-#            through tanh, half through the polynomial; never run on a card): the kernel alone
-#            (fp8_rollout_check.py, 10 rounds, bounded at 200 s; POLY_VARIANTS, default
-#            "poly-f16 half-poly states32+slots2 states32+slots2+poly-f16"), then the target
-#            planner at 10 plans a call from prepared weights: fp8, fp8 poly-f16, fp8
-#            half-poly (ab_planner.py), then plans on a model trained on walker2d-mbbl, fp8
-#            and fp8 poly-f16 against float32 (needs .whl's MJX) (~330 s, a guess)
+#            through tanh, half through the polynomial): the kernel alone (fp8_rollout_check.py,
+#            10 rounds, bounded at 200 s; POLY_VARIANTS, default "poly-f16 half-poly"). At
+#            778466f on an H200 this piece also timed the planner with them (536 s in all):
+#            both slower and less accurate (benchmarks/results/poly_h200_778466f/), so the
+#            planner no longer takes them
 #   turns    #7: the bf16 whole-horizon kernel with its compute warp groups taking turns
 #            (pingpong; hand-over fixed at 45c4812 after a stall at 1c4d80c; never run since):
 #            first the kernel alone (fp8_rollout_check.py --bf16-turns, 8 rounds, bounded at
@@ -392,20 +391,11 @@ for p in ${GPU_PENDING:-target}; do
       [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py \
         --rounds 10 --variants states32 states32+slots4 --out "$OUT/states32_check.json" 2>&1 \
         | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
-    poly) piece poly 300 && { . benchmarks/gpu_setup.sh
+    poly) piece poly 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${POLY_VARIANTS:-poly-f16 half-poly states32+slots2 states32+slots2+poly-f16} \
-        --out "$OUT/poly_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
-      P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
-      timeout $(( ($(left) - 5) * 3 / 4 )) python3 benchmarks/ab_planner.py --case "{$F, $P}" \
-        --case "{$F, \"swish\": \"poly-f16\", $P}" --case "{$F, \"swish\": \"half-poly\", $P}" \
-        --rounds 10 --repeats 30 --out "$OUT/poly_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" \
-        | cut -c1-300
-      [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_check.py \
-        --case 128,0,2000,smem,tanh,overlap,registers,whole,staggered \
-        --plans whole,fp8 whole,fp8,poly-f16 --plans-trained walker2d-mbbl \
-        --out "$OUT/poly_plans.json" 2>&1 | grep -E "^plans|model|Error" | cut -c1-400; } ;;
+        --variants ${POLY_VARIANTS:-poly-f16 half-poly} \
+        --out "$OUT/poly_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
     turns) piece turns 250 && { . benchmarks/gpu_setup.sh
       timeout 150 python3 benchmarks/fp8_rollout_check.py --rounds 8 --bf16-turns \
         --out "$OUT/bf16_turns.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300

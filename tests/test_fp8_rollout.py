@@ -237,7 +237,8 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     PlannerConfig(**{**base, "compute_dtype": "float8_e5m2"})
   assert PlannerConfig(**base, swish="tanh-f16").swish == "tanh-f16"   # the fp8 kernel's only
-  assert PlannerConfig(**base, swish="poly-f16").swish == "poly-f16"
+  with pytest.raises(ValueError, match="tanh-f16"):   # a kernel experiment, not the planner's
+    PlannerConfig(**base, swish="poly-f16")
   with pytest.raises(ValueError, match="tanh-f16"):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):

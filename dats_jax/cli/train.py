@@ -57,8 +57,7 @@ OVERRIDES = [
      "wgmma kernels: swish computed through one approximate tanh an element (tanh, their "
      "default; the same function), exactly (exact), or on packed bf16 pairs (tanh-bf16: "
      "half the instructions, bf16 rounding inside; experimental; with --planner-dtype "
-     "float8_e4m3fn tanh-f16 on float16 pairs instead, or poly-f16: a polynomial on float16 "
-     "pairs, no tanh instruction, or half-poly: half each way; experimental)"),
+     "float8_e4m3fn tanh-f16 on float16 pairs instead)"),
     ("planner-mma", "planner.mma", str,
      "wgmma kernels: each weight chunk's MMAs overlapping the previous chunk's wait "
      "(overlap, their default) or serial"),

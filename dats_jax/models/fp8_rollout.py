@@ -98,12 +98,14 @@ def _swish_f16(t):
   return packed_swish(t, jnp.float16)
 
 
-SWISH_FP8 = ("tanh", "exact", "tanh-f16", "poly-f16", "half-poly")   # the fp8 kernel's swish
-                                                                     # forms, its default first
+SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
+# and the kernel's experiments beside them, not offered to the planner: each slower and further
+# from float32 (poly_swish; benchmarks/README.md, 2026-12-25, third session)
+SWISH_FP8_KERNEL = SWISH_FP8 + ("poly-f16", "half-poly")
 
 
 def _swish(swish: str, interpret: bool):
-  """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8 name other than "half-poly"."""
+  """The fp8 kernel's activation of t = h / 2 for a SWISH_FP8_KERNEL name but "half-poly"."""
   if swish == "tanh-f16":
     if interpret:
       return functools.partial(packed_swish_emulated, dtype=jnp.float16)
@@ -115,8 +117,8 @@ def _swish(swish: str, interpret: bool):
 
 def swish_pieces(swish: str, width: int, interpret: bool):
   """[(start, width, activation)]: the column pieces of a layer's [64, width] product and
-  the SWISH_FP8 activation of each. "half-poly": the first half through "tanh" (one MUFU an
-  element) and the second through "poly-f16" (FMA pipes only), so that the two pipes share
+  the SWISH_FP8_KERNEL activation of each. "half-poly": the first half through "tanh" (one
+  MUFU an element) and the second through "poly-f16" (FMA pipes only), so that the two pipes share
   the work, where the halves are whole 128-column swizzle atoms (width 256); "poly-f16"
   throughout narrower."""
   if swish != "half-poly":
@@ -603,8 +605,12 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     swish: "tanh", "exact" (:data:`fused_wgmma.SWISH`), "tanh-f16" (t rounded to float16,
       tanh and FMA on packed float16 pairs: half the tanh instructions; :func:`_swish_f16`;
       experimental), "poly-f16" (a polynomial on float16 pairs, no MUFU instruction:
-      :mod:`poly_swish`; experimental) or "half-poly" (half a layer's columns each way:
-      :func:`swish_pieces`; experimental).
+      :mod:`poly_swish`) or "half-poly" (half a layer's columns each way:
+      :func:`swish_pieces`); those two are experiments, not for planning: on an H200
+      (778466f) the kernel took x1.052 and x0.968 of "tanh"'s time and its planner x1.134 and
+      x1.019, with the states 4x and 2.5x as far from float32 after a step (5.6e-3 and 3.5e-3
+      against 1.4e-3; the same 4x interpreted: the polynomial's error is smooth in t, so it
+      adds up over a layer's inputs where fp8's roundings do not).
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False (the default since
       2026-12-25, with ``pingpong``): a layer's swish after all its MMAs. In the planner
@@ -629,9 +635,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
-  if swish not in SWISH_FP8:
-    raise ValueError(f"the fp8 roll-out computes swish as one of {', '.join(SWISH_FP8)}, got "
-                     f"{swish!r}")
+  if swish not in SWISH_FP8_KERNEL:
+    raise ValueError(f"the fp8 roll-out computes swish as one of "
+                     f"{', '.join(SWISH_FP8_KERNEL)}, got {swish!r}")
   if seeds.shape[-1:] != (2,) or seeds.dtype != jnp.uint32 or seeds.ndim != 2:
     raise ValueError(f"the fp8 roll-out draws its noise from seed words [K, 2] uint32 "
                      f"(hashed_noise.noise_seeds); got {seeds.dtype}{list(seeds.shape)}")

@@ -17,6 +17,12 @@ conversions (float32 to float16, float16 to fp8) that "tanh-f16" also has.
 The float16 result is rounded to fp8 by the kernel (3 mantissa bits); on a float16 grid the
 polynomial is within 4e-3 of swish for |t| < 1 and 0.5% relative where |swish| > 0.5
 (``tests/test_fp8_rollout.py``), well under fp8's 6%. t = h / 2, the fp8 kernel's argument.
+
+Measured, an experiment that failed (H200, 778466f; benchmarks/README.md): the fp8 kernel with
+it took x1.052 of its "tanh" time and the planner x1.134, so a step is not bound by MUFU; and
+its states were 4x as far from float32 after one step (5.6e-3 against 1.4e-3; the same ratio
+interpreted at walker2d sizes), since its error is smooth in t and adds up over a layer's
+inputs where fp8's roundings do not. The planner does not offer it.
 """
 
 from __future__ import annotations

@@ -76,8 +76,7 @@ class PlannerConfig:
   swish: str | None = None  # wgmma kernels: "tanh" (their default) computes swish through one
                            # approximate tanh an element, "exact" as h / (1 + exp(-h)),
                            # "tanh-bf16" on packed bf16 pairs (experimental; the fp8 kernel:
-                           # "tanh-f16" on float16 pairs instead, or "poly-f16", "half-poly":
-                           # fp8_rollout.SWISH_FP8); other kernels: "exact"
+                           # "tanh-f16" on float16 pairs instead); other kernels: "exact"
                            # only; None: the kernel's default
   mma: str | None = None   # wgmma kernels: "overlap" (their default) issues each weight chunk's
                            # MMAs before the previous chunk's finish, "serial" waits; other

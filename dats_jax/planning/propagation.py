@@ -60,9 +60,8 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
   float8_e4m3fn on "wgmma-rollout" with whole chunks (``stagger`` True: each layer in column
   blocks, a block's swish beside the next's MMAs; False or None: not), activations in shared
   memory, the noise drawn in the kernel, the default padding and swish "exact", "tanh" or
-  one of the fp8 kernel's own (``fp8_rollout.SWISH_FP8``: "tanh-f16", "poly-f16",
-  "half-poly"; "tanh-bf16" does not build there: Mosaic GPU converts bf16 to fp8 only from
-  PTX ISA 9.2)."""
+  "tanh-f16" (the fp8 kernel's own, ``fp8_rollout.SWISH_FP8``; "tanh-bf16" does not build
+  there: Mosaic GPU converts bf16 to fp8 only from PTX ISA 9.2)."""
   if compute_dtype not in FP8_DTYPES or kernel == "xla":
     return None
   if kernel != "wgmma-rollout" or compute_dtype != "float8_e4m3fn":
