@@ -390,16 +390,16 @@ def _sampled_rollout_reference(model, params, norm, x0, acts, eps):
 
 
 def test_the_rollout_kernels_noise_scale_is_the_ensembles_bounded_log_variance():
-  """wgmma_rollout.noise_scale (what the whole-horizon kernel multiplies its noise by) equals
+  """warp_groups.noise_scale (what the whole-horizon kernels multiply their noise by) equals
   exp(logvar / 2) with the ensemble's two softplus bounds, to float32 rounding, for raw
   outputs from far below the lower bound to far above the upper one (exp(-raw) overflowing
   at -100), and it is what pack_rollout's constants feed it."""
-  from dats_jax.models import wgmma_rollout as wr
+  from dats_jax.models import warp_groups, wgmma_rollout as wr
   from dats_jax.models.ensemble import bound_logvar
   raw = jnp.concatenate([jnp.linspace(-100.0, 60.0, 3201), jnp.array([-1e4, 1e4])])[:, None]
   hi, lo = jnp.array([[0.5, -1.0, 2.0]]), jnp.array([[-10.0, -4.0, -3.0]])
   want = jnp.exp(0.5 * bound_logvar(jnp.broadcast_to(raw, (raw.shape[0], 3)), hi, lo))
-  got = wr.noise_scale(raw, jnp.exp(-hi), jnp.exp(lo))
+  got = warp_groups.noise_scale(raw, jnp.exp(-hi), jnp.exp(lo))
   assert bool(jnp.all(jnp.isfinite(got)))
   np.testing.assert_allclose(got, want, rtol=2e-6)
   # far below, var = exp(min); far above, exp(max) + exp(min) (the bounds are soft)
@@ -871,15 +871,15 @@ def _play_turns(products, slots, steps, hand_over):
 
 
 def test_compute_warp_groups_taking_turns_never_stall_on_the_ring():
-  """wgmma_rollout.hand_over_after, played out against the ring (_play_turns): the products
+  """warp_groups.hand_over_after, played out against the ring (_play_turns): the products
   of the bf16 kernel's steps at walker2d sizes (layer 0, 3 hidden layers and 2 heads, in half
   chunks: 2, 8, 8, 8, 2, 2 with 6 slots; whole: 1, 4, 4, 4, 1, 1 with 3) and the fp8 kernel's
   (2 chunks a product, 2 slots) finish for every slot count from 2 to 8, where handing over
   after a product's last chunk, as at 1c4d80c, stalls once a product has more chunks than
   there are slots."""
-  from dats_jax.models import wgmma_rollout as wr
+  from dats_jax.models.warp_groups import hand_over_after
   last = lambda chunks, slots: chunks - 1          # noqa: E731
   for products in ((2, 8, 8, 8, 2, 2), (1, 4, 4, 4, 1, 1), (2, 2, 2, 2, 2), (1, 3, 1)):
     for slots in range(2, 9):
-      assert _play_turns(products, slots, 3, wr.hand_over_after), (products, slots)
+      assert _play_turns(products, slots, 3, hand_over_after), (products, slots)
       assert _play_turns(products, slots, 3, last) == (max(products) <= slots), (products, slots)

@@ -60,10 +60,10 @@ from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          packed_swish_emulated, ring_products,
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
-from dats_jax.models.wgmma_rollout import (STATE_TRANSFORMS, _steps, hand_over_after,
-                                           horizon_kernel, mma_turns, noise_scale,
-                                           row_constant, spare_trace_regions, trace_option,
-                                           warp_group_draws)
+from dats_jax.models.warp_groups import (hand_over_after, horizon_kernel, mma_turns,
+                                         noise_scale, row_constant, spare_trace_regions,
+                                         steps, trace_option, warp_group_draws)
+from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS
 
 F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -273,7 +273,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   ``copy_draws``: the copy warp group draws each step's noise (step 0's before the loop, step
   t's once step t's third ring chunk is on its way, after the compute warp groups have read
   step t - 1's) into a shared-memory buffer, which the compute warp groups read instead of
-  drawing the noise themselves (the same draws: :func:`wgmma_rollout.warp_group_draws`)."""
+  drawing the noise themselves (the same draws: :func:`warp_groups.warp_group_draws`)."""
   k, cs, h, _ = ring.shape
   sc = first.shape[-1]                # state columns (STATES or half)
   heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
@@ -354,7 +354,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                 draw_in_copy_group(t)
           return carry
 
-        _steps(step, horizon, cs, slots)
+        steps(step, horizon, cs, slots)
         for f in range(max(horizon * cs, slots), horizon * cs + slots):   # each slot's last use
           plgpu.barrier_wait(consumed.at[f % slots])
         plgpu.barrier_wait(a_free.at[0])
@@ -415,7 +415,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           any is awaited; ``src_slots``: the ring slots they read (released once their MMAs
           are done, before the last block's swish), where each of ``operands(q)``'s pairs is
           one chunk's. Stores swish(block q) to dst's columns q K8.. ``t``: the step, for
-          its first layer (``my_turn``: :func:`wgmma_rollout.mma_turns`)."""
+          its first layer (``my_turn``: :func:`warp_groups.mma_turns`)."""
           def run(*accs):
             my_turn(t)
             for q, acc in enumerate(accs):
@@ -512,7 +512,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                 member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
           return carry
 
-        _steps(step, horizon, cs, slots)
+        steps(step, horizon, cs, slots)
         last_turn()
         plgpu.wait_smem_to_gmem(0)
 
@@ -567,7 +567,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
                  copy_columns: int = 0, state_columns: int = STATES) -> int:
   """How many regions each warp group can record in the shared memory the kernel leaves spare
-  (:func:`wgmma_rollout.spare_trace_regions`)."""
+  (:func:`warp_groups.spare_trace_regions`)."""
   return spare_trace_regions(_shared_bytes(h, groups, slots, layers, stagger, copy_columns,
                                            state_columns), groups)
 
