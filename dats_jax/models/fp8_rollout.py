@@ -118,9 +118,9 @@ def _swish(swish: str, interpret: bool):
 def swish_pieces(swish: str, width: int, interpret: bool):
   """[(start, width, activation)]: the column pieces of a layer's [64, width] product and
   the SWISH_FP8_KERNEL activation of each. "half-poly": the first half through "tanh" (one
-  MUFU an element) and the second through "poly-f16" (FMA pipes only), so that the two pipes share
-  the work, where the halves are whole 128-column swizzle atoms (width 256); "poly-f16"
-  throughout narrower."""
+  MUFU an element) and the second through "poly-f16" (FMA pipes only), so that the two pipes
+  share the work, where the halves are whole 128-column swizzle atoms (width 256);
+  "poly-f16" throughout narrower."""
   if swish != "half-poly":
     return [(0, width, _swish(swish, interpret))]
   if width % (2 * K8):
@@ -161,10 +161,10 @@ def padded_hidden(hidden_sizes) -> int:
 def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATES) -> Fp8Packed:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
   :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
-  are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32;
-  experimental: half the states' shared memory and output, heads of 64 outputs; the kernel
-  alone x0.971 and x0.905 of 64 columns' time in two calls on an H200). Raises ValueError when S
-  > state_columns, A > 32 or a hidden layer is wider than 256."""
+  are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32:
+  half the states' shared memory and output, heads of 64 outputs; the planner's choice where
+  S <= 32, :func:`default_state_columns`). Raises ValueError when S > state_columns, A > 32
+  or a hidden layer is wider than 256."""
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
@@ -235,11 +235,11 @@ def _slots(h: int, groups: int, c: int, layers: int = 3, stagger: bool = False,
   sizes (C = 8) 2 slots took 0.816 ms a roll-out and 3 slots (three steps a loop body) 1.127
   ms (benchmarks/results/fp8_h100_43081bd/); with 32 state columns on an H200 4 slots took
   x1.017 of 2 slots' time (0.906 against 0.891 ms, one call: turns_fp8_h200_83a6984/)."""
+  if groups == 2 and c % 2 == 0:
+    return 2
   fits = [n for n in range(2, max(2, min(MAX_SLOTS, c)) + 1)
           if _shared_bytes(h, groups, n, layers, stagger, copy_columns, state_columns)
           <= _SHARED_MEMORY_BYTES] or [2]
-  if groups == 2 and c % 2 == 0:
-    return 2
   return max(fits, key=lambda n: (c % n == 0, n))
 
 
