@@ -5,7 +5,9 @@
 
 Both kernels (``fp8_rollout.rollout_sampled`` and ``wgmma_rollout.rollout_sampled`` with its
 default chunk layout) roll the same rows of a walker2d-sized ensemble (5 members x 2,000 rows,
-30 steps, the noise drawn in the kernel from the same seed words) from weights packed once;
+30 steps, the noise drawn in the kernel from the same seed words) from weights packed once
+(the fp8 kernel's with ``pack``'s 64 state columns; the planner's default is 32 where S <= 32,
+the ``states32`` variant);
 they are timed in turn over ``--rounds`` rounds (``benchmarking.time_interleaved``), and each
 one's states are compared with the flax ensemble's in float32 ("highest") on the same draws,
 and the fp8 kernel's also with the XLA layers' fp8 emulation (what it should compute). Fresh

@@ -119,15 +119,16 @@
 #            2026-12-25, 49f3c9a: correct; unstaggered with the compute warp groups taking
 #            turns, the default since, x0.968 of staggered's plan time): first the kernel alone
 #            beside the bf16 one, timed in turn over 10 rounds, with FP8_VARIANTS
-#            (fp8_rollout_check.py --variants; default "staggered states32 states32+slots2":
-#            32 state columns, 4 ring slots by default there, never run on a card), their
+#            (fp8_rollout_check.py --variants; default "states32", the planner's default
+#            since f6693cc; at 83a6984 the piece ran out of time before the planner), their
 #            states against float32 and the fp8 kernel's against the XLA fp8 emulation; then
 #            the fp8 kernel's regions traced (wgmma_rollout_profile.py --fp8, 128 rows, 8
 #            steps, unstaggered and staggered); then the target planner in turn at 10 plans a
 #            call from prepared weights: bf16, fp8, and fp8 staggered (ab_planner.py); then the
 #            fp8 planner's plans against float32 with a model trained on walker2d-mbbl
 #            (wgmma_rollout_check.py --plans whole,fp8 --plans-trained; needs .whl's MJX)
-#            (~300 s, a guess)
+#            (over 269 s: on an H200 at 83a6984 the kernel part with three variants and the
+#            trace took that, leaving no time for the rest; run it alone)
 #   states32 #7: the fp8 kernel packed with 32 state columns (PlannerConfig.state_columns;
 #            the kernel alone x0.971 and x0.905 of 64 columns' time on an H200 at 83a6984 and
 #            778466f, 2 slots; the planner x0.946 on an H100 at 73d5dc5, the default since):
@@ -369,7 +370,7 @@ for p in ${GPU_PENDING:-target}; do
     fp8) piece fp8 200 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${FP8_VARIANTS:-staggered states32 states32+slots2} \
+        --variants ${FP8_VARIANTS:-states32} \
         --out "$OUT/fp8_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       timeout 90 python3 benchmarks/wgmma_rollout_profile.py --fp8 --case 128,2,8,tanh,full \
         --case 128,2,8,tanh,staggered --trace-dir /tmp/fp8_traces \
