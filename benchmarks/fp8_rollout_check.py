@@ -22,8 +22,9 @@ conversion to fp8: ``clip=True``), tanh-f16, exact, poly-f16 or half-poly (the s
 staggered, unstaggered,
 pingpong (the two compute warp groups take turns to issue their MMAs: ``pingpong=True``;
 nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=True``),
-states32 (packed with 32 state columns: ``pack(..., state_columns=32)``), slotsN (N ring
-slots), joined by "+"
+states32 (packed with 32 state columns: ``pack(..., state_columns=32)``), narrow (hidden
+layers packed at a multiple of 32, 224: ``hidden_multiple=NARROW``, the 32-byte swizzle),
+swizzle32 (the 32-byte swizzle at 256), slotsN (N ring slots), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
                        "tanh-f16, exact, poly-f16, half-poly, staggered, unstaggered, "
                        "pingpong, nopingpong, "
-                       "copydraws, states32, slotsN joined by '+'")
+                       "copydraws, states32, narrow, swizzle32, slotsN joined by '+'")
   ap.add_argument("--bf16-turns", action="store_true",
                   help="also time the bf16 kernel with its compute warp groups taking turns "
                        "(pingpong=True), by default and with whole chunks, and whole alone")
@@ -120,15 +121,21 @@ def main(argv=None) -> int:
             "poly-f16": ("swish", "poly-f16"), "half-poly": ("swish", "half-poly"),
             "unstaggered": ("stagger", False), "staggered": ("stagger", True),
             "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
-            "copydraws": ("copy_draws", True)}
+            "copydraws": ("copy_draws", True), "swizzle32": ("swizzle", 32)}
   failed = []
   for variant in args.variants:
     names = variant.split("+")
     slot_names = [n for n in names if n.startswith("slots") and n[5:].isdigit()]
     packed = p8
+    packing = {}
     if "states32" in names:             # packed with 32 state columns (pack's state_columns)
       names.remove("states32")
-      packed = fp8_rollout.pack(params, norm, s, model.absolute_targets, state_columns=32)
+      packing["state_columns"] = 32
+    if "narrow" in names:               # hidden layers padded to a multiple of 32 (224)
+      names.remove("narrow")
+      packing["hidden_multiple"] = fp8_rollout.NARROW
+    if packing:
+      packed = fp8_rollout.pack(params, norm, s, model.absolute_targets, **packing)
     if not all(n in tokens for n in names if n not in slot_names):
       raise SystemExit(f"--variants takes {', '.join(tokens)} or slotsN joined by '+', got "
                        f"{variant!r}")
@@ -138,6 +145,8 @@ def main(argv=None) -> int:
                                                             interpret=interpret, **kw))
     sc = packed.first.shape[-1]
     info = {"stagger": kw.get("stagger", False), "options": kw, "state_columns": sc,
+            "padded_hidden": packed.ring.shape[2],
+            "swizzle": fp8_rollout.layout_bytes(packed.ring.shape[2], kw.get("swizzle")),
             "slots": kw.get("slots") or fp8_rollout._slots(
                 packed.ring.shape[2], block // 64, packed.ring.shape[1],
                 stagger=kw.get("stagger", False), state_columns=sc)}

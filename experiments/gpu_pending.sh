@@ -135,6 +135,14 @@
 #            the target planner at 10 plans a call from prepared weights, fp8 (32 columns), fp8
 #            with 64 and bf16 (ab_planner.py), then the kernel alone with 32 columns at 2 and 4
 #            slots (fp8_rollout_check.py) (130 s on an H100 at 73d5dc5 with two planner cases)
+#   narrow   #7: the fp8 kernel with its hidden layers padded to 224 instead of 256 (pack's
+#            hidden_multiple=NARROW: N 224 a product, a layer's last chunk at K 96, the ring
+#            and activations in the 32-byte swizzle, which Mosaic GPU needs for slices of 224
+#            and 96; interpreted and lowered on the CPU, never run on a card), beside the
+#            32-byte swizzle alone at 256 (swizzle32), so that the swizzle's cost and the
+#            padding's saving come apart: the kernel alone, 10 rounds, bounded at 200 s
+#            (fp8_rollout_check.py; NARROW_VARIANTS, default "states32 states32+swizzle32
+#            states32+narrow") (~100 s, a guess)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial): the kernel alone (fp8_rollout_check.py,
@@ -392,6 +400,11 @@ for p in ${GPU_PENDING:-target}; do
       [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py \
         --rounds 10 --variants states32 states32+slots4 --out "$OUT/states32_check.json" 2>&1 \
         | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
+    narrow) piece narrow 120 && { . benchmarks/gpu_setup.sh
+      t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
+      timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
+        --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow} \
+        --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
     poly) piece poly 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \

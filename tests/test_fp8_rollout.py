@@ -49,7 +49,8 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
     ((150, 60), False, {"state_columns": 32}),
     ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
     ((150, 60), True, {"swish": "tanh-f16"}),
-    ((150, 60), False, {"swish": "half-poly"})])   # H' 256: tanh, then the polynomial
+    ((150, 60), False, {"swish": "half-poly"}),   # H' 256: tanh, then the polynomial
+    ((150, 60), False, {"hidden_multiple": 32})])  # H' 160: chunks of 128 and 32 inputs
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
   and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
@@ -62,10 +63,12 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   model, params, norm, x0, acts, seeds = _case(hidden=hidden, rows=128)
   options = dict(options)
   columns = options.pop("state_columns", 64)
-  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=columns)
-  wide = 128 * (1 + (max(hidden) > 128))
+  multiple = options.pop("hidden_multiple", 128)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=columns,
+                            hidden_multiple=multiple)
+  wide = multiple * -(-max(hidden) // multiple)
   assert packed.ring.dtype == jnp.float8_e4m3fn
-  assert packed.ring.shape == (2, len(hidden) * wide // 128, wide, 128)   # layer 0 resident
+  assert packed.ring.shape == (2, len(hidden) * -(-wide // 128), wide, 128)   # layer 0 resident
   assert packed.first.shape == (2, wide, columns) and packed.consts.shape == (2, 7, columns)
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
@@ -143,16 +146,21 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
   narrow = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
                             model.absolute_targets, state_columns=32)
   assert narrow.first.shape == (5, 256, 32) and narrow.ring.shape == packed.ring.shape
-  for rows, stagger, swish, turns, p in ((64, True, "tanh", None, packed),
-                                         (128, True, "tanh", None, packed),
-                                         (128, False, "tanh", None, packed),
-                                         (128, True, "tanh-f16", True, packed),
-                                         (128, False, "half-poly", None, packed),
-                                         (128, False, "tanh", None, narrow)):
-    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns:
+  # hidden layers padded to 224 (the narrow layout: the 32-byte swizzle, N 224, K 128 + 96)
+  slim = fp8_rollout.pack(model.elite_params(state), state.normalizer, 17,
+                          model.absolute_targets, state_columns=32, hidden_multiple=32)
+  assert slim.ring.shape == (5, 8, 224, 128) and fp8_rollout.chunk_widths(224) == [128, 96]
+  assert fp8_rollout.layout_bytes(224) == 32 and fp8_rollout.layout_bytes(256) == 128
+  for rows, stagger, swish, turns, p, swizzle in (
+      (64, True, "tanh", None, packed, None), (128, True, "tanh", None, packed, None),
+      (128, False, "tanh", None, packed, None), (128, True, "tanh-f16", True, packed, None),
+      (128, False, "half-poly", None, packed, None), (128, False, "tanh", None, narrow, None),
+      (128, False, "tanh", None, slim, None), (128, False, "tanh", None, narrow, 32)):
+    call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
+                    swizzle=swizzle:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
                                                 swish=swish, interpret=False, pingpong=turns,
-                                                copy_draws=turns is True),
+                                                copy_draws=turns is True, swizzle=swizzle),
                     in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         p, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
@@ -183,6 +191,17 @@ def test_fp8_kernel_refuses_what_it_cannot_run():
     fp8_rollout.pack(wide.elite_params(w_state), w_state.normalizer, 3, wide.absolute_targets)
   with pytest.raises(ValueError, match="state_columns 64 or 32"):
     fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=16)
+  with pytest.raises(ValueError, match="multiple of 128 or 32"):
+    fp8_rollout.pack(params, norm, 3, model.absolute_targets, hidden_multiple=64)
+  slim = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=32,
+                          hidden_multiple=32)
+  assert slim.ring.shape[2] == 64              # 40 units: H' 64 (the heads' 2 x 32 outputs)
+  assert fp8_rollout.pack(params, norm, 3, model.absolute_targets,
+                          hidden_multiple=32).ring.shape[2] == 128    # the heads' 2 x 64
+  with pytest.raises(ValueError, match="swizzles its ring"):   # H' 64 needs the 32-byte one
+    fp8_rollout.rollout_sampled(slim, x0, acts, seeds, swizzle=128)
+  with pytest.raises(ValueError, match="staggers"):
+    fp8_rollout.rollout_sampled(slim, x0, acts, seeds, stagger=True)
   big = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 40, 2)
   b_state = big.init(jax.random.key(0))
   with pytest.raises(ValueError, match="at most 32 state dimensions"):

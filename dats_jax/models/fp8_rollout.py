@@ -153,18 +153,37 @@ def default_state_columns(obs_size: int) -> int:
   return STATES // 2 if obs_size <= STATES // 2 else STATES
 
 
-def padded_hidden(hidden_sizes) -> int:
-  """H': the widest hidden layer rounded up to a multiple of 128."""
-  return _round_up(max(hidden_sizes), K8)
+NARROW = 32             # pack's hidden_multiple for the narrow layout (the 32-byte swizzle)
 
 
-def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATES) -> Fp8Packed:
+def padded_hidden(hidden_sizes, multiple: int = K8) -> int:
+  """H': the widest hidden layer rounded up to a multiple of 128 (or of 32: NARROW)."""
+  return _round_up(max(hidden_sizes), multiple)
+
+
+def chunk_widths(h: int) -> list[int]:
+  """The inputs of each ring chunk of a layer with H' inputs: 128 each, the last fewer at a
+  narrow H' (96 at 224)."""
+  return [min(K8, h - i) for i in range(0, h, K8)]
+
+
+def layout_bytes(h: int, swizzle: int | None = None) -> int:
+  """The swizzle (bytes) of the ring and the activations: 128, or 32 where H' is no multiple
+  of 128 (the narrow layout: operand slices at multiples of 32) or where asked."""
+  return swizzle or (K8 if h % K8 == 0 else NARROW)
+
+
+def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATES,
+         hidden_multiple: int = K8) -> Fp8Packed:
   """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
   :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
   are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32:
   half the states' shared memory and output, heads of 64 outputs; the planner's choice where
   S <= 32, :func:`default_state_columns`). Raises ValueError when S > state_columns, A > 32
-  or a hidden layer is wider than 256."""
+  or a hidden layer is wider than 256. ``hidden_multiple``: hidden layers padded to a multiple
+  of 128 or of 32 (NARROW, experimental: 224 for 200 units, each product at N = 224 and its
+  last chunk at K = 96, the ring and activations in the 32-byte swizzle; never run on a
+  card)."""
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
@@ -178,8 +197,11 @@ def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATE
                      f"{sc}, got {s}")
   if a > ACTIONS8:
     raise ValueError(f"the fp8 roll-out takes at most {ACTIONS8} action dimensions, got {a}")
+  if hidden_multiple not in (K8, NARROW):
+    raise ValueError(f"the fp8 roll-out pads hidden layers to a multiple of {K8} or {NARROW}, "
+                     f"got {hidden_multiple}")
   widest = max(w.shape[2] for w in kernels[:-1])
-  h = padded_hidden([widest])
+  h = max(padded_hidden([widest], hidden_multiple), 2 * sc)     # the heads' rows fit a chunk
   if h > MAX_HIDDEN:
     raise ValueError(f"the fp8 roll-out takes hidden layers of at most {MAX_HIDDEN} units, "
                      f"got {widest}")
@@ -189,10 +211,10 @@ def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATE
   action = out_t(_padded(w0[:, s:], ACTIONS8, h))                              # [K, H', 32]
   chunks = []
   for w in kernels[1:-1]:
-    m = _padded(w, h, h)                                                       # [K, H', H']
+    m = _padded(w, _round_up(h, K8), h)                           # [K, H' up to 128s, H']
     chunks += [m[:, i:i + K8] for i in range(0, h, K8)]                        # [K, 128, H']
   w_out = kernels[-1]
-  heads = jnp.zeros((k, h, 2 * sc), jnp.float32)
+  heads = jnp.zeros((k, _round_up(h, K8), 2 * sc), jnp.float32)
   heads = heads.at[:, :w_out.shape[1], :s].set(w_out[:, :, :s])
   heads = heads.at[:, :w_out.shape[1], sc:sc + s].set(w_out[:, :, s:2 * s])
   chunks += [jnp.zeros((k, K8, h), jnp.float32).at[:, :, :2 * sc].set(heads[:, i:i + K8])
@@ -247,7 +269,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  slots: int, layers: int, swish: str, sampled: int, drawn: int,
                  interpret: bool, stagger: bool = False,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
-                 clip: bool = False, pingpong: bool = False, copy_draws: bool = False):
+                 clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
+                 swizzle: int = K8):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -273,11 +296,16 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   ``copy_draws``: the copy warp group draws each step's noise (step 0's before the loop, step
   t's once step t's third ring chunk is on its way, after the compute warp groups have read
   step t - 1's) into a shared-memory buffer, which the compute warp groups read instead of
-  drawing the noise themselves (the same draws: :func:`warp_groups.warp_group_draws`)."""
+  drawing the noise themselves (the same draws: :func:`warp_groups.warp_group_draws`).
+
+  ``swizzle``: the ring's and the activations' swizzle in bytes, 128 or 32 (the narrow
+  layout's, where each product's N is H' and a layer's last chunk multiplies only its
+  :func:`chunk_widths` inputs)."""
   k, cs, h, _ = ring.shape
   sc = first.shape[-1]                # state columns (STATES or half)
   heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
-  per = h // K8                       # ring chunks of a hidden layer (and of the heads)
+  widths = chunk_widths(h)            # each ring chunk's inputs (K)
+  per = len(widths)                   # ring chunks of a hidden layer (and of the heads)
   _, horizon, r, _ = actions.shape
   block = groups * BLOCK_ROWS
   f32 = jnp.float32
@@ -370,8 +398,11 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         plgpu.barrier_wait(loaded.at[0])
         spare = {ref.shape: ref.at[wg] for ref in scratch}   # interpreter only: B transposed
 
-        def b_operand(ref):
-          """The K-major block ``ref`` [N, K'] as wgmma's B operand [K', N]."""
+        def b_operand(ref, inputs=None):
+          """The K-major block ``ref`` [N, K'] (its first ``inputs`` columns, if given) as
+          wgmma's B operand [K', N]."""
+          if inputs is not None and inputs != ref.shape[1]:
+            ref = ref.at[:, pl.ds(0, inputs)]
           if not interpret:
             return plgpu.transpose_ref(ref, (1, 0))
           dst = spare[(groups, *ref.shape[::-1])]    # the interpreter takes no transposed refs
@@ -473,8 +504,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             for n in range(layers):
               def hidden(acc, n=n):
                 items = [(slot(phase, n * per + i),
-                          lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, K8)],
-                                            b_operand(wr))]) for i in range(per)]
+                          lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, widths[i])],
+                                            b_operand(wr, widths[i]))]) for i in range(per)]
                 my_turn()
                 ring_products(acc, items, ring_s, ready, consumed, True,
                               after={hand_over_after(per, slots): pass_turn})
@@ -486,8 +517,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
           def heads(acc):
             items = [(slot(phase, layers * per + i),
-                      lambda wr, i=i: [(last.at[:, pl.ds(i * K8, K8)],
-                                        b_operand(wr.at[pl.ds(0, heads_n)]))])
+                      lambda wr, i=i: [(last.at[:, pl.ds(i * K8, widths[i])],
+                                        b_operand(wr.at[pl.ds(0, heads_n)], widths[i]))])
                      for i in range(per)]
             my_turn()
             ring_products(acc, items, ring_s, ready, consumed, True,
@@ -520,19 +551,20 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
     if interpret:                         # B operands transposed, a warp group's own each
       scratch = [plgpu.SMEM((groups, *shape), F8) for shape in
                  sorted({(K8, h), (K8, heads_n), (sc, h), (ACTIONS8, h), (sc, K8),
-                         (ACTIONS8, K8)})]
+                         (ACTIONS8, K8), (widths[-1], h), (widths[-1], heads_n)})]
     pl.run_scoped(
         scoped,
         plgpu.SMEM((block, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
         plgpu.SMEM((2, sc), jnp.uint32),
-        plgpu.SMEM((slots, h, K8), F8, transforms=_transforms(K8)),
+        plgpu.SMEM((slots, h, K8), F8, transforms=_transforms(swizzle)),
         plgpu.SMEM((h, sc), F8, transforms=_transforms(sc)),
         plgpu.SMEM((h, ACTIONS8), F8, transforms=_transforms(ACTIONS8)),
         plgpu.SMEM((CONST_ROWS, sc), f32),
         plgpu.SMEM((layers + 1, h), f32),
         plgpu.SMEM((block, sc), f32, transforms=STATE_TRANSFORMS),
         plgpu.SMEM((block, sc), F8, transforms=_transforms(sc)),
-        plgpu.SMEM((2, block, h) if stagger else (block, h), F8, transforms=_transforms(K8)),
+        plgpu.SMEM((2, block, h) if stagger else (block, h), F8,
+                   transforms=_transforms(swizzle)),
         plgpu.Barrier(num_arrivals=6, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
@@ -555,13 +587,14 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
-               copy_draws: bool = False):
+               copy_draws: bool = False, swizzle: int = K8):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
                                  sampled=sampled, drawn=drawn, interpret=interpret,
                                  stagger=stagger, trace=trace, halved_bias=halved_bias,
-                                 clip=clip, pingpong=pingpong, copy_draws=copy_draws))
+                                 clip=clip, pingpong=pingpong, copy_draws=copy_draws,
+                                 swizzle=swizzle))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -577,18 +610,18 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
   sample, draws_wait (with copy_draws), states_out_wait and states_out; for each layer, layer
   0 and the heads included, up to 4 a ring chunk (chunk_wait, mma_wait, mma_drain, swish) and
   2 more."""
-  return 6 + (layers + 2) * (4 * (h // K8) + 2)
+  return 6 + (layers + 2) * (4 * len(chunk_widths(h)) + 2)
 
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
-                                             "pingpong", "copy_draws"))
+                                             "pingpong", "copy_draws", "swizzle"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
                     trace_dir: str | None = None, halved_bias: bool = True,
                     clip: bool = False, pingpong: bool | None = None,
-                    copy_draws: bool = False) -> jax.Array:
+                    copy_draws: bool = False, swizzle: int | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -632,6 +665,11 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     copy_draws: the copy warp group draws the noise, and the compute warp groups read it from
       shared memory (:func:`_kernel_call`; the same draws). No faster: 0.905 against 0.871 ms
       (same call as above); experimental.
+    swizzle: the ring's and the activations' swizzle in bytes, 128 or 32 (None: 128, or 32
+      for a narrow H' from ``pack(..., hidden_multiple=NARROW)``, which needs it: Mosaic GPU
+      slices a tiled operand only at whole tiles, and a wgmma's two operands must share a
+      swizzle); 32 at H' 256 times the narrow layout's swizzle alone. Unstaggered only;
+      experimental, never run on a card.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -644,8 +682,15 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   if interpret is None:
     interpret = jax.default_backend() != "gpu"
   k, c, h, _ = packed.ring.shape
-  per = h // K8
+  per = len(chunk_widths(h))
   layers = c // per - 1
+  if swizzle not in (None, K8, NARROW) or (h % K8 and swizzle == K8):
+    raise ValueError(f"the fp8 roll-out swizzles its ring by {K8} or {NARROW} bytes ({NARROW} "
+                     f"only at a hidden width of {h}), got {swizzle}")
+  swizzle = layout_bytes(h, swizzle)
+  if stagger and swizzle != K8:
+    raise ValueError("the fp8 roll-out staggers its column blocks at the 128-byte swizzle "
+                     "only (hidden_multiple 128, swizzle None or 128)")
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
   pingpong = takes_turns(stagger, pingpong)
@@ -679,6 +724,6 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
-                   bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws))(
+                   bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle)(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   return out[:, :, :r, :s]
