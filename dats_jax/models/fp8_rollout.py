@@ -436,8 +436,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             t = out * HALF + b if halved_bias else HALF * (out + b)
             for lo, n_cols, fn in swish_pieces(swish, width, interpret):
               y = fn(t if n_cols == width else t[:, lo:lo + n_cols])
-              target = (dst if n_cols == h and start + lo == 0
-                        else dst.at[:, pl.ds(start + lo, n_cols)])
+              target = dst if n_cols == h else dst.at[:, pl.ds(start + lo, n_cols)]
               target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
 
         def blocks(src_slots, operands, n, dst, t=None):
@@ -685,8 +684,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   per = len(chunk_widths(h))
   layers = c // per - 1
   if swizzle not in (None, K8, NARROW) or (h % K8 and swizzle == K8):
-    raise ValueError(f"the fp8 roll-out swizzles its ring by {K8} or {NARROW} bytes ({NARROW} "
-                     f"only at a hidden width of {h}), got {swizzle}")
+    raise ValueError(f"the fp8 roll-out swizzles its ring by {K8} or {NARROW} bytes, and by "
+                     f"{NARROW} where the padded hidden width ({h}) is no multiple of {K8}; "
+                     f"got {swizzle}")
   swizzle = layout_bytes(h, swizzle)
   if stagger and swizzle != K8:
     raise ValueError("the fp8 roll-out staggers its column blocks at the 128-byte swizzle "

@@ -152,7 +152,7 @@ class PlannerConfig:
     for name, fast, plain in (("swish", "tanh", "exact"), ("mma", "overlap", "serial")):
       if getattr(self, name) is None:
         object.__setattr__(self, name, fast if wgmma else plain)
-    fp8_own = fp8_rollout.SWISH_FP8[2:]       # the fp8 kernel's own forms
+    fp8_own = tuple(f for f in fp8_rollout.SWISH_FP8 if f not in ("exact", "tanh"))
     if self.swish not in ("exact", "tanh", "tanh-bf16") + fp8_own * fp8_kernel:
       raise ValueError(f"swish must be exact, tanh or tanh-bf16 (or with the fp8 kernel "
                        f"{', '.join(fp8_own)}), got {self.swish!r}")
