@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_noise, poly_swish
+from dats_jax.models import (DynamicsModel, EnsembleConfig, ensemble, fp8_rollout, hashed_noise,
+                             poly_swish)
 from dats_jax.models.dynamics import Normalizer
 from dats_jax.planning import PlannerConfig, make_model_planner, make_model_propagator
 
@@ -88,6 +89,28 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
     else:
       assert off < 0.01 * fp8, (t, off, fp8)
   assert float(jnp.max(jnp.abs(got - full))) > 1e-3
+
+
+def test_linear_ablation_computes_the_mlp_without_its_activations(monkeypatch):
+  """swish "linear", the kernel's timing ablation (no activation): interpreted, its states
+  are the flax ensemble's with swish replaced by the identity, on fp8 operands, to a hundredth
+  of that emulation's distance from float32 after each step, and not the swish ensemble's
+  (so the ablation removes the activation and nothing else). The planner does not take it."""
+  model, params, norm, x0, acts, seeds = _case(rows=64, horizon=2)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
+  with jax.disable_jit():
+    got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
+                                      swish="linear")
+  with_swish = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
+  monkeypatch.setattr(ensemble.nn, "swish", lambda h: h)
+  emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
+  full = _loop(model, params, norm, x0, acts, seeds, "float32")
+  for t in range(acts.shape[1]):
+    off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
+    fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
+    assert off < 0.01 * fp8, (t, off, fp8)
+  assert float(jnp.max(jnp.abs(got - with_swish))) > 10 * fp8
+  assert "linear" in fp8_rollout.SWISH_FP8_KERNEL and "linear" not in fp8_rollout.SWISH_FP8
 
 
 def test_polynomial_swish_stays_within_float16_of_swish():

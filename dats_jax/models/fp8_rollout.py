@@ -101,7 +101,15 @@ def _swish_f16(t):
 SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
 # and the kernel's experiments beside them, not offered to the planner: each slower and further
 # from float32 (poly_swish; benchmarks/README.md, 2026-12-25, third session)
-SWISH_FP8_KERNEL = SWISH_FP8 + ("poly-f16", "half-poly")
+SWISH_FP8_KERNEL = SWISH_FP8 + ("poly-f16", "half-poly", "linear")
+# "linear": an ablation, not a model: y = 2t = h, the pre-activation itself (one add where
+# "tanh" takes a MUFU tanh and an FMA), so that timing it bounds what any cheaper swish could
+# save; the states are those of the same MLP without activations
+
+
+def _linear(t):
+  """h = 2t: the "linear" ablation's activation (no swish)."""
+  return t + t
 
 
 def _swish(swish: str, interpret: bool):
@@ -112,6 +120,8 @@ def _swish(swish: str, interpret: bool):
     return _swish_f16
   if swish == "poly-f16":
     return poly_swish.swish_emulated if interpret else poly_swish.swish_packed
+  if swish == "linear":
+    return _linear
   return swish_function(swish, interpret)
 
 
@@ -642,7 +652,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       (778466f) the kernel took x1.052 and x0.968 of "tanh"'s time and its planner x1.134 and
       x1.019, with the states 4x and 2.5x as far from float32 after a step (5.6e-3 and 3.5e-3
       against 1.4e-3; the same 4x interpreted: the polynomial's error is smooth in t, so it
-      adds up over a layer's inputs where fp8's roundings do not).
+      adds up over a layer's inputs where fp8's roundings do not). "linear" is an ablation
+      (no activation: the states of the same MLP without swish), to time what the swish costs.
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False (the default since
       2026-12-25, with ``pingpong``): a layer's swish after all its MMAs. In the planner
