@@ -140,9 +140,12 @@
 #            and activations in the 32-byte swizzle, which Mosaic GPU needs for slices of 224
 #            and 96; interpreted and lowered on the CPU, never run on a card), beside the
 #            32-byte swizzle alone at 256 (swizzle32), so that the swizzle's cost and the
-#            padding's saving come apart: the kernel alone, 10 rounds, bounded at 200 s
-#            (fp8_rollout_check.py; NARROW_VARIANTS, default "states32 states32+swizzle32
-#            states32+narrow") (~100 s, a guess)
+#            padding's saving come apart, and swish "linear" (an ablation: no activation, to
+#            bound what any cheaper swish could save): the kernel alone, 10 rounds, bounded at
+#            200 s (fp8_rollout_check.py; NARROW_VARIANTS, default "states32
+#            states32+swizzle32 states32+narrow states32+linear"); then, unless NARROW_AB=0,
+#            the target planner at 10 plans a call from prepared weights, fp8 and fp8 narrow
+#            (PlannerConfig.hidden_multiple 32; ab_planner.py) (~220 s, a guess)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial): the kernel alone (fp8_rollout_check.py,
@@ -400,11 +403,16 @@ for p in ${GPU_PENDING:-target}; do
       [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/fp8_rollout_check.py \
         --rounds 10 --variants states32 states32+slots4 --out "$OUT/states32_check.json" 2>&1 \
         | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
-    narrow) piece narrow 120 && { . benchmarks/gpu_setup.sh
+    narrow) piece narrow 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow} \
-        --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300; } ;;
+        --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow states32+linear} \
+        --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
+      [ "${NARROW_AB:-1}" = 1 ] && [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) \
+        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 32, $P}" \
+        --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
+        | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
     poly) piece poly 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \

@@ -101,7 +101,9 @@ class PlannerConfig:
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
   hidden_multiple: int | None = None  # wgmma-rollout: hidden layers padded to a multiple of
                            # 64 (None) or 16 (experimental: 208 for 200 units, whole chunks;
-                           # 1.126x the default's time on an H200, benchmarks/README.md)
+                           # 1.126x the default's time on an H200, benchmarks/README.md);
+                           # the fp8 kernel: of 128 (None, 64) or 32 (experimental: 224 for
+                           # 200 units, unstaggered)
   prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
                            # whole-horizon rollout in one call, where it has one (else a step
                            # at a time)
@@ -156,8 +158,9 @@ class PlannerConfig:
     if self.swish not in ("exact", "tanh", "tanh-bf16") + fp8_own * fp8_kernel:
       raise ValueError(f"swish must be exact, tanh or tanh-bf16 (or with the fp8 kernel "
                        f"{', '.join(fp8_own)}), got {self.swish!r}")
-    if self.hidden_multiple not in (None, 16, 64):
-      raise ValueError(f"hidden_multiple must be 64 or 16, got {self.hidden_multiple!r}")
+    if self.hidden_multiple not in (None, 16, 64) + (fp8_rollout.NARROW,) * fp8_kernel:
+      raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the "
+                       f"fp8 kernel), got {self.hidden_multiple!r}")
     if self.state_columns is not None and (self.state_columns not in (32, 64)
                                            or not fp8_kernel):
       raise ValueError(f"state_columns (32 or 64) is an option of the fp8 kernel "

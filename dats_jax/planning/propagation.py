@@ -68,13 +68,17 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
     return (f"compute_dtype {compute_dtype!r} runs on kernel 'xla' (and float8_e4m3fn on "
             f"'wgmma-rollout'); got {kernel!r}")
   if (half_chunks or stagger not in (None, False, True) or activations != "smem"
-          or hidden_multiple not in (None, 64) or draws not in (None, "kernel")
-          or swish not in (None, *fp8_rollout.SWISH_FP8)):
+          or hidden_multiple not in (None, 64, fp8_rollout.NARROW)
+          or draws not in (None, "kernel") or swish not in (None, *fp8_rollout.SWISH_FP8)):
     return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks off; "
             "stagger True, False or None, not 'across'), keeps activations in 'smem', pads "
-            "hidden layers as by default, "
+            f"hidden layers as by default (hidden_multiple None or 64) or to a multiple of "
+            f"{fp8_rollout.NARROW} (the narrow layout, unstaggered), "
             f"draws its noise in the kernel (draws 'kernel') and computes swish as one of "
             f"{', '.join(fp8_rollout.SWISH_FP8)}")
+  if hidden_multiple == fp8_rollout.NARROW and stagger:
+    return (f"the fp8 kernel's narrow layout (hidden_multiple {fp8_rollout.NARROW}) is "
+            f"unstaggered: pass stagger False or None")
   return None
 KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
@@ -149,7 +153,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
-      default's time on an H200); other kernels ignore it.
+      default's time on an H200); the fp8 kernel pads to a multiple of 128 (None or 64) or of
+      32 (``fp8_rollout.NARROW``, experimental: 224 for 200 units, unstaggered, the 32-byte
+      swizzle: ``fp8_rollout.pack(..., hidden_multiple=32)``); other kernels ignore it.
     turns: "wgmma-rollout" at 128 rows: the two compute warp groups take turns to issue
       their products' MMAs (``pingpong`` of both kernels; None: on for fp8 unstaggered, off
       for bf16; bf16 with turns is experimental); other kernels ignore it.
@@ -157,8 +163,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       ``fp8_rollout.pack``; None: 32 where S <= 32, which took x0.946 of 64's plan time on an
       H100, benchmarks/README.md); other kernels ignore it.
   """
-  if hidden_multiple not in (None, 16, 64):
-    raise ValueError(f"hidden_multiple must be 64 or 16, got {hidden_multiple!r}")
+  if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
+    raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
+                     f"kernel), got {hidden_multiple!r}")
   if draws not in DRAWS + (None,):
     raise ValueError(f"draws must be one of {', '.join(DRAWS)}, got {draws!r}")
   in_kernel = draws != "xla" and kernel == "wgmma-rollout"
@@ -173,6 +180,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                         hidden_multiple=hidden_multiple, swish=swish)
   if problem:
     raise ValueError(problem)
+  if hidden_multiple == fp8_rollout.NARROW and not fp8:
+    raise ValueError(f"hidden_multiple {fp8_rollout.NARROW} is the fp8 kernel's narrow layout "
+                     f"(kernel 'wgmma-rollout', compute_dtype 'float8_e4m3fn'); got {kernel!r}, "
+                     f"{compute_dtype!r}")
   if kernel in ("wgmma", "wgmma-rollout") and compute_dtype != "bfloat16" and not fp8:
     raise ValueError(f"kernel {kernel!r} computes in bfloat16 (wgmma-rollout: or "
                      f"float8_e4m3fn); got compute_dtype {compute_dtype!r}")
@@ -212,7 +223,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if fp8:
       return params, state.normalizer, fp8_rollout.pack(
           params, state.normalizer, model.obs_size, model.absolute_targets,
-          state_columns or fp8_rollout.default_state_columns(model.obs_size))
+          state_columns or fp8_rollout.default_state_columns(model.obs_size),
+          fp8_rollout.NARROW if hidden_multiple == fp8_rollout.NARROW else fp8_rollout.K8)
     if kernel == "wgmma-rollout":
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
