@@ -146,6 +146,9 @@
 #            states32+swizzle32 states32+narrow states32+linear"); then, unless NARROW_AB=0,
 #            the target planner at 10 plans a call from prepared weights, fp8 and fp8 narrow
 #            (PlannerConfig.hidden_multiple 32; ab_planner.py) (~220 s, a guess)
+#   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
+#            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
+#            comparison, 50 a device loop (benchmarks/fp8_actions.py; ~30 s, a guess)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial): the kernel alone (fp8_rollout_check.py,
@@ -413,6 +416,9 @@ for p in ${GPU_PENDING:-target}; do
         python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 32, $P}" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
+    actions) piece actions 40 && { . benchmarks/gpu_setup.sh
+      timeout $(($(left) - 5)) python3 benchmarks/fp8_actions.py --out "$OUT/fp8_actions.jsonl" \
+        2>&1 | grep -E "^actions|Error" | cut -c1-300; } ;;
     poly) piece poly 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
@@ -497,7 +503,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

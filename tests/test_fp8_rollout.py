@@ -113,6 +113,28 @@ def test_linear_ablation_computes_the_mlp_without_its_activations(monkeypatch):
   assert "linear" in fp8_rollout.SWISH_FP8_KERNEL and "linear" not in fp8_rollout.SWISH_FP8
 
 
+def test_action_operand_packings_write_the_same_bytes():
+  """The kernel's action operand written an fp8 at a time ("pad") and four to a uint32 word
+  ("words"): byte for byte the same, normalised by each member's own mean and scale, rounded
+  with saturation (a huge action clips to fp8's largest, not inf), zero in the padded rows and
+  columns; an unknown packing is refused."""
+  keys = jax.random.split(jax.random.key(5), 3)
+  acts = jax.random.uniform(keys[0], (2, 3, 70, 5), minval=-2, maxval=2).at[0, 0, 0, 0].set(1e6)
+  mean, inv = jax.random.normal(keys[1], (2, 5)), jnp.exp(jax.random.normal(keys[2], (2, 5)))
+  pad = np.asarray(fp8_rollout.action_operand(acts, mean, inv, 128, "pad"))
+  words = np.asarray(fp8_rollout.action_operand(acts, mean, inv, 128, "words"))
+  assert pad.shape == words.shape == (2, 3, 128, fp8_rollout.ACTIONS8)
+  assert np.array_equal(pad.view(np.uint8), words.view(np.uint8))
+  want = np.asarray((acts - mean[:, None, None]) * inv[:, None, None], np.float32)
+  got = pad.astype(np.float32)
+  assert got[0, 0, 0, 0] == float(jnp.finfo(jnp.float8_e4m3fn).max)
+  np.testing.assert_allclose(got[:, :, :70, :5].ravel()[1:], want.ravel()[1:], rtol=0.07,
+                             atol=2e-3)
+  assert not got[:, :, 70:].any() and not got[..., 5:].any()
+  with pytest.raises(ValueError, match="pad or words"):
+    fp8_rollout.action_operand(acts, mean, inv, 128, "bytes")
+
+
 def test_polynomial_swish_stays_within_float16_of_swish():
   """poly-f16's arithmetic (float16 FMAs, emulated) against swish(h) = h / (1 + e^-h) in
   float64 at h = 2t: within 4e-3 for |t| < 1 and 0.5% relative where |swish| > 0.5 (the

@@ -622,6 +622,26 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
   return 6 + (layers + 2) * (4 * len(chunk_widths(h)) + 2)
 
 
+def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: int,
+                   packing: str = "pad") -> jax.Array:
+  """The kernel's action operand [K, H, rows, 32] fp8: actions [K, H, R, A] normalised by
+  member k's ``mean`` and ``inv`` [K, A] (1 / std), rounded to fp8 and padded with zeros.
+  ``packing``: how XLA writes it, the same bytes either way: "pad" (the rounded actions set
+  into zeros, an fp8 element at a time) or "words" (padded in float32, rounded and bitcast
+  to four fp8 columns a uint32 word and back: a quarter of the elements written;
+  benchmarks/fp8_actions.py times both)."""
+  k, h, r, a = actions.shape
+  normed = (actions - mean[:, None, None]) * inv[:, None, None]
+  if packing == "pad":
+    return jnp.zeros((k, h, rows, ACTIONS8), F8).at[:, :, :r, :a].set(round_operand(normed, F8))
+  if packing != "words":
+    raise ValueError(f"action packing is pad or words, got {packing!r}")
+  padded = jnp.pad(normed, ((0, 0), (0, 0), (0, rows - r), (0, ACTIONS8 - a)))
+  words = lax.bitcast_convert_type(
+      round_operand(padded, F8).reshape(k, h, rows, ACTIONS8 // 4, 4), jnp.uint32)
+  return lax.bitcast_convert_type(words, F8).reshape(k, h, rows, ACTIONS8)
+
+
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle"))
@@ -728,10 +748,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   s = x0.shape[-1]
   rp = _round_up(r, block_rows)
   x = jnp.zeros((k, rp, sc), jnp.float32).at[:, :r, :s].set(x0)
-  mean, inv = packed.action_norm[:, 0], packed.action_norm[:, 1]            # [K, A]
-  normed = (actions - mean[:, None, None]) * inv[:, None, None]
-  acts = jnp.zeros((k, horizon, rp, ACTIONS8), F8).at[:, :, :r, :a].set(
-      round_operand(normed, F8))
+  acts = action_operand(actions, packed.action_norm[:, 0], packed.action_norm[:, 1], rp)
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
