@@ -498,6 +498,20 @@ def test_noise_draws_times_each_way_and_the_unrolled_cem_plans_the_same(tmp_path
   assert rc == 0
 
 
+def test_fp8_actions_times_each_packing_and_checks_their_bytes(tmp_path):
+  """benchmarks/fp8_actions.py --small: one row per way of making the fp8 kernel's action
+  operand, in the order asked, each timed per operand; both fp8 packings write pad's bytes,
+  bf16 (another operand) is marked as not."""
+  mod = _module("fp8_actions")
+  out = tmp_path / "actions.jsonl"
+  assert mod.main(["--small", "--rounds", "1", "--repeats", "1", "--calls", "2",
+                   "--out", str(out)]) == 0
+  rows = [json.loads(line) for line in out.read_text().splitlines()]
+  assert [r["case"] for r in rows] == list(mod.CASES)
+  assert [r["same_bytes_as_pad"] for r in rows] == [True, True, False]
+  assert all(r["us_per_operand_median"] > 0 and r["calls"] == 2 for r in rows)
+
+
 def test_fp8_rollout_check_compares_both_kernels_states(tmp_path):
   """benchmarks/fp8_rollout_check.py --small --staggered --variants (interpreted, untimed): a
   row for the bf16 kernel and one for the fp8 kernel unstaggered (its default), staggered and
