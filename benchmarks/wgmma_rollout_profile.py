@@ -39,8 +39,9 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_n
 from dats_jax.planning import CHUNK_LAYOUTS
 
 
-SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16")   # the first of each: the default
-# (tanh-bf16: the bf16 kernel's only; tanh-f16: the fp8 kernel's only)
+SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "linear")   # the first of each: the
+# default (tanh-bf16: the bf16 kernel's only; tanh-f16 and linear, an ablation with no
+# activation that times what the swish costs: the fp8 kernel's only)
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 

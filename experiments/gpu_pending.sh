@@ -144,8 +144,10 @@
 #            bound what any cheaper swish could save): the kernel alone, 10 rounds, bounded at
 #            200 s (fp8_rollout_check.py; NARROW_VARIANTS, default "states32
 #            states32+swizzle32 states32+narrow states32+linear"); then, unless NARROW_AB=0,
-#            the target planner at 10 plans a call from prepared weights, fp8 and fp8 narrow
-#            (PlannerConfig.hidden_multiple 32; ab_planner.py) (~220 s, a guess)
+#            unless NARROW_TRACE=0 the kernel's clock with swish tanh and linear
+#            (wgmma_rollout_profile.py --fp8, 8 steps), then, unless NARROW_AB=0, the target
+#            planner at 10 plans a call from prepared weights, fp8 and fp8 narrow
+#            (PlannerConfig.hidden_multiple 32; ab_planner.py) (~280 s, a guess)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; ~30 s, a guess)
@@ -411,6 +413,10 @@ for p in ${GPU_PENDING:-target}; do
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
         --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow states32+linear} \
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      [ "${NARROW_TRACE:-1}" = 1 ] && timeout 80 python3 benchmarks/wgmma_rollout_profile.py \
+        --fp8 --case 128,2,8,tanh,full --case 128,2,8,linear,full \
+        --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
+        | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
       [ "${NARROW_AB:-1}" = 1 ] && [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) \
         python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 32, $P}" \
