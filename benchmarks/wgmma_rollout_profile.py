@@ -39,9 +39,10 @@ from dats_jax.models import DynamicsModel, EnsembleConfig, fp8_rollout, hashed_n
 from dats_jax.planning import CHUNK_LAYOUTS
 
 
-SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "linear")   # the first of each: the
-# default (tanh-bf16: the bf16 kernel's only; tanh-f16 and linear, an ablation with no
-# activation that times what the swish costs: the fp8 kernel's only)
+# the first of each: the default (tanh-bf16: the bf16 kernel's only; tanh-f16, poly-f16,
+# half-poly and linear, an ablation with no activation that times what the swish costs: the
+# fp8 kernel's only)
+SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "linear")
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
@@ -132,7 +133,7 @@ def main(argv=None):
                   "128,5,4,tanh,staggered)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--fp8", action="store_true", help="profile the fp8 kernel (CHUNKS full or "
-                  "staggered; SWISH tanh, exact or tanh-f16)")
+                  "staggered; SWISH tanh, exact, tanh-f16 or linear, the ablation)")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -146,9 +147,9 @@ def main(argv=None):
   state = model.init(jax.random.key(0))
   if args.fp8:
     bad = [c for c in cases
-           if c[3] not in fp8_rollout.SWISH_FP8 or c[4] not in ("full", "staggered")]
+           if c[3] not in fp8_rollout.SWISH_FP8_KERNEL or c[4] not in ("full", "staggered")]
     if bad:
-      raise SystemExit(f"--fp8 cases take SWISH {' or '.join(fp8_rollout.SWISH_FP8)} and "
+      raise SystemExit(f"--fp8 cases take SWISH {' or '.join(fp8_rollout.SWISH_FP8_KERNEL)} and "
                        f"CHUNKS full or staggered; got {bad}")
     packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, s,
                               model.absolute_targets)

@@ -184,8 +184,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
       chunking = {"half_chunks": False, "stagger": cfg.stagger is True}
       turns = fp8_rollout.takes_turns(chunking["stagger"], cfg.turns)
       chunking["state_columns"] = cfg.state_columns or fp8_rollout.default_state_columns(s)
-      multiple = (fp8_rollout.NARROW if cfg.hidden_multiple == fp8_rollout.NARROW
-                  else fp8_rollout.K8)
+      multiple = fp8_rollout.default_hidden_multiple(cfg.hidden_multiple, chunking["stagger"])
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,

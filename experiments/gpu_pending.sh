@@ -138,19 +138,21 @@
 #   narrow   #7: the fp8 kernel with its hidden layers padded to 224 instead of 256 (pack's
 #            hidden_multiple=NARROW: N 224 a product, a layer's last chunk at K 96, the ring
 #            and activations in the 32-byte swizzle, which Mosaic GPU needs for slices of 224
-#            and 96; interpreted and lowered on the CPU, never run on a card), beside the
-#            32-byte swizzle alone at 256 (swizzle32), so that the swizzle's cost and the
-#            padding's saving come apart, and swish "linear" (an ablation: no activation, to
-#            bound what any cheaper swish could save): the kernel alone, 10 rounds, bounded at
-#            200 s (fp8_rollout_check.py; NARROW_VARIANTS, default "states32
-#            states32+swizzle32 states32+narrow states32+linear"); then, unless NARROW_AB=0,
-#            unless NARROW_TRACE=0 the kernel's clock with swish tanh and linear
-#            (wgmma_rollout_profile.py --fp8, 8 steps), then, unless NARROW_AB=0, the target
-#            planner at 10 plans a call from prepared weights, fp8 and fp8 narrow
-#            (PlannerConfig.hidden_multiple 32; ab_planner.py) (~280 s, a guess)
+#            and 96), beside the 32-byte swizzle alone at 256 (swizzle32), so that the
+#            swizzle's cost and the padding's saving come apart, and swish "linear" (an
+#            ablation: no activation, to bound what any cheaper swish could save): the kernel
+#            alone, 10 rounds, bounded at 200 s (fp8_rollout_check.py; NARROW_VARIANTS,
+#            default "states32 states32+swizzle32 states32+narrow states32+linear"); then,
+#            unless NARROW_TRACE=0, the kernel's clock with swish tanh and linear
+#            (wgmma_rollout_profile.py --fp8, 8 steps, bounded at 120 s; at c5b989d the script
+#            refused swish linear, since fixed, so it has not run), then, unless NARROW_AB=0, the target planner
+#            at 10 plans a call from prepared weights, fp8 (narrow, the default since) and fp8
+#            at 256 (PlannerConfig.hidden_multiple 64; ab_planner.py). 176 s for the kernel
+#            part and the planner on an H200 at c5b989d (narrow x0.967 of 256 in the planner)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
-#            comparison, 50 a device loop (benchmarks/fp8_actions.py; ~30 s, a guess)
+#            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
+#            c5b989d, where all three took 24-26 us an operand: the loop's overhead hides them)
 #   poly     #7: the fp8 kernel's swish on the FMA pipes only (swish "poly-f16": a polynomial
 #            on float16 pairs, dats_jax.models.poly_swish; "half-poly": half a layer's columns
 #            through tanh, half through the polynomial): the kernel alone (fp8_rollout_check.py,
@@ -413,13 +415,13 @@ for p in ${GPU_PENDING:-target}; do
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
         --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow states32+linear} \
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
-      [ "${NARROW_TRACE:-1}" = 1 ] && timeout 80 python3 benchmarks/wgmma_rollout_profile.py \
+      [ "${NARROW_TRACE:-1}" = 1 ] && timeout 120 python3 benchmarks/wgmma_rollout_profile.py \
         --fp8 --case 128,2,8,tanh,full --case 128,2,8,linear,full \
         --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
       [ "${NARROW_AB:-1}" = 1 ] && [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) \
-        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 32, $P}" \
+        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 64, $P}" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
     actions) piece actions 40 && { . benchmarks/gpu_setup.sh

@@ -316,14 +316,14 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   for bad in (dict(state_columns=48), dict(compute_dtype="bfloat16", state_columns=32)):
     with pytest.raises(ValueError, match="state_columns"):
       PlannerConfig(**{**base, **bad})
-  # the narrow layout on request: hidden layers padded to a multiple of 32, not 128;
-  # unstaggered only, and the fp8 kernel's alone
-  for multiple in (None, 32):
-    planner = make_model_planner(PlannerConfig(**base, hidden_multiple=multiple), model,
-                                 reward, stop, 1)
+  # the narrow layout by default unstaggered: hidden layers padded to a multiple of 32, not
+  # 128 (64 asks for 128, as staggering does); the fp8 kernel's alone
+  for extra, multiple in (({}, 32), ({"hidden_multiple": 32}, 32), ({"hidden_multiple": 64}, 128),
+                          ({"stagger": True}, 128)):
+    planner = make_model_planner(PlannerConfig(**base, **extra), model, reward, stop, 1)
     want = fp8_rollout.pack(model.elite_params(state), state.normalizer, 3,
-                            model.absolute_targets, 32, multiple or 128).bias.shape[-1]
-    assert planner.prepare(state)[2].bias.shape[-1] == want == (128 if multiple is None else 64)
+                            model.absolute_targets, 32, multiple).bias.shape[-1]
+    assert planner.prepare(state)[2].bias.shape[-1] == want == (64 if multiple == 32 else 128)
   with pytest.raises(ValueError, match="narrow"):
     PlannerConfig(**base, hidden_multiple=32, stagger=True)
   with pytest.raises(ValueError, match="hidden_multiple"):

@@ -74,7 +74,8 @@ OVERRIDES = [
     ("planner-hidden-multiple", "planner.hidden_multiple", int,
      "wgmma-rollout: hidden layers padded to a multiple of 64 (default) or 16 (experimental: "
      "208 for 200 units, 0.69x the multiply-adds; whole chunks); with --planner-dtype "
-     "float8_e4m3fn 32 (experimental: 224 for 200 units against 256, unstaggered)"),
+     "float8_e4m3fn 32 (the default there unless staggered: 224 for 200 units, 3% faster "
+     "than 256 on an H200) or 64 (hidden layers padded to a multiple of 128)"),
     ("planner-turns", "planner.turns", str,
      "wgmma-rollout at 128 rows: on or off: its two compute warp groups take turns to issue "
      "their MMAs (default: on for --planner-dtype float8_e4m3fn, where it took a plan 3% less "

@@ -166,6 +166,16 @@ def default_state_columns(obs_size: int) -> int:
 NARROW = 32             # pack's hidden_multiple for the narrow layout (the 32-byte swizzle)
 
 
+def default_hidden_multiple(hidden_multiple: int | None, stagger: bool) -> int:
+  """pack's hidden_multiple for the planner's option (PlannerConfig.hidden_multiple): NARROW
+  (32) unstaggered where None or 32, else K8 (128: 64 asks for it). The narrow layout took
+  the target planner (walker2d TSinf P 20, 200 units padded to 224 against 256) 2.068 ms a
+  plan against 2.138 (x0.967, faster in 10/10 rounds, the same actions; the kernel alone
+  x0.969): H200, benchmarks/results/narrow_h200_c5b989d/. Staggering takes the 128-byte
+  swizzle, so K8."""
+  return NARROW if hidden_multiple in (None, NARROW) and not stagger else K8
+
+
 def padded_hidden(hidden_sizes, multiple: int = K8) -> int:
   """H': the widest hidden layer rounded up to a multiple of 128 (or of 32: NARROW)."""
   return _round_up(max(hidden_sizes), multiple)
@@ -191,9 +201,9 @@ def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATE
   half the states' shared memory and output, heads of 64 outputs; the planner's choice where
   S <= 32, :func:`default_state_columns`). Raises ValueError when S > state_columns, A > 32
   or a hidden layer is wider than 256. ``hidden_multiple``: hidden layers padded to a multiple
-  of 128 or of 32 (NARROW, experimental: 224 for 200 units, each product at N = 224 and its
-  last chunk at K = 96, the ring and activations in the 32-byte swizzle; never run on a
-  card)."""
+  of 128 or of 32 (NARROW: 224 for 200 units, each product at N = 224 and its last chunk at
+  K = 96, the ring and activations in the 32-byte swizzle; the planner's choice unstaggered,
+  :func:`default_hidden_multiple`)."""
   names = layer_names(sum(1 for n in params if n.startswith("layer_")))
   kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
   biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
@@ -698,8 +708,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     swizzle: the ring's and the activations' swizzle in bytes, 128 or 32 (None: 128, or 32
       for a narrow H' from ``pack(..., hidden_multiple=NARROW)``, which needs it: Mosaic GPU
       slices a tiled operand only at whole tiles, and a wgmma's two operands must share a
-      swizzle); 32 at H' 256 times the narrow layout's swizzle alone. Unstaggered only;
-      experimental, never run on a card.
+      swizzle); 32 at H' 256 times the narrow layout's swizzle alone (H200, c5b989d: x1.012
+      of 128's kernel time, where the narrow layout took x0.969). Unstaggered only.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")

@@ -102,8 +102,8 @@ class PlannerConfig:
   hidden_multiple: int | None = None  # wgmma-rollout: hidden layers padded to a multiple of
                            # 64 (None) or 16 (experimental: 208 for 200 units, whole chunks;
                            # 1.126x the default's time on an H200, benchmarks/README.md);
-                           # the fp8 kernel: of 128 (None, 64) or 32 (experimental: 224 for
-                           # 200 units, unstaggered)
+                           # the fp8 kernel: of 32 (None, 32: 224 for 200 units where
+                           # unstaggered, x0.967 of 128's plan time on an H200) or 128 (64)
   prefix_rollout: bool = True  # the prefix's min_delay steps through the propagator's
                            # whole-horizon rollout in one call, where it has one (else a step
                            # at a time)

@@ -72,8 +72,8 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
           or draws not in (None, "kernel") or swish not in (None, *fp8_rollout.SWISH_FP8)):
     return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks off; "
             "stagger True, False or None, not 'across'), keeps activations in 'smem', pads "
-            f"hidden layers as by default (hidden_multiple None or 64) or to a multiple of "
-            f"{fp8_rollout.NARROW} (the narrow layout, unstaggered), "
+            f"hidden layers to a multiple of {fp8_rollout.NARROW} (hidden_multiple None or "
+            f"{fp8_rollout.NARROW}: the narrow layout, unstaggered) or 128 (64, or staggered), "
             f"draws its noise in the kernel (draws 'kernel') and computes swish as one of "
             f"{', '.join(fp8_rollout.SWISH_FP8)}")
   if hidden_multiple == fp8_rollout.NARROW and stagger:
@@ -153,9 +153,10 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
-      default's time on an H200); the fp8 kernel pads to a multiple of 128 (None or 64) or of
-      32 (``fp8_rollout.NARROW``, experimental: 224 for 200 units, unstaggered, the 32-byte
-      swizzle: ``fp8_rollout.pack(..., hidden_multiple=32)``); other kernels ignore it.
+      default's time on an H200); the fp8 kernel pads to a multiple of 32 (None or 32: the
+      narrow layout, 224 for 200 units, the 32-byte swizzle; unstaggered; x0.967 of 128's plan
+      time on an H200: ``fp8_rollout.default_hidden_multiple``) or of 128 (64, or staggered);
+      other kernels ignore it.
     turns: "wgmma-rollout" at 128 rows: the two compute warp groups take turns to issue
       their products' MMAs (``pingpong`` of both kernels; None: on for fp8 unstaggered, off
       for bf16; bf16 with turns is experimental); other kernels ignore it.
@@ -224,7 +225,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       return params, state.normalizer, fp8_rollout.pack(
           params, state.normalizer, model.obs_size, model.absolute_targets,
           state_columns or fp8_rollout.default_state_columns(model.obs_size),
-          fp8_rollout.NARROW if hidden_multiple == fp8_rollout.NARROW else fp8_rollout.K8)
+          fp8_rollout.default_hidden_multiple(hidden_multiple, stagger is True))
     if kernel == "wgmma-rollout":
       packed = wgmma_rollout.pack_rollout(params, state.normalizer, model.obs_size,
                                           model.absolute_targets,
