@@ -17,7 +17,9 @@ member as TSinf's whole-horizon roll-out groups them, normalised and rounded):
 
 Each program makes the operand ``--calls`` times in a device loop (the samples shifted each
 time), so a launch's cost is paid as in the planner's loop, and keeps every operand made
-(optimization_barrier) so that none is skipped. One JSON line per case: compile s, median and
+(optimization_barrier) so that none is skipped. On an H200 (c5b989d) the three took 25.6, 25.6 and 23.8 us an operand: the loop's own cost
+(a while loop's step, the shifted samples, the barrier) hides the operand's, so this shape of
+loop decides nothing yet. One JSON line per case: compile s, median and
 least ms per operand (benchmarking.time_interleaved), and whether its bytes are ``pad``'s.
 """
 

@@ -639,7 +639,8 @@ def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: in
   ``packing``: how XLA writes it, the same bytes either way: "pad" (the rounded actions set
   into zeros, an fp8 element at a time) or "words" (padded in float32, rounded and bitcast
   to four fp8 columns a uint32 word and back: a quarter of the elements written;
-  benchmarks/fp8_actions.py times both)."""
+  benchmarks/fp8_actions.py times both: 25.6 us an operand either way in its device loop on an
+  H200 at c5b989d, bf16's 23.8, so that loop's overhead hid any difference; undecided)."""
   k, h, r, a = actions.shape
   normed = (actions - mean[:, None, None]) * inv[:, None, None]
   if packing == "pad":
