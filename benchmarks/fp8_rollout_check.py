@@ -18,8 +18,9 @@ staggered (``stagger=True``; the default since 2026-12-25 is unstaggered, the co
 groups taking turns to issue their MMAs), and ``--variants`` with
 the activation arithmetic's options away from the kernel's defaults: each variant names some
 of bias (the bias added before halving: ``halved_bias=False``), clip (clip before the
-conversion to fp8: ``clip=True``), tanh-f16, exact, poly-f16, half-poly or linear (the
-swish; linear is an ablation, no activation at all, to time what the swish costs),
+conversion to fp8: ``clip=True``), tanh-f16, exact, poly-f16, half-poly, linear or zero
+(the swish; linear and zero are ablations, no activation and every activation 0, to time
+what the swish costs),
 staggered, unstaggered,
 pingpong (the two compute warp groups take turns to issue their MMAs: ``pingpong=True``;
 nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=True``),
@@ -58,8 +59,8 @@ def main(argv=None) -> int:
                   help="also time the fp8 kernel staggered (stagger=True, its default slots)")
   ap.add_argument("--variants", nargs="*", default=[],
                   help="fp8 kernel options to time beside the default, each of bias, clip, "
-                       "tanh-f16, exact, poly-f16, half-poly, linear (an ablation: no "
-                       "activation), staggered, unstaggered, "
+                       "tanh-f16, exact, poly-f16, half-poly, linear, zero (ablations: no "
+                       "activation, every activation 0), staggered, unstaggered, "
                        "pingpong, nopingpong, "
                        "copydraws, states32, narrow, swizzle32, slotsN joined by '+'")
   ap.add_argument("--bf16-turns", action="store_true",
@@ -121,7 +122,7 @@ def main(argv=None) -> int:
   tokens = {"bias": ("halved_bias", False), "clip": ("clip", True),
             "tanh-f16": ("swish", "tanh-f16"), "exact": ("swish", "exact"),
             "poly-f16": ("swish", "poly-f16"), "half-poly": ("swish", "half-poly"),
-            "linear": ("swish", "linear"),
+            "linear": ("swish", "linear"), "zero": ("swish", "zero"),
             "unstaggered": ("stagger", False), "staggered": ("stagger", True),
             "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
             "copydraws": ("copy_draws", True), "swizzle32": ("swizzle", 32)}

@@ -40,9 +40,9 @@ from dats_jax.planning import CHUNK_LAYOUTS
 
 
 # the first of each: the default (tanh-bf16: the bf16 kernel's only; tanh-f16, poly-f16,
-# half-poly and linear, an ablation with no activation that times what the swish costs: the
-# fp8 kernel's only)
-SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "linear")
+# half-poly, and linear and zero, ablations that time what the swish costs: the fp8 kernel's
+# only)
+SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "linear", "zero")
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
@@ -133,7 +133,7 @@ def main(argv=None):
                   "128,5,4,tanh,staggered)")
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--fp8", action="store_true", help="profile the fp8 kernel (CHUNKS full or "
-                  "staggered; SWISH tanh, exact, tanh-f16 or linear, the ablation)")
+                  "staggered; SWISH tanh, exact, tanh-f16, or the ablations linear and zero)")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)

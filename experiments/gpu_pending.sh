@@ -142,8 +142,11 @@
 #            swizzle's cost and the padding's saving come apart, and swish "linear" (an
 #            ablation: no activation, to bound what any cheaper swish could save): the kernel
 #            alone, 10 rounds, bounded at 200 s (fp8_rollout_check.py; NARROW_VARIANTS,
-#            default "states32 states32+swizzle32 states32+narrow states32+linear"); then,
-#            unless NARROW_TRACE=0, the kernel's clock with swish tanh and linear
+#            at c5b989d "states32 states32+swizzle32 states32+narrow states32+linear", since
+#            the narrow layout with and without the ablations linear and zero, every
+#            activation 0, so that linear against zero times the arithmetic and conversion
+#            apart from the stores); then, unless NARROW_TRACE=0, the kernel's clock with
+#            swish tanh, linear and zero
 #            (wgmma_rollout_profile.py --fp8, 8 steps, bounded at 120 s; at c5b989d the script
 #            refused swish linear, since fixed, so it has not run), then, unless NARROW_AB=0, the target planner
 #            at 10 plans a call from prepared weights, fp8 (narrow, the default since) and fp8
@@ -413,10 +416,10 @@ for p in ${GPU_PENDING:-target}; do
     narrow) piece narrow 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${NARROW_VARIANTS:-states32 states32+swizzle32 states32+narrow states32+linear} \
+        --variants ${NARROW_VARIANTS:-states32+narrow states32+narrow+linear states32+narrow+zero} \
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       [ "${NARROW_TRACE:-1}" = 1 ] && timeout 120 python3 benchmarks/wgmma_rollout_profile.py \
-        --fp8 --case 128,2,8,tanh,full --case 128,2,8,linear,full \
+        --fp8 --case 128,2,8,tanh,full --case 128,2,8,linear,full --case 128,2,8,zero,full \
         --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'

@@ -91,26 +91,30 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   assert float(jnp.max(jnp.abs(got - full))) > 1e-3
 
 
-def test_linear_ablation_computes_the_mlp_without_its_activations(monkeypatch):
-  """swish "linear", the kernel's timing ablation (no activation): interpreted, its states
-  are the flax ensemble's with swish replaced by the identity, on fp8 operands, to a hundredth
-  of that emulation's distance from float32 after each step, and not the swish ensemble's
-  (so the ablation removes the activation and nothing else). The planner does not take it."""
+@pytest.mark.parametrize("ablation,activation", [("linear", lambda h: h),
+                                                  ("zero", jnp.zeros_like)])
+def test_ablations_compute_the_mlp_with_their_activation(monkeypatch, ablation, activation):
+  """The kernel's timing ablations, swish "linear" (no activation) and "zero" (every
+  activation 0): interpreted, the states are the flax ensemble's with swish replaced by the
+  identity or by 0, on fp8 operands, to a hundredth of that emulation's distance from
+  float32 after each step (to float32 rounding where every activation is 0), and not the swish
+  ensemble's (so each ablation changes the activation and nothing else). The planner does
+  not take them."""
   model, params, norm, x0, acts, seeds = _case(rows=64, horizon=2)
   packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets)
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
-                                      swish="linear")
+                                      swish=ablation)
   with_swish = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
-  monkeypatch.setattr(ensemble.nn, "swish", lambda h: h)
+  monkeypatch.setattr(ensemble.nn, "swish", activation)
   emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
   full = _loop(model, params, norm, x0, acts, seeds, "float32")
   for t in range(acts.shape[1]):
     off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
     fp8 = float(jnp.max(jnp.abs(emulated[:, t] - full[:, t])))
-    assert off < 0.01 * fp8, (t, off, fp8)
-  assert float(jnp.max(jnp.abs(got - with_swish))) > 10 * fp8
-  assert "linear" in fp8_rollout.SWISH_FP8_KERNEL and "linear" not in fp8_rollout.SWISH_FP8
+    assert off <= 0.01 * fp8 + 1e-5, (t, off, fp8)
+  assert float(jnp.max(jnp.abs(got - with_swish))) > 0.1
+  assert ablation in fp8_rollout.SWISH_FP8_KERNEL and ablation not in fp8_rollout.SWISH_FP8
 
 
 def test_action_operand_packings_write_the_same_bytes():
@@ -200,7 +204,8 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
       (64, True, "tanh", None, packed, None), (128, True, "tanh", None, packed, None),
       (128, False, "tanh", None, packed, None), (128, True, "tanh-f16", True, packed, None),
       (128, False, "half-poly", None, packed, None), (128, False, "tanh", None, narrow, None),
-      (128, False, "tanh", None, slim, None), (128, False, "tanh", None, narrow, 32)):
+      (128, False, "tanh", None, slim, None), (128, False, "tanh", None, narrow, 32),
+      (128, False, "zero", None, slim, None)):   # the ablation's zeros laid out, not a splat
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
                     swizzle=swizzle:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,

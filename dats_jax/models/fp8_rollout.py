@@ -101,15 +101,26 @@ def _swish_f16(t):
 SWISH_FP8 = ("tanh", "exact", "tanh-f16")   # the fp8 kernel's swish forms, its default first
 # and the kernel's experiments beside them, not offered to the planner: each slower and further
 # from float32 (poly_swish; benchmarks/README.md, 2026-12-25, third session)
-SWISH_FP8_KERNEL = SWISH_FP8 + ("poly-f16", "half-poly", "linear")
-# "linear": an ablation, not a model: y = 2t = h, the pre-activation itself (one add where
-# "tanh" takes a MUFU tanh and an FMA), so that timing it bounds what any cheaper swish could
-# save; the states are those of the same MLP without activations
+SWISH_FP8_KERNEL = SWISH_FP8 + ("poly-f16", "half-poly", "linear", "zero")
+# "linear" and "zero": ablations, not models. "linear": y = 2t = h, the pre-activation itself
+# (one add where "tanh" takes a MUFU tanh and an FMA), so that timing it bounds what any
+# cheaper swish could save (H200, c5b989d: x0.911 of "tanh"'s kernel time); the states are
+# those of the same MLP without activations. "zero": every activation 0 (the accumulator
+# read and dropped, a constant stored: no arithmetic and no conversion, the stores kept), so
+# that "linear" against "zero" times the arithmetic and conversion apart from the stores; the
+# states are those of an MLP whose hidden activations are all 0
 
 
 def _linear(t):
   """h = 2t: the "linear" ablation's activation (no swish)."""
   return t + t
+
+
+def _zero(t, interpret: bool = True):
+  """0 in fp8: the "zero" ablation's activation (on the GPU laid out as the accumulator, since
+  Mosaic GPU stores no splat constant to a tiled buffer)."""
+  z = jnp.zeros(t.shape, F8)
+  return z if interpret else plgpu.layout_cast(z, plgpu.Layout.WGMMA)
 
 
 def _swish(swish: str, interpret: bool):
@@ -122,6 +133,8 @@ def _swish(swish: str, interpret: bool):
     return poly_swish.swish_emulated if interpret else poly_swish.swish_packed
   if swish == "linear":
     return _linear
+  if swish == "zero":
+    return functools.partial(_zero, interpret=interpret)
   return swish_function(swish, interpret)
 
 
@@ -450,8 +463,9 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           """Stores swish(out + layer n's bias) in fp8 to dst's columns from ``start`` (out
           [64, W]; each piece's activation takes t = h / 2: :func:`swish_pieces`)."""
           width = out.shape[1]
-          b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
-          b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
+          with jax.named_scope("bias"):
+            b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
+            b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
           with jax.named_scope("swish"):
             t = out * HALF + b if halved_bias else HALF * (out + b)
             for lo, n_cols, fn in swish_pieces(swish, width, interpret):
@@ -627,9 +641,9 @@ def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool
 def trace_regions_per_step(h: int, layers: int = 3) -> int:
   """A bound on the regions a compute warp group records a step: actions_wait, states_in,
   sample, draws_wait (with copy_draws), states_out_wait and states_out; for each layer, layer
-  0 and the heads included, up to 4 a ring chunk (chunk_wait, mma_wait, mma_drain, swish) and
-  2 more."""
-  return 6 + (layers + 2) * (4 * len(chunk_widths(h)) + 2)
+  0 and the heads included, up to 5 a ring chunk (chunk_wait, mma_wait, mma_drain, bias,
+  swish) and 2 more (turn_wait among them)."""
+  return 6 + (layers + 2) * (5 * len(chunk_widths(h)) + 2)
 
 
 def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: int,
@@ -683,8 +697,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       (778466f) the kernel took x1.052 and x0.968 of "tanh"'s time and its planner x1.134 and
       x1.019, with the states 4x and 2.5x as far from float32 after a step (5.6e-3 and 3.5e-3
       against 1.4e-3; the same 4x interpreted: the polynomial's error is smooth in t, so it
-      adds up over a layer's inputs where fp8's roundings do not). "linear" is an ablation
-      (no activation: the states of the same MLP without swish), to time what the swish costs.
+      adds up over a layer's inputs where fp8's roundings do not). "linear" and "zero" are
+      ablations (no activation; every activation 0: :data:`SWISH_FP8_KERNEL`), to time what
+      the swish costs.
     stagger: each layer in column blocks of 128 outputs, a block's swish beside the later
       blocks' MMAs (two activation buffers; :func:`_kernel_call`); False (the default since
       2026-12-25, with ``pingpong``): a layer's swish after all its MMAs. In the planner

@@ -77,17 +77,20 @@ def mma_turns(turn, wg, on: bool):
   two barriers of one arrival, warp group w waiting on turn[w]. ``wait(t)`` before a product's
   first MMA (``t``: the step of its first product, which warp group 0 issues at once on step
   0), ``hand_over()`` after its last; ``last()`` once after the loop (warp group 1's last turn,
-  which warp group 0 takes, so every phase is observed). No-ops unless ``on``."""
+  which warp group 0 takes, so every phase is observed). No-ops unless ``on``. A trace
+  records each wait as the region turn_wait."""
   def wait(t=None):
     if not on:
       return
     if t is None:
-      plgpu.barrier_wait(turn.at[wg])
+      with jax.named_scope("turn_wait"):
+        plgpu.barrier_wait(turn.at[wg])
       return
 
     @pl.when(jnp.logical_or(wg > 0, t > 0))
     def _():
-      plgpu.barrier_wait(turn.at[wg])
+      with jax.named_scope("turn_wait"):
+        plgpu.barrier_wait(turn.at[wg])
 
   def hand_over():
     if on:
