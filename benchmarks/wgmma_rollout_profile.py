@@ -20,7 +20,9 @@ how long the compute warp groups waited for its weights (chunk_wait) and for its
 read against the untraced kernel. Writes JSON with device, versions and commit; the raw
 traces stay in ``--trace-dir``. With ``--fp8`` the cases run the fp8 kernel
 (``fp8_rollout.rollout_sampled``, the noise drawn in the kernel; CHUNKS full: ``stagger=False``,
-staggered: its default column blocks), whose regions are the same names.
+staggered: its default column blocks), whose regions are the same names; its SWISH may carry
+``+carry`` (``carry_state``) and ``+early`` (``early_draws``), and ``--fp8-layout planner``
+packs it as the planner does (32 state columns, 224 hidden units).
 """
 
 import argparse
@@ -46,11 +48,17 @@ SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "lin
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
+FP8_OPTIONS = {"carry": "carry_state", "early": "early_draws"}   # SWISH+carry+early (--fp8)
+
+
 def _case(text: str) -> tuple[int, int, int, str, str]:
   parts = text.split(",")
-  usage = f"BLOCK,SLOTS,STEPS[,{'|'.join(SWISH)}[,{'|'.join(CHUNKS)}]]"
+  usage = (f"BLOCK,SLOTS,STEPS[,{'|'.join(SWISH)}[+{'+'.join(FP8_OPTIONS)}]"
+           f"[,{'|'.join(CHUNKS)}]]")
+  swish = parts[3].split("+") if len(parts) > 3 else []
   if (len(parts) not in (3, 4, 5) or not all(p.isdigit() for p in parts[:3])
-      or any(v not in c for v, c in zip(parts[3:], (SWISH, CHUNKS)))):
+      or any(v not in c for v, c in zip([*swish[:1], *parts[4:]], (SWISH, CHUNKS)))
+      or any(o not in FP8_OPTIONS for o in swish[1:])):
     raise SystemExit(f"--case takes {usage}, got {text!r}")
   named = parts[3:] + [c[0] for c in (SWISH, CHUNKS)[len(parts) - 3:]]
   return (*(int(p) for p in parts[:3]), *named)
@@ -134,6 +142,9 @@ def main(argv=None):
   ap.add_argument("--rows", type=int, default=2000, help="rows per member")
   ap.add_argument("--fp8", action="store_true", help="profile the fp8 kernel (CHUNKS full or "
                   "staggered; SWISH tanh, exact, tanh-f16, or the ablations linear and zero)")
+  ap.add_argument("--fp8-layout", choices=("wide", "planner"), default="wide",
+                  help="the fp8 kernel's packing: wide (64 state columns, 256 hidden units) or "
+                  "the planner's (32 state columns, the narrow layout: 224)")
   ap.add_argument("--trace-dir", help="where the raw traces go (default: a temporary folder)")
   ap.add_argument("--out")
   args = ap.parse_args(argv)
@@ -146,13 +157,17 @@ def main(argv=None):
   model = DynamicsModel(EnsembleConfig(k, hidden, weight_decays=(0.0,) * (len(hidden) + 1)), s, a)
   state = model.init(jax.random.key(0))
   if args.fp8:
-    bad = [c for c in cases
-           if c[3] not in fp8_rollout.SWISH_FP8_KERNEL or c[4] not in ("full", "staggered")]
+    bad = [c for c in cases if c[3].split("+")[0] not in fp8_rollout.SWISH_FP8_KERNEL
+           or c[4] not in ("full", "staggered")]
     if bad:
       raise SystemExit(f"--fp8 cases take SWISH {' or '.join(fp8_rollout.SWISH_FP8_KERNEL)} and "
                        f"CHUNKS full or staggered; got {bad}")
+    layout = ({} if args.fp8_layout == "wide" else
+              {"state_columns": 32, "hidden_multiple": fp8_rollout.NARROW})
     packed = fp8_rollout.pack(model.elite_params(state), state.normalizer, s,
-                              model.absolute_targets)
+                              model.absolute_targets, **layout)
+  elif any("+" in c[3] for c in cases):
+    raise SystemExit(f"only --fp8 cases take +{'+'.join(FP8_OPTIONS)}")
   else:
     packed = wgmma_rollout.pack_rollout(model.elite_params(state), state.normalizer, s,
                                         model.absolute_targets)
@@ -162,6 +177,7 @@ def main(argv=None):
   result = {"benchmark": "wgmma_rollout_profile", "environment": benchmarking.environment(),
             "kernel": "wgmma-rollout", "dtype": "float8_e4m3fn" if args.fp8 else "bfloat16",
             "problem": "walker2d (S 17, A 6, 5 x 4 x 200)", "cases": rows,
+            **({"fp8_layout": args.fp8_layout} if args.fp8 else {}),
             "trace_dir": root}
   for case in cases:
     try:
@@ -190,7 +206,9 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
   fp8 = isinstance(packed, fp8_rollout.Fp8Packed)
   if fp8:                              # its noise from seed words, in the kernel
     eps = hashed_noise.noise_seeds(keys[2], k)
-    kw = dict(block_rows=block, slots=slots, swish=swish, stagger=width == "staggered")
+    name, *options = swish.split("+")
+    kw = dict(block_rows=block, slots=slots, swish=name, stagger=width == "staggered",
+              **{FP8_OPTIONS[o]: True for o in options})
     roll = fp8_rollout.rollout_sampled
   else:
     eps = jax.random.normal(keys[2], (k, steps, r, s))

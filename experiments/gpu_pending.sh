@@ -151,7 +151,12 @@
 #            refused swish linear, since fixed, so it has not run), then, unless NARROW_AB=0, the target planner
 #            at 10 plans a call from prepared weights, fp8 (narrow, the default since) and fp8
 #            at 256 (PlannerConfig.hidden_multiple 64; ab_planner.py). 176 s for the kernel
-#            part and the planner on an H200 at c5b989d (narrow x0.967 of 256 in the planner)
+#            part and the planner on an H200 at c5b989d (narrow x0.967 of 256 in the planner).
+#            Since 2026-12-25 (fifth session) the kernel part also times the narrow layout with
+#            its states carried in registers (carry), its noise drawn while the last hidden
+#            layer multiplies (early) and both, and traces tanh, linear, zero and both at the
+#            planner's layout (--fp8-layout planner); NARROW_AB_CARRY=1 sets the planner's
+#            second case to both (carry_states, draws kernel-early) instead of 256 units
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -416,15 +421,18 @@ for p in ${GPU_PENDING:-target}; do
     narrow) piece narrow 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${NARROW_VARIANTS:-states32+narrow states32+narrow+linear states32+narrow+zero} \
+        --variants ${NARROW_VARIANTS:-states32+narrow states32+narrow+carry states32+narrow+early states32+narrow+carry+early states32+narrow+linear states32+narrow+zero} \
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
-      [ "${NARROW_TRACE:-1}" = 1 ] && timeout 120 python3 benchmarks/wgmma_rollout_profile.py \
-        --fp8 --case 128,2,8,tanh,full --case 128,2,8,linear,full --case 128,2,8,zero,full \
+      [ "${NARROW_TRACE:-1}" = 1 ] && timeout 150 python3 benchmarks/wgmma_rollout_profile.py \
+        --fp8 --fp8-layout planner --case 128,2,8,tanh,full --case 128,2,8,linear,full \
+        --case 128,2,8,zero,full --case 128,2,8,tanh+carry+early,full \
         --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
+      B="{$F, \"hidden_multiple\": 64, $P}"   # NARROW_AB_CARRY=1: the states carried, early draws
+      [ "${NARROW_AB_CARRY:-0}" = 1 ] && B="{$F, \"carry_states\": true, \"draws\": \"kernel-early\", $P}"
       [ "${NARROW_AB:-1}" = 1 ] && [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) \
-        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "{$F, \"hidden_multiple\": 64, $P}" \
+        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "$B" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
     actions) piece actions 40 && { . benchmarks/gpu_setup.sh

@@ -117,6 +117,29 @@ def test_ablations_compute_the_mlp_with_their_activation(monkeypatch, ablation, 
   assert ablation in fp8_rollout.SWISH_FP8_KERNEL and ablation not in fp8_rollout.SWISH_FP8
 
 
+@pytest.mark.parametrize("stagger,options", [
+    (False, {"carry_state": True, "early_draws": True}), (False, {"early_draws": True}),
+    (True, {"carry_state": True})])
+def test_carried_states_and_early_draws_change_no_number(stagger, options):
+  """Interpreted at 64 rows (two instances a member), 32 state columns of which 16 are drawn
+  for the 3 state dimensions: the kernel with its states carried in registers from step to
+  step (``carry_state``: the next step's layer-0 operand written with the states) and its
+  noise drawn while the last hidden layer multiplies (``early_draws``) returns the very
+  states of the kernel without them, and the draws do reach the states (another seed moves
+  them)."""
+  model, params, norm, x0, acts, seeds = _case(rows=128, horizon=3)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=32)
+  run = lambda seeds, **kw: fp8_rollout.rollout_sampled(  # noqa: E731
+      packed, x0, acts, seeds, block_rows=64, slots=2, stagger=stagger, swish="exact", **kw)
+  with jax.disable_jit():
+    plain, got = run(seeds), run(seeds, **options)
+    other = run(seeds ^ jnp.uint32(1), **options)
+  np.testing.assert_array_equal(np.asarray(got), np.asarray(plain))
+  assert float(jnp.max(jnp.abs(other - got))) > 1e-3
+  with pytest.raises(ValueError, match="early"):
+    fp8_rollout.rollout_sampled(packed, x0, acts, seeds, stagger=True, early_draws=True)
+
+
 def test_action_operand_packings_write_the_same_bytes():
   """The kernel's action operand written an fp8 at a time ("pad") and four to a uint32 word
   ("words"): byte for byte the same, normalised by each member's own mean and scale, rounded
@@ -200,17 +223,22 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
                           model.absolute_targets, state_columns=32, hidden_multiple=32)
   assert slim.ring.shape == (5, 8, 224, 128) and fp8_rollout.chunk_widths(224) == [128, 96]
   assert fp8_rollout.layout_bytes(224) == 32 and fp8_rollout.layout_bytes(256) == 128
-  for rows, stagger, swish, turns, p, swizzle in (
-      (64, True, "tanh", None, packed, None), (128, True, "tanh", None, packed, None),
-      (128, False, "tanh", None, packed, None), (128, True, "tanh-f16", True, packed, None),
-      (128, False, "half-poly", None, packed, None), (128, False, "tanh", None, narrow, None),
-      (128, False, "tanh", None, slim, None), (128, False, "tanh", None, narrow, 32),
-      (128, False, "zero", None, slim, None)):   # the ablation's zeros laid out, not a splat
+  both = {"carry_state": True, "early_draws": True}
+  for rows, stagger, swish, turns, p, swizzle, more in (
+      (64, True, "tanh", None, packed, None, {}), (128, True, "tanh", None, packed, None, {}),
+      (128, False, "tanh", None, packed, None, {}),
+      (128, True, "tanh-f16", True, packed, None, {}),
+      (128, False, "half-poly", None, packed, None, {}),
+      (128, False, "tanh", None, narrow, None, {}), (128, False, "tanh", None, slim, None, {}),
+      (128, False, "tanh", None, narrow, 32, {}),
+      (128, False, "zero", None, slim, None, {}),   # the ablation's zeros laid out, not a splat
+      (128, False, "tanh", None, slim, None, both)):  # the states carried, the noise early
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
-                    swizzle=swizzle:
+                    swizzle=swizzle, more=more:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
                                                 swish=swish, interpret=False, pingpong=turns,
-                                                copy_draws=turns is True, swizzle=swizzle),
+                                                copy_draws=turns is True, swizzle=swizzle,
+                                                **more),
                     in_axes=(None, 0, 0, 0))
     exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
         p, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
@@ -279,25 +307,31 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   fp8_call = fp8_rollout.rollout_sampled
   monkeypatch.setattr(fp8_rollout, "rollout_sampled",
                       lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"],
-                                                     kw["pingpong"]))
+                                                     kw["pingpong"], kw["carry_state"],
+                                                     kw["early_draws"]))
                       or fp8_call(*a, **kw))
   plans = {}
-  for dtype, extra in (("bfloat16", {}), ("float8_e4m3fn", {}),
-                       ("float8_e4m3fn", {"stagger": True, "turns": False})):
+  carried = {"carry_states": True, "draws": "kernel-early"}
+  for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
+                             ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
+                             ("carried", "float8_e4m3fn", carried)):
     planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
                                  reward, stop, 1)
     with jax.disable_jit():
       _, ps, m = planner.act(jax.random.key(1), state, planner.init(), jnp.ones(3),
                              jnp.full((2, 1), 0.5), 2)
-    plans[dtype, bool(extra)] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
+    plans[name] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
   # once a CEM iteration, the horizon's steps; unstaggered by default, turns the kernel's
-  # choice (PlannerConfig.turns None) unless set
-  assert calls == [(4, False, None)] * 2 + [(4, True, False)] * 2
-  fp8, bf16 = plans["float8_e4m3fn", False], plans["bfloat16", False]
+  # choice (PlannerConfig.turns None) unless set; the states carried and the noise drawn
+  # early where asked, the same plan
+  assert calls == ([(4, False, None, False, False)] * 2 + [(4, True, False, False, False)] * 2
+                   + [(4, False, None, True, True)] * 2)
+  np.testing.assert_array_equal(plans["carried"][0], plans["fp8"][0])
+  fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)
   # H' 128: one column block a layer, so unstaggered computes what staggered does
-  np.testing.assert_allclose(plans["float8_e4m3fn", True][0], fp8[0], atol=1e-6)
+  np.testing.assert_allclose(plans["staggered"][0], fp8[0], atol=1e-6)
   base = {**base, "compute_dtype": "float8_e4m3fn"}
   for bad in (dict(half_chunks=True), dict(draws="xla"), dict(activations="registers"),
               dict(hidden_multiple=16), dict(stagger="across"), dict(swish="tanh-bf16")):
@@ -312,6 +346,10 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
+  with pytest.raises(ValueError, match="carry_states"):           # the fp8 kernel's alone
+    PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, carry_states=True)
+  with pytest.raises(ValueError, match="early"):                  # unstaggered only
+    PlannerConfig(**base, draws="kernel-early", stagger=True)
   # 32 state columns where S <= 32 by default (3 here), 64 on request; bf16 refuses the option
   for columns, want in ((None, 32), (64, 64)):
     planner = make_model_planner(PlannerConfig(**base, state_columns=columns), model, reward,

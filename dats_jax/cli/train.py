@@ -83,6 +83,9 @@ OVERRIDES = [
     ("planner-state-columns", "planner.state_columns", int,
      "--planner-dtype float8_e4m3fn: the kernel's padded state columns, 32 or 64 (default: "
      "32 where there are at most 32 state dimensions, 64 otherwise)"),
+    ("planner-carry-states", "planner.carry_states", str,
+     "--planner-dtype float8_e4m3fn: on or off (default): the kernel keeps each step's states "
+     "in registers for the next step's first layer (the same numbers; experimental)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
@@ -205,7 +208,7 @@ def resolve_config(args, algo: str, delay: int):
         raise UsageError(f"--{flag} takes {', '.join(names)} or {last}, got {value!r}")
       _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
       value = CHUNK_LAYOUTS[value]["half_chunks"]
-    if path == "planner.turns":
+    if path in ("planner.turns", "planner.carry_states"):
       if value not in ("on", "off"):
         raise UsageError(f"--{flag} takes on or off, got {value!r}")
       value = value == "on"

@@ -303,7 +303,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  interpret: bool, stagger: bool = False,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
-                 swizzle: int = K8):
+                 swizzle: int = K8, carry_state: bool = False, early_draws: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -333,7 +333,16 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
   ``swizzle``: the ring's and the activations' swizzle in bytes, 128 or 32 (the narrow
   layout's, where each product's N is H' and a layer's last chunk multiplies only its
-  :func:`chunk_widths` inputs)."""
+  :func:`chunk_widths` inputs).
+
+  ``carry_state``: each compute warp group keeps its rows' sampled state columns in registers
+  from step to step (the step loop's carry) and writes the next step's layer-0 operand (the
+  state normalised and rounded to fp8) right after drawing the step's states, under the same
+  fence as the states' own store; off, each step reads its states back from the staged output
+  and rounds them there ("states_in", about 1,300 cycles a step in the trace at 83a6984). The
+  same numbers either way. ``early_draws`` (unstaggered, the noise drawn by the compute warp
+  groups): each step's noise is drawn once the last hidden layer's MMAs are issued, while they
+  run, not after the heads (the same draws)."""
   k, cs, h, _ = ring.shape
   sc = first.shape[-1]                # state columns (STATES or half)
   heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
@@ -504,13 +513,24 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             plgpu.commit_smem()
           pl.run_scoped(run, *[plgpu.ACC((BLOCK_ROWS, K8), f32)] * per)
 
+        def layer0_operand(state):
+          """x_s's rows of this warp group from the states [64, W] (W: SC, or the sampled
+          columns, the rest staying as step 0 left them): normalised, rounded to fp8."""
+          width = state.shape[1]
+          dst = x_s.at[mine] if width == sc else x_s.at[mine].at[:, pl.ds(0, width)]
+          dst[...] = round_operand((state - column(3, width)) * column(4, width), F8)
+
         def step(t, phase, carry):
           with jax.named_scope("actions_wait"):
             plgpu.barrier_wait(a_ready.at[0])
-          with jax.named_scope("states_in"):
-            state = load(out_s, mine)                     # the last step's states, float32
-            x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
-            plgpu.commit_smem()
+          if carry_state:
+            state = carry                  # [64, sampled]: x_s holds this step's operand
+          else:
+            with jax.named_scope("states_in"):
+              state = load(out_s, mine)                   # the last step's states, float32
+              layer0_operand(state)
+              plgpu.commit_smem()
+          early = []                       # early_draws: this step's noise, once drawn
 
           if stagger:
             rows_of = lambda ref, q: ref.at[pl.ds(q * K8, K8)]      # noqa: E731
@@ -540,11 +560,17 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                           lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, widths[i])],
                                             b_operand(wr, widths[i]))]) for i in range(per)]
                 my_turn()
-                ring_products(acc, items, ring_s, ready, consumed, True,
+                eps, tail = [], None
+                if early_draws and n == layers - 1:     # while the last layer multiplies
+                  def tail():
+                    with jax.named_scope("draws"):
+                      eps.append(draws(t))
+                ring_products(acc, items, ring_s, ready, consumed, True, tail,
                               after={hand_over_after(per, slots): pass_turn})
-                return acc[...]
-              activate(pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32)), n + 1,
-                       buffer(0))
+                return (acc[...], *eps)
+              out, *eps = pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32))
+              early += eps
+              activate(out, n + 1, buffer(0))
               plgpu.commit_smem()
           last = buffer(layers % 2)                     # the last hidden layer's activations
 
@@ -561,9 +587,10 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           with jax.named_scope("sample"):
             mean = both[:, :sc] + column(5)
             raw = both[:, sc:] + column(6)
-            narrow = lambda v: v if sampled == sc else v[:, :sampled]  # noqa: E731
+            narrow = lambda v: v if v.shape[1] == sampled else v[:, :sampled]  # noqa: E731
             scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
-            noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * draws(t))
+            eps = early[0] if early else draws(t)
+            noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * eps)
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
@@ -571,12 +598,21 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
               out_s.at[mine][...] = noisy
             else:
               out_s.at[mine].at[:, pl.ds(0, sampled)][...] = noisy
+            if carry_state:                       # step t + 1's operand (layer 0 is done
+              layer0_operand(noisy)               # with step t's: its MMAs were awaited)
             plgpu.commit_smem()
             plgpu.copy_smem_to_gmem(out_s.at[mine], out_g.at[
                 member, t, pl.ds(row_block * block + wg * BLOCK_ROWS, BLOCK_ROWS)])
-          return carry
+          return noisy if carry_state else carry
 
-        steps(step, horizon, cs, slots)
+        first = None
+        if carry_state:                           # step 0's operand, and its states
+          with jax.named_scope("states_in"):
+            state = load(out_s, mine)
+            layer0_operand(state)
+            plgpu.commit_smem()
+            first = state if sampled == sc else state[:, :sampled]
+        steps(step, horizon, cs, slots, first)
         last_turn()
         plgpu.wait_smem_to_gmem(0)
 
@@ -620,14 +656,16 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, drawn: int,
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
-               copy_draws: bool = False, swizzle: int = K8):
+               copy_draws: bool = False, swizzle: int = K8, carry_state: bool = False,
+               early_draws: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
                                  sampled=sampled, drawn=drawn, interpret=interpret,
                                  stagger=stagger, trace=trace, halved_bias=halved_bias,
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws,
-                                 swizzle=swizzle))
+                                 swizzle=swizzle, carry_state=carry_state,
+                                 early_draws=early_draws))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -640,10 +678,11 @@ def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool
 
 def trace_regions_per_step(h: int, layers: int = 3) -> int:
   """A bound on the regions a compute warp group records a step: actions_wait, states_in,
-  sample, draws_wait (with copy_draws), states_out_wait and states_out; for each layer, layer
+  sample, draws_wait (with copy_draws) or draws (early_draws), states_out_wait and
+  states_out; for each layer, layer
   0 and the heads included, up to 5 a ring chunk (chunk_wait, mma_wait, mma_drain, bias,
   swish) and 2 more (turn_wait among them)."""
-  return 6 + (layers + 2) * (5 * len(chunk_widths(h)) + 2)
+  return 7 + (layers + 2) * (5 * len(chunk_widths(h)) + 2)
 
 
 def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: int,
@@ -669,13 +708,15 @@ def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: in
 
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
-                                             "pingpong", "copy_draws", "swizzle"))
+                                             "pingpong", "copy_draws", "swizzle",
+                                             "carry_state", "early_draws"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
                     trace_dir: str | None = None, halved_bias: bool = True,
                     clip: bool = False, pingpong: bool | None = None,
-                    copy_draws: bool = False, swizzle: int | None = None) -> jax.Array:
+                    copy_draws: bool = False, swizzle: int | None = None,
+                    carry_state: bool = False, early_draws: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -726,6 +767,10 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       slices a tiled operand only at whole tiles, and a wgmma's two operands must share a
       swizzle); 32 at H' 256 times the narrow layout's swizzle alone (H200, c5b989d: x1.012
       of 128's kernel time, where the narrow layout took x0.969). Unstaggered only.
+    carry_state, early_draws: each step's states kept in registers for the next step's
+      layer-0 operand, and the noise drawn while the last hidden layer multiplies
+      (:func:`_kernel_call`; the same numbers; experimental, not yet timed on a card).
+      ``early_draws`` is unstaggered and without ``copy_draws`` only.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -750,6 +795,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      "only (hidden_multiple 128, swizzle None or 128)")
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
+  if early_draws and (stagger or copy_draws):
+    raise ValueError("the fp8 roll-out draws early (early_draws) unstaggered and without "
+                     "copy_draws only")
   pingpong = takes_turns(stagger, pingpong)
   sc = packed.first.shape[-1]                          # state columns (pack's state_columns)
   if x0.shape[-1] > sc:
@@ -778,6 +826,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
-                   bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle)(
+                   bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle,
+                   bool(carry_state), bool(early_draws))(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   return out[:, :, :r, :s]

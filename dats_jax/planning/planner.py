@@ -114,6 +114,8 @@ class PlannerConfig:
   state_columns: int | None = None  # fp8 kernel: the states' padded columns, 64 or 32 (S <=
                            # 32: half the states' shared memory and heads; None: 32 where
                            # S <= 32, x0.946 of 64's plan time on an H100)
+  carry_states: bool = False  # fp8 kernel: each step's states kept in registers for the next
+                           # step's layer-0 operand (the same numbers; experimental, untimed)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -166,6 +168,10 @@ class PlannerConfig:
       raise ValueError(f"state_columns (32 or 64) is an option of the fp8 kernel "
                        f"(kernel 'wgmma-rollout', compute_dtype 'float8_e4m3fn'), got "
                        f"{self.state_columns!r} with {self.kernel!r}, {self.compute_dtype!r}")
+    if self.carry_states and not fp8_kernel:
+      raise ValueError(f"carry_states is an option of the fp8 kernel (kernel 'wgmma-rollout', "
+                       f"compute_dtype 'float8_e4m3fn'), not {self.kernel!r} with "
+                       f"{self.compute_dtype!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
                                        or self.stagger or self.activations != "smem"):
       raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
@@ -406,5 +412,6 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                                     config.activations, config.swish,
                                     config.mma == "overlap", config.half_chunks,
                                     config.stagger, config.draws, config.hidden_multiple,
-                                    config.turns, config.state_columns)
+                                    config.turns, config.state_columns,
+                                    config.carry_states)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -69,13 +69,17 @@ def fp8_problem(compute_dtype: str, kernel: str, *, draws=None, half_chunks=None
             f"'wgmma-rollout'); got {kernel!r}")
   if (half_chunks or stagger not in (None, False, True) or activations != "smem"
           or hidden_multiple not in (None, 64, fp8_rollout.NARROW)
-          or draws not in (None, "kernel") or swish not in (None, *fp8_rollout.SWISH_FP8)):
+          or draws not in (None, "kernel", "kernel-early")
+          or swish not in (None, *fp8_rollout.SWISH_FP8)):
     return ("kernel 'wgmma-rollout' on float8_e4m3fn streams whole chunks (half_chunks off; "
             "stagger True, False or None, not 'across'), keeps activations in 'smem', pads "
             f"hidden layers to a multiple of {fp8_rollout.NARROW} (hidden_multiple None or "
             f"{fp8_rollout.NARROW}: the narrow layout, unstaggered) or 128 (64, or staggered), "
-            f"draws its noise in the kernel (draws 'kernel') and computes swish as one of "
+            f"draws its noise in the kernel (draws 'kernel', or 'kernel-early' unstaggered) "
+            f"and computes swish as one of "
             f"{', '.join(fp8_rollout.SWISH_FP8)}")
+  if draws == "kernel-early" and stagger:
+    return "the fp8 kernel draws early (draws 'kernel-early') unstaggered only"
   if hidden_multiple == fp8_rollout.NARROW and stagger:
     return (f"the fp8 kernel's narrow layout (hidden_multiple {fp8_rollout.NARROW}) is "
             f"unstaggered: pass stagger False or None")
@@ -104,7 +108,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           overlap: bool = True, half_chunks: bool | None = None,
                           stagger: bool | str | None = None, draws: str | None = None,
                           hidden_multiple: int | None = None, turns: bool | None = None,
-                          state_columns: int | None = None):
+                          state_columns: int | None = None, carry_state: bool = False):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -148,8 +152,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       CEM iteration's 0.59 ms went to drawing and padding it on an H200, and the walker2d
       TSinf planner took 1.15x the time, benchmarks/README.md), or "kernel-early" (in the
       kernel, each step's draws computed while the heads' last product runs instead of after
-      it: the same numbers; experimental: x1.007 of the default's time on an H200); other
-      kernels draw with XLA.
+      it: the same numbers; experimental: x1.007 of the default's time on an H200; the fp8
+      kernel, unstaggered, draws them while the last hidden layer's product runs, untimed);
+      other kernels draw with XLA.
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
@@ -163,6 +168,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     state_columns: the fp8 kernel's padded state columns, 64 or 32 (S <= 32:
       ``fp8_rollout.pack``; None: 32 where S <= 32, which took x0.946 of 64's plan time on an
       H100, benchmarks/README.md); other kernels ignore it.
+    carry_state: the fp8 kernel keeps each step's states in registers for the next step's
+      layer-0 operand (``fp8_rollout.rollout_sampled``'s ``carry_state``: the same numbers;
+      experimental, untimed); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
     raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
@@ -295,7 +303,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if fp8:
       traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                          noise, block_rows=block_rows, swish=swish,
-                                         stagger=stagger is True, pingpong=turns)
+                                         stagger=stagger is True, pingpong=turns,
+                                         carry_state=carry_state,
+                                         early_draws=draws == "kernel-early")
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
