@@ -155,7 +155,8 @@
 #            Since 2026-12-25 (fifth session) the kernel part also times the narrow layout with
 #            its states carried in registers (carry), its noise drawn while the last hidden
 #            layer multiplies (early) and both, and traces tanh, linear, zero and both at the
-#            planner's layout (--fp8-layout planner); NARROW_AB_CARRY=1 sets the planner's
+#            planner's layout (--fp8-layout planner), and tanh at 64 rows (one compute warp
+#            group an instance: its regions without the other's); NARROW_AB_CARRY=1 sets the planner's
 #            second case to both (carry_states, draws kernel-early) instead of 256 units
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
@@ -425,7 +426,7 @@ for p in ${GPU_PENDING:-target}; do
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       [ "${NARROW_TRACE:-1}" = 1 ] && timeout 150 python3 benchmarks/wgmma_rollout_profile.py \
         --fp8 --fp8-layout planner --case 128,2,8,tanh,full --case 128,2,8,linear,full \
-        --case 128,2,8,zero,full --case 128,2,8,tanh+carry+early,full \
+        --case 128,2,8,zero,full --case 128,2,8,tanh+carry+early,full --case 64,4,8,tanh,full \
         --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'

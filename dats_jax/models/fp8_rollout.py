@@ -560,12 +560,14 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                           lambda wr, i=i: [(h_s.at[mine].at[:, pl.ds(i * K8, widths[i])],
                                             b_operand(wr, widths[i]))]) for i in range(per)]
                 my_turn()
-                eps, tail = [], None
-                if early_draws and n == layers - 1:     # while the last layer multiplies
-                  def tail():
-                    with jax.named_scope("draws"):
-                      eps.append(draws(t))
-                ring_products(acc, items, ring_s, ready, consumed, True, tail,
+                eps = []
+
+                def draw_early():
+                  with jax.named_scope("draws"):
+                    eps.append(draws(t))
+                early_now = early_draws and n == layers - 1   # while the last layer multiplies
+                ring_products(acc, items, ring_s, ready, consumed, True,
+                              draw_early if early_now else None,
                               after={hand_over_after(per, slots): pass_turn})
                 return (acc[...], *eps)
               out, *eps = pl.run_scoped(hidden, plgpu.ACC((BLOCK_ROWS, h), f32))
