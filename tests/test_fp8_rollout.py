@@ -140,6 +140,44 @@ def test_carried_states_and_early_draws_change_no_number(stagger, options):
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, stagger=True, early_draws=True)
 
 
+def test_candidate_layout_is_the_row_layout_permuted():
+  """The candidate layout (``candidates=True``: one action row a candidate, copied by the
+  kernel to each of its Q rows): interpreted at 64 rows (16 candidates a block, Q 4), 20
+  candidates (padded to 32), it returns exactly the states of the row layout given the same
+  start states flattened and the actions repeated Q times, the same draws included; the row
+  order it uses is the one a Python loop writes down; Q that leave no whole tile of 8 action
+  rows are refused."""
+  model, params, norm, _, _, seeds = _case(horizon=3)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=32,
+                            hidden_multiple=32)
+  n, q, h = 20, 4, 3
+  kx, ka = jax.random.split(jax.random.key(7))
+  x0 = jax.random.normal(kx, (2, n, q, 3))
+  acts = jax.random.uniform(ka, (2, h, n, 2), minval=-1, maxval=1)
+  with jax.disable_jit():
+    got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
+                                      swish="exact", candidates=True)
+    rows = fp8_rollout.rollout_sampled(packed, x0.reshape(2, n * q, 3),
+                                       jnp.repeat(acts, q, axis=2), seeds, block_rows=64,
+                                       slots=2, swish="exact")
+  assert got.shape == (2, h, n, q, 3)
+  np.testing.assert_array_equal(np.asarray(got), np.asarray(rows).reshape(2, h, n, q, 3))
+  laid = np.asarray(fp8_rollout.to_candidate_rows(x0, 64))
+  per = 64 // q
+  want = np.zeros((32 * q, 3), np.float32)
+  for cand in range(n):
+    for j in range(q):
+      want[(cand // per) * 64 + j * per + cand % per] = np.asarray(x0[1, cand, j])
+  np.testing.assert_array_equal(laid[1], want)
+  np.testing.assert_array_equal(
+      np.asarray(fp8_rollout.from_candidate_rows(jnp.asarray(laid), n, q, 64)), np.asarray(x0))
+  assert fp8_rollout.candidate_layout_fits(4, 128) and fp8_rollout.candidate_layout_fits(16, 128)
+  assert not fp8_rollout.candidate_layout_fits(16, 64) and not fp8_rollout.candidate_layout_fits(3, 96)
+  with pytest.raises(ValueError, match="candidate layout"):
+    fp8_rollout.rollout_sampled(packed, jnp.zeros((2, 4, 16, 3)), jnp.zeros((2, h, 4, 2)), seeds,
+                                block_rows=64, candidates=True)
+
+
 def test_action_operand_packings_write_the_same_bytes():
   """The kernel's action operand written an fp8 at a time ("pad") and four to a uint32 word
   ("words"): byte for byte the same, normalised by each member's own mean and scale, rounded

@@ -303,7 +303,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  interpret: bool, stagger: bool = False,
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
-                 swizzle: int = K8, carry_state: bool = False, early_draws: bool = False):
+                 swizzle: int = K8, carry_state: bool = False, early_draws: bool = False,
+                 repeats: int = 1):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -342,14 +343,22 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   and rounds them there ("states_in", about 1,300 cycles a step in the trace at 83a6984). The
   same numbers either way. ``early_draws`` (unstaggered, the noise drawn by the compute warp
   groups): each step's noise is drawn once the last hidden layer's MMAs are issued, while they
-  run, not after the heads (the same draws)."""
+  run, not after the heads (the same draws).
+
+  ``repeats`` > 1: the candidate layout. ``actions`` [K, H, R' / repeats, 32] holds one row a
+  candidate, and each block of B rows holds B / repeats candidates ``repeats`` times over: row
+  j B / repeats + c of block b is candidate b B / repeats + c's j-th row, whose action rows the
+  copy warp group copies ``repeats`` times into the block's actions (the operand written is
+  ``repeats`` times smaller). Its draws are those of row (b B / repeats + c) repeats + j, so the
+  states are those of the row layout, rows permuted (:func:`to_candidate_rows`)."""
   k, cs, h, _ = ring.shape
   sc = first.shape[-1]                # state columns (STATES or half)
   heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
   widths = chunk_widths(h)            # each ring chunk's inputs (K)
   per = len(widths)                   # ring chunks of a hidden layer (and of the heads)
-  _, horizon, r, _ = actions.shape
+  horizon, r = actions.shape[1], x0.shape[1]
   block = groups * BLOCK_ROWS
+  per_block = block // repeats        # candidates a block (the candidate layout: repeats > 1)
   f32 = jnp.float32
   layout = plgpu.Layout.WGMMA
   chunk_rows = [h] * (cs - per) + [heads_n] * per
@@ -372,8 +381,14 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
       def draws_of(t, g):
         """Step t's noise [64, sampled] for compute warp group g's rows."""
+        row_of = None
+        if repeats > 1:                   # the candidate layout: the row layout's draws
+          def row_of(i):
+            in_block = i + g * BLOCK_ROWS
+            j = in_block >> (per_block.bit_length() - 1)
+            return (row_block * per_block + (in_block & (per_block - 1))) * repeats + j
         return warp_group_draws(t, drawn, row_block * block + g * BLOCK_ROWS, n_s, load,
-                                layout, sampled, interpret)
+                                layout, sampled, interpret, row_of)
 
       def draw_in_copy_group(t, first: bool = False):
         """The copy warp group: step t's noise into the buffer, once the compute warp groups
@@ -403,7 +418,13 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           def _():
             with jax.named_scope("actions_free_wait"):
               plgpu.barrier_wait(a_free.at[0])
-          plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
+          if repeats == 1:
+            plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
+          else:                   # the block's candidates, once for each of their rows
+            src = act_g.at[member, t, pl.ds(row_block * per_block, per_block)]
+            for j in range(repeats):
+              plgpu.copy_gmem_to_smem(src, a_s.at[pl.ds(j * per_block, per_block)],
+                                      a_ready.at[0])
           for j in range(cs):
             s = slot(phase, j)
             if j < slots:           # the slot's last chunk is done with it (if it had one:
@@ -639,7 +660,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
         plgpu.Barrier(num_arrivals=6, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=slots),
         plgpu.Barrier(num_arrivals=groups, num_barriers=slots),
-        plgpu.Barrier(num_arrivals=1, num_barriers=1),
+        plgpu.Barrier(num_arrivals=repeats, num_barriers=1),
         plgpu.Barrier(num_arrivals=groups, num_barriers=1),
         plgpu.Barrier(num_arrivals=1, num_barriers=2),
         plgpu.SMEM((block, sampled) if copy_draws else (8, 16), f32,
@@ -659,7 +680,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
                copy_draws: bool = False, swizzle: int = K8, carry_state: bool = False,
-               early_draws: bool = False):
+               early_draws: bool = False, repeats: int = 1):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
@@ -667,7 +688,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                                  stagger=stagger, trace=trace, halved_bias=halved_bias,
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws,
                                  swizzle=swizzle, carry_state=carry_state,
-                                 early_draws=early_draws))
+                                 early_draws=early_draws, repeats=repeats))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -711,14 +732,15 @@ def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: in
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle",
-                                             "carry_state", "early_draws"))
+                                             "carry_state", "early_draws", "candidates"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
                     trace_dir: str | None = None, halved_bias: bool = True,
                     clip: bool = False, pingpong: bool | None = None,
                     copy_draws: bool = False, swizzle: int | None = None,
-                    carry_state: bool = False, early_draws: bool = False) -> jax.Array:
+                    carry_state: bool = False, early_draws: bool = False,
+                    candidates: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -773,6 +795,13 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       layer-0 operand, and the noise drawn while the last hidden layer multiplies
       (:func:`_kernel_call`; the same numbers; experimental, not yet timed on a card).
       ``early_draws`` is unstaggered and without ``copy_draws`` only.
+    candidates: the candidate layout: x0 [K, N, Q, S] (member k's Q rows of each of N
+      candidates) and actions [K, H, N, A] (one sequence a candidate, shared by its rows) ->
+      states [K, H, N, Q, S]. The kernel's action operand is then Q times smaller (one row
+      a candidate, copied to its Q rows in the kernel: :func:`_kernel_call`'s ``repeats``),
+      and the states are those of the row layout given x0.reshape(K, N Q, S) and the actions
+      repeated Q times (the same draws); Q a power of two with block_rows / Q a multiple of
+      8 (:func:`candidate_layout_fits`). Experimental, untimed.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -816,19 +845,64 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     raise ValueError(f"the fp8 roll-out needs {need // 1024} KiB of shared memory at "
                      f"{block_rows} rows and {slots} ring slots (at most "
                      f"{_SHARED_MEMORY_BYTES // 1024}); use fewer slots or block_rows=64")
-  _, horizon, r, a = actions.shape
+  horizon, s = actions.shape[1], x0.shape[-1]
   trace = None
   if trace_dir is not None and not interpret:
     trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied, sc),
                          trace_regions_per_step(h, layers), horizon, block_rows, slots)
-  s = x0.shape[-1]
-  rp = _round_up(r, block_rows)
-  x = jnp.zeros((k, rp, sc), jnp.float32).at[:, :r, :s].set(x0)
-  acts = action_operand(actions, packed.action_norm[:, 0], packed.action_norm[:, 1], rp)
+  repeats = 1
+  if candidates:                        # x0 [K, N, Q, S], actions [K, H, N, A]
+    n, repeats = x0.shape[1], x0.shape[2]
+    if actions.shape[2] != n:
+      raise ValueError(f"the candidate layout takes x0 [K, N, Q, S] and actions [K, H, N, A] "
+                       f"for the same N; got {x0.shape} and {actions.shape}")
+    if not candidate_layout_fits(repeats, block_rows):
+      raise ValueError(f"the candidate layout takes Q rows a candidate where Q is a power of "
+                       f"two and {block_rows} / Q a multiple of 8; got Q {repeats}")
+    x0 = to_candidate_rows(x0, block_rows)
+    r, rp = n * repeats, x0.shape[1]    # the rows drawn for; the kernel's rows
+    action_rows = rp // repeats
+  else:
+    r = actions.shape[2]
+    rp = action_rows = _round_up(r, block_rows)
+  x = jnp.zeros((k, rp, sc), jnp.float32).at[:, :x0.shape[1], :s].set(x0)
+  acts = action_operand(actions, packed.action_norm[:, 0], packed.action_norm[:, 1],
+                        action_rows)
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
                    bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle,
-                   bool(carry_state), bool(early_draws))(
+                   bool(carry_state), bool(early_draws), repeats)(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
+  if candidates:
+    return from_candidate_rows(out[..., :s], r // repeats, repeats, block_rows)
   return out[:, :, :r, :s]
+
+
+def candidate_layout_fits(repeats: int, block_rows: int) -> bool:
+  """Whether :func:`rollout_sampled`'s candidate layout takes ``repeats`` rows a candidate at
+  ``block_rows``: a power of two dividing it, block_rows / repeats a multiple of 8 (the
+  actions' tile rows)."""
+  return (repeats >= 1 and repeats & (repeats - 1) == 0 and block_rows % repeats == 0
+          and (block_rows // repeats) % 8 == 0)
+
+
+def to_candidate_rows(x: jax.Array, block_rows: int) -> jax.Array:
+  """[..., N, Q, D] -> [..., R', D]: the kernel's rows in the candidate layout. Each block of
+  ``block_rows`` rows holds block_rows / Q candidates, row j block_rows / Q + c of block b
+  being candidate b block_rows / Q + c's j-th; N is padded with zero rows to a whole number of
+  blocks (R' = N' Q)."""
+  *lead, n, q, d = x.shape
+  per = block_rows // q
+  padded = _round_up(n, per)
+  x = jnp.pad(x, [(0, 0)] * len(lead) + [(0, padded - n), (0, 0), (0, 0)])
+  x = jnp.swapaxes(x.reshape(*lead, padded // per, per, q, d), -3, -2)
+  return x.reshape(*lead, padded * q, d)
+
+
+def from_candidate_rows(y: jax.Array, n: int, q: int, block_rows: int) -> jax.Array:
+  """The inverse of :func:`to_candidate_rows`: [..., R', D] -> [..., N, Q, D]."""
+  *lead, rows, d = y.shape
+  per = block_rows // q
+  y = jnp.swapaxes(y.reshape(*lead, rows // (q * per), q, per, d), -3, -2)
+  return y.reshape(*lead, rows // q, q, d)[..., :n, :, :]

@@ -48,14 +48,16 @@ def row_constant(load, ref, n: int, layout, width: int = STATES):
 
 
 def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: int,
-                     interpret: bool):
+                     interpret: bool, row_of=None):
   """Step t's noise [64, sampled] for a warp group's 64 rows from ``first_row`` on, of a
   member's ``rows`` (:func:`hashed_noise.kernel_noise`), from the seed words in ``seeds_s``
-  [2, 64] (each word on every column)."""
+  [2, 64] (each word on every column). ``row_of``: maps the warp group's row offsets [64,
+  sampled] (0 to 63, int32) to the rows whose draws they take (default: ``first_row`` on)."""
   def iota(dim):
     v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
     return v if interpret else plgpu.layout_cast(v, layout)
-  return hashed_normal(counters(t, rows, iota(0) + first_row, iota(1)),
+  row = iota(0) + first_row if row_of is None else row_of(iota(0))
+  return hashed_normal(counters(t, rows, row, iota(1)),
                        row_constant(load, seeds_s, 0, layout, sampled),
                        row_constant(load, seeds_s, 1, layout, sampled))
 
