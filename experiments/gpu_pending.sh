@@ -156,8 +156,9 @@
 #            its states carried in registers (carry), its noise drawn while the last hidden
 #            layer multiplies (early) and both, and traces tanh, linear, zero and both at the
 #            planner's layout (--fp8-layout planner), and tanh at 64 rows (one compute warp
-#            group an instance: its regions without the other's); NARROW_AB_CARRY=1 sets the planner's
-#            second case to both (carry_states, draws kernel-early) instead of 256 units
+#            group an instance: its regions without the other's); NARROW_AB_CARRY=1 times the
+#            planner with both (carry_states, draws kernel-early) and with the candidate layout
+#            (candidate_actions: the action operand one row a candidate) instead of 256 units
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -430,10 +431,12 @@ for p in ${GPU_PENDING:-target}; do
         --out "$OUT/linear_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample)|outside" \
         | cut -c1-200
       P='"prepared": true, "plans_per_call": 10'; F='"compute_dtype": "float8_e4m3fn"'
-      B="{$F, \"hidden_multiple\": 64, $P}"   # NARROW_AB_CARRY=1: the states carried, early draws
-      [ "${NARROW_AB_CARRY:-0}" = 1 ] && B="{$F, \"carry_states\": true, \"draws\": \"kernel-early\", $P}"
+      cases=(--case "{$F, $P}" --case "{$F, \"hidden_multiple\": 64, $P}")
+      [ "${NARROW_AB_CARRY:-0}" = 1 ] && cases=(--case "{$F, $P}"   # carried, early, candidates
+        --case "{$F, \"carry_states\": true, \"draws\": \"kernel-early\", $P}"
+        --case "{$F, \"candidate_actions\": true, $P}")
       [ "${NARROW_AB:-1}" = 1 ] && [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) \
-        python3 benchmarks/ab_planner.py --case "{$F, $P}" --case "$B" \
+        python3 benchmarks/ab_planner.py "${cases[@]}" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
     actions) piece actions 40 && { . benchmarks/gpu_setup.sh

@@ -178,6 +178,27 @@ def test_candidate_layout_is_the_row_layout_permuted():
                                 block_rows=64, candidates=True)
 
 
+def test_propagator_rolls_shared_actions_in_the_candidate_layout_as_in_rows():
+  """make_model_propagator(..., candidate_actions=True)'s rollout, given each candidate's
+  actions once ([H, N, 1, A]) for 8 particles over 2 members (4 rows a candidate a member),
+  returns exactly what the row layout returns for the actions broadcast to every particle
+  (interpreted, 64 rows)."""
+  model = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 3, 2)
+  state = model.init(jax.random.key(0))
+  n, p, h = 6, 8, 2
+  obs = jax.random.normal(jax.random.key(1), (n, p, 3))
+  shared = jax.random.uniform(jax.random.key(2), (h, n, 1, 2), minval=-1, maxval=1)
+  got = {}
+  for on in (False, True):
+    prop = make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout",
+                                 block_rows=64, swish="exact", candidate_actions=on)
+    acts = shared if on else jnp.broadcast_to(shared, (h, n, p, 2))
+    with jax.disable_jit():
+      got[on] = np.asarray(prop.rollout(jax.random.key(3), state, obs, acts))
+  assert got[True].shape == (h, n, p, 3)
+  np.testing.assert_array_equal(got[True], got[False])
+
+
 def test_action_operand_packings_write_the_same_bytes():
   """The kernel's action operand written an fp8 at a time ("pad") and four to a uint32 word
   ("words"): byte for byte the same, normalised by each member's own mean and scale, rounded
@@ -346,13 +367,15 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   monkeypatch.setattr(fp8_rollout, "rollout_sampled",
                       lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"],
                                                      kw["pingpong"], kw["carry_state"],
-                                                     kw["early_draws"]))
+                                                     kw["early_draws"],
+                                                     kw.get("candidates", False)))
                       or fp8_call(*a, **kw))
   plans = {}
   carried = {"carry_states": True, "draws": "kernel-early"}
   for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
                              ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
-                             ("carried", "float8_e4m3fn", carried)):
+                             ("carried", "float8_e4m3fn", carried),
+                             ("candidates", "float8_e4m3fn", {"candidate_actions": True})):
     planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
                                  reward, stop, 1)
     with jax.disable_jit():
@@ -362,9 +385,12 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   # once a CEM iteration, the horizon's steps; unstaggered by default, turns the kernel's
   # choice (PlannerConfig.turns None) unless set; the states carried and the noise drawn
   # early where asked, the same plan
-  assert calls == ([(4, False, None, False, False)] * 2 + [(4, True, False, False, False)] * 2
-                   + [(4, False, None, True, True)] * 2)
+  assert calls == ([(4, False, None, False, False, False)] * 2
+                   + [(4, True, False, False, False, False)] * 2
+                   + [(4, False, None, True, True, False)] * 2
+                   + [(4, False, None, False, False, True)] * 2)
   np.testing.assert_array_equal(plans["carried"][0], plans["fp8"][0])
+  np.testing.assert_array_equal(plans["candidates"][0], plans["fp8"][0])
   fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)
@@ -384,8 +410,9 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
-  with pytest.raises(ValueError, match="carry_states"):           # the fp8 kernel's alone
-    PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, carry_states=True)
+  for name in ("carry_states", "candidate_actions"):               # the fp8 kernel's alone
+    with pytest.raises(ValueError, match=name):
+      PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, **{name: True})
   with pytest.raises(ValueError, match="early"):                  # unstaggered only
     PlannerConfig(**base, draws="kernel-early", stagger=True)
   # 32 state columns where S <= 32 by default (3 here), 64 on request; bf16 refuses the option

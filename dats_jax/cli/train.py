@@ -86,6 +86,10 @@ OVERRIDES = [
     ("planner-carry-states", "planner.carry_states", str,
      "--planner-dtype float8_e4m3fn: on or off (default): the kernel keeps each step's states "
      "in registers for the next step's first layer (the same numbers; experimental)"),
+    ("planner-candidate-actions", "planner.candidate_actions", str,
+     "--planner-dtype float8_e4m3fn: on or off (default): the kernel's action operand one row "
+     "a candidate, copied in the kernel to the candidate's particles (the same plans; "
+     "experimental)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
@@ -208,7 +212,7 @@ def resolve_config(args, algo: str, delay: int):
         raise UsageError(f"--{flag} takes {', '.join(names)} or {last}, got {value!r}")
       _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
       value = CHUNK_LAYOUTS[value]["half_chunks"]
-    if path in ("planner.turns", "planner.carry_states"):
+    if path in ("planner.turns", "planner.carry_states", "planner.candidate_actions"):
       if value not in ("on", "off"):
         raise UsageError(f"--{flag} takes on or off, got {value!r}")
       value = value == "on"

@@ -116,6 +116,9 @@ class PlannerConfig:
                            # S <= 32, x0.946 of 64's plan time on an H100)
   carry_states: bool = False  # fp8 kernel: each step's states kept in registers for the next
                            # step's layer-0 operand (the same numbers; experimental, untimed)
+  candidate_actions: bool = False  # fp8 kernel: its action operand one row a candidate,
+                           # copied in the kernel to the candidate's rows (P / E times fewer
+                           # bytes; the same plans; experimental, untimed)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -168,10 +171,11 @@ class PlannerConfig:
       raise ValueError(f"state_columns (32 or 64) is an option of the fp8 kernel "
                        f"(kernel 'wgmma-rollout', compute_dtype 'float8_e4m3fn'), got "
                        f"{self.state_columns!r} with {self.kernel!r}, {self.compute_dtype!r}")
-    if self.carry_states and not fp8_kernel:
-      raise ValueError(f"carry_states is an option of the fp8 kernel (kernel 'wgmma-rollout', "
-                       f"compute_dtype 'float8_e4m3fn'), not {self.kernel!r} with "
-                       f"{self.compute_dtype!r}")
+    for name in ("carry_states", "candidate_actions"):
+      if getattr(self, name) and not fp8_kernel:
+        raise ValueError(f"{name} is an option of the fp8 kernel (kernel 'wgmma-rollout', "
+                         f"compute_dtype 'float8_e4m3fn'), not {self.kernel!r} with "
+                         f"{self.compute_dtype!r}")
     if self.hidden_multiple == 16 and (self.kernel != "wgmma-rollout" or self.half_chunks
                                        or self.stagger or self.activations != "smem"):
       raise ValueError("hidden_multiple=16 is an option of kernel 'wgmma-rollout' with whole "
@@ -306,7 +310,8 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
   ``alive`` [P] carries terminations from the prefix; ``weights`` [H] are 0/1 step weights;
   ``unroll`` steps run per loop iteration (the result does not depend on it). A propagator
   with a ``rollout(key, params, obs [N, P, S], actions [H, N, P, A]) -> [H, N, P, S]`` attribute
-  rolls the whole horizon at once; rewards and terminations are then scored in one batch.
+  rolls the whole horizon at once (given actions [H, N, 1, A], shared by each candidate's
+  particles); rewards and terminations are then scored in one batch.
   """
   n, h, a = seqs.shape
   p = x.shape[0]
@@ -314,8 +319,9 @@ def rollout_candidates(key, propagate, reward_fn, termination_fn, params, x, ali
   alive = jnp.broadcast_to(alive, (n, p))
   whole = getattr(propagate, "rollout", None)
   if whole is not None:
-    acts = jnp.broadcast_to(jnp.swapaxes(seqs, 0, 1)[:, :, None, :], (h, n, p, a))
-    traj = whole(key, params, xs, acts)                             # [H, N, P, S]
+    shared = jnp.swapaxes(seqs, 0, 1)[:, :, None, :]                 # [H, N, 1, A]
+    acts = jnp.broadcast_to(shared, (h, n, p, a))
+    traj = whole(key, params, xs, shared)                           # [H, N, P, S]
     r, alive_t, _ = _scored(reward_fn, termination_fn, xs, acts, traj, alive)   # [H, N, P]
     counted = (alive_t > 0) & (weights[:, None, None] > 0)
     return jnp.sum(jnp.where(counted, r, 0.0), axis=0)
@@ -413,5 +419,5 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                                     config.mma == "overlap", config.half_chunks,
                                     config.stagger, config.draws, config.hidden_multiple,
                                     config.turns, config.state_columns,
-                                    config.carry_states)
+                                    config.carry_states, config.candidate_actions)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)
