@@ -172,7 +172,8 @@ def test_candidate_layout_is_the_row_layout_permuted():
   np.testing.assert_array_equal(
       np.asarray(fp8_rollout.from_candidate_rows(jnp.asarray(laid), n, q, 64)), np.asarray(x0))
   assert fp8_rollout.candidate_layout_fits(4, 128) and fp8_rollout.candidate_layout_fits(16, 128)
-  assert not fp8_rollout.candidate_layout_fits(16, 64) and not fp8_rollout.candidate_layout_fits(3, 96)
+  assert not fp8_rollout.candidate_layout_fits(16, 64)
+  assert not fp8_rollout.candidate_layout_fits(3, 96)
   with pytest.raises(ValueError, match="candidate layout"):
     fp8_rollout.rollout_sampled(packed, jnp.zeros((2, 4, 16, 3)), jnp.zeros((2, h, 4, 2)), seeds,
                                 block_rows=64, candidates=True)
@@ -303,6 +304,14 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
         p, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
         jnp.zeros((2, 5, 2), jnp.uint32))
     assert "mosaic_gpu" in exported.mlir_module()
+  # the candidate layout: 500 candidates of 4 rows a member, 32 a block, actions copied 4 times
+  call = jax.vmap(lambda x, a, s: fp8_rollout.rollout_sampled(
+      slim, x, a, s, interpret=False, candidates=True), in_axes=(0, 0, 0))
+  exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
+      jnp.zeros((2, 5, 500, 4, 17)), jnp.zeros((2, 5, 30, 500, 6)),
+      jnp.zeros((2, 5, 2), jnp.uint32))
+  assert "mosaic_gpu" in exported.mlir_module()
+  assert exported.out_avals[0].shape == (2, 5, 30, 500, 4, 17)
 
 
 def test_fp8_kernel_refuses_what_it_cannot_run():

@@ -381,14 +381,13 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
       def draws_of(t, g):
         """Step t's noise [64, sampled] for compute warp group g's rows."""
-        row_of = None
-        if repeats > 1:                   # the candidate layout: the row layout's draws
-          def row_of(i):
-            in_block = i + g * BLOCK_ROWS
-            j = in_block >> (per_block.bit_length() - 1)
-            return (row_block * per_block + (in_block & (per_block - 1))) * repeats + j
+        def candidate_row(i):             # the candidate layout: the row layout's draws
+          in_block = i + g * BLOCK_ROWS
+          j = in_block >> (per_block.bit_length() - 1)
+          return (row_block * per_block + (in_block & (per_block - 1))) * repeats + j
         return warp_group_draws(t, drawn, row_block * block + g * BLOCK_ROWS, n_s, load,
-                                layout, sampled, interpret, row_of)
+                                layout, sampled, interpret,
+                                candidate_row if repeats > 1 else None)
 
       def draw_in_copy_group(t, first: bool = False):
         """The copy warp group: step t's noise into the buffer, once the compute warp groups
