@@ -185,6 +185,13 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
       turns = fp8_rollout.takes_turns(chunking["stagger"], cfg.turns)
       chunking["state_columns"] = cfg.state_columns or fp8_rollout.default_state_columns(s)
       multiple = fp8_rollout.default_hidden_multiple(cfg.hidden_multiple, chunking["stagger"])
+      q = particles // ensemble_size if particles % ensemble_size == 0 else 0
+      chunking.update(
+          carry_states=cfg.carry_states is not False,
+          candidate_actions=(cfg.candidate_actions is not False and q > 0
+                             and fp8_rollout.candidate_layout_fits(q, cfg.block_rows)),
+          early_draws=cfg.draws == "kernel-early" or (cfg.draws is None
+                                                       and not chunking["stagger"]))
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,

@@ -80,8 +80,9 @@
 #   peer     #7: target's last part alone: benchmarks/peer_mbrl_lib.py beside mbrl-lib (carry
 #            .whl-peer), ours with the prefix as a run at delay 4 plans it since 2026-12-21 (a
 #            4-action buffer in a fixed-length scan; target's timed a 16-action buffer in a
-#            traced loop); PEER_OURS adds --ours specs, e.g.
-#            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined"; PEER_PLANS=10 times ours as a
+#            traced loop); PEER_OURS sets the --ours specs timed between bf16's and E's
+#            (default the fp8 kernel, "wgmma-rollout,float8_e4m3fn,1,128,8"; e.g.
+#            "wgmma-rollout,bfloat16,1,128,8,smem,pipelined"); PEER_PLANS=10 times ours as a
 #            trial plans (prepared weights, 10 plans a device loop; since 2026-12-24) (~100 s,
 #            a guess)
 #   ab       #7: the target problem's whole-horizon kernel with whole chunks (the default until
@@ -158,7 +159,10 @@
 #            planner's layout (--fp8-layout planner), and tanh at 64 rows (one compute warp
 #            group an instance: its regions without the other's); NARROW_AB_CARRY=1 times the
 #            planner with both (carry_states, draws kernel-early) and with the candidate layout
-#            (candidate_actions: the action operand one row a candidate) instead of 256 units
+#            (candidate_actions: the action operand one row a candidate) instead of 256 units.
+#            Ran at 686685f on an H200 with NARROW_AB_CARRY=1, then peer: 322 s in all (both
+#            x0.899 and candidates x0.944 in the planner; all three, the fp8 default since,
+#            x0.872 in a second call: benchmarks/results/carry_h200_686685f/)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -254,7 +258,8 @@ peer() {  # benchmarks/peer_mbrl_lib.py beside mbrl-lib (.whl-peer carried), in 
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
     --target /tmp/site .whl-peer/*.whl
   timeout $(($(left) - 5)) python3 benchmarks/peer_mbrl_lib.py --propagations tsinf expectation \
-    --ours wgmma-rollout,bfloat16,1,128,8 ${PEER_OURS:-} wgmma,bfloat16,30,128,8 \
+    --ours wgmma-rollout,bfloat16,1,128,8 ${PEER_OURS:-wgmma-rollout,float8_e4m3fn,1,128,8} \
+    wgmma,bfloat16,30,128,8 \
     --plans-per-call "${PEER_PLANS:-1}" --out "$OUT/peer.json" 2>&1 \
     | grep -v -i warn | tail -n 8 | cut -c1-300
 }

@@ -12,21 +12,22 @@ from dats_jax.models.dynamics import Normalizer
 from dats_jax.planning import PlannerConfig, make_model_planner, make_model_propagator
 
 
-def _case(members=2, hidden=(40, 40), rows=64, horizon=3):
+def _case(members=2, hidden=(40, 40), rows=64, horizon=3, obs=3):
   """A TSinf problem with biases on every layer, log-variances bending both bounds, a
   normaliser and an absolute target (dim 0): (model, params, normaliser, x0, actions, seeds)."""
   model = DynamicsModel(EnsembleConfig(members, hidden, weight_decays=(0,) * (len(hidden) + 1),
-                                       absolute_target_dims=(0,)), 3, 2)
+                                       absolute_target_dims=(0,)), obs, 2)
   params = dict(model.elite_params(model.init(jax.random.key(0))))
   keys = iter(jax.random.split(jax.random.key(1), 16))
   for name in [n for n in params if n.startswith("layer_")] + ["output"]:
     b = params[name]["bias"]
     params[name] = {**params[name], "bias": 0.3 * jax.random.normal(next(keys), b.shape)}
   out = params["output"]
-  params["output"] = {**out, "bias": out["bias"].at[..., 3:].add(jnp.array([-5.0, -2.0, 5.0]))}
-  norm = Normalizer(jax.random.normal(next(keys), (5,)),
-                    jnp.exp(0.3 * jax.random.normal(next(keys), (5,))))
-  x0 = jax.random.normal(next(keys), (members, rows, 3))
+  params["output"] = {**out, "bias": out["bias"].at[..., obs:obs + 3].add(
+      jnp.array([-5.0, -2.0, 5.0]))}
+  norm = Normalizer(jax.random.normal(next(keys), (obs + 2,)),
+                    jnp.exp(0.3 * jax.random.normal(next(keys), (obs + 2,))))
+  x0 = jax.random.normal(next(keys), (members, rows, obs))
   acts = jax.random.uniform(next(keys), (members, horizon, rows, 2), minval=-1, maxval=1)
   seeds = hashed_noise.noise_seeds(next(keys), members)
   return model, params, norm, x0, acts, seeds
@@ -118,22 +119,23 @@ def test_ablations_compute_the_mlp_with_their_activation(monkeypatch, ablation, 
 
 
 @pytest.mark.parametrize("stagger,options", [
-    (False, {"carry_state": True, "early_draws": True}), (False, {"early_draws": True}),
+    (False, {}), (False, {"carry_state": False, "early_draws": True}),
     (True, {"carry_state": True})])
 def test_carried_states_and_early_draws_change_no_number(stagger, options):
-  """Interpreted at 64 rows (two instances a member), 32 state columns of which 16 are drawn
-  for the 3 state dimensions: the kernel with its states carried in registers from step to
+  """Interpreted at 64 rows (two instances a member), 32 state columns, all drawn for the 17
+  state dimensions (where fewer are drawn the states are not carried: the fp8 operand's
+  tiles cannot be sliced): the kernel with its states carried in registers from step to
   step (``carry_state``: the next step's layer-0 operand written with the states) and its
-  noise drawn while the last hidden layer multiplies (``early_draws``) returns the very
-  states of the kernel without them, and the draws do reach the states (another seed moves
-  them)."""
-  model, params, norm, x0, acts, seeds = _case(rows=128, horizon=3)
-  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=32)
+  noise drawn while the last hidden layer multiplies (``early_draws``), both the kernel's
+  default unstaggered, returns the very states of the kernel without them, and the draws do
+  reach the states (another seed moves them)."""
+  model, params, norm, x0, acts, seeds = _case(rows=128, horizon=3, obs=17)
+  packed = fp8_rollout.pack(params, norm, 17, model.absolute_targets, state_columns=32)
   run = lambda seeds, **kw: fp8_rollout.rollout_sampled(  # noqa: E731
       packed, x0, acts, seeds, block_rows=64, slots=2, stagger=stagger, swish="exact", **kw)
   with jax.disable_jit():
-    plain, got = run(seeds), run(seeds, **options)
-    other = run(seeds ^ jnp.uint32(1), **options)
+    plain = run(seeds, carry_state=False, early_draws=False)
+    got, other = run(seeds, **options), run(seeds ^ jnp.uint32(1), **options)
   np.testing.assert_array_equal(np.asarray(got), np.asarray(plain))
   assert float(jnp.max(jnp.abs(other - got))) > 1e-3
   with pytest.raises(ValueError, match="early"):
@@ -380,11 +382,10 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
                                                      kw.get("candidates", False)))
                       or fp8_call(*a, **kw))
   plans = {}
-  carried = {"carry_states": True, "draws": "kernel-early"}
+  plain = {"carry_states": False, "draws": "kernel", "candidate_actions": False}
   for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
                              ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
-                             ("carried", "float8_e4m3fn", carried),
-                             ("candidates", "float8_e4m3fn", {"candidate_actions": True})):
+                             ("plain", "float8_e4m3fn", plain)):
     planner = make_model_planner(PlannerConfig(**base, compute_dtype=dtype, **extra), model,
                                  reward, stop, 1)
     with jax.disable_jit():
@@ -392,14 +393,13 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
                              jnp.full((2, 1), 0.5), 2)
     plans[name] = (np.asarray(ps.mean), float(m["plan/predicted_return"]))
   # once a CEM iteration, the horizon's steps; unstaggered by default, turns the kernel's
-  # choice (PlannerConfig.turns None) unless set; the states carried and the noise drawn
-  # early where asked, the same plan
-  assert calls == ([(4, False, None, False, False, False)] * 2
-                   + [(4, True, False, False, False, False)] * 2
-                   + [(4, False, None, True, True, False)] * 2
-                   + [(4, False, None, False, False, True)] * 2)
-  np.testing.assert_array_equal(plans["carried"][0], plans["fp8"][0])
-  np.testing.assert_array_equal(plans["candidates"][0], plans["fp8"][0])
+  # choice (PlannerConfig.turns None) unless set; by default the states carried, the noise
+  # drawn early (the kernel's choice: where unstaggered) and the actions one row a
+  # candidate, and without them the same plan
+  assert calls == ([(4, False, None, True, None, True)] * 2
+                   + [(4, True, False, True, None, True)] * 2
+                   + [(4, False, None, False, False, False)] * 2)
+  np.testing.assert_array_equal(plans["plain"][0], plans["fp8"][0])
   fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)

@@ -70,7 +70,8 @@ OVERRIDES = [
     ("planner-draws", "planner.draws", str,
      "wgmma-rollout: TSinf's noise drawn in the kernel from two seed words a member (kernel, "
      "the default), by XLA before it and read by the kernel each step (xla), or in the kernel "
-     "while the heads' last product runs (kernel-early, experimental)"),
+     "while the heads' last product runs (kernel-early, experimental; with --planner-dtype "
+     "float8_e4m3fn while the last hidden layer's runs, the default there unstaggered)"),
     ("planner-hidden-multiple", "planner.hidden_multiple", int,
      "wgmma-rollout: hidden layers padded to a multiple of 64 (default) or 16 (experimental: "
      "208 for 200 units, 0.69x the multiply-adds; whole chunks); with --planner-dtype "
@@ -84,12 +85,13 @@ OVERRIDES = [
      "--planner-dtype float8_e4m3fn: the kernel's padded state columns, 32 or 64 (default: "
      "32 where there are at most 32 state dimensions, 64 otherwise)"),
     ("planner-carry-states", "planner.carry_states", str,
-     "--planner-dtype float8_e4m3fn: on or off (default): the kernel keeps each step's states "
-     "in registers for the next step's first layer (the same numbers; experimental)"),
+     "--planner-dtype float8_e4m3fn: on (default) or off: the kernel keeps each step's states "
+     "in registers for the next step's first layer (the same plans; with its early draws "
+     "x0.899 of the plan time on an H200)"),
     ("planner-candidate-actions", "planner.candidate_actions", str,
-     "--planner-dtype float8_e4m3fn: on or off (default): the kernel's action operand one row "
-     "a candidate, copied in the kernel to the candidate's particles (the same plans; "
-     "experimental)"),
+     "--planner-dtype float8_e4m3fn: on (default where it fits) or off: the kernel's action "
+     "operand one row a candidate, copied in the kernel to the candidate's particles (the "
+     "same plans; x0.944 of the plan time on an H200)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),

@@ -40,6 +40,12 @@ of fp8):
   other of two activation buffers (3% slower in the planner on an H100). The noise is drawn
   in the kernel from seed words (:mod:`hashed_noise`), the states' buffer as in the bf16
   kernel.
+- By default each step's states stay in registers for the next step's layer-0 operand
+  (``carry_state``), the noise is drawn while the last hidden layer multiplies
+  (``early_draws``, unstaggered), and the planner passes its actions one row a candidate
+  (``candidates``: the copy warp group copies each to the candidate's rows). Together they
+  took the walker2d TSinf planner from 2.10 to 1.83 ms a plan on an H200 (x0.872, the same
+  actions; benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -738,7 +744,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                     trace_dir: str | None = None, halved_bias: bool = True,
                     clip: bool = False, pingpong: bool | None = None,
                     copy_draws: bool = False, swizzle: int | None = None,
-                    carry_state: bool = False, early_draws: bool = False,
+                    carry_state: bool = True, early_draws: bool | None = None,
                     candidates: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
@@ -791,16 +797,24 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       swizzle); 32 at H' 256 times the narrow layout's swizzle alone (H200, c5b989d: x1.012
       of 128's kernel time, where the narrow layout took x0.969). Unstaggered only.
     carry_state, early_draws: each step's states kept in registers for the next step's
-      layer-0 operand, and the noise drawn while the last hidden layer multiplies
-      (:func:`_kernel_call`; the same numbers; experimental, not yet timed on a card).
-      ``early_draws`` is unstaggered and without ``copy_draws`` only.
+      layer-0 operand (the default; only where the drawn columns fill the state columns,
+      16 < S and S rounded up to 16 = SC: a narrower fp8 slice would split the operand's
+      tiles), and the noise drawn while the last hidden layer
+      multiplies (None: where unstaggered without ``copy_draws``, the only place it runs)
+      (:func:`_kernel_call`; the same numbers). On an H200 (686685f; walker2d sizes, the
+      narrow layout, 32 state columns, 10 rounds) the kernel took 0.710 ms with the states
+      carried, 0.702 with the early draws and 0.684 with both against 0.745 without (x0.918,
+      faster in 10/10 rounds), and the target planner 1.880 against 2.091 ms a plan (x0.899,
+      10/10 rounds, the same actions): benchmarks/results/carry_h200_686685f/.
     candidates: the candidate layout: x0 [K, N, Q, S] (member k's Q rows of each of N
       candidates) and actions [K, H, N, A] (one sequence a candidate, shared by its rows) ->
       states [K, H, N, Q, S]. The kernel's action operand is then Q times smaller (one row
       a candidate, copied to its Q rows in the kernel: :func:`_kernel_call`'s ``repeats``),
       and the states are those of the row layout given x0.reshape(K, N Q, S) and the actions
       repeated Q times (the same draws); Q a power of two with block_rows / Q a multiple of
-      8 (:func:`candidate_layout_fits`). Experimental, untimed.
+      8 (:func:`candidate_layout_fits`). The target planner took x0.944 of the row layout's
+      time with it (H200, 686685f: 1.973 against 2.091 ms a plan, 10/10 rounds, the same
+      actions).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -825,6 +839,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      "only (hidden_multiple 128, swizzle None or 128)")
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
+  if early_draws is None:
+    early_draws = not (stagger or copy_draws)
   if early_draws and (stagger or copy_draws):
     raise ValueError("the fp8 roll-out draws early (early_draws) unstaggered and without "
                      "copy_draws only")
@@ -835,6 +851,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      f"{x0.shape[-1]}")
   sampled = min(_round_up(x0.shape[-1], 16), sc)       # the state columns drawn for
   copied = sampled if copy_draws else 0
+  carry_state = carry_state and sampled == sc   # a narrower slice of x_s splits its tiles
   slots = _slots(h, groups, c, layers, stagger, copied, sc) if slots is None else slots
   most = max(2, min(MAX_SLOTS, c))
   if not 2 <= slots <= most:

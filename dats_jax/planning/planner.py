@@ -95,7 +95,9 @@ class PlannerConfig:
                            # plan time on an H100, benchmarks/README.md)
   draws: str | None = None  # wgmma-rollout: TSinf's noise drawn in the kernel ("kernel", the
                            # default), by XLA before it ("xla"), or in the kernel while the
-                           # heads' last product runs ("kernel-early", experimental)
+                           # heads' last product runs ("kernel-early", experimental; the fp8
+                           # kernel: while the last hidden layer's runs, its default where
+                           # unstaggered)
   unroll: int = 1          # horizon steps per loop iteration (H: no device loop over the
                            # horizon; longer compile, under 5% faster on an H200)
   cem_unroll: int = 1      # CEM iterations per device-loop step (``iterations``: none)
@@ -114,11 +116,13 @@ class PlannerConfig:
   state_columns: int | None = None  # fp8 kernel: the states' padded columns, 64 or 32 (S <=
                            # 32: half the states' shared memory and heads; None: 32 where
                            # S <= 32, x0.946 of 64's plan time on an H100)
-  carry_states: bool = False  # fp8 kernel: each step's states kept in registers for the next
-                           # step's layer-0 operand (the same numbers; experimental, untimed)
-  candidate_actions: bool = False  # fp8 kernel: its action operand one row a candidate,
-                           # copied in the kernel to the candidate's rows (P / E times fewer
-                           # bytes; the same plans; experimental, untimed)
+  carry_states: bool | None = None  # fp8 kernel: each step's states kept in registers for
+                           # the next step's layer-0 operand (None: on; the same plans; with
+                           # the early draws x0.899 of the plan time on an H200)
+  candidate_actions: bool | None = None  # fp8 kernel: its action operand one row a
+                           # candidate, copied in the kernel to the candidate's rows (P / E
+                           # times fewer bytes; None: on where it fits; the same plans;
+                           # x0.944 of the plan time on an H200)
 
   def __post_init__(self):
     if self.horizon < 1:

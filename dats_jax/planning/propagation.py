@@ -108,8 +108,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           overlap: bool = True, half_chunks: bool | None = None,
                           stagger: bool | str | None = None, draws: str | None = None,
                           hidden_multiple: int | None = None, turns: bool | None = None,
-                          state_columns: int | None = None, carry_state: bool = False,
-                          candidate_actions: bool = False):
+                          state_columns: int | None = None, carry_state: bool | None = None,
+                          candidate_actions: bool | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -170,14 +170,17 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       ``fp8_rollout.pack``; None: 32 where S <= 32, which took x0.946 of 64's plan time on an
       H100, benchmarks/README.md); other kernels ignore it.
     carry_state: the fp8 kernel keeps each step's states in registers for the next step's
-      layer-0 operand (``fp8_rollout.rollout_sampled``'s ``carry_state``: the same numbers;
-      experimental, untimed); other kernels ignore it.
+      layer-0 operand (``fp8_rollout.rollout_sampled``'s ``carry_state``; None or True: on,
+      False: off; the same numbers); other kernels ignore it. With ``draws`` None the fp8
+      kernel draws its noise early where unstaggered (``early_draws``; "kernel": not). The two
+      took the walker2d TSinf planner from 2.091 to 1.880 ms a plan on an H200 (x0.899, the
+      same actions; benchmarks/results/carry_h200_686685f/).
     candidate_actions: the fp8 kernel takes the candidates' actions one row a candidate
       (``fp8_rollout.rollout_sampled``'s candidate layout: an operand P / E times smaller,
       the same states and draws) where ``rollout`` is given actions shared by each
       candidate's particles ([H, N, 1, A]) and the layout fits
-      (``fp8_rollout.candidate_layout_fits``); experimental, untimed; other kernels ignore
-      it.
+      (``fp8_rollout.candidate_layout_fits``); None or True: on, False: off (x0.944 of the
+      plan time on an H200, the same actions); other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
     raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
@@ -294,21 +297,23 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
     return nxt.reshape(n, p, s)
 
+  early = {"kernel-early": True, None: None}.get(draws, False)   # the fp8 kernel's draws
+
   def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A] (or [H, N, 1, A]:
     each candidate's for all its particles), one kernel."""
     packed = prepare(params)[2]
     h, n, _, a = actions.shape
     p, s = obs.shape[1], obs.shape[-1]
-    if (fp8 and candidate_actions and actions.shape[2] == 1 and mode == "tsinf"
+    if (fp8 and candidate_actions is not False and actions.shape[2] == 1 and mode == "tsinf"
             and p % k == 0 and fp8_rollout.candidate_layout_fits(p // k, block_rows)):
       x = jnp.moveaxis(obs.reshape(n, p // k, k, s), 2, 0)        # [K, N, P/K, S]
       acts = jnp.broadcast_to(actions[:, :, 0][None], (k, h, n, a))
       traj = fp8_rollout.rollout_sampled(packed, x, acts, hashed_noise.noise_seeds(key, k),
                                          block_rows=block_rows, swish=swish,
                                          stagger=stagger is True, pingpong=turns,
-                                         carry_state=carry_state,
-                                         early_draws=draws == "kernel-early", candidates=True)
+                                         carry_state=carry_state is not False,
+                                         early_draws=early, candidates=True)
       return jnp.moveaxis(traj, 0, -2).reshape(h, n, p, s)      # [K, H, N, P/K, S] -> particles
     actions = jnp.broadcast_to(actions, (h, n, p, a))
     if mode != "tsinf":
@@ -323,8 +328,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                          noise, block_rows=block_rows, swish=swish,
                                          stagger=stagger is True, pingpong=turns,
-                                         carry_state=carry_state,
-                                         early_draws=draws == "kernel-early")
+                                         carry_state=carry_state is not False,
+                                         early_draws=early)
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
