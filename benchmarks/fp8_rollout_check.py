@@ -27,8 +27,9 @@ nopingpong: not), copydraws (the copy warp group draws the noise: ``copy_draws=T
 states32 (packed with 32 state columns: ``pack(..., state_columns=32)``), narrow (hidden
 layers packed at a multiple of 32, 224: ``hidden_multiple=NARROW``, the 32-byte swizzle),
 swizzle32 (the 32-byte swizzle at 256), carry (the states carried in registers from step
-to step: ``carry_state=True``), early (the noise drawn while the last hidden layer multiplies:
-``early_draws=True``), slotsN (N ring slots), joined by "+"
+to step: ``carry_state=True``, the default since 2026-12-25; nocarry: not), early (the noise
+drawn while the last hidden layer multiplies: ``early_draws=True``, the default unstaggered;
+late: after the heads), slotsN (N ring slots), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -128,7 +129,8 @@ def main(argv=None) -> int:
             "unstaggered": ("stagger", False), "staggered": ("stagger", True),
             "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
             "copydraws": ("copy_draws", True), "swizzle32": ("swizzle", 32),
-            "carry": ("carry_state", True), "early": ("early_draws", True)}
+            "carry": ("carry_state", True), "early": ("early_draws", True),
+            "nocarry": ("carry_state", False), "late": ("early_draws", False)}
   failed = []
   for variant in args.variants:
     names = variant.split("+")

@@ -162,7 +162,9 @@
 #            (candidate_actions: the action operand one row a candidate) instead of 256 units.
 #            Ran at 686685f on an H200 with NARROW_AB_CARRY=1, then peer: 322 s in all (both
 #            x0.899 and candidates x0.944 in the planner; all three, the fp8 default since,
-#            x0.872 in a second call: benchmarks/results/carry_h200_686685f/)
+#            x0.872 in a second call: benchmarks/results/carry_h200_686685f/). Since, the
+#            kernel's defaults carry and draw early, so its variants time them off (nocarry,
+#            late) and 4 ring slots (slots4) beside the defaults
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -428,7 +430,7 @@ for p in ${GPU_PENDING:-target}; do
     narrow) piece narrow 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 200 ] && t=200   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants ${NARROW_VARIANTS:-states32+narrow states32+narrow+carry states32+narrow+early states32+narrow+carry+early states32+narrow+linear states32+narrow+zero} \
+        --variants ${NARROW_VARIANTS:-states32+narrow+nocarry+late states32+narrow+late states32+narrow+nocarry states32+narrow states32+narrow+slots4 states32+narrow+linear states32+narrow+zero} \
         --out "$OUT/narrow_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
       [ "${NARROW_TRACE:-1}" = 1 ] && timeout 150 python3 benchmarks/wgmma_rollout_profile.py \
         --fp8 --fp8-layout planner --case 128,2,8,tanh,full --case 128,2,8,linear,full \
