@@ -61,6 +61,9 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models import poly_swish
 from dats_jax.models.ensemble import layer_names, round_operand
+from dats_jax.models.fp8_operands import (ACTIONS8, F8, action_operand,  # noqa: F401 - API
+                                          candidate_layout_fits, from_candidate_rows,
+                                          to_candidate_rows)
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          _round_up, fold_vmap_into_members, packed_swish,
                                          packed_swish_emulated, ring_products,
@@ -71,10 +74,8 @@ from dats_jax.models.warp_groups import (hand_over_after, horizon_kernel, mma_tu
                                          steps, trace_option, warp_group_draws)
 from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS
 
-F8 = jnp.float8_e4m3fn
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
 STATES = STATE_COLUMNS  # state columns by default (64; or 32: pack's state_columns)
-ACTIONS8 = 32           # padded action columns (fp8 wgmma's K comes in 32s)
 MAX_HIDDEN = 256        # wgmma's largest N
 MAX_SLOTS = 4
 MEMORY_REGISTERS = 72   # with copy_draws: the copy warp group's registers (it draws the noise),
@@ -713,27 +714,6 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
   return 7 + (layers + 2) * (5 * len(chunk_widths(h)) + 2)
 
 
-def action_operand(actions: jax.Array, mean: jax.Array, inv: jax.Array, rows: int,
-                   packing: str = "pad") -> jax.Array:
-  """The kernel's action operand [K, H, rows, 32] fp8: actions [K, H, R, A] normalised by
-  member k's ``mean`` and ``inv`` [K, A] (1 / std), rounded to fp8 and padded with zeros.
-  ``packing``: how XLA writes it, the same bytes either way: "pad" (the rounded actions set
-  into zeros, an fp8 element at a time) or "words" (padded in float32, rounded and bitcast
-  to four fp8 columns a uint32 word and back: a quarter of the elements written;
-  benchmarks/fp8_actions.py times both: 25.6 us an operand either way in its device loop on an
-  H200 at c5b989d, bf16's 23.8, so that loop's overhead hid any difference; undecided)."""
-  k, h, r, a = actions.shape
-  normed = (actions - mean[:, None, None]) * inv[:, None, None]
-  if packing == "pad":
-    return jnp.zeros((k, h, rows, ACTIONS8), F8).at[:, :, :r, :a].set(round_operand(normed, F8))
-  if packing != "words":
-    raise ValueError(f"action packing is pad or words, got {packing!r}")
-  padded = jnp.pad(normed, ((0, 0), (0, 0), (0, rows - r), (0, ACTIONS8 - a)))
-  words = lax.bitcast_convert_type(
-      round_operand(padded, F8).reshape(k, h, rows, ACTIONS8 // 4, 4), jnp.uint32)
-  return lax.bitcast_convert_type(words, F8).reshape(k, h, rows, ACTIONS8)
-
-
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle",
@@ -893,32 +873,3 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   if candidates:
     return from_candidate_rows(out[..., :s], r // repeats, repeats, block_rows)
   return out[:, :, :r, :s]
-
-
-def candidate_layout_fits(repeats: int, block_rows: int) -> bool:
-  """Whether :func:`rollout_sampled`'s candidate layout takes ``repeats`` rows a candidate at
-  ``block_rows``: a power of two dividing it, block_rows / repeats a multiple of 8 (the
-  actions' tile rows)."""
-  return (repeats >= 1 and repeats & (repeats - 1) == 0 and block_rows % repeats == 0
-          and (block_rows // repeats) % 8 == 0)
-
-
-def to_candidate_rows(x: jax.Array, block_rows: int) -> jax.Array:
-  """[..., N, Q, D] -> [..., R', D]: the kernel's rows in the candidate layout. Each block of
-  ``block_rows`` rows holds block_rows / Q candidates, row j block_rows / Q + c of block b
-  being candidate b block_rows / Q + c's j-th; N is padded with zero rows to a whole number of
-  blocks (R' = N' Q)."""
-  *lead, n, q, d = x.shape
-  per = block_rows // q
-  padded = _round_up(n, per)
-  x = jnp.pad(x, [(0, 0)] * len(lead) + [(0, padded - n), (0, 0), (0, 0)])
-  x = jnp.swapaxes(x.reshape(*lead, padded // per, per, q, d), -3, -2)
-  return x.reshape(*lead, padded * q, d)
-
-
-def from_candidate_rows(y: jax.Array, n: int, q: int, block_rows: int) -> jax.Array:
-  """The inverse of :func:`to_candidate_rows`: [..., R', D] -> [..., N, Q, D]."""
-  *lead, rows, d = y.shape
-  per = block_rows // q
-  y = jnp.swapaxes(y.reshape(*lead, rows // (q * per), q, per, d), -3, -2)
-  return y.reshape(*lead, rows // q, q, d)[..., :n, :, :]
