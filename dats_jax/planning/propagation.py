@@ -154,8 +154,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       TSinf planner took 1.15x the time, benchmarks/README.md), or "kernel-early" (in the
       kernel, each step's draws computed while the heads' last product runs instead of after
       it: the same numbers; experimental: x1.007 of the default's time on an H200; the fp8
-      kernel, unstaggered, draws them while the last hidden layer's product runs, untimed);
-      other kernels draw with XLA.
+      kernel draws them while the last hidden layer's product runs, its default unstaggered:
+      see ``carry_state``); other kernels draw with XLA.
     hidden_multiple: "wgmma-rollout" pads hidden layers to a multiple of 64 (None: the
       default) or of 16 (experimental: 208 against 256 for 200 units, operands in the 32-byte
       swizzle, whole chunks; :func:`wgmma_rollout.pack_rollout`; the same plans at 1.126x the
@@ -299,6 +299,12 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
 
   early = {"kernel-early": True, None: None}.get(draws, False)   # the fp8 kernel's draws
 
+  def fp8_rollout_call(packed, x, acts, noise, candidates=False):
+    return fp8_rollout.rollout_sampled(packed, x, acts, noise, block_rows=block_rows,
+                                       swish=swish, stagger=stagger is True, pingpong=turns,
+                                       carry_state=carry_state is not False, early_draws=early,
+                                       candidates=candidates)
+
   def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A] (or [H, N, 1, A]:
     each candidate's for all its particles), one kernel."""
@@ -309,11 +315,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
             and p % k == 0 and fp8_rollout.candidate_layout_fits(p // k, block_rows)):
       x = jnp.moveaxis(obs.reshape(n, p // k, k, s), 2, 0)        # [K, N, P/K, S]
       acts = jnp.broadcast_to(actions[:, :, 0][None], (k, h, n, a))
-      traj = fp8_rollout.rollout_sampled(packed, x, acts, hashed_noise.noise_seeds(key, k),
-                                         block_rows=block_rows, swish=swish,
-                                         stagger=stagger is True, pingpong=turns,
-                                         carry_state=carry_state is not False,
-                                         early_draws=early, candidates=True)
+      traj = fp8_rollout_call(packed, x, acts, hashed_noise.noise_seeds(key, k), True)
       return jnp.moveaxis(traj, 0, -2).reshape(h, n, p, s)      # [K, H, N, P/K, S] -> particles
     actions = jnp.broadcast_to(actions, (h, n, p, a))
     if mode != "tsinf":
@@ -325,11 +327,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     noise = (hashed_noise.noise_seeds(key, k) if in_kernel else
              jax.random.normal(key, (k, h, n * p // k, s)))
     if fp8:
-      traj = fp8_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
-                                         noise, block_rows=block_rows, swish=swish,
-                                         stagger=stagger is True, pingpong=turns,
-                                         carry_state=carry_state is not False,
-                                         early_draws=early)
+      traj = fp8_rollout_call(packed, _to_members(obs, k), _to_members(actions, k), noise)
     elif kernel == "wgmma-rollout":
       traj = wgmma_rollout.rollout_sampled(packed, _to_members(obs, k), _to_members(actions, k),
                                            noise, block_rows=block_rows,
