@@ -21,6 +21,7 @@ import numpy as np
 from dats_jax.models import DynamicsModel, EnsembleConfig, replay_add, replay_init
 from dats_jax.planning import (PlannerConfig, make_model_planner, make_model_propagator,
                                make_planner)
+from dats_jax.planning.propagation import fp8_early_draws
 from dats_jax.provenance import environment
 
 # The paper's planning problems (facts.md): planning horizon, state and action sizes.
@@ -187,11 +188,12 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
       multiple = fp8_rollout.default_hidden_multiple(cfg.hidden_multiple, chunking["stagger"])
       q = particles // ensemble_size if particles % ensemble_size == 0 else 0
       chunking.update(
-          carry_states=cfg.carry_states is not False,
+          carry_states=fp8_rollout.carries_state(cfg.carry_states is not False, s,
+                                                 chunking["state_columns"]),
           candidate_actions=(cfg.candidate_actions is not False and q > 0
                              and fp8_rollout.candidate_layout_fits(q, cfg.block_rows)),
-          early_draws=cfg.draws == "kernel-early" or (cfg.draws is None
-                                                       and not chunking["stagger"]))
+          early_draws=fp8_rollout.draws_early(fp8_early_draws(cfg.draws),
+                                              chunking["stagger"]))
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,

@@ -176,6 +176,19 @@ def takes_turns(stagger: bool, pingpong: bool | None) -> bool:
   return not stagger if pingpong is None else bool(pingpong)
 
 
+def draws_early(early_draws: bool | None, stagger: bool, copy_draws: bool = False) -> bool:
+  """:func:`rollout_sampled`'s ``early_draws`` resolved: None is on where unstaggered without
+  copy_draws."""
+  return not (stagger or copy_draws) if early_draws is None else bool(early_draws)
+
+
+def carries_state(carry_state: bool, obs_size: int, state_columns: int) -> bool:
+  """Whether :func:`rollout_sampled` carries its states (``carry_state``): only where the
+  drawn columns (S rounded up to 16) fill the state columns, since a narrower fp8 slice of
+  the layer-0 operand would split its tiles."""
+  return bool(carry_state) and min(_round_up(obs_size, 16), state_columns) == state_columns
+
+
 def default_state_columns(obs_size: int) -> int:
   """The planner's state columns for S state dimensions: 32 where S <= 32 (the target
   planner, walker2d TSinf P 20, took 2.106 ms a plan against 2.227 at 64, x0.946, faster in
@@ -541,17 +554,15 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           pl.run_scoped(run, *[plgpu.ACC((BLOCK_ROWS, K8), f32)] * per)
 
         def layer0_operand(state):
-          """x_s's rows of this warp group from the states [64, W] (W: SC, or the sampled
-          columns, the rest staying as step 0 left them): normalised, rounded to fp8."""
-          width = state.shape[1]
-          dst = x_s.at[mine] if width == sc else x_s.at[mine].at[:, pl.ds(0, width)]
-          dst[...] = round_operand((state - column(3, width)) * column(4, width), F8)
+          """x_s's rows of this warp group from the states [64, SC]: normalised, rounded to
+          fp8."""
+          x_s.at[mine][...] = round_operand((state - column(3)) * column(4), F8)
 
         def step(t, phase, carry):
           with jax.named_scope("actions_wait"):
             plgpu.barrier_wait(a_ready.at[0])
           if carry_state:
-            state = carry                  # [64, sampled]: x_s holds this step's operand
+            state = carry                  # [64, SC]: x_s holds this step's operand
           else:
             with jax.named_scope("states_in"):
               state = load(out_s, mine)                   # the last step's states, float32
@@ -616,7 +627,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           with jax.named_scope("sample"):
             mean = both[:, :sc] + column(5)
             raw = both[:, sc:] + column(6)
-            narrow = lambda v: v if v.shape[1] == sampled else v[:, :sampled]  # noqa: E731
+            narrow = lambda v: v if sampled == sc else v[:, :sampled]  # noqa: E731
             scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
             eps = early[0] if early else draws(t)
             noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * eps)
@@ -640,7 +651,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             state = load(out_s, mine)
             layer0_operand(state)
             plgpu.commit_smem()
-            first = state if sampled == sc else state[:, :sampled]
+            first = state
         steps(step, horizon, cs, slots, first)
         last_turn()
         plgpu.wait_smem_to_gmem(0)
@@ -819,8 +830,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      "only (hidden_multiple 128, swizzle None or 128)")
   groups = block_rows // BLOCK_ROWS
   stagger = bool(stagger)
-  if early_draws is None:
-    early_draws = not (stagger or copy_draws)
+  early_draws = draws_early(early_draws, stagger, copy_draws)
   if early_draws and (stagger or copy_draws):
     raise ValueError("the fp8 roll-out draws early (early_draws) unstaggered and without "
                      "copy_draws only")
@@ -831,7 +841,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                      f"{x0.shape[-1]}")
   sampled = min(_round_up(x0.shape[-1], 16), sc)       # the state columns drawn for
   copied = sampled if copy_draws else 0
-  carry_state = carry_state and sampled == sc   # a narrower slice of x_s splits its tiles
+  carry_state = carries_state(carry_state, x0.shape[-1], sc)
   slots = _slots(h, groups, c, layers, stagger, copied, sc) if slots is None else slots
   most = max(2, min(MAX_SLOTS, c))
   if not 2 <= slots <= most:

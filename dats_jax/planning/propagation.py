@@ -88,6 +88,12 @@ KERNELS = ("xla", "fused", "fused-split", "wgmma", "rollout", "wgmma-rollout")
 ROLLOUT_PROPAGATIONS = ("expectation", "single", "tsinf")   # those kernel "rollout" runs
 
 
+def fp8_early_draws(draws: str | None) -> bool | None:
+  """The fp8 kernel's ``early_draws`` for the planner's ``draws``: "kernel-early" on,
+  "kernel" off, None the kernel's choice (on where unstaggered)."""
+  return {"kernel-early": True, None: None}.get(draws, False)
+
+
 def _to_members(x: jax.Array, k: int) -> jax.Array:
   """[..., N, P, D] -> [K, ..., N * P/K, D]: particle p goes to member p mod K (TSinf)."""
   *lead, n, p, d = x.shape
@@ -297,7 +303,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     nxt = jnp.take_along_axis(jnp.swapaxes(nxt, 0, 1), sigma[..., None], axis=1)
     return nxt.reshape(n, p, s)
 
-  early = {"kernel-early": True, None: None}.get(draws, False)   # the fp8 kernel's draws
+  early = fp8_early_draws(draws)
 
   def fp8_rollout_call(packed, x, acts, noise, candidates=False):
     return fp8_rollout.rollout_sampled(packed, x, acts, noise, block_rows=block_rows,
