@@ -29,7 +29,9 @@ layers packed at a multiple of 32, 224: ``hidden_multiple=NARROW``, the 32-byte 
 swizzle32 (the 32-byte swizzle at 256), carry (the states carried in registers from step
 to step: ``carry_state=True``, the default since 2026-12-25; nocarry: not), early (the noise
 drawn while the last hidden layer multiplies: ``early_draws=True``, the default unstaggered;
-late: after the heads), slotsN (N ring slots), joined by "+"
+late: after the heads), paired (two draws a hash, Box-Muller's cosine and sine:
+``paired_draws=True``; compared with references on those draws), slotsN (N ring slots),
+joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -85,7 +87,7 @@ def main(argv=None) -> int:
   seeds = hashed_noise.noise_seeds(keys[4], k)
   eps = hashed_noise.kernel_noise(seeds, h, r, s)
 
-  def reference(dtype):
+  def reference(dtype, eps=eps):
     @jax.jit
     def run(x0):
       def step(x, inp):
@@ -99,6 +101,10 @@ def main(argv=None) -> int:
       return run(x0)
 
   full, emulated = reference("float32"), reference("float8_e4m3fn")
+  refs = {False: (full, emulated)}
+  if any("paired" in v.split("+") for v in args.variants):   # the same columns at 32 or 64
+    paired = hashed_noise.kernel_noise(seeds, h, r, s, fp8_rollout.drawn_columns(s, 32))
+    refs[True] = reference("float32", paired), reference("float8_e4m3fn", paired)
   p8 = fp8_rollout.pack(params, norm, s, model.absolute_targets)
   p16 = wgmma_rollout.pack_rollout(params, norm, s, model.absolute_targets)
   interpret = args.small or None
@@ -130,7 +136,8 @@ def main(argv=None) -> int:
             "pingpong": ("pingpong", True), "nopingpong": ("pingpong", False),
             "copydraws": ("copy_draws", True), "swizzle32": ("swizzle", 32),
             "carry": ("carry_state", True), "early": ("early_draws", True),
-            "nocarry": ("carry_state", False), "late": ("early_draws", False)}
+            "nocarry": ("carry_state", False), "late": ("early_draws", False),
+            "paired": ("paired_draws", True)}
   failed = []
   for variant in args.variants:
     names = variant.split("+")
@@ -183,6 +190,7 @@ def main(argv=None) -> int:
   first = rows[0].get("run_ms_median")
   for row in rows:
     got = row.pop("output")
+    full, emulated = refs[bool(row.get("options", {}).get("paired_draws"))]
     row["max_abs_err_by_step_vs_float32"] = [float(e) for e in
                                              jnp.abs(got - full).max(axis=(0, 2, 3))]
     if row["kernel"].startswith("fp8"):
@@ -202,7 +210,7 @@ def main(argv=None) -> int:
           + (f"; vs the fp8 emulation {row['max_abs_err_by_step_vs_fp8_emulation'][-1]:.2e}"
              if "max_abs_err_by_step_vs_fp8_emulation" in row else ""), file=sys.stderr,
           flush=True)
-  emu = [float(e) for e in jnp.abs(emulated - full).max(axis=(0, 2, 3))]
+  emu = [float(e) for e in jnp.abs(refs[False][1] - refs[False][0]).max(axis=(0, 2, 3))]
   record = {"benchmark": "fp8_rollout_check", "environment": env,
             "size": {"members": k, "states": s, "actions": a, "hidden": hidden, "horizon": h,
                      "rows_per_member": r, "block_rows": block},

@@ -21,7 +21,8 @@ read against the untraced kernel. Writes JSON with device, versions and commit; 
 traces stay in ``--trace-dir``. With ``--fp8`` the cases run the fp8 kernel
 (``fp8_rollout.rollout_sampled``, the noise drawn in the kernel; CHUNKS full: ``stagger=False``,
 staggered: its default column blocks), whose regions are the same names; its SWISH may carry
-``+carry`` (``carry_state``) and ``+early`` (``early_draws``), and ``--fp8-layout planner``
+``+carry`` (``carry_state``), ``+early`` (``early_draws``) and ``+paired``
+(``paired_draws``), and ``--fp8-layout planner``
 packs it as the planner does (32 state columns, 224 hidden units).
 """
 
@@ -48,7 +49,8 @@ SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "lin
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
-FP8_OPTIONS = {"carry": "carry_state", "early": "early_draws"}   # SWISH+carry+early (--fp8)
+FP8_OPTIONS = {"carry": "carry_state", "early": "early_draws",   # SWISH+carry+early (--fp8)
+               "paired": "paired_draws"}
 
 
 def _case(text: str) -> tuple[int, int, int, str, str]:

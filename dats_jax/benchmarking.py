@@ -193,7 +193,8 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
           candidate_actions=(cfg.candidate_actions is not False and q > 0
                              and fp8_rollout.candidate_layout_fits(q, cfg.block_rows)),
           early_draws=fp8_rollout.draws_early(fp8_early_draws(cfg.draws),
-                                              chunking["stagger"]))
+                                              chunking["stagger"]),
+          paired_draws=bool(cfg.paired_draws))
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,

@@ -165,6 +165,12 @@
 #            x0.872 in a second call: benchmarks/results/carry_h200_686685f/). Since, the
 #            kernel's defaults carry and draw early, so its variants time them off (nocarry,
 #            late) and 4 ring slots (slots4) beside the defaults
+#   paired   #7: the fp8 kernel's paired draws (paired_draws: Box-Muller's cosine and sine
+#            from each hash, half the hashes; 2026-12-25, sixth session): the kernel alone at
+#            the planner's layout with and without them (each against references on its own
+#            draws), traced with the carried states and early draws with and without them,
+#            and the planner A/B at 10 plans a call, with a third case at 50 plans a call
+#            (is part of a call's time per call, not per plan?) (~200 s, a guess)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -446,6 +452,22 @@ for p in ${GPU_PENDING:-target}; do
         python3 benchmarks/ab_planner.py "${cases[@]}" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
+    paired) piece paired 200 && { . benchmarks/gpu_setup.sh
+      t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
+      timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
+        --variants states32+narrow states32+narrow+paired --out "$OUT/paired_check.json" 2>&1 \
+        | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      timeout 100 python3 benchmarks/wgmma_rollout_profile.py --fp8 --fp8-layout planner \
+        --case 128,2,8,tanh+carry+early,full --case 128,2,8,tanh+carry+early+paired,full \
+        --out "$OUT/paired_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample|draws)|outside" \
+        | cut -c1-200
+      P='"prepared": true'; F='"compute_dtype": "float8_e4m3fn"'
+      [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py \
+        --case "{$F, $P, \"plans_per_call\": 10}" \
+        --case "{$F, $P, \"plans_per_call\": 10, \"paired_draws\": true}" \
+        --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${PAIRED_REPEATS:-20} \
+        --out "$OUT/paired_ab_planner.jsonl" 2>&1 | grep "^ab\|Error\|differ" \
+        | cut -c1-300; } ;;
     actions) piece actions 40 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/fp8_actions.py --out "$OUT/fp8_actions.jsonl" \
         2>&1 | grep -E "^actions|Error" | cut -c1-300; } ;;
@@ -533,7 +555,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (paired, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -248,6 +248,9 @@ def test_planner_chunks_flag_reaches_the_planner_config():
                    "dats", 1)
   # Whether the compute warp groups take turns (None: the kernel's choice).
   assert resolve_config(parse([]), "dats", 1).planner.turns is None
+  fp8 = ["--planner-dtype", "float8_e4m3fn", "--planner-paired-draws"]
+  assert resolve_config(parse(fp8 + ["on"]), "dats", 1).planner.paired_draws is True
+  assert resolve_config(parse(fp8 + ["off"]), "dats", 1).planner.paired_draws is False
   assert resolve_config(parse(["--planner-turns", "on"]), "dats", 1).planner.turns is True
   assert resolve_config(parse(["--planner-turns", "off"]), "dats", 1).planner.turns is False
   with pytest.raises(UsageError, match="--planner-turns takes on or off"):

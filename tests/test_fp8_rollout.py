@@ -33,10 +33,11 @@ def _case(members=2, hidden=(40, 40), rows=64, horizon=3, obs=3):
   return model, params, norm, x0, acts, seeds
 
 
-def _loop(model, params, norm, x0, acts, seeds, dtype):
+def _loop(model, params, norm, x0, acts, seeds, dtype, paired=None):
   """TSinf steps of the flax ensemble in a Python loop, member k on its rows, with the
-  kernel's draws (hashed_noise.kernel_noise) -> [K, H, R, S]."""
-  eps = hashed_noise.kernel_noise(seeds, acts.shape[1], x0.shape[1], x0.shape[2])
+  kernel's draws (hashed_noise.kernel_noise; ``paired``: its paired draws over that many
+  columns) -> [K, H, R, S]."""
+  eps = hashed_noise.kernel_noise(seeds, acts.shape[1], x0.shape[1], x0.shape[2], paired)
   x, out = x0, []
   with jax.default_matmul_precision("highest"):
     for t in range(acts.shape[1]):
@@ -52,7 +53,8 @@ def _loop(model, params, norm, x0, acts, seeds, dtype):
     ((150, 60), False, {"halved_bias": False, "clip": True}),   # the kernel before 2026-12-25
     ((150, 60), True, {"swish": "tanh-f16"}),
     ((150, 60), False, {"swish": "half-poly"}),   # H' 256: tanh, then the polynomial
-    ((150, 60), False, {"hidden_multiple": 32})])  # H' 160: chunks of 128 and 32 inputs
+    ((150, 60), False, {"hidden_multiple": 32}),  # H' 160: chunks of 128 and 32 inputs
+    ((40, 40), False, {"paired_draws": True})])   # a cosine and a sine a hash
 def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stagger, options):
   """Interpreted, with one compute warp group on each 64 of 128 rows (two instances a member)
   and 2 ring slots (a step's chunks in turn), staggered (H' 256: two column blocks a layer,
@@ -75,8 +77,9 @@ def test_fp8_kernel_computes_what_the_xla_layers_fp8_emulation_does(hidden, stag
   with jax.disable_jit():
     got = fp8_rollout.rollout_sampled(packed, x0, acts, seeds, block_rows=64, slots=2,
                                       stagger=stagger, **{"swish": "exact", **options})
-  emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn")
-  full = _loop(model, params, norm, x0, acts, seeds, "float32")
+  paired = fp8_rollout.drawn_columns(3, columns) if options.get("paired_draws") else None
+  emulated = _loop(model, params, norm, x0, acts, seeds, "float8_e4m3fn", paired)
+  full = _loop(model, params, norm, x0, acts, seeds, "float32", paired)
   assert got.shape == full.shape
   for t in range(acts.shape[1]):
     off = float(jnp.max(jnp.abs(got[:, t] - emulated[:, t])))
@@ -284,7 +287,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
                           model.absolute_targets, state_columns=32, hidden_multiple=32)
   assert slim.ring.shape == (5, 8, 224, 128) and fp8_rollout.chunk_widths(224) == [128, 96]
   assert fp8_rollout.layout_bytes(224) == 32 and fp8_rollout.layout_bytes(256) == 128
-  both = {"carry_state": True, "early_draws": True}
+  both = {"carry_state": True, "early_draws": True, "paired_draws": True}
   for rows, stagger, swish, turns, p, swizzle, more in (
       (64, True, "tanh", None, packed, None, {}), (128, True, "tanh", None, packed, None, {}),
       (128, False, "tanh", None, packed, None, {}),
@@ -293,7 +296,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
       (128, False, "tanh", None, narrow, None, {}), (128, False, "tanh", None, slim, None, {}),
       (128, False, "tanh", None, narrow, 32, {}),
       (128, False, "zero", None, slim, None, {}),   # the ablation's zeros laid out, not a splat
-      (128, False, "tanh", None, slim, None, both)):  # the states carried, the noise early
+      (128, False, "tanh", None, slim, None, both)):  # carried, early, paired draws
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
                     swizzle=swizzle, more=more:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
@@ -378,12 +381,14 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
                       lambda *a, **kw: calls.append((a[2].shape[1], kw["stagger"],
                                                      kw["pingpong"], kw["carry_state"],
                                                      kw["early_draws"],
-                                                     kw.get("candidates", False)))
+                                                     kw.get("candidates", False),
+                                                     kw.get("paired_draws")))
                       or (jnp.zeros(a[1].shape[:1] + a[2].shape[1:2] + a[1].shape[1:])
                           if stub else fp8_call(*a, **kw)))
   stub = []      # the options' plumbing alone: the kernel's numbers are checked above
   plans = {}
-  plain = {"carry_states": False, "draws": "kernel", "candidate_actions": False}
+  plain = {"carry_states": False, "draws": "kernel", "candidate_actions": False,
+           "paired_draws": True}       # the defaults' opposites
   for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
                              ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
                              ("plain", "float8_e4m3fn", plain)):
@@ -397,10 +402,11 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   # once a CEM iteration, the horizon's steps; unstaggered by default, turns the kernel's
   # choice (PlannerConfig.turns None) unless set; by default the states carried, the noise
   # drawn early (the kernel's choice: where unstaggered) and the actions one row a
-  # candidate, each off where asked (the same numbers either way: the kernel tests above)
-  assert calls == ([(4, False, None, True, None, True)] * 2
-                   + [(4, True, False, True, None, True)] * 2
-                   + [(4, False, None, False, False, False)] * 2)
+  # candidate, each off where asked (the same numbers either way: the kernel tests above);
+  # the draws unpaired unless asked
+  assert calls == ([(4, False, None, True, None, True, False)] * 2
+                   + [(4, True, False, True, None, True, False)] * 2
+                   + [(4, False, None, False, False, False, True)] * 2)
   fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)
@@ -420,7 +426,7 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
-  for name in ("carry_states", "candidate_actions"):               # the fp8 kernel's alone
+  for name in ("carry_states", "candidate_actions", "paired_draws"):   # the fp8 kernel's alone
     with pytest.raises(ValueError, match=name):
       PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, **{name: True})
   with pytest.raises(ValueError, match="early"):                  # unstaggered only

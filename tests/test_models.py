@@ -554,6 +554,33 @@ def test_kernel_noise_is_standard_normal_and_independent_of_the_batch():
   np.testing.assert_array_equal(alone[0], z[1])
 
 
+def test_paired_kernel_noise_takes_a_cosine_and_a_sine_from_each_hash():
+  """kernel_noise(..., paired=32) (the fp8 kernel's paired draws): its first 16 columns are
+  the unpaired draws, column 16 + j is the sine of column j's hash (not its cosine, and
+  uncorrelated with it, as Box-Muller's pair is independent), and the draws are standard
+  normal; an odd or too narrow pairing is refused."""
+  from scipy import stats
+  from dats_jax.models import hashed_noise as hn
+  seeds = hn.noise_seeds(jax.random.key(3), 1)
+  z = np.asarray(hn.kernel_noise(seeds, 8, 2000, 32, paired=32))   # 512,000 draws
+  plain = np.asarray(hn.kernel_noise(seeds, 8, 2000, 16))
+  np.testing.assert_array_equal(z[..., :16], plain)
+  cos, sin = z[..., :16].ravel(), z[..., 16:].ravel()
+  assert abs(np.corrcoef(cos, sin)[0, 1]) < 1e-2
+  counter = hn.counters(jnp.arange(8)[:, None, None], 2000, jnp.arange(2000)[None, :, None],
+                        jnp.arange(16)[None, None, :])
+  x = np.asarray(hn._lowbias32(hn._lowbias32(counter + seeds[0, 0]) ^ seeds[0, 1]))
+  radius = np.sqrt(-2 * np.log(((x >> 16) + 0.5) / 65536.0))      # one radius for both
+  np.testing.assert_allclose(np.hypot(cos, sin), radius.ravel(), rtol=1e-5)
+  assert abs(sin.mean()) < 6e-3 and abs(sin.std() - 1.0) < 6e-3
+  assert abs(stats.kurtosis(sin)) < 0.04 and stats.kstest(sin[::5], "norm").pvalue > 1e-3
+  narrow = np.asarray(hn.kernel_noise(seeds, 8, 2000, 17, paired=32))
+  np.testing.assert_array_equal(narrow, z[..., :17])
+  for bad in (31, 16):
+    with pytest.raises(ValueError, match="paired"):
+      hn.kernel_noise(seeds, 8, 2000, 17, paired=bad)
+
+
 def test_wgmma_rollout_draws_its_noise_in_the_kernel_from_seed_words():
   """rollout_sampled given seed words [K, 2] (interpreted) draws each step's noise in the
   kernel: its states match the Python loop of TSinf steps on kernel_noise's draws (float32,

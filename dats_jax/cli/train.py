@@ -92,6 +92,10 @@ OVERRIDES = [
      "--planner-dtype float8_e4m3fn: on (default where it fits) or off: the kernel's action "
      "operand one row a candidate, copied in the kernel to the candidate's particles (the "
      "same plans; x0.944 of the plan time on an H200)"),
+    ("planner-paired-draws", "planner.paired_draws", str,
+     "--planner-dtype float8_e4m3fn: on or off (default): the kernel takes two noise draws "
+     "from each hash, Box-Muller's cosine and sine (half the hashes; other draws from the "
+     "same distribution)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
@@ -214,7 +218,8 @@ def resolve_config(args, algo: str, delay: int):
         raise UsageError(f"--{flag} takes {', '.join(names)} or {last}, got {value!r}")
       _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
       value = CHUNK_LAYOUTS[value]["half_chunks"]
-    if path in ("planner.turns", "planner.carry_states", "planner.candidate_actions"):
+    if path in ("planner.turns", "planner.carry_states", "planner.candidate_actions",
+                "planner.paired_draws"):
       if value not in ("on", "off"):
         raise UsageError(f"--{flag} takes on or off, got {value!r}")
       value = value == "on"

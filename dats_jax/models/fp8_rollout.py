@@ -59,7 +59,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
-from dats_jax.models import poly_swish
+from dats_jax.models import hashed_noise, poly_swish
 from dats_jax.models.ensemble import layer_names, round_operand
 from dats_jax.models.fp8_operands import (ACTIONS8, F8, action_operand,  # noqa: F401 - API
                                           candidate_layout_fits, from_candidate_rows,
@@ -187,6 +187,20 @@ def carries_state(carry_state: bool, obs_size: int, state_columns: int) -> bool:
   drawn columns (S rounded up to 16) fill the state columns, since a narrower fp8 slice of
   the layer-0 operand would split its tiles."""
   return bool(carry_state) and min(_round_up(obs_size, 16), state_columns) == state_columns
+
+
+def drawn_columns(obs_size: int, state_columns: int) -> int:
+  """The state columns the kernel draws noise for: S rounded up to 16, at most SC."""
+  return min(_round_up(obs_size, 16), state_columns)
+
+
+def kernel_draws(seeds: jax.Array, horizon: int, rows: int, obs_size: int,
+                 state_columns: int, paired_draws: bool = False) -> jax.Array:
+  """The draws [K, H, R, S] :func:`rollout_sampled` makes for R rows a member (row layout)
+  packed with ``state_columns``: :func:`hashed_noise.kernel_noise`, paired over the drawn
+  columns with ``paired_draws``."""
+  paired = drawn_columns(obs_size, state_columns) if paired_draws else None
+  return hashed_noise.kernel_noise(seeds, horizon, rows, obs_size, paired)
 
 
 def default_state_columns(obs_size: int) -> int:
@@ -324,7 +338,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
                  swizzle: int = K8, carry_state: bool = False, early_draws: bool = False,
-                 repeats: int = 1):
+                 repeats: int = 1, paired_draws: bool = False):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -370,7 +384,11 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   j B / repeats + c of block b is candidate b B / repeats + c's j-th row, whose action rows the
   copy warp group copies ``repeats`` times into the block's actions (the operand written is
   ``repeats`` times smaller). Its draws are those of row (b B / repeats + c) repeats + j, so the
-  states are those of the row layout, rows permuted (:func:`to_candidate_rows`)."""
+  states are those of the row layout, rows permuted (:func:`to_candidate_rows`).
+
+  ``paired_draws``: each hash gives two draws, Box-Muller's cosine and sine (half the hashes,
+  logs and reciprocal square roots of a step's draws; :func:`hashed_noise.kernel_noise`'s
+  ``paired``): other numbers than unpaired draws, the same distribution."""
   k, cs, h, _ = ring.shape
   sc = first.shape[-1]                # state columns (STATES or half)
   heads_n = 2 * sc                    # the heads' outputs: mean, then raw log-variance
@@ -407,7 +425,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
           return (row_block * per_block + (in_block & (per_block - 1))) * repeats + j
         return warp_group_draws(t, drawn, row_block * block + g * BLOCK_ROWS, n_s, load,
                                 layout, sampled, interpret,
-                                candidate_row if repeats > 1 else None)
+                                candidate_row if repeats > 1 else None, paired_draws)
 
       def draw_in_copy_group(t, first: bool = False):
         """The copy warp group: step t's noise into the buffer, once the compute warp groups
@@ -697,7 +715,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
                copy_draws: bool = False, swizzle: int = K8, carry_state: bool = False,
-               early_draws: bool = False, repeats: int = 1):
+               early_draws: bool = False, repeats: int = 1, paired_draws: bool = False):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
@@ -705,7 +723,8 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                                  stagger=stagger, trace=trace, halved_bias=halved_bias,
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws,
                                  swizzle=swizzle, carry_state=carry_state,
-                                 early_draws=early_draws, repeats=repeats))
+                                 early_draws=early_draws, repeats=repeats,
+                                 paired_draws=paired_draws))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -728,7 +747,8 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
 @functools.partial(jax.jit, static_argnames=("block_rows", "slots", "swish", "stagger",
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle",
-                                             "carry_state", "early_draws", "candidates"))
+                                             "carry_state", "early_draws", "candidates",
+                                             "paired_draws"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
@@ -736,7 +756,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                     clip: bool = False, pingpong: bool | None = None,
                     copy_draws: bool = False, swizzle: int | None = None,
                     carry_state: bool = True, early_draws: bool | None = None,
-                    candidates: bool = False) -> jax.Array:
+                    candidates: bool = False, paired_draws: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -806,6 +826,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       8 (:func:`candidate_layout_fits`). The target planner took x0.944 of the row layout's
       time with it (H200, 686685f: 1.973 against 2.091 ms a plan, 10/10 rounds, the same
       actions).
+    paired_draws: each hash gives two draws (Box-Muller's cosine and sine), half the hashes
+      of a step's draws: the draws are :func:`hashed_noise.kernel_noise`'s with
+      ``paired`` = S rounded up to 16 (the drawn columns), not the unpaired ones.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -839,7 +862,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   if x0.shape[-1] > sc:
     raise ValueError(f"the fp8 roll-out was packed for at most {sc} state dimensions, got "
                      f"{x0.shape[-1]}")
-  sampled = min(_round_up(x0.shape[-1], 16), sc)       # the state columns drawn for
+  sampled = drawn_columns(x0.shape[-1], sc)            # the state columns drawn for
   copied = sampled if copy_draws else 0
   carry_state = carries_state(carry_state, x0.shape[-1], sc)
   slots = _slots(h, groups, c, layers, stagger, copied, sc) if slots is None else slots
@@ -878,7 +901,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
                    bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle,
-                   bool(carry_state), bool(early_draws), repeats)(
+                   bool(carry_state), bool(early_draws), repeats, bool(paired_draws))(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   if candidates:
     return from_candidate_rows(out[..., :s], r // repeats, repeats, block_rows)

@@ -15,6 +15,8 @@ from __future__ import annotations
 import functools
 import math
 
+import numpy as np
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -22,7 +24,8 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models.fused_wgmma import BLOCK_ROWS, _SHARED_MEMORY_BYTES, _interpret_params
-from dats_jax.models.hashed_noise import STATE_COLUMNS, counters, hashed_normal
+from dats_jax.models.hashed_noise import (STATE_COLUMNS, counters, hashed_normal,
+                                         hashed_normal_pair)
 
 STATES = STATE_COLUMNS  # the states' padded columns by default (64)
 
@@ -47,19 +50,41 @@ def row_constant(load, ref, n: int, layout, width: int = STATES):
   return v if width == cols else v[:, :width]
 
 
+def concat_columns(a, b, interpret: bool):
+  """[64, W1] and [64, W2] -> [64, W1 + W2] (float32; on the GPU two WGMMA-layout arrays whose
+  widths are multiples of 8, joined by their registers: no data moves)."""
+  if interpret:
+    return jnp.concatenate([a, b], axis=1)
+  from jax.experimental.mosaic.gpu import fragmented_array as fa
+  layout = plgpu.Layout.WGMMA
+
+  @plgpu.inline_mgpu(arg_types=(layout, layout), return_type=plgpu.ShapeDtypeStruct(
+      (a.shape[0], a.shape[1] + b.shape[1]), jnp.float32, layout=layout))
+  def run(_, a, b):                # registers [row tiles, column tiles of 8, ...]
+    return fa.FragmentedArray(_registers=np.concatenate([a.registers, b.registers], axis=1),
+                              _layout=a.layout, _is_signed=None)
+  return run(a, b)
+
+
 def warp_group_draws(t, rows: int, first_row, seeds_s, load, layout, sampled: int,
-                     interpret: bool, row_of=None):
+                     interpret: bool, row_of=None, paired: bool = False):
   """Step t's noise [64, sampled] for a warp group's 64 rows from ``first_row`` on, of a
   member's ``rows`` (:func:`hashed_noise.kernel_noise`), from the seed words in ``seeds_s``
   [2, 64] (each word on every column). ``row_of``: maps the warp group's row offsets [64,
-  sampled] (0 to 63, int32) to the rows whose draws they take (default: ``first_row`` on)."""
+  sampled] (0 to 63, int32) to the rows whose draws they take (default: ``first_row`` on).
+  ``paired``: half the hashes, each giving a cosine and a sine (``kernel_noise``'s
+  ``paired=sampled``; sampled a multiple of 16)."""
+  width = sampled // 2 if paired else sampled
+
   def iota(dim):
-    v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, sampled), dim)
+    v = lax.broadcasted_iota(jnp.int32, (BLOCK_ROWS, width), dim)
     return v if interpret else plgpu.layout_cast(v, layout)
   row = iota(0) + first_row if row_of is None else row_of(iota(0))
-  return hashed_normal(counters(t, rows, row, iota(1)),
-                       row_constant(load, seeds_s, 0, layout, sampled),
-                       row_constant(load, seeds_s, 1, layout, sampled))
+  args = (counters(t, rows, row, iota(1)), row_constant(load, seeds_s, 0, layout, width),
+          row_constant(load, seeds_s, 1, layout, width))
+  if not paired:
+    return hashed_normal(*args)
+  return concat_columns(*hashed_normal_pair(*args), interpret)
 
 
 def hand_over_after(chunks: int, slots: int) -> int:

@@ -115,7 +115,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           stagger: bool | str | None = None, draws: str | None = None,
                           hidden_multiple: int | None = None, turns: bool | None = None,
                           state_columns: int | None = None, carry_state: bool | None = None,
-                          candidate_actions: bool | None = None):
+                          candidate_actions: bool | None = None,
+                          paired_draws: bool | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -187,6 +188,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       candidate's particles ([H, N, 1, A]) and the layout fits
       (``fp8_rollout.candidate_layout_fits``); None or True: on, False: off (x0.944 of the
       plan time on an H200, the same actions); other kernels ignore it.
+    paired_draws: the fp8 kernel takes two draws from each noise hash, Box-Muller's cosine
+      and sine (``fp8_rollout.rollout_sampled``'s ``paired_draws``: half the hashes, other
+      draws from the same distribution); None or False: off; other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
     raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
@@ -309,7 +313,8 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     return fp8_rollout.rollout_sampled(packed, x, acts, noise, block_rows=block_rows,
                                        swish=swish, stagger=stagger is True, pingpong=turns,
                                        carry_state=carry_state is not False, early_draws=early,
-                                       candidates=candidates)
+                                       candidates=candidates,
+                                       paired_draws=bool(paired_draws))
 
   def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A] (or [H, N, 1, A]:
