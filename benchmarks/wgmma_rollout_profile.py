@@ -21,8 +21,8 @@ read against the untraced kernel. Writes JSON with device, versions and commit; 
 traces stay in ``--trace-dir``. With ``--fp8`` the cases run the fp8 kernel
 (``fp8_rollout.rollout_sampled``, the noise drawn in the kernel; CHUNKS full: ``stagger=False``,
 staggered: its default column blocks), whose regions are the same names; its SWISH may carry
-``+carry`` (``carry_state``), ``+early`` (``early_draws``) and ``+paired``
-(``paired_draws``), and ``--fp8-layout planner``
+``+carry`` (``carry_state``), ``+early`` (``early_draws``), ``+paired``
+(``paired_draws``) and ``+live`` (``live_hidden=200``, the walker2d model's units), and ``--fp8-layout planner``
 packs it as the planner does (32 state columns, 224 hidden units).
 """
 
@@ -49,8 +49,8 @@ SWISH = ("tanh", "exact", "tanh-bf16", "tanh-f16", "poly-f16", "half-poly", "lin
 CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
-FP8_OPTIONS = {"carry": "carry_state", "early": "early_draws",   # SWISH+carry+early (--fp8)
-               "paired": "paired_draws"}
+FP8_OPTIONS = {"carry": ("carry_state", True), "early": ("early_draws", True),  # SWISH+carry
+               "paired": ("paired_draws", True), "live": ("live_hidden", 200)}  # (--fp8)
 
 
 def _case(text: str) -> tuple[int, int, int, str, str]:
@@ -210,7 +210,7 @@ def _profile_case(packed, case, root, k, r, s, a, chunks) -> dict:
     eps = hashed_noise.noise_seeds(keys[2], k)
     name, *options = swish.split("+")
     kw = dict(block_rows=block, slots=slots, swish=name, stagger=width == "staggered",
-              **{FP8_OPTIONS[o]: True for o in options})
+              **dict(FP8_OPTIONS[o] for o in options))
     roll = fp8_rollout.rollout_sampled
   else:
     eps = jax.random.normal(keys[2], (k, steps, r, s))

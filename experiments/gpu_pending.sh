@@ -166,11 +166,13 @@
 #            kernel's defaults carry and draw early, so its variants time them off (nocarry,
 #            late) and 4 ring slots (slots4) beside the defaults
 #   paired   #7: the fp8 kernel's paired draws (paired_draws: Box-Muller's cosine and sine
-#            from each hash, half the hashes; 2026-12-25, sixth session): the kernel alone at
-#            the planner's layout with and without them (each against references on its own
-#            draws), traced with the carried states and early draws with and without them,
-#            and the planner A/B at 10 plans a call, with a third case at 50 plans a call
-#            (is part of a call's time per call, not per plan?) (~200 s, a guess)
+#            from each hash, half the hashes) and live units (live_hidden: each layer's swish
+#            for the 200 units only, zeros stored in the padding to 224; both 2026-12-25,
+#            sixth session): the kernel alone at the planner's layout with neither, each and
+#            both (each against references on its own draws), traced with the carried states
+#            and early draws with neither and each, and the planner A/B at 10 plans a call,
+#            with a last case at 50 plans a call (is part of a call's time per call, not per
+#            plan?) (~300 s, a guess)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -452,19 +454,23 @@ for p in ${GPU_PENDING:-target}; do
         python3 benchmarks/ab_planner.py "${cases[@]}" \
         --rounds 10 --repeats 30 --out "$OUT/narrow_ab_planner.jsonl" 2>&1 \
         | grep "^ab\|Error\|differ" | cut -c1-300; } ;;
-    paired) piece paired 200 && { . benchmarks/gpu_setup.sh
-      t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
+    paired) piece paired 300 && { . benchmarks/gpu_setup.sh
+      t=$(($(left) - 5)); [ "$t" -gt 170 ] && t=170   # a stalled kernel would take all that is left
       timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
-        --variants states32+narrow states32+narrow+paired --out "$OUT/paired_check.json" 2>&1 \
+        --variants states32+narrow states32+narrow+paired states32+narrow+live \
+        states32+narrow+paired+live --out "$OUT/paired_check.json" 2>&1 \
         | grep -E "^bf16|^fp8|Error" | cut -c1-300
-      timeout 100 python3 benchmarks/wgmma_rollout_profile.py --fp8 --fp8-layout planner \
+      timeout 120 python3 benchmarks/wgmma_rollout_profile.py --fp8 --fp8-layout planner \
         --case 128,2,8,tanh+carry+early,full --case 128,2,8,tanh+carry+early+paired,full \
+        --case 128,2,8,tanh+carry+early+live,full \
         --out "$OUT/paired_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample|draws)|outside" \
         | cut -c1-200
       P='"prepared": true'; F='"compute_dtype": "float8_e4m3fn"'
       [ "$(left)" -gt 90 ] && timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py \
         --case "{$F, $P, \"plans_per_call\": 10}" \
         --case "{$F, $P, \"plans_per_call\": 10, \"paired_draws\": true}" \
+        --case "{$F, $P, \"plans_per_call\": 10, \"live_units\": true}" \
+        --case "{$F, $P, \"plans_per_call\": 10, \"paired_draws\": true, \"live_units\": true}" \
         --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${PAIRED_REPEATS:-20} \
         --out "$OUT/paired_ab_planner.jsonl" 2>&1 | grep "^ab\|Error\|differ" \
         | cut -c1-300; } ;;

@@ -251,6 +251,8 @@ def test_planner_chunks_flag_reaches_the_planner_config():
   fp8 = ["--planner-dtype", "float8_e4m3fn", "--planner-paired-draws"]
   assert resolve_config(parse(fp8 + ["on"]), "dats", 1).planner.paired_draws is True
   assert resolve_config(parse(fp8 + ["off"]), "dats", 1).planner.paired_draws is False
+  live = ["--planner-dtype", "float8_e4m3fn", "--planner-live-units", "on"]
+  assert resolve_config(parse(live), "dats", 1).planner.live_units is True
   assert resolve_config(parse(["--planner-turns", "on"]), "dats", 1).planner.turns is True
   assert resolve_config(parse(["--planner-turns", "off"]), "dats", 1).planner.turns is False
   with pytest.raises(UsageError, match="--planner-turns takes on or off"):

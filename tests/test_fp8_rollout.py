@@ -121,7 +121,8 @@ def test_ablations_compute_the_mlp_with_their_activation(monkeypatch, ablation, 
   assert ablation in fp8_rollout.SWISH_FP8_KERNEL and ablation not in fp8_rollout.SWISH_FP8
 
 
-@pytest.mark.parametrize("stagger,options", [(False, {}), (True, {"carry_state": True})])
+@pytest.mark.parametrize("stagger,options", [(False, {}), (True, {"carry_state": True}),
+                                             (False, {"live_hidden": 40})])
 def test_carried_states_and_early_draws_change_no_number(stagger, options):
   """Interpreted at 64 rows (one instance a member), 32 state columns, all drawn for the 17
   state dimensions (where fewer are drawn the states are not carried: the fp8 operand's
@@ -129,7 +130,9 @@ def test_carried_states_and_early_draws_change_no_number(stagger, options):
   step (``carry_state``: the next step's layer-0 operand written with the states) and its
   noise drawn while the last hidden layer multiplies (``early_draws``), both the kernel's
   default unstaggered, returns the very states of the kernel without them, and the draws do
-  reach the states (another seed moves them)."""
+  reach the states (another seed moves them). So does each layer's swish computed for its 40
+  units alone (``live_hidden``), the padding up to 128 stored as zeros; fewer live columns
+  than units would change them."""
   model, params, norm, x0, acts, seeds = _case(rows=64, horizon=2, obs=17)
   packed = fp8_rollout.pack(params, norm, 17, model.absolute_targets, state_columns=32)
   run = lambda seeds, **kw: fp8_rollout.rollout_sampled(  # noqa: E731
@@ -138,7 +141,9 @@ def test_carried_states_and_early_draws_change_no_number(stagger, options):
     plain = run(seeds, carry_state=False, early_draws=False)
     got = run(seeds, **options)
     other = None if stagger else run(seeds ^ jnp.uint32(1), **options)
+    cut = run(seeds, live_hidden=24) if "live_hidden" in options else None
   np.testing.assert_array_equal(np.asarray(got), np.asarray(plain))
+  assert cut is None or float(jnp.max(jnp.abs(cut - got))) > 1e-3
   assert other is None or float(jnp.max(jnp.abs(other - got))) > 1e-3
   with pytest.raises(ValueError, match="early"):
     fp8_rollout.rollout_sampled(packed, x0, acts, seeds, stagger=True, early_draws=True)
@@ -287,7 +292,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
                           model.absolute_targets, state_columns=32, hidden_multiple=32)
   assert slim.ring.shape == (5, 8, 224, 128) and fp8_rollout.chunk_widths(224) == [128, 96]
   assert fp8_rollout.layout_bytes(224) == 32 and fp8_rollout.layout_bytes(256) == 128
-  both = {"carry_state": True, "early_draws": True, "paired_draws": True}
+  both = {"carry_state": True, "early_draws": True, "paired_draws": True, "live_hidden": 200}
   for rows, stagger, swish, turns, p, swizzle, more in (
       (64, True, "tanh", None, packed, None, {}), (128, True, "tanh", None, packed, None, {}),
       (128, False, "tanh", None, packed, None, {}),
@@ -296,7 +301,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
       (128, False, "tanh", None, narrow, None, {}), (128, False, "tanh", None, slim, None, {}),
       (128, False, "tanh", None, narrow, 32, {}),
       (128, False, "zero", None, slim, None, {}),   # the ablation's zeros laid out, not a splat
-      (128, False, "tanh", None, slim, None, both)):  # carried, early, paired draws
+      (128, False, "tanh", None, slim, None, both)):  # carried, early, paired, 200 live
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
                     swizzle=swizzle, more=more:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,
@@ -382,13 +387,14 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
                                                      kw["pingpong"], kw["carry_state"],
                                                      kw["early_draws"],
                                                      kw.get("candidates", False),
-                                                     kw.get("paired_draws")))
+                                                     kw.get("paired_draws"),
+                                                     kw.get("live_hidden")))
                       or (jnp.zeros(a[1].shape[:1] + a[2].shape[1:2] + a[1].shape[1:])
                           if stub else fp8_call(*a, **kw)))
   stub = []      # the options' plumbing alone: the kernel's numbers are checked above
   plans = {}
   plain = {"carry_states": False, "draws": "kernel", "candidate_actions": False,
-           "paired_draws": True}       # the defaults' opposites
+           "paired_draws": True, "live_units": True}       # the defaults' opposites
   for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
                              ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
                              ("plain", "float8_e4m3fn", plain)):
@@ -403,10 +409,10 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   # choice (PlannerConfig.turns None) unless set; by default the states carried, the noise
   # drawn early (the kernel's choice: where unstaggered) and the actions one row a
   # candidate, each off where asked (the same numbers either way: the kernel tests above);
-  # the draws unpaired unless asked
-  assert calls == ([(4, False, None, True, None, True, False)] * 2
-                   + [(4, True, False, True, None, True, False)] * 2
-                   + [(4, False, None, False, False, False, True)] * 2)
+  # the draws unpaired and every column activated unless asked (live: the model's 16 units)
+  assert calls == ([(4, False, None, True, None, True, False, None)] * 2
+                   + [(4, True, False, True, None, True, False, None)] * 2
+                   + [(4, False, None, False, False, False, True, 16)] * 2)
   fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)
@@ -426,7 +432,7 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
     PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, swish="tanh-f16")
   with pytest.raises(ValueError, match="float8_e4m3fn"):
     make_model_propagator(model, "tsinf", "float8_e4m3fn", "wgmma-rollout", draws="xla")
-  for name in ("carry_states", "candidate_actions", "paired_draws"):   # the fp8 kernel's alone
+  for name in ("carry_states", "candidate_actions", "paired_draws", "live_units"):  # fp8 only
     with pytest.raises(ValueError, match=name):
       PlannerConfig(**{**base, "compute_dtype": "bfloat16"}, **{name: True})
   with pytest.raises(ValueError, match="early"):                  # unstaggered only

@@ -96,6 +96,9 @@ OVERRIDES = [
      "--planner-dtype float8_e4m3fn: on or off (default): the kernel takes two noise draws "
      "from each hash, Box-Muller's cosine and sine (half the hashes; other draws from the "
      "same distribution)"),
+    ("planner-live-units", "planner.live_units", str,
+     "--planner-dtype float8_e4m3fn: on or off (default): the kernel computes each layer's "
+     "swish for the model's units only and stores zeros in the padding (the same plans)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),
@@ -219,7 +222,7 @@ def resolve_config(args, algo: str, delay: int):
       _set(d, "planner.stagger", CHUNK_LAYOUTS[value]["stagger"])
       value = CHUNK_LAYOUTS[value]["half_chunks"]
     if path in ("planner.turns", "planner.carry_states", "planner.candidate_actions",
-                "planner.paired_draws"):
+                "planner.paired_draws", "planner.live_units"):
       if value not in ("on", "off"):
         raise UsageError(f"--{flag} takes on or off, got {value!r}")
       value = value == "on"

@@ -69,9 +69,10 @@ from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          packed_swish_emulated, ring_products,
                                          swish_function)
 from dats_jax.models.hashed_noise import STATE_COLUMNS
-from dats_jax.models.warp_groups import (hand_over_after, horizon_kernel, mma_turns,
-                                         noise_scale, row_constant, spare_trace_regions,
-                                         steps, trace_option, warp_group_draws)
+from dats_jax.models.warp_groups import (concat_columns, hand_over_after, horizon_kernel,
+                                         mma_turns, noise_scale, row_constant,
+                                         spare_trace_regions, steps, trace_option,
+                                         warp_group_draws)
 from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS
 
 K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
@@ -338,7 +339,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
                  swizzle: int = K8, carry_state: bool = False, early_draws: bool = False,
-                 repeats: int = 1, paired_draws: bool = False):
+                 repeats: int = 1, paired_draws: bool = False, live: int | None = None):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -379,6 +380,10 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   groups): each step's noise is drawn once the last hidden layer's MMAs are issued, while they
   run, not after the heads (the same draws).
 
+  ``live``: the hidden columns that hold units (a multiple of 8; None: all H'). Each layer's
+  activations are computed for those only and the padding's stored as fp8 zeros (what its
+  zero weights and biases give: swish(0) = 0), unstaggered.
+
   ``repeats`` > 1: the candidate layout. ``actions`` [K, H, R' / repeats, 32] holds one row a
   candidate, and each block of B rows holds B / repeats candidates ``repeats`` times over: row
   j B / repeats + c of block b is candidate b B / repeats + c's j-th row, whose action rows the
@@ -400,6 +405,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   f32 = jnp.float32
   layout = plgpu.Layout.WGMMA
   chunk_rows = [h] * (cs - per) + [heads_n] * per
+  live = h if live is None or stagger else live
 
   def load(ref, idx, layout=layout):
     if interpret:
@@ -535,10 +541,16 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
           with jax.named_scope("swish"):
             t = out * HALF + b if halved_bias else HALF * (out + b)
-            for lo, n_cols, fn in swish_pieces(swish, width, interpret):
+            pieces = swish_pieces(swish, width, interpret)
+            to_f8 = lambda y: round_operand(y, F8) if clip or interpret else y.astype(F8)  # noqa: E731
+            if live < width == h and len(pieces) == 1:   # the padding's zeros, not swish(0)
+              y = to_f8(pieces[0][2](t[:, :live]))
+              dst[...] = concat_columns(y, _zero(t[:, live:], interpret), interpret)
+              return
+            for lo, n_cols, fn in pieces:
               y = fn(t if n_cols == width else t[:, lo:lo + n_cols])
               target = dst if n_cols == h else dst.at[:, pl.ds(start + lo, n_cols)]
-              target[...] = round_operand(y, F8) if clip or interpret else y.astype(F8)
+              target[...] = to_f8(y)
 
         def blocks(src_slots, operands, n, dst, t=None):
           """With ``stagger``: layer n's product in ``per`` column blocks of K8 outputs.
@@ -715,7 +727,8 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                interpret: bool, stagger: bool, trace: tuple[str, int] | None = None,
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
                copy_draws: bool = False, swizzle: int = K8, carry_state: bool = False,
-               early_draws: bool = False, repeats: int = 1, paired_draws: bool = False):
+               early_draws: bool = False, repeats: int = 1, paired_draws: bool = False,
+               live: int | None = None):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
@@ -724,7 +737,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws,
                                  swizzle=swizzle, carry_state=carry_state,
                                  early_draws=early_draws, repeats=repeats,
-                                 paired_draws=paired_draws))
+                                 paired_draws=paired_draws, live=live))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -748,7 +761,7 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle",
                                              "carry_state", "early_draws", "candidates",
-                                             "paired_draws"))
+                                             "paired_draws", "live_hidden"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
@@ -756,7 +769,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                     clip: bool = False, pingpong: bool | None = None,
                     copy_draws: bool = False, swizzle: int | None = None,
                     carry_state: bool = True, early_draws: bool | None = None,
-                    candidates: bool = False, paired_draws: bool = False) -> jax.Array:
+                    candidates: bool = False, paired_draws: bool = False,
+                    live_hidden: int | None = None) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -829,6 +843,10 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     paired_draws: each hash gives two draws (Box-Muller's cosine and sine), half the hashes
       of a step's draws: the draws are :func:`hashed_noise.kernel_noise`'s with
       ``paired`` = S rounded up to 16 (the drawn columns), not the unpaired ones.
+    live_hidden: the model's widest hidden layer (units): each layer's swish is computed for
+      those columns only (rounded up to 8) and the padding up to H' is stored as zeros, the
+      same numbers (its weights and biases are zero, and swish(0) = 0); None: every column
+      activated. Unstaggered only (staggered ignores it).
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -898,10 +916,16 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   acts = action_operand(actions, packed.action_norm[:, 0], packed.action_norm[:, 1],
                         action_rows)
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
+  live = None
+  if live_hidden is not None:
+    if not 1 <= live_hidden <= h:
+      raise ValueError(f"live_hidden must be in [1, {h}] (the padded hidden width), got "
+                       f"{live_hidden}")
+    live = min(_round_up(live_hidden, 8), h)
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
                    bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle,
-                   bool(carry_state), bool(early_draws), repeats, bool(paired_draws))(
+                   bool(carry_state), bool(early_draws), repeats, bool(paired_draws), live)(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   if candidates:
     return from_candidate_rows(out[..., :s], r // repeats, repeats, block_rows)

@@ -51,15 +51,17 @@ def row_constant(load, ref, n: int, layout, width: int = STATES):
 
 
 def concat_columns(a, b, interpret: bool):
-  """[64, W1] and [64, W2] -> [64, W1 + W2] (float32; on the GPU two WGMMA-layout arrays whose
-  widths are multiples of 8, joined by their registers: no data moves)."""
+  """[64, W1] and [64, W2] -> [64, W1 + W2] of one float dtype (on the GPU two WGMMA-layout
+  arrays whose widths are multiples of 8, joined by their registers: no data moves)."""
+  if a.dtype != b.dtype:
+    raise ValueError(f"concat_columns joins arrays of one dtype, got {a.dtype} and {b.dtype}")
   if interpret:
     return jnp.concatenate([a, b], axis=1)
   from jax.experimental.mosaic.gpu import fragmented_array as fa
   layout = plgpu.Layout.WGMMA
 
   @plgpu.inline_mgpu(arg_types=(layout, layout), return_type=plgpu.ShapeDtypeStruct(
-      (a.shape[0], a.shape[1] + b.shape[1]), jnp.float32, layout=layout))
+      (a.shape[0], a.shape[1] + b.shape[1]), a.dtype, layout=layout))
   def run(_, a, b):                # registers [row tiles, column tiles of 8, ...]
     return fa.FragmentedArray(_registers=np.concatenate([a.registers, b.registers], axis=1),
                               _layout=a.layout, _is_signed=None)

@@ -126,6 +126,9 @@ class PlannerConfig:
   paired_draws: bool | None = None  # fp8 kernel: each of its noise hashes gives two draws,
                            # Box-Muller's cosine and sine (half the hashes; other draws from
                            # the same distribution; None: off)
+  live_units: bool | None = None  # fp8 kernel: each layer's swish computed for the model's
+                           # units only, the padding stored as zeros (the same plans; None:
+                           # off)
 
   def __post_init__(self):
     if self.horizon < 1:
@@ -178,7 +181,7 @@ class PlannerConfig:
       raise ValueError(f"state_columns (32 or 64) is an option of the fp8 kernel "
                        f"(kernel 'wgmma-rollout', compute_dtype 'float8_e4m3fn'), got "
                        f"{self.state_columns!r} with {self.kernel!r}, {self.compute_dtype!r}")
-    for name in ("carry_states", "candidate_actions", "paired_draws"):
+    for name in ("carry_states", "candidate_actions", "paired_draws", "live_units"):
       if getattr(self, name) and not fp8_kernel:
         raise ValueError(f"{name} is an option of the fp8 kernel (kernel 'wgmma-rollout', "
                          f"compute_dtype 'float8_e4m3fn'), not {self.kernel!r} with "
@@ -419,7 +422,7 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
   """:func:`make_planner` over a DynamicsModel, its propagator built from ``config``
   (propagation, compute_dtype, kernel, block_rows, num_warps, activations, swish, mma,
   half_chunks, stagger, draws, hidden_multiple, turns, state_columns, carry_states,
-  candidate_actions, paired_draws);
+  candidate_actions, paired_draws, live_units);
   ``act`` takes a ModelState."""
   propagate = make_model_propagator(model, config.propagation, config.compute_dtype,
                                     config.kernel, config.block_rows, config.num_warps,
@@ -428,5 +431,5 @@ def make_model_planner(config: PlannerConfig, model, reward_fn, termination_fn,
                                     config.stagger, config.draws, config.hidden_multiple,
                                     config.turns, config.state_columns,
                                     config.carry_states, config.candidate_actions,
-                                    config.paired_draws)
+                                    config.paired_draws, config.live_units)
   return make_planner(config, propagate, reward_fn, termination_fn, action_size)

@@ -116,7 +116,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                           hidden_multiple: int | None = None, turns: bool | None = None,
                           state_columns: int | None = None, carry_state: bool | None = None,
                           candidate_actions: bool | None = None,
-                          paired_draws: bool | None = None):
+                          paired_draws: bool | None = None, live_units: bool | None = None):
   """A propagator over a :class:`~dats_jax.models.DynamicsModel`.
 
   ``params`` is the model's ModelState, or what ``propagate.prepare(state)`` returned (the
@@ -191,6 +191,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     paired_draws: the fp8 kernel takes two draws from each noise hash, Box-Muller's cosine
       and sine (``fp8_rollout.rollout_sampled``'s ``paired_draws``: half the hashes, other
       draws from the same distribution); None or False: off; other kernels ignore it.
+    live_units: the fp8 kernel computes each layer's swish for the model's units only and
+      stores the padding up to its padded width as zeros (``rollout_sampled``'s
+      ``live_hidden``: the same numbers); None or False: off; other kernels ignore it.
   """
   if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
     raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
@@ -314,7 +317,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                        swish=swish, stagger=stagger is True, pingpong=turns,
                                        carry_state=carry_state is not False, early_draws=early,
                                        candidates=candidates,
-                                       paired_draws=bool(paired_draws))
+                                       paired_draws=bool(paired_draws),
+                                       live_hidden=(max(model.config.hidden_sizes)
+                                                    if live_units else None))
 
   def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A] (or [H, N, 1, A]:
