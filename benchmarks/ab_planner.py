@@ -64,15 +64,15 @@ def main(argv=None) -> int:
   per = [t["run_ms_median"] / info["plans_per_call"] for (_, _, info), t in zip(built, timed)]
   rounds = [[m / info["plans_per_call"] for m in t["round_ms_medians"]]
             for (_, _, info), t in zip(built, timed)]
-  first = timed[0]
+  def first_plan(t, info):              # several plans a call: the first is the one compared
+    out = np.asarray(t["output"], np.float32)
+    return out[0] if info["plans_per_call"] > 1 else out
+
+  ref = first_plan(timed[0], built[0][2])
   worst = 0.0
   rows = []
   for i, (case, (_, _, info), t) in enumerate(zip(cases, built, timed)):
-    out, ref = (np.asarray(x["output"], np.float32) for x in (t, first))
-    if out.ndim > ref.ndim:            # several plans a call: the first is the one to compare
-      out = out[0]
-    if ref.ndim > out.ndim:
-      ref = ref[0]
+    out = first_plan(t, info)
     diff = float(np.max(np.abs(out - ref)))
     worst = max(worst, diff)
     faster = sum(a < b for a, b in zip(rounds[i], rounds[0]))

@@ -194,7 +194,7 @@ def planner_case(problem: str = "walker2d", propagation: str = "ts1", particles:
                              and fp8_rollout.candidate_layout_fits(q, cfg.block_rows)),
           early_draws=fp8_rollout.draws_early(fp8_early_draws(cfg.draws),
                                               chunking["stagger"]),
-          paired_draws=bool(cfg.paired_draws), live_units=bool(cfg.live_units))
+          paired_draws=cfg.paired_draws is not False, live_units=cfg.live_units is not False)
     chunking.update(hidden_multiple=multiple, draws=cfg.draws or "kernel",
                     cem_unroll=cfg.cem_unroll, prefix_rollout=cfg.prefix_rollout, turns=turns)
   info = {"problem": problem, "obs_size": s, "action_size": a, "horizon": h,

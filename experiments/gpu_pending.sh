@@ -173,6 +173,10 @@
 #            and early draws with neither and each, and the planner A/B at 10 plans a call,
 #            with a last case at 50 plans a call (is part of a call's time per call, not per
 #            plan?) (~300 s, a guess)
+#   defaults #7: the fp8 planner with its defaults (paired draws and live units on since
+#            2026-12-25, sixth session) against the same with both off, at 10 plans a call,
+#            and the defaults at 50 plans a call (the part of a call's time that is per call),
+#            timed in turn (~150 s, a guess)
 #   actions  #7: the fp8 kernel's action operand made by XLA an fp8 at a time (pad, the
 #            wrapper's way) or four to a uint32 word (words), the same bytes, and bf16's for
 #            comparison, 50 a device loop (benchmarks/fp8_actions.py; 15 s on an H200 at
@@ -474,6 +478,13 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${PAIRED_REPEATS:-20} \
         --out "$OUT/paired_ab_planner.jsonl" 2>&1 | grep "^ab\|Error\|differ" \
         | cut -c1-300; } ;;
+    defaults) piece defaults 150 && { . benchmarks/gpu_setup.sh
+      P='"prepared": true'; F='"compute_dtype": "float8_e4m3fn"'
+      timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py \
+        --case "{$F, $P, \"plans_per_call\": 10}" \
+        --case "{$F, $P, \"plans_per_call\": 10, \"paired_draws\": false, \"live_units\": false}" \
+        --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${DEFAULTS_REPEATS:-20} \
+        --out "$OUT/defaults_ab_planner.jsonl" 2>&1 | grep "^ab\|Error" | cut -c1-300; } ;;
     actions) piece actions 40 && { . benchmarks/gpu_setup.sh
       timeout $(($(left) - 5)) python3 benchmarks/fp8_actions.py --out "$OUT/fp8_actions.jsonl" \
         2>&1 | grep -E "^actions|Error" | cut -c1-300; } ;;
@@ -561,7 +572,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (paired, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (paired, defaults, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

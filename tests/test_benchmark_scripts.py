@@ -437,15 +437,19 @@ def test_time_interleaved_rotates_the_programs_each_round():
 def test_ab_planner_compares_cases_in_one_process_and_checks_their_actions(tmp_path):
   """benchmarks/ab_planner.py: one row per case with its ratio to the first; --same-actions
   passes plans that agree (the horizon loop unrolled or not) and fails one that differs
-  (fewer CEM iterations), with exit status 1."""
+  (fewer CEM iterations), with exit status 1; a case planning several actions a call is
+  compared by its first plan."""
   mod = _module("ab_planner")
   out = tmp_path / "ab.jsonl"
   rc = mod.main(["--small", "--rounds", "2", "--repeats", "1", "--case", '{"unroll": 1}',
                  "--case", '{"unroll": 2}', "--case", '{"iterations": 1}',
+                 "--case", '{"unroll": 1, "plans_per_call": 2}',
                  "--same-actions", "1e-6", "--out", str(out)])
   rows = [json.loads(line) for line in out.read_text().splitlines()]
   assert rc == 1
-  assert [r["case"] for r in rows] == [{"unroll": 1}, {"unroll": 2}, {"iterations": 1}]
+  assert [r["case"] for r in rows] == [{"unroll": 1}, {"unroll": 2}, {"iterations": 1},
+                                       {"unroll": 1, "plans_per_call": 2}]
+  assert rows[3]["max_action_diff_from_first"] <= 1e-6
   assert rows[0]["ratio_to_first"] == 1.0 and len(rows[0]["round_ms_medians"]) == 2
   assert rows[1]["max_action_diff_from_first"] <= 1e-6 < rows[2]["max_action_diff_from_first"]
   assert rows[0]["min_delay"] == 2 and rows[2]["iterations"] == 1
@@ -520,14 +524,16 @@ def test_fp8_rollout_check_compares_both_kernels_states(tmp_path):
   float32 than bf16's."""
   mod = _module("fp8_rollout_check")
   out = tmp_path / "fp8.json"
-  assert mod.main(["--small", "--staggered", "--variants", "bias+clip",
+  assert mod.main(["--small", "--staggered", "--variants", "bias+clip", "paired+live",
                    "--out", str(out)]) == 0
   rec = json.loads(out.read_text())
-  bf16, fp8, staggered, halved = rec["cases"]
+  bf16, fp8, staggered, halved, paired = rec["cases"]
   assert (bf16["kernel"], fp8["kernel"], staggered["kernel"]) == ("bf16", "fp8",
                                                                   "fp8,staggered")
   assert halved["options"] == {"halved_bias": False, "clip": True}
   assert max(halved["max_abs_err_by_step_vs_fp8_emulation"]) < 1e-4
+  assert paired["options"] == {"paired_draws": True, "live_hidden": 40}
+  assert max(paired["max_abs_err_by_step_vs_fp8_emulation"]) < 1e-4   # on its own draws
   assert fp8["slots"] == staggered["slots"] == 2
   assert (fp8["stagger"], staggered["stagger"]) == (0, 1)
   assert len(fp8["max_abs_err_by_step_vs_float32"]) == rec["size"]["horizon"] == 3

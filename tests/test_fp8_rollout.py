@@ -371,7 +371,9 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   fp8 kernel (called once a CEM iteration, the prefix stepping on the XLA layers' fp8 emulation
   as it has no fixed steps here; interpreted op by
   op: inside a jit the interpreter's warp groups can stall on this 2-core machine) and, from
-  the same key, so the same in-kernel draws, finds the plan the bf16 kernel finds for a fresh
+  the same key, so the same in-kernel draws (paired, the fp8 default, but 3 states take only
+  the cosines of 16 drawn columns, which are the unpaired draws), finds the plan the bf16
+  kernel finds for a fresh
   model (whose small outputs leave the noise to decide). Options the fp8 kernel lacks are
   refused by the config and the propagator alike."""
   model = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 3, 1)
@@ -394,7 +396,7 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   stub = []      # the options' plumbing alone: the kernel's numbers are checked above
   plans = {}
   plain = {"carry_states": False, "draws": "kernel", "candidate_actions": False,
-           "paired_draws": True, "live_units": True}       # the defaults' opposites
+           "paired_draws": False, "live_units": False}       # the defaults off
   for name, dtype, extra in (("bf16", "bfloat16", {}), ("fp8", "float8_e4m3fn", {}),
                              ("staggered", "float8_e4m3fn", {"stagger": True, "turns": False}),
                              ("plain", "float8_e4m3fn", plain)):
@@ -409,10 +411,10 @@ def test_planner_plans_on_the_fp8_kernel_as_on_the_bf16_kernel(monkeypatch):
   # choice (PlannerConfig.turns None) unless set; by default the states carried, the noise
   # drawn early (the kernel's choice: where unstaggered) and the actions one row a
   # candidate, each off where asked (the same numbers either way: the kernel tests above);
-  # the draws unpaired and every column activated unless asked (live: the model's 16 units)
-  assert calls == ([(4, False, None, True, None, True, False, None)] * 2
-                   + [(4, True, False, True, None, True, False, None)] * 2
-                   + [(4, False, None, False, False, False, True, 16)] * 2)
+  # the draws paired and the swish for the model's 16 units alone, each off where asked
+  assert calls == ([(4, False, None, True, None, True, True, 16)] * 2
+                   + [(4, True, False, True, None, True, True, 16)] * 2
+                   + [(4, False, None, False, False, False, False, None)] * 2)
   fp8, bf16 = plans["fp8"], plans["bf16"]
   np.testing.assert_allclose(fp8[1], bf16[1], rtol=0.02)
   np.testing.assert_allclose(fp8[0], bf16[0], atol=0.05)

@@ -93,12 +93,13 @@ OVERRIDES = [
      "operand one row a candidate, copied in the kernel to the candidate's particles (the "
      "same plans; x0.944 of the plan time on an H200)"),
     ("planner-paired-draws", "planner.paired_draws", str,
-     "--planner-dtype float8_e4m3fn: on or off (default): the kernel takes two noise draws "
+     "--planner-dtype float8_e4m3fn: on (default) or off: the kernel takes two noise draws "
      "from each hash, Box-Muller's cosine and sine (half the hashes; other draws from the "
-     "same distribution)"),
+     "same distribution; x0.986 of the plan time on an H200)"),
     ("planner-live-units", "planner.live_units", str,
-     "--planner-dtype float8_e4m3fn: on or off (default): the kernel computes each layer's "
-     "swish for the model's units only and stores zeros in the padding (the same plans)"),
+     "--planner-dtype float8_e4m3fn: on (default) or off: the kernel computes each layer's "
+     "swish for the model's units only and stores zeros in the padding (the same plans; "
+     "x0.979 of the plan time on an H200)"),
     ("planner-cem-unroll", "planner.cem_unroll", int,
      "CEM iterations per device-loop iteration (the iterations: no loop; longer compile)"),
     ("ensemble-size", "ensemble.ensemble_size", int, "ensemble members E"),

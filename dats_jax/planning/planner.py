@@ -125,10 +125,11 @@ class PlannerConfig:
                            # x0.944 of the plan time on an H200)
   paired_draws: bool | None = None  # fp8 kernel: each of its noise hashes gives two draws,
                            # Box-Muller's cosine and sine (half the hashes; other draws from
-                           # the same distribution; None: off)
+                           # the same distribution; None: on; x0.986 of the plan time on an
+                           # H200, x0.933 with live_units)
   live_units: bool | None = None  # fp8 kernel: each layer's swish computed for the model's
                            # units only, the padding stored as zeros (the same plans; None:
-                           # off)
+                           # on; x0.979 of the plan time on an H200)
 
   def __post_init__(self):
     if self.horizon < 1:

@@ -190,10 +190,13 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
       plan time on an H200, the same actions); other kernels ignore it.
     paired_draws: the fp8 kernel takes two draws from each noise hash, Box-Muller's cosine
       and sine (``fp8_rollout.rollout_sampled``'s ``paired_draws``: half the hashes, other
-      draws from the same distribution); None or False: off; other kernels ignore it.
+      draws from the same distribution); None or True: on, False: off; other kernels ignore
+      it.
     live_units: the fp8 kernel computes each layer's swish for the model's units only and
       stores the padding up to its padded width as zeros (``rollout_sampled``'s
-      ``live_hidden``: the same numbers); None or False: off; other kernels ignore it.
+      ``live_hidden``: the same numbers); None or True: on, False: off; other kernels
+      ignore it. Together with ``paired_draws`` they took the walker2d TSinf planner from
+      1.819 to 1.698 ms a plan on an H200 (x0.933; benchmarks/results/paired_h200_1132668/).
   """
   if hidden_multiple not in (None, 16, 64, fp8_rollout.NARROW):
     raise ValueError(f"hidden_multiple must be 64 or 16 (or {fp8_rollout.NARROW} with the fp8 "
@@ -317,9 +320,9 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
                                        swish=swish, stagger=stagger is True, pingpong=turns,
                                        carry_state=carry_state is not False, early_draws=early,
                                        candidates=candidates,
-                                       paired_draws=bool(paired_draws),
+                                       paired_draws=paired_draws is not False,
                                        live_hidden=(max(model.config.hidden_sizes)
-                                                    if live_units else None))
+                                                    if live_units is not False else None))
 
   def rollout(key, params, obs, actions):
     """States [H, N, P, S] from obs [N, P, S] through actions [H, N, P, A] (or [H, N, 1, A]:
