@@ -32,7 +32,8 @@ drawn while the last hidden layer multiplies: ``early_draws=True``, the default 
 late: after the heads), paired (two draws a hash, Box-Muller's cosine and sine:
 ``paired_draws=True``; compared with references on those draws), slotsN (N ring slots),
 live (each layer's swish for the 200 units only, zeros stored in the padding:
-``live_hidden=200``; the same numbers), joined by "+"
+``live_hidden=200``; the same numbers), narrowsample (each step's sample for S rounded up
+to 8 columns, 24 of 32: ``narrow_sample=True``; the same states), joined by "+"
 (e.g. ``bias+clip``, the kernel before 2026-12-25). A variant that fails to compile becomes a
 row with its error; the others are timed.
 """
@@ -138,7 +139,8 @@ def main(argv=None) -> int:
             "copydraws": ("copy_draws", True), "swizzle32": ("swizzle", 32),
             "carry": ("carry_state", True), "early": ("early_draws", True),
             "nocarry": ("carry_state", False), "late": ("early_draws", False),
-            "paired": ("paired_draws", True), "live": ("live_hidden", max(hidden))}
+            "paired": ("paired_draws", True), "live": ("live_hidden", max(hidden)),
+            "narrowsample": ("narrow_sample", True)}
   failed = []
   for variant in args.variants:
     names = variant.split("+")

@@ -22,7 +22,8 @@ traces stay in ``--trace-dir``. With ``--fp8`` the cases run the fp8 kernel
 (``fp8_rollout.rollout_sampled``, the noise drawn in the kernel; CHUNKS full: ``stagger=False``,
 staggered: its default column blocks), whose regions are the same names; its SWISH may carry
 ``+carry`` (``carry_state``), ``+early`` (``early_draws``), ``+paired``
-(``paired_draws``) and ``+live`` (``live_hidden=200``, the walker2d model's units), and ``--fp8-layout planner``
+(``paired_draws``), ``+live`` (``live_hidden=200``, the walker2d model's units) and
+``+narrowsample`` (``narrow_sample``), and ``--fp8-layout planner``
 packs it as the planner does (32 state columns, 224 hidden units).
 """
 
@@ -50,7 +51,8 @@ CHUNKS = ("full", "halves", "staggered", "pipelined")
 
 
 FP8_OPTIONS = {"carry": ("carry_state", True), "early": ("early_draws", True),  # SWISH+carry
-               "paired": ("paired_draws", True), "live": ("live_hidden", 200)}  # (--fp8)
+               "paired": ("paired_draws", True), "live": ("live_hidden", 200),  # (--fp8)
+               "narrowsample": ("narrow_sample", True)}
 
 
 def _case(text: str) -> tuple[int, int, int, str, str]:

@@ -173,6 +173,10 @@
 #            and early draws with neither and each, and the planner A/B at 10 plans a call,
 #            with a last case at 50 plans a call (is part of a call's time per call, not per
 #            plan?) (~300 s, a guess)
+#   nsample  #7: the fp8 kernel's sample for S rounded up to 8 columns (narrow_sample: 24 of
+#            walker2d's 32 drawn columns, the same states; 2026-12-25, sixth session, untimed)
+#            and 4 ring slots, each beside the planner's defaults (paired draws, live units),
+#            the kernel alone and traced (~150 s, a guess)
 #   defaults #7: the fp8 planner with its defaults (paired draws and live units on since
 #            2026-12-25, sixth session) against the same with both off, at 10 plans a call,
 #            and the defaults at 50 plans a call (the part of a call's time that is per call),
@@ -478,6 +482,17 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${PAIRED_REPEATS:-20} \
         --out "$OUT/paired_ab_planner.jsonl" 2>&1 | grep "^ab\|Error\|differ" \
         | cut -c1-300; } ;;
+    nsample) piece nsample 150 && { . benchmarks/gpu_setup.sh
+      t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
+      D=states32+narrow+paired+live
+      timeout $t python3 benchmarks/fp8_rollout_check.py --rounds 10 \
+        --variants $D $D+narrowsample $D+slots4 $D+narrowsample+slots4 \
+        --out "$OUT/nsample_check.json" 2>&1 | grep -E "^bf16|^fp8|Error" | cut -c1-300
+      D=tanh+carry+early+paired+live
+      [ "$(left)" -gt 60 ] && timeout $(($(left) - 5)) python3 benchmarks/wgmma_rollout_profile.py \
+        --fp8 --fp8-layout planner --case 128,2,8,$D,full --case 128,2,8,$D+narrowsample,full \
+        --out "$OUT/nsample_profile.json" 2>&1 | grep -E "^rows|compute (swish|sample|draws)|outside" \
+        | cut -c1-200; } ;;
     defaults) piece defaults 150 && { . benchmarks/gpu_setup.sh
       P='"prepared": true'; F='"compute_dtype": "float8_e4m3fn"'
       timeout $(($(left) - 5)) python3 benchmarks/ab_planner.py \
@@ -572,7 +587,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (paired, defaults, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (nsample, paired, defaults, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"

@@ -122,7 +122,7 @@ def test_ablations_compute_the_mlp_with_their_activation(monkeypatch, ablation, 
 
 
 @pytest.mark.parametrize("stagger,options", [(False, {}), (True, {"carry_state": True}),
-                                             (False, {"live_hidden": 40})])
+                                             (False, {"live_hidden": 40, "narrow_sample": True})])
 def test_carried_states_and_early_draws_change_no_number(stagger, options):
   """Interpreted at 64 rows (one instance a member), 32 state columns, all drawn for the 17
   state dimensions (where fewer are drawn the states are not carried: the fp8 operand's
@@ -130,9 +130,12 @@ def test_carried_states_and_early_draws_change_no_number(stagger, options):
   step (``carry_state``: the next step's layer-0 operand written with the states) and its
   noise drawn while the last hidden layer multiplies (``early_draws``), both the kernel's
   default unstaggered, returns the very states of the kernel without them, and the draws do
-  reach the states (another seed moves them). So does each layer's swish computed for its 40
-  units alone (``live_hidden``), the padding up to 128 stored as zeros; fewer live columns
-  than units would change them."""
+  reach the states (another seed moves them). So do each layer's swish computed for its 40
+  units alone (``live_hidden``), the padding up to 128 stored as zeros (fewer live columns
+  than units would change them), and the sample computed for 24 of the 32 drawn columns
+  (``narrow_sample``), to float32 rounding: XLA's CPU code at the tests' optimisation level
+  0 rounds some of a [64, 24] array's transcendentals otherwise than a [64, 32] one's (at
+  its default level they are the same to the bit)."""
   model, params, norm, x0, acts, seeds = _case(rows=64, horizon=2, obs=17)
   packed = fp8_rollout.pack(params, norm, 17, model.absolute_targets, state_columns=32)
   run = lambda seeds, **kw: fp8_rollout.rollout_sampled(  # noqa: E731
@@ -142,7 +145,10 @@ def test_carried_states_and_early_draws_change_no_number(stagger, options):
     got = run(seeds, **options)
     other = None if stagger else run(seeds ^ jnp.uint32(1), **options)
     cut = run(seeds, live_hidden=24) if "live_hidden" in options else None
-  np.testing.assert_array_equal(np.asarray(got), np.asarray(plain))
+  if options.get("narrow_sample"):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(plain), rtol=1e-6, atol=1e-6)
+  else:
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(plain))
   assert cut is None or float(jnp.max(jnp.abs(cut - got))) > 1e-3
   assert other is None or float(jnp.max(jnp.abs(other - got))) > 1e-3
   with pytest.raises(ValueError, match="early"):
@@ -292,7 +298,8 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
                           model.absolute_targets, state_columns=32, hidden_multiple=32)
   assert slim.ring.shape == (5, 8, 224, 128) and fp8_rollout.chunk_widths(224) == [128, 96]
   assert fp8_rollout.layout_bytes(224) == 32 and fp8_rollout.layout_bytes(256) == 128
-  both = {"carry_state": True, "early_draws": True, "paired_draws": True, "live_hidden": 200}
+  both = {"carry_state": True, "early_draws": True, "paired_draws": True, "live_hidden": 200,
+          "narrow_sample": True}
   for rows, stagger, swish, turns, p, swizzle, more in (
       (64, True, "tanh", None, packed, None, {}), (128, True, "tanh", None, packed, None, {}),
       (128, False, "tanh", None, packed, None, {}),
@@ -301,7 +308,7 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
       (128, False, "tanh", None, narrow, None, {}), (128, False, "tanh", None, slim, None, {}),
       (128, False, "tanh", None, narrow, 32, {}),
       (128, False, "zero", None, slim, None, {}),   # the ablation's zeros laid out, not a splat
-      (128, False, "tanh", None, slim, None, both)):  # carried, early, paired, 200 live
+      (128, False, "tanh", None, slim, None, both)):  # carried, early, paired, live, narrow
     call = jax.vmap(lambda p, x, a, s, rows=rows, stagger=stagger, swish=swish, turns=turns,
                     swizzle=swizzle, more=more:
                     fp8_rollout.rollout_sampled(p, x, a, s, block_rows=rows, stagger=stagger,

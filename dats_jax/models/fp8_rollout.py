@@ -339,7 +339,8 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
                  trace: tuple[str, int] | None = None, halved_bias: bool = True,
                  clip: bool = False, pingpong: bool = False, copy_draws: bool = False,
                  swizzle: int = K8, carry_state: bool = False, early_draws: bool = False,
-                 repeats: int = 1, paired_draws: bool = False, live: int | None = None):
+                 repeats: int = 1, paired_draws: bool = False, live: int | None = None,
+                 sample_columns: int | None = None):
   """The pallas kernel: member k's rows through H steps -> states [K, H, R', SC] float32.
 
   Warp-specialised as the bf16 kernel: ``groups`` compute warp groups of 64 rows, one more
@@ -384,6 +385,10 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   activations are computed for those only and the padding's stored as fp8 zeros (what its
   zero weights and biases give: swish(0) = 0), unstaggered.
 
+  ``sample_columns``: the state columns each step's sample computes (a multiple of 8, at most
+  ``sampled``; None: ``sampled``); the drawn columns beyond keep their last values (the start
+  states' zero padding), which only zero weights read.
+
   ``repeats`` > 1: the candidate layout. ``actions`` [K, H, R' / repeats, 32] holds one row a
   candidate, and each block of B rows holds B / repeats candidates ``repeats`` times over: row
   j B / repeats + c of block b is candidate b B / repeats + c's j-th row, whose action rows the
@@ -406,6 +411,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   layout = plgpu.Layout.WGMMA
   chunk_rows = [h] * (cs - per) + [heads_n] * per
   live = h if live is None or stagger else live
+  sample_w = sampled if sample_columns is None else sample_columns
 
   def load(ref, idx, layout=layout):
     if interpret:
@@ -655,12 +661,15 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             return acc[...]
           both = pl.run_scoped(heads, plgpu.ACC((BLOCK_ROWS, heads_n), f32))
           with jax.named_scope("sample"):
-            mean = both[:, :sc] + column(5)
-            raw = both[:, sc:] + column(6)
-            narrow = lambda v: v if sampled == sc else v[:, :sampled]  # noqa: E731
-            scale = noise_scale(narrow(raw), column(0, sampled), column(1, sampled))
+            w = sample_w
+            cut = lambda v: v if v.shape[1] == w else v[:, :w]  # noqa: E731
+            mean = cut(both[:, :sc]) + column(5, w)
+            raw = cut(both[:, sc:]) + column(6, w)
+            scale = noise_scale(raw, column(0, w), column(1, w))
             eps = early[0] if early else draws(t)
-            noisy = (narrow(state) * column(2, sampled) + narrow(mean) + scale * eps)
+            noisy = cut(state) * column(2, w) + mean + scale * cut(eps)
+            if w < sampled:                       # the padding's columns as they were
+              noisy = concat_columns(noisy, state[:, w:sampled], interpret)
           with jax.named_scope("states_out_wait"):
             plgpu.wait_smem_to_gmem(0)            # step t - 1's states have left out_s
           with jax.named_scope("states_out"):
@@ -728,7 +737,7 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                halved_bias: bool = True, clip: bool = False, pingpong: bool = False,
                copy_draws: bool = False, swizzle: int = K8, carry_state: bool = False,
                early_draws: bool = False, repeats: int = 1, paired_draws: bool = False,
-               live: int | None = None):
+               live: int | None = None, sample_columns: int | None = None):
   """The kernel with vmapped axes (seeds) folded into the member axis."""
   return fold_vmap_into_members(
       lambda *args: _kernel_call(*args, groups=groups, slots=slots, layers=layers, swish=swish,
@@ -737,7 +746,8 @@ def _batchable(groups: int, slots: int, layers: int, swish: str, sampled: int, d
                                  clip=clip, pingpong=pingpong, copy_draws=copy_draws,
                                  swizzle=swizzle, carry_state=carry_state,
                                  early_draws=early_draws, repeats=repeats,
-                                 paired_draws=paired_draws, live=live))
+                                 paired_draws=paired_draws, live=live,
+                                 sample_columns=sample_columns))
 
 
 def trace_events(h: int, groups: int, slots: int, layers: int = 3, stagger: bool = False,
@@ -761,7 +771,8 @@ def trace_regions_per_step(h: int, layers: int = 3) -> int:
                                              "interpret", "trace_dir", "halved_bias", "clip",
                                              "pingpong", "copy_draws", "swizzle",
                                              "carry_state", "early_draws", "candidates",
-                                             "paired_draws", "live_hidden"))
+                                             "paired_draws", "live_hidden",
+                                             "narrow_sample"))
 def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds: jax.Array,
                     block_rows: int = 128, slots: int | None = None, swish: str = "tanh",
                     stagger: bool = False, interpret: bool | None = None,
@@ -770,7 +781,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
                     copy_draws: bool = False, swizzle: int | None = None,
                     carry_state: bool = True, early_draws: bool | None = None,
                     candidates: bool = False, paired_draws: bool = False,
-                    live_hidden: int | None = None) -> jax.Array:
+                    live_hidden: int | None = None,
+                    narrow_sample: bool = False) -> jax.Array:
   """States [K, H, R, S]: member k's R rows rolled through H actions, sampling its Gaussian
   on fp8 operands, the noise drawn in the kernel.
 
@@ -847,6 +859,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       those columns only (rounded up to 8) and the padding up to H' is stored as zeros, the
       same numbers (its weights and biases are zero, and swish(0) = 0); None: every column
       activated. Unstaggered only (staggered ignores it).
+    narrow_sample: each step's sample (noise scale, mean, next state) computed for S rounded
+      up to 8 columns only, not all the drawn columns (walker2d: 24 of 32); the same states.
   """
   if block_rows not in (BLOCK_ROWS, 2 * BLOCK_ROWS):
     raise ValueError(f"the fp8 roll-out takes block_rows 64 or 128, got {block_rows}")
@@ -925,7 +939,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
   bias = packed.bias * HALF if halved_bias else packed.bias
   out = _batchable(groups, slots, layers, swish, sampled, r, interpret, stagger, trace,
                    bool(halved_bias), bool(clip), bool(pingpong), bool(copy_draws), swizzle,
-                   bool(carry_state), bool(early_draws), repeats, bool(paired_draws), live)(
+                   bool(carry_state), bool(early_draws), repeats, bool(paired_draws), live,
+                   min(_round_up(s, 8), sampled) if narrow_sample else None)(
       packed.ring, packed.first, packed.action, packed.consts, bias, x, acts, words)
   if candidates:
     return from_candidate_rows(out[..., :s], r // repeats, repeats, block_rows)
