@@ -46,6 +46,11 @@ of fp8):
   (``candidates``: the copy warp group copies each to the candidate's rows). Together they
   took the walker2d TSinf planner from 2.10 to 1.83 ms a plan on an H200 (x0.872, the same
   actions; benchmarks/README.md).
+- Options the planner turns on by default (off here): ``paired_draws`` (each noise hash gives
+  Box-Muller's cosine and sine, half the hashes) and ``live_hidden`` (each layer's swish for
+  the model's units only, fp8 zeros joined on for the padding). Together they took the
+  planner from 1.819 to 1.698 ms a plan on an H200 (x0.933). ``narrow_sample`` (the sample
+  for S rounded up to 8 columns) is untimed.
 """
 
 from __future__ import annotations
