@@ -545,18 +545,22 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
 
         def activate(out, n, dst, start=0):
           """Stores swish(out + layer n's bias) in fp8 to dst's columns from ``start`` (out
-          [64, W]; each piece's activation takes t = h / 2: :func:`swish_pieces`)."""
+          [64, W]; each piece's activation takes t = h / 2: :func:`swish_pieces`). With
+          ``live`` columns < H' (one piece, the whole width): the bias, t and the swish of
+          those only, fp8 zeros joined on for the padding (swish(0 + 0) = 0)."""
           width = out.shape[1]
+          pieces = swish_pieces(swish, width, interpret)
+          cols = live if live < width == h and len(pieces) == 1 else width
           with jax.named_scope("bias"):
-            b = load(bias_s.at[n], pl.ds(start, width), layout.reduce(0))
-            b = lax.broadcast_in_dim(b, (BLOCK_ROWS, width), (1,))
+            b = load(bias_s.at[n], pl.ds(start, cols), layout.reduce(0))
+            b = lax.broadcast_in_dim(b, (BLOCK_ROWS, cols), (1,))
           with jax.named_scope("swish"):
-            t = out * HALF + b if halved_bias else HALF * (out + b)
-            pieces = swish_pieces(swish, width, interpret)
+            o = out if cols == width else out[:, :cols]
+            t = o * HALF + b if halved_bias else HALF * (o + b)
             to_f8 = lambda y: round_operand(y, F8) if clip or interpret else y.astype(F8)  # noqa: E731
-            if live < width == h and len(pieces) == 1:   # the padding's zeros, not swish(0)
-              y = to_f8(pieces[0][2](t[:, :live]))
-              dst[...] = concat_columns(y, _zero(t[:, live:], interpret), interpret)
+            if cols < width:
+              y = to_f8(pieces[0][2](t))
+              dst[...] = concat_columns(y, _zero(out[:, cols:], interpret), interpret)
               return
             for lo, n_cols, fn in pieces:
               y = fn(t if n_cols == width else t[:, lo:lo + n_cols])
