@@ -173,6 +173,11 @@
 #            and early draws with neither and each, and the planner A/B at 10 plans a call,
 #            with a last case at 50 plans a call (is part of a call's time per call, not per
 #            plan?) (~300 s, a guess)
+#   fp8e2e   #7: the fp8 planner end to end: walker2d-mbbl, paper preset, n = 1, TSinf P 20
+#            on the whole-horizon kernel, 2 trials of 1,000 steps, 1 seed, bf16 then fp8 operands
+#            (benchmarks/gpu_e2e.sh's walker part): wall per trial and returns, so that fp8's
+#            plans are seen driving the plant before it could be the planner's default
+#            (2026-12-25, sixth session, not yet run; ~250 s, a guess)
 #   nsample  #7: the fp8 kernel's sample for S rounded up to 8 columns (narrow_sample: 24 of
 #            walker2d's 32 drawn columns, the same states; 2026-12-25, sixth session, untimed)
 #            and 4 ring slots, each beside the planner's defaults (paired draws, live units),
@@ -482,6 +487,13 @@ for p in ${GPU_PENDING:-target}; do
         --case "{$F, $P, \"plans_per_call\": 50}" --rounds 10 --repeats ${PAIRED_REPEATS:-20} \
         --out "$OUT/paired_ab_planner.jsonl" 2>&1 | grep "^ab\|Error\|differ" \
         | cut -c1-300; } ;;
+    fp8e2e) piece fp8e2e 250 && for d in bfloat16 float8_e4m3fn; do
+      [ $d = bfloat16 ] && k=2 || k=1          # half the time left for the first
+      E2E_PARTS=walker E2E_WALKER_SEEDS=1 E2E_WALKER_LIMIT=$(( ($(left) - 10) / k )) \
+        bash benchmarks/gpu_e2e.sh --propagation tsinf --particles 20 \
+        --planner-kernel wgmma-rollout --planner-dtype $d --planner-block-rows 128 2>&1 | tail -n 6
+      mkdir -p "$OUT/fp8e2e_$d" && mv "$OUT"/walker2d-mbbl_seeds1.* "$OUT/fp8e2e_$d/" 2>/dev/null
+    done ;;
     nsample) piece nsample 150 && { . benchmarks/gpu_setup.sh
       t=$(($(left) - 5)); [ "$t" -gt 150 ] && t=150   # a stalled kernel would take all that is left
       D=states32+narrow+paired+live
@@ -587,7 +599,7 @@ for r in rows: print(r['env'], r['options'], round(r['ms_per_step'], 4), 'ms/ste
       --delays ${ORACLE_DELAY:-8} --horizons 30 --episodes 4 --steps 120 --falls \
       --out "$OUT/oracle30_walker2d.json" --resume \
       --obs-out "$OUT/oracle30_walker2d_obs.npz" 2>&1 | tee "$OUT/oracle30_log.txt" ;;
-    *) echo "unknown piece $p (nsample, paired, defaults, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
+    *) echo "unknown piece $p (fp8e2e, nsample, paired, defaults, actions, narrow, rollout, ptxas, fastplan, variants, profile, pendprof, graphs, train, ahead, target, peer, planprof, outside, ab, fp8, turns, fp8sass, statebuf, plans, walker, unroll, startup, e2efast, e2e, table1, wpets, plant, oracle, oracle30)" >&2; exit 2 ;;
   esac
 done
 echo "done at $SECONDS s" >> "$OUT/pending.txt"
