@@ -196,9 +196,10 @@ def test_candidate_layout_is_the_row_layout_permuted():
 
 def test_propagator_rolls_shared_actions_in_the_candidate_layout_as_in_rows():
   """make_model_propagator(..., candidate_actions=True)'s rollout, given each candidate's
-  actions once ([H, N, 1, A]) for 8 particles over 2 members (4 rows a candidate a member),
-  returns exactly what the row layout returns for the actions broadcast to every particle
-  (interpreted, 64 rows)."""
+  actions once ([H, N, 1, A]) for 8 particles over 2 members (4 rows a candidate a member;
+  one action operand for both members), returns exactly what the row layout returns for the
+  actions broadcast to every particle (interpreted, 64 rows). Actions shared by the members
+  outside the candidate layout are refused."""
   model = DynamicsModel(EnsembleConfig(2, (16,), weight_decays=(0, 0)), 3, 2)
   state = model.init(jax.random.key(0))
   n, p, h = 6, 8, 2
@@ -213,6 +214,10 @@ def test_propagator_rolls_shared_actions_in_the_candidate_layout_as_in_rows():
       got[on] = np.asarray(prop.rollout(jax.random.key(3), state, obs, acts))
   assert got[True].shape == (h, n, p, 3)
   np.testing.assert_array_equal(got[True], got[False])
+  packed = prop.prepare(state)[2]
+  with pytest.raises(ValueError, match="shared by all in the candidate layout"):
+    fp8_rollout.rollout_sampled(packed, jnp.zeros((2, 64, 3)), jnp.zeros((1, h, 64, 2)),
+                                jnp.zeros((2, 2), jnp.uint32))
 
 
 def test_action_operand_packings_write_the_same_bytes():
@@ -320,11 +325,12 @@ def test_fp8_kernel_lowers_for_cuda_at_walker2d_sizes():
         p, jnp.zeros((2, 5, 2000, 17)), jnp.zeros((2, 5, 30, 2000, 6)),
         jnp.zeros((2, 5, 2), jnp.uint32))
     assert "mosaic_gpu" in exported.mlir_module()
-  # the candidate layout: 500 candidates of 4 rows a member, 32 a block, actions copied 4 times
+  # the candidate layout: 500 candidates of 4 rows a member, 32 a block, actions copied 4
+  # times, one action operand for the 5 members of each of the 2 vmapped seeds (as planned)
   call = jax.vmap(lambda x, a, s: fp8_rollout.rollout_sampled(
       slim, x, a, s, interpret=False, candidates=True), in_axes=(0, 0, 0))
   exported = jax.export.export(jax.jit(call), platforms=["cuda"])(
-      jnp.zeros((2, 5, 500, 4, 17)), jnp.zeros((2, 5, 30, 500, 6)),
+      jnp.zeros((2, 5, 500, 4, 17)), jnp.zeros((2, 1, 30, 500, 6)),
       jnp.zeros((2, 5, 2), jnp.uint32))
   assert "mosaic_gpu" in exported.mlir_module()
   assert exported.out_avals[0].shape == (2, 5, 30, 500, 4, 17)

@@ -416,6 +416,7 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
   layout = plgpu.Layout.WGMMA
   chunk_rows = [h] * (cs - per) + [heads_n] * per
   live = h if live is None or stagger else live
+  share = k // actions.shape[0]       # members reading each action operand (1, or all K)
   sample_w = sampled if sample_columns is None else sample_columns
 
   def load(ref, idx, layout=layout):
@@ -473,9 +474,9 @@ def _kernel_call(ring, first, action, consts, bias, x0, actions, seeds, *, group
             with jax.named_scope("actions_free_wait"):
               plgpu.barrier_wait(a_free.at[0])
           if repeats == 1:
-            plgpu.copy_gmem_to_smem(act_g.at[member, t, rows], a_s, a_ready.at[0])
+            plgpu.copy_gmem_to_smem(act_g.at[member // share, t, rows], a_s, a_ready.at[0])
           else:                   # the block's candidates, once for each of their rows
-            src = act_g.at[member, t, pl.ds(row_block * per_block, per_block)]
+            src = act_g.at[member // share, t, pl.ds(row_block * per_block, per_block)]
             for j in range(repeats):
               plgpu.copy_gmem_to_smem(src, a_s.at[pl.ds(j * per_block, per_block)],
                                       a_ready.at[0])
@@ -853,8 +854,9 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
       faster in 10/10 rounds), and the target planner 1.880 against 2.091 ms a plan (x0.899,
       10/10 rounds, the same actions): benchmarks/results/carry_h200_686685f/.
     candidates: the candidate layout: x0 [K, N, Q, S] (member k's Q rows of each of N
-      candidates) and actions [K, H, N, A] (one sequence a candidate, shared by its rows) ->
-      states [K, H, N, Q, S]. The kernel's action operand is then Q times smaller (one row
+      candidates) and actions [K, H, N, A] (one sequence a candidate, shared by its rows; or
+      [1, H, N, A], shared by every member too: one action operand for all, the planner's
+      case) -> states [K, H, N, Q, S]. The kernel's action operand is then Q times smaller (one row
       a candidate, copied to its Q rows in the kernel: :func:`_kernel_call`'s ``repeats``),
       and the states are those of the row layout given x0.reshape(K, N Q, S) and the actions
       repeated Q times (the same draws); Q a power of two with block_rows / Q a multiple of
@@ -921,7 +923,10 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied, sc),
                          trace_regions_per_step(h, layers), horizon, block_rows, slots)
   repeats = 1
-  if candidates:                        # x0 [K, N, Q, S], actions [K, H, N, A]
+  if actions.shape[0] not in (1, k) or (actions.shape[0] == 1 and not candidates):
+    raise ValueError(f"the fp8 roll-out takes actions [K, H, R, A] for K = {k} members, or "
+                     f"[1, H, N, A] shared by all in the candidate layout; got {actions.shape}")
+  if candidates:                        # x0 [K, N, Q, S], actions [K or 1, H, N, A]
     n, repeats = x0.shape[1], x0.shape[2]
     if actions.shape[2] != n:
       raise ValueError(f"the candidate layout takes x0 [K, N, Q, S] and actions [K, H, N, A] "
@@ -936,8 +941,8 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     r = actions.shape[2]
     rp = action_rows = _round_up(r, block_rows)
   x = jnp.zeros((k, rp, sc), jnp.float32).at[:, :x0.shape[1], :s].set(x0)
-  acts = action_operand(actions, packed.action_norm[:, 0], packed.action_norm[:, 1],
-                        action_rows)
+  norm = packed.action_norm[:actions.shape[0]]   # pack's one normaliser on every member
+  acts = action_operand(actions, norm[:, 0], norm[:, 1], action_rows)
   words = jnp.broadcast_to(seeds[:, :, None], (k, 2, sc))
   live = None
   if live_hidden is not None:

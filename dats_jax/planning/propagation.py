@@ -333,7 +333,7 @@ def make_model_propagator(model, propagation: str, compute_dtype: str = "float32
     if (fp8 and candidate_actions is not False and actions.shape[2] == 1 and mode == "tsinf"
             and p % k == 0 and fp8_rollout.candidate_layout_fits(p // k, block_rows)):
       x = jnp.moveaxis(obs.reshape(n, p // k, k, s), 2, 0)        # [K, N, P/K, S]
-      acts = jnp.broadcast_to(actions[:, :, 0][None], (k, h, n, a))
+      acts = actions[:, :, 0][None]                           # [1, H, N, A]: every member's
       traj = fp8_rollout_call(packed, x, acts, hashed_noise.noise_seeds(key, k), True)
       return jnp.moveaxis(traj, 0, -2).reshape(h, n, p, s)      # [K, H, N, P/K, S] -> particles
     actions = jnp.broadcast_to(actions, (h, n, p, a))
