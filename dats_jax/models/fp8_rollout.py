@@ -64,7 +64,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
-from dats_jax.models import hashed_noise, poly_swish
+from dats_jax.models import poly_swish
 from dats_jax.models.ensemble import layer_names, round_operand
 from dats_jax.models.fp8_operands import (ACTIONS8, F8, action_operand,  # noqa: F401 - API
                                           candidate_layout_fits, from_candidate_rows,
@@ -198,15 +198,6 @@ def carries_state(carry_state: bool, obs_size: int, state_columns: int) -> bool:
 def drawn_columns(obs_size: int, state_columns: int) -> int:
   """The state columns the kernel draws noise for: S rounded up to 16, at most SC."""
   return min(_round_up(obs_size, 16), state_columns)
-
-
-def kernel_draws(seeds: jax.Array, horizon: int, rows: int, obs_size: int,
-                 state_columns: int, paired_draws: bool = False) -> jax.Array:
-  """The draws [K, H, R, S] :func:`rollout_sampled` makes for R rows a member (row layout)
-  packed with ``state_columns``: :func:`hashed_noise.kernel_noise`, paired over the drawn
-  columns with ``paired_draws``."""
-  paired = drawn_columns(obs_size, state_columns) if paired_draws else None
-  return hashed_noise.kernel_noise(seeds, horizon, rows, obs_size, paired)
 
 
 def default_state_columns(obs_size: int) -> int:
@@ -923,7 +914,7 @@ def rollout_sampled(packed: Fp8Packed, x0: jax.Array, actions: jax.Array, seeds:
     trace = trace_option(trace_dir, trace_events(h, groups, slots, layers, stagger, copied, sc),
                          trace_regions_per_step(h, layers), horizon, block_rows, slots)
   repeats = 1
-  if actions.shape[0] not in (1, k) or (actions.shape[0] == 1 and not candidates):
+  if actions.shape[0] not in (1, k) or (actions.shape[0] != k and not candidates):
     raise ValueError(f"the fp8 roll-out takes actions [K, H, R, A] for K = {k} members, or "
                      f"[1, H, N, A] shared by all in the candidate layout; got {actions.shape}")
   if candidates:                        # x0 [K, N, Q, S], actions [K or 1, H, N, A]
