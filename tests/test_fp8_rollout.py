@@ -194,6 +194,27 @@ def test_candidate_layout_is_the_row_layout_permuted():
                                 block_rows=64, candidates=True)
 
 
+def test_actions_shared_by_the_members_fold_with_vmapped_seeds():
+  """The candidate layout with actions [1, H, N, A] (one operand for every member: member k
+  reads operand k // K), vmapped over 2 seeds (the vmap folds into the member axis, so member
+  k of seed b reads operand b): interpreted, each seed's states are its own call's (which
+  are those of the actions broadcast to every member: the propagator's test below)."""
+  model, params, norm, _, _, seeds = _case(horizon=2)
+  packed = fp8_rollout.pack(params, norm, 3, model.absolute_targets, state_columns=32,
+                            hidden_multiple=32)
+  n, q, h = 12, 4, 2
+  x0 = jax.random.normal(jax.random.key(7), (2, 2, n, q, 3))                   # [B, K, N, Q, S]
+  acts = jax.random.uniform(jax.random.key(8), (2, 1, h, n, 2), minval=-1, maxval=1)
+  words = jnp.stack([seeds, seeds ^ jnp.uint32(5)])
+  roll = lambda x, a, w: fp8_rollout.rollout_sampled(  # noqa: E731
+      packed, x, a, w, block_rows=64, slots=2, swish="exact", candidates=True)
+  with jax.disable_jit():
+    both = np.asarray(jax.vmap(roll)(x0, acts, words))
+    for b in range(2):
+      np.testing.assert_array_equal(both[b], np.asarray(roll(x0[b], acts[b], words[b])))
+  assert float(np.max(np.abs(both[0] - both[1]))) > 1e-3
+
+
 def test_propagator_rolls_shared_actions_in_the_candidate_layout_as_in_rows():
   """make_model_propagator(..., candidate_actions=True)'s rollout, given each candidate's
   actions once ([H, N, 1, A]) for 8 particles over 2 members (4 rows a candidate a member;
