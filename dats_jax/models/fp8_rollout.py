@@ -9,7 +9,7 @@ between two float32 plans from other keys, where an untrained model's plans lose
 (``benchmarks/precision.py --trained``, CPU; benchmarks/README.md).
 
 Layout, at H' (the widest hidden layer rounded up to a multiple of 128, the 128-byte swizzle
-of fp8):
+of fp8), as :func:`fp8_operands.pack` writes it (re-exported here with the layout's sizes):
 
 - fp8 wgmma takes its B operand K-major only, so every weight block is stored output-major
   ([outputs, inputs], inputs contiguous) and multiplied through a transposed view.
@@ -56,7 +56,6 @@ of fp8):
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -65,42 +64,25 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from dats_jax.models import poly_swish
-from dats_jax.models.ensemble import layer_names, round_operand
-from dats_jax.models.fp8_operands import (ACTIONS8, F8, action_operand,  # noqa: F401 - API
-                                          candidate_layout_fits, from_candidate_rows,
-                                          to_candidate_rows)
+from dats_jax.models.ensemble import round_operand
+from dats_jax.models.fp8_operands import (  # noqa: F401 - the packing, part of this API
+    ACTIONS8, CONST_ROWS, F8, K8, MAX_HIDDEN, NARROW, STATES, Fp8Packed, action_operand,
+    candidate_layout_fits, chunk_widths, default_hidden_multiple, default_state_columns,
+    drawn_columns, from_candidate_rows, layout_bytes, pack, padded_hidden, to_candidate_rows)
 from dats_jax.models.fused_wgmma import (BLOCK_ROWS, HALF, _SHARED_MEMORY_BYTES,
                                          _round_up, fold_vmap_into_members, packed_swish,
                                          packed_swish_emulated, ring_products,
                                          swish_function)
-from dats_jax.models.hashed_noise import STATE_COLUMNS
 from dats_jax.models.warp_groups import (concat_columns, hand_over_after, horizon_kernel,
                                          mma_turns, noise_scale, row_constant,
                                          spare_trace_regions, steps, trace_option,
                                          warp_group_draws)
 from dats_jax.models.wgmma_rollout import STATE_TRANSFORMS
 
-K8 = 128                # inputs of a ring chunk: the 128-byte swizzle of fp8
-STATES = STATE_COLUMNS  # state columns by default (64; or 32: pack's state_columns)
-MAX_HIDDEN = 256        # wgmma's largest N
 MAX_SLOTS = 4
 MEMORY_REGISTERS = 72   # with copy_draws: the copy warp group's registers (it draws the noise),
 COMPUTE_REGISTERS = 216  # and the compute warp groups' (2 x 216 + 72 <= 512 a thread's share)
 _ALIGN = 1024
-CONST_ROWS = 7          # exp(-max), exp(min), keep, state mean, 1 / state std, mean bias,
-                        # log-variance bias
-
-
-class Fp8Packed(NamedTuple):
-  """A model packed for :func:`rollout_sampled`."""
-  ring: jax.Array     # [K, C, H', 128] fp8: each hidden layer's H'/128 chunks, then the heads'
-                      # (their first 2 SC rows), output-major
-  first: jax.Array    # [K, H', SC] fp8: layer 0's state rows, output-major
-  action: jax.Array   # [K, H', 32] fp8: layer 0's action rows, output-major
-  consts: jax.Array   # [K, 7, SC] float32: CONST_ROWS per state column
-  bias: jax.Array     # [K, L + 1, H'] float32: layer 0's and each hidden layer's biases
-  action_norm: jax.Array  # [K, 2, A] float32: the actions' mean and 1 / std
-
 
 def _swish_f16(t):
   """swish(2t) = t + t tanh(t) on packed float16 pairs ("tanh-f16"; Mosaic GPU only:
@@ -170,12 +152,6 @@ def _transforms(minor_bytes: int):
   return plgpu.TilingTransform((8, minor_bytes)), plgpu.SwizzleTransform(minor_bytes)
 
 
-def _padded(w: jax.Array, rows: int, cols: int) -> jax.Array:
-  """[K, rows, cols] float32: w [K, I, O] at the top left, zeros elsewhere."""
-  k, i, o = w.shape
-  return jnp.zeros((k, rows, cols), jnp.float32).at[:, :i, :o].set(w)
-
-
 def takes_turns(stagger: bool, pingpong: bool | None) -> bool:
   """Whether :func:`rollout_sampled` has its compute warp groups take turns: ``pingpong``, or
   where None, unstaggered."""
@@ -192,111 +168,7 @@ def carries_state(carry_state: bool, obs_size: int, state_columns: int) -> bool:
   """Whether :func:`rollout_sampled` carries its states (``carry_state``): only where the
   drawn columns (S rounded up to 16) fill the state columns, since a narrower fp8 slice of
   the layer-0 operand would split its tiles."""
-  return bool(carry_state) and min(_round_up(obs_size, 16), state_columns) == state_columns
-
-
-def drawn_columns(obs_size: int, state_columns: int) -> int:
-  """The state columns the kernel draws noise for: S rounded up to 16, at most SC."""
-  return min(_round_up(obs_size, 16), state_columns)
-
-
-def default_state_columns(obs_size: int) -> int:
-  """The planner's state columns for S state dimensions: 32 where S <= 32 (the target
-  planner, walker2d TSinf P 20, took 2.106 ms a plan against 2.227 at 64, x0.946, faster in
-  10/10 rounds, the same actions: H100, benchmarks/results/states32_h100_73d5dc5/), else 64."""
-  return STATES // 2 if obs_size <= STATES // 2 else STATES
-
-
-NARROW = 32             # pack's hidden_multiple for the narrow layout (the 32-byte swizzle)
-
-
-def default_hidden_multiple(hidden_multiple: int | None, stagger: bool) -> int:
-  """pack's hidden_multiple for the planner's option (PlannerConfig.hidden_multiple): NARROW
-  (32) unstaggered where None or 32, else K8 (128: 64 asks for it). The narrow layout took
-  the target planner (walker2d TSinf P 20, 200 units padded to 224 against 256) 2.068 ms a
-  plan against 2.138 (x0.967, faster in 10/10 rounds, the same actions; the kernel alone
-  x0.969): H200, benchmarks/results/narrow_h200_c5b989d/. Staggering takes the 128-byte
-  swizzle, so K8."""
-  return NARROW if hidden_multiple in (None, NARROW) and not stagger else K8
-
-
-def padded_hidden(hidden_sizes, multiple: int = K8) -> int:
-  """H': the widest hidden layer rounded up to a multiple of 128 (or of 32: NARROW)."""
-  return _round_up(max(hidden_sizes), multiple)
-
-
-def chunk_widths(h: int) -> list[int]:
-  """The inputs of each ring chunk of a layer with H' inputs: 128 each, the last fewer at a
-  narrow H' (96 at 224)."""
-  return [min(K8, h - i) for i in range(0, h, K8)]
-
-
-def layout_bytes(h: int, swizzle: int | None = None) -> int:
-  """The swizzle (bytes) of the ring and the activations: 128, or 32 where H' is no multiple
-  of 128 (the narrow layout: operand slices at multiples of 32) or where asked."""
-  return swizzle or (K8 if h % K8 == 0 else NARROW)
-
-
-def pack(params, normalizer, obs_size: int, absolute, state_columns: int = STATES,
-         hidden_multiple: int = K8) -> Fp8Packed:
-  """Packs EnsembleMLP parameters (leading axis K) and the input normaliser for
-  :func:`rollout_sampled`. ``absolute`` [S] marks the targets predicted outright (the others
-  are deltas). ``state_columns``: the kernel's padded state columns, 64 or 32 (S <= 32:
-  half the states' shared memory and output, heads of 64 outputs; the planner's choice where
-  S <= 32, :func:`default_state_columns`). Raises ValueError when S > state_columns, A > 32
-  or a hidden layer is wider than 256. ``hidden_multiple``: hidden layers padded to a multiple
-  of 128 or of 32 (NARROW: 224 for 200 units, each product at N = 224 and its last chunk at
-  K = 96, the ring and activations in the 32-byte swizzle; the planner's choice unstaggered,
-  :func:`default_hidden_multiple`)."""
-  names = layer_names(sum(1 for n in params if n.startswith("layer_")))
-  kernels = [params[n]["kernel"] for n in names]                  # [K, I, O]
-  biases = [params[n]["bias"][:, 0, :] for n in names]            # [K, O]
-  k, n_in, _ = kernels[0].shape
-  s, a = obs_size, n_in - obs_size
-  sc = state_columns
-  if sc not in (STATES, STATES // 2):
-    raise ValueError(f"the fp8 roll-out takes state_columns {STATES} or {STATES // 2}, got {sc}")
-  if s > sc:
-    raise ValueError(f"the fp8 roll-out takes at most {sc} state dimensions at state_columns "
-                     f"{sc}, got {s}")
-  if a > ACTIONS8:
-    raise ValueError(f"the fp8 roll-out takes at most {ACTIONS8} action dimensions, got {a}")
-  if hidden_multiple not in (K8, NARROW):
-    raise ValueError(f"the fp8 roll-out pads hidden layers to a multiple of {K8} or {NARROW}, "
-                     f"got {hidden_multiple}")
-  widest = max(w.shape[2] for w in kernels[:-1])
-  h = max(padded_hidden([widest], hidden_multiple), 2 * sc)     # the heads' rows fit a chunk
-  if h > MAX_HIDDEN:
-    raise ValueError(f"the fp8 roll-out takes hidden layers of at most {MAX_HIDDEN} units, "
-                     f"got {widest}")
-  out_t = lambda m: round_operand(jnp.swapaxes(m, -1, -2), F8)  # noqa: E731 - output-major
-  w0 = kernels[0]
-  first = out_t(_padded(w0[:, :s], sc, h))                                    # [K, H', SC]
-  action = out_t(_padded(w0[:, s:], ACTIONS8, h))                              # [K, H', 32]
-  chunks = []
-  for w in kernels[1:-1]:
-    m = _padded(w, _round_up(h, K8), h)                           # [K, H' up to 128s, H']
-    chunks += [m[:, i:i + K8] for i in range(0, h, K8)]                        # [K, 128, H']
-  w_out = kernels[-1]
-  heads = jnp.zeros((k, _round_up(h, K8), 2 * sc), jnp.float32)
-  heads = heads.at[:, :w_out.shape[1], :s].set(w_out[:, :, :s])
-  heads = heads.at[:, :w_out.shape[1], sc:sc + s].set(w_out[:, :, s:2 * s])
-  chunks += [jnp.zeros((k, K8, h), jnp.float32).at[:, :, :2 * sc].set(heads[:, i:i + K8])
-             for i in range(0, h, K8)]
-  ring = jnp.stack([out_t(c) for c in chunks], axis=1)                         # [K, C, H', 128]
-  b_out = biases[-1]
-  keep = 1.0 - jnp.broadcast_to(jnp.asarray(absolute, jnp.float32), (k, s))
-  mean, std = normalizer.mean, normalizer.std
-  rows = ((jnp.exp(-params["max_logvar"][:, 0]), 1.0), (jnp.exp(params["min_logvar"][:, 0]), 1.0),
-          (keep, 1.0), (jnp.broadcast_to(mean[:s], (k, s)), 0.0),
-          (jnp.broadcast_to(1.0 / std[:s], (k, s)), 1.0), (b_out[:, :s], 0.0),
-          (b_out[:, s:2 * s], 0.0))
-  consts = jnp.stack([jnp.full((k, sc), fill, jnp.float32).at[:, :s].set(x)
-                      for x, fill in rows], axis=1)
-  action_norm = jnp.broadcast_to(jnp.stack([mean[s:], 1.0 / std[s:]]), (k, 2, a))
-  bias = jnp.stack([jnp.zeros((k, h), jnp.float32).at[:, :b.shape[1]].set(b)
-                    for b in biases[:-1]], axis=1)                             # [K, L + 1, H']
-  return Fp8Packed(ring, first, action, consts, bias, action_norm)
+  return bool(carry_state) and drawn_columns(obs_size, state_columns) == state_columns
 
 
 def _shared_bytes(h: int, groups: int, slots: int, layers: int = 3,
