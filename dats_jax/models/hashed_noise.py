@@ -28,6 +28,16 @@ def _lowbias32(x: jax.Array) -> jax.Array:
   return x ^ (x >> 16)
 
 
+def _polar(counter: jax.Array, w0: jax.Array, w1: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Box-Muller's radius and angle from counters and two seed words (see
+  :func:`hashed_normal`)."""
+  x = _lowbias32(_lowbias32(counter + w0) ^ w1)
+  u1 = ((x >> 16).astype(jnp.int32).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)
+  u2 = (x & jnp.uint32(0xFFFF)).astype(jnp.int32).astype(jnp.float32) * (1.0 / 65536.0) - 0.5
+  v = -2.0 * jnp.log(u1)
+  return v * lax.rsqrt(v), (2.0 * math.pi) * u2
+
+
 def hashed_normal(counter: jax.Array, w0: jax.Array, w1: jax.Array) -> jax.Array:
   """Standard normal draws (float32) from uint32 counters and two uint32 seed words.
 
@@ -36,11 +46,8 @@ def hashed_normal(counter: jax.Array, w0: jax.Array, w1: jax.Array) -> jax.Array
   Integer, log, reciprocal square root and cosine operations only, so the kernel computes the
   same values from the same counters (on the GPU through approximate log and cosine).
   """
-  x = _lowbias32(_lowbias32(counter + w0) ^ w1)
-  u1 = ((x >> 16).astype(jnp.int32).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)
-  u2 = (x & jnp.uint32(0xFFFF)).astype(jnp.int32).astype(jnp.float32) * (1.0 / 65536.0) - 0.5
-  v = -2.0 * jnp.log(u1)
-  return v * lax.rsqrt(v) * jnp.cos((2.0 * math.pi) * u2)
+  radius, angle = _polar(counter, w0, w1)
+  return radius * jnp.cos(angle)
 
 
 def hashed_normal_pair(counter: jax.Array, w0: jax.Array,
@@ -48,11 +55,7 @@ def hashed_normal_pair(counter: jax.Array, w0: jax.Array,
   """Two independent standard normals (float32) a counter: Box-Muller's cosine and sine of
   :func:`hashed_normal`'s radius and angle (the cosine is :func:`hashed_normal`'s draw), so
   that one hash, one log and one reciprocal square root give two draws."""
-  x = _lowbias32(_lowbias32(counter + w0) ^ w1)
-  u1 = ((x >> 16).astype(jnp.int32).astype(jnp.float32) + 0.5) * (1.0 / 65536.0)
-  u2 = (x & jnp.uint32(0xFFFF)).astype(jnp.int32).astype(jnp.float32) * (1.0 / 65536.0) - 0.5
-  v = -2.0 * jnp.log(u1)
-  radius, angle = v * lax.rsqrt(v), (2.0 * math.pi) * u2
+  radius, angle = _polar(counter, w0, w1)
   return radius * jnp.cos(angle), radius * jnp.sin(angle)
 
 
